@@ -1,0 +1,1 @@
+"""The `supergf` command line: a thin layer over the stage functions."""

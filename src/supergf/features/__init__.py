@@ -1,0 +1,26 @@
+"""Local-feature frontends. `get_frontend(name)` builds one; nothing heavy is imported before."""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+from supergf.features.base import Frontend, LocalFeatures
+
+FRONTENDS = {
+    "sift": "supergf.features.sift:SIFT",
+    "dsift": "supergf.features.dsift:DenseSIFT",
+    "xfeat": "supergf.features.xfeat:XFeat",
+    "aliked": "supergf.features.aliked:ALIKED",
+    "superpoint": "supergf.features.superpoint:SuperPoint",
+}
+
+
+def get_frontend(name: str, **kwargs) -> Frontend:
+    """Build the frontend `name` (one of FRONTENDS) with its keyword arguments."""
+    if name not in FRONTENDS:
+        raise ValueError(f"unknown frontend {name!r}; choose one of {sorted(FRONTENDS)}")
+    module, cls = FRONTENDS[name].split(":")
+    return getattr(import_module(module), cls)(**kwargs)
+
+
+__all__ = ["FRONTENDS", "Frontend", "LocalFeatures", "get_frontend"]

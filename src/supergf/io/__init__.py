@@ -1,0 +1,1 @@
+"""Artifacts on disk: hloc HDF5 files, text formats, images."""

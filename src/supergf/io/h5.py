@@ -1,0 +1,202 @@
+"""hloc-compatible HDF5 artifacts, written so that a SIGKILL at any moment loses nothing valid.
+
+An HDF5 file being written is not safe to kill: its metadata can be left half-updated. So
+`H5Writer` never writes into the target in place. New groups are buffered, then written as a
+small "part" file `<out>.parts/NNNNNN.h5` (written under a temporary name, fsynced, renamed).
+`close()` merges the parts into a copy of the target and renames the copy over it. At any
+instant the target is either absent or a complete, closed file; parts are complete or ignored.
+A resumed run treats the names in the target and in finished parts as done.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Iterable
+
+import h5py
+import numpy as np
+
+# One of these datasets marks an HDF5 group as an image entry.
+ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0")
+
+
+class ArtifactError(RuntimeError):
+    pass
+
+
+def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
+    """Open an artifact, with an error that names the file and the fix."""
+    try:
+        return h5py.File(path, mode)
+    except FileNotFoundError as err:
+        raise ArtifactError(f"{path}: no such file; run the stage that writes it first") from err
+    except OSError as err:
+        raise ArtifactError(
+            f"{path}: not a readable HDF5 file ({err}); delete it and rerun the stage that writes it"
+        ) from err
+
+
+def list_entries(path: str | os.PathLike) -> list[str]:
+    """Names of all image entries (groups with one of ENTRY_DATASETS), nested names joined by '/'."""
+    with open_h5(path) as f:
+        return _entries(f)
+
+
+def _entries(f: h5py.File) -> list[str]:
+    names: list[str] = []
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Group) and any(k in obj for k in ENTRY_DATASETS):
+            names.append(name)
+
+    f.visititems(visit)
+    return names
+
+
+def read_entry(path: str | os.PathLike, name: str) -> dict[str, np.ndarray]:
+    with open_h5(path) as f:
+        if name not in f:
+            raise ArtifactError(f"{path}: no entry {name!r}")
+        return {k: v[()] for k, v in f[name].items()}
+
+
+class H5Reader:
+    """Keeps one artifact open for many reads."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.file = open_h5(path)
+
+    def names(self) -> list[str]:
+        return _entries(self.file)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.file
+
+    def get(self, name: str, key: str | None = None):
+        if name not in self.file:
+            raise ArtifactError(f"{self.path}: no entry {name!r}; was it extracted?")
+        group = self.file[name]
+        if key is not None:
+            return group[key][()]
+        return {k: v[()] for k, v in group.items()}
+
+    def close(self) -> None:
+        self.file.close()
+
+    def __enter__(self) -> H5Reader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _atomic_replace(tmp: Path, target: Path) -> None:
+    _fsync_file(tmp)
+    os.replace(tmp, target)
+    dir_fd = os.open(target.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _write_groups(f: h5py.File, entries: Iterable[tuple[str, dict[str, np.ndarray]]]) -> None:
+    for name, datasets in entries:
+        group = f.require_group(name)
+        for key, value in datasets.items():
+            group.create_dataset(key, data=value)
+
+
+class H5Writer:
+    """Adds entries to an hloc HDF5 file; resumable and safe to kill (see the module docstring)."""
+
+    def __init__(self, path: str | os.PathLike, flush_every: int = 64, flush_seconds: float = 30.0):
+        self.path = Path(path)
+        self.parts_dir = self.path.with_name(self.path.name + ".parts")
+        self.flush_every = flush_every
+        self.flush_seconds = flush_seconds
+        self._buffer: list[tuple[str, dict[str, np.ndarray]]] = []
+        self._last_flush = time.monotonic()
+        self._clean_leftovers()
+        self.done = self._finished_names()
+
+    def _clean_leftovers(self) -> None:
+        for stale in [self.path.with_name(self.path.name + ".tmp"), *self.parts_dir.glob("*.tmp")]:
+            stale.unlink(missing_ok=True)
+
+    def _parts(self) -> list[Path]:
+        return sorted(self.parts_dir.glob("*.h5"))
+
+    def _finished_names(self) -> set[str]:
+        names = set(list_entries(self.path)) if self.path.exists() else set()
+        for part in self._parts():
+            names.update(list_entries(part))
+        return names
+
+    def add(self, name: str, datasets: dict[str, np.ndarray]) -> None:
+        if name in self.done:
+            return
+        self._buffer.append((name, datasets))
+        self.done.add(name)
+        due = time.monotonic() - self._last_flush > self.flush_seconds
+        if len(self._buffer) >= self.flush_every or due:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the buffered entries as one finished part file."""
+        if not self._buffer:
+            return
+        self.parts_dir.mkdir(parents=True, exist_ok=True)
+        index = len(self._parts())
+        final = self.parts_dir / f"{index:06d}.h5"
+        tmp = final.with_suffix(".tmp")
+        with h5py.File(tmp, "w") as f:
+            _write_groups(f, self._buffer)
+        _atomic_replace(tmp, final)
+        self._buffer.clear()
+        self._last_flush = time.monotonic()
+
+    def close(self) -> Path:
+        """Flush, then merge every part into the target atomically."""
+        self.flush()
+        parts = self._parts()
+        if not parts and self.path.exists():
+            return self.path
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        if self.path.exists():
+            shutil.copyfile(self.path, tmp)
+        with h5py.File(tmp, "a") as out:
+            for part in parts:
+                with h5py.File(part, "r") as src:
+                    for name in _entries(src):
+                        if name not in out:
+                            parent = os.path.dirname(name)
+                            if parent:
+                                out.require_group(parent)
+                            src.copy(src[name], out, name=name)
+        _atomic_replace(tmp, self.path)
+        shutil.rmtree(self.parts_dir, ignore_errors=True)
+        return self.path
+
+    def __enter__(self) -> H5Writer:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        # On an exception the finished parts stay for a resume; the target is only merged on success
+        # of the caller's loop or on KeyboardInterrupt, where keeping the work done is what users want.
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
+            self.close()
+        else:
+            self.flush()

@@ -1,0 +1,76 @@
+"""Reading images of any common kind into RGB uint8, with errors that say what is wrong."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image, ImageFile
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
+
+
+class ImageReadError(RuntimeError):
+    def __init__(self, path: str | os.PathLike, reason: str):
+        super().__init__(f"{path}: {reason}")
+        self.path = str(path)
+        self.reason = reason
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """The image at `path` as RGB uint8 (H, W, 3).
+
+    Grayscale, RGBA (alpha dropped), palette, 16-bit and CMYK images are converted. Missing,
+    empty, truncated and non-image files raise ImageReadError with the reason.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(path, "file not found")
+    if path.stat().st_size == 0:
+        raise ImageReadError(path, "file is empty (0 bytes)")
+    ImageFile.LOAD_TRUNCATED_IMAGES = False
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return _to_rgb8(im)
+    except Image.UnidentifiedImageError:
+        raise ImageReadError(path, "not an image (unknown format)") from None
+    except (OSError, SyntaxError, ValueError) as err:
+        raise ImageReadError(path, f"corrupt or truncated image ({err})") from None
+
+
+def _to_rgb8(im: Image.Image) -> np.ndarray:
+    if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+        array = np.asarray(im, dtype=np.float64)
+        top = 65535.0 if array.max() > 255 else 255.0
+        gray = np.clip(array / top * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return np.repeat(gray[..., None], 3, axis=-1)
+    if im.mode == "F":
+        array = np.asarray(im, dtype=np.float64)
+        span = max(array.max() - array.min(), 1e-12)
+        gray = ((array - array.min()) / span * 255.0 + 0.5).astype(np.uint8)
+        return np.repeat(gray[..., None], 3, axis=-1)
+    return np.ascontiguousarray(np.asarray(im.convert("RGB")))
+
+
+def resize_max(image: np.ndarray, max_side: int | None) -> np.ndarray:
+    """Downscale so that the longer side is at most `max_side` (never upscales)."""
+    h, w = image.shape[:2]
+    if not max_side or max(h, w) <= max_side:
+        return image
+    scale = max_side / max(h, w)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def list_images(root: str | os.PathLike, image_list: str | os.PathLike | None = None) -> list[str]:
+    """Image paths relative to `root`: those named in `image_list` (one per line), else all under root."""
+    root = Path(root)
+    if image_list is not None:
+        lines = Path(image_list).read_text().splitlines()
+        return [line.split()[0] for line in lines if line.strip() and not line.startswith("#")]
+    return sorted(
+        str(p.relative_to(root)) for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+    )
