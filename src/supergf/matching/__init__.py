@@ -1,0 +1,1 @@
+"""Matching local features between images."""
