@@ -1,0 +1,136 @@
+"""The retrieve stage: global descriptors of queries and database -> hloc pairs file, best first.
+
+Memory stays bounded for any database size: database descriptors stream into the faiss index in
+chunks, and queries are searched a chunk at a time, so no (queries x database) matrix is built.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from supergf.errors import SupergfError
+from supergf.io.h5 import H5Reader
+from supergf.io.images import list_images
+from supergf.io.text import write_pairs
+from supergf.retrieval.index import DescriptorIndex
+
+DESCRIPTOR_KEY = "global_descriptor"
+
+
+class RetrievalError(SupergfError, ValueError):
+    pass
+
+
+def retrieve(
+    query_path: str | os.PathLike,
+    db_path: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    top_k: int = 20,
+    index: str = "flat",
+    query_list: str | os.PathLike | None = None,
+    db_list: str | os.PathLike | None = None,
+    chunk_size: int = 4096,
+) -> Path:
+    """Write the `top_k` most similar database images of each query to `out_path` (hloc pairs).
+
+    query_path, db_path: global-descriptor HDF5 files (a group per image with `global_descriptor` (D,)).
+    query_list, db_list: optional files naming the images to use, one per line (default: all).
+    index: "flat" (exact), "hnsw" or "ivf" (approximate, for large databases).
+    When query_path and db_path are the same file, an image is never paired with itself.
+    """
+    if top_k < 1:
+        raise RetrievalError(f"--top-k must be at least 1, got {top_k}")
+    with H5Reader(query_path) as queries, H5Reader(db_path) as database:
+        query_names = _names(queries, query_list)
+        db_names = _names(database, db_list)
+        if not db_names:
+            raise RetrievalError(f"{db_path}: no global descriptors to search; run `supergf extract --global ...` first")
+        _check_dims(queries, query_names, database, db_names)
+        db_index = build_index(database, db_names, kind=index, chunk_size=chunk_size)
+        same_file = Path(query_path).resolve() == Path(db_path).resolve()
+        db_position = {name: i for i, name in enumerate(db_names)} if same_file else {}
+        pairs: list[tuple[str, str]] = []
+        for start in range(0, len(query_names), chunk_size):
+            chunk = query_names[start : start + chunk_size]
+            self_ids = np.array([db_position.get(name, -1) for name in chunk], dtype=np.int64)
+            ranked = search_excluding(db_index, _read(queries, chunk), top_k, self_ids)
+            pairs.extend((q, db_names[i]) for q, row in zip(chunk, ranked) for i in row if i >= 0)
+    return write_pairs(out_path, pairs)
+
+
+def search_excluding(index: DescriptorIndex, queries: np.ndarray, k: int, exclude: np.ndarray) -> np.ndarray:
+    """Database ids (Q, k) of the k best matches of each query, best first, -1 past the end.
+
+    exclude: (Q,) the id each query must not get (its own entry when querying a database with
+    itself), -1 for none.
+    """
+    extra = int((exclude >= 0).any())
+    _, ids = index.search(queries, min(k + extra, len(index)))
+    valid = (ids >= 0) & (ids != exclude[:, None])
+    # a stable sort moves the excluded and missing answers to the end and keeps the rank of the rest
+    order = np.argsort(~valid, axis=1, kind="stable")
+    ids = np.where(valid, ids, -1)
+    ranked = np.take_along_axis(ids, order, axis=1)[:, :k]
+    return np.pad(ranked, ((0, 0), (0, k - ranked.shape[1])), constant_values=-1)
+
+
+def build_index(
+    database: H5Reader, names: list[str], *, kind: str = "flat", chunk_size: int = 4096
+) -> DescriptorIndex:
+    """A faiss index over the descriptors of `names`, streamed from `database` a chunk at a time."""
+    dim = _dim(database, names[0])
+    index = DescriptorIndex(dim, kind=kind, size=len(names))
+    if index.needs_training:
+        # a random sample: database files are often ordered by place, and the quantizer must cover them all
+        sample = sorted(random.Random(0).sample(range(len(names)), min(index.training_size, len(names))))
+        index.train(_read(database, [names[i] for i in sample]))
+    for chunk in _chunks(names, chunk_size):
+        index.add(_read(database, chunk))
+    return index
+
+
+def _names(reader: H5Reader, image_list: str | os.PathLike | None) -> list[str]:
+    if image_list is None:
+        return [name for name in reader.names() if DESCRIPTOR_KEY in reader.file[name]]
+    names = list_images(".", image_list)
+    missing = [name for name in names if name not in reader or DESCRIPTOR_KEY not in reader.file[name]]
+    if missing:
+        raise RetrievalError(
+            f"{reader.path}: no global descriptor for {len(missing)} image(s) of {image_list}, e.g. {missing[0]!r}; "
+            "extract them, or fix the list"
+        )
+    return names
+
+
+def _dim(reader: H5Reader, name: str) -> int:
+    return int(reader.file[name][DESCRIPTOR_KEY].shape[-1])
+
+
+def _check_dims(queries: H5Reader, query_names: list[str], database: H5Reader, db_names: list[str]) -> None:
+    if not query_names:
+        return
+    dq, dd = _dim(queries, query_names[0]), _dim(database, db_names[0])
+    if dq != dd:
+        raise RetrievalError(
+            f"global descriptors differ in size: {queries.path} has {dq}-d, {database.path} has {dd}-d; "
+            "extract both with the same --global preset"
+        )
+
+
+def _read(reader: H5Reader, names: list[str]) -> np.ndarray:
+    """(len(names), D) float32 descriptors."""
+    rows = [reader.file[name][DESCRIPTOR_KEY][()].reshape(-1) for name in names]
+    if len({row.shape for row in rows}) > 1:
+        raise RetrievalError(f"{reader.path}: global descriptors of different sizes; re-extract the file")
+    return np.stack(rows).astype(np.float32)
+
+
+def _chunks(names: list[str], size: int) -> Iterator[list[str]]:
+    for start in range(0, len(names), size):
+        yield names[start : start + size]

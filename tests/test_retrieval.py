@@ -1,0 +1,128 @@
+"""Global-descriptor retrieval: exactness of flat search, chunking, approximate indexes, edge cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from supergf.io.h5 import H5Writer
+from supergf.io.text import read_pairs
+from supergf.retrieval.index import DescriptorIndex, l2_normalise
+from supergf.retrieval.retrieve import RetrievalError, retrieve
+
+
+def write_globals(path, descriptors: np.ndarray, prefix: str = "img") -> list[str]:
+    names = [f"{prefix}/{i:05d}.jpg" for i in range(len(descriptors))]
+    with H5Writer(path) as writer:
+        for name, desc in zip(names, descriptors):
+            writer.add(name, {"global_descriptor": desc.astype(np.float32)})
+    return names
+
+
+def clustered(rng: np.random.Generator, n: int, dim: int, clusters: int, spread: float = 0.3) -> np.ndarray:
+    centres = rng.normal(size=(clusters, dim))
+    return centres[rng.integers(0, clusters, n)] + spread * rng.normal(size=(n, dim))
+
+
+def brute_force_pairs(q: np.ndarray, db: np.ndarray, q_names, db_names, k: int) -> list[tuple[str, str]]:
+    sim = l2_normalise(q) @ l2_normalise(db).T
+    order = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    return [(q_names[i], db_names[j]) for i in range(len(q_names)) for j in order[i]]
+
+
+@pytest.fixture
+def query_db(tmp_path, rng):
+    db = rng.normal(size=(300, 64))
+    queries = db[:40] + 0.5 * rng.normal(size=(40, 64))
+    db_names = write_globals(tmp_path / "db.h5", db, "db")
+    q_names = write_globals(tmp_path / "q.h5", queries, "q")
+    return tmp_path, queries, db, q_names, db_names
+
+
+def test_flat_equals_brute_force(query_db):
+    root, queries, db, q_names, db_names = query_db
+    out = retrieve(root / "q.h5", root / "db.h5", root / "pairs.txt", top_k=10)
+    assert read_pairs(out) == brute_force_pairs(queries, db, q_names, db_names, 10)
+
+
+def test_chunked_equals_unchunked(query_db):
+    root = query_db[0]
+    whole = read_pairs(retrieve(root / "q.h5", root / "db.h5", root / "a.txt", top_k=7, chunk_size=100_000))
+    chunked = read_pairs(retrieve(root / "q.h5", root / "db.h5", root / "b.txt", top_k=7, chunk_size=7))
+    assert chunked == whole
+    assert len(whole) == 40 * 7
+
+
+@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+def test_approximate_index_recall_vs_flat(rng, kind):
+    db = clustered(rng, 20_000, 96, clusters=200)
+    queries = db[rng.choice(len(db), 300, replace=False)] + 0.3 * rng.normal(size=(300, 96))
+    exact, approximate = DescriptorIndex(96, kind="flat"), DescriptorIndex(96, kind=kind, size=len(db))
+    approximate.train(db[rng.choice(len(db), approximate.training_size, replace=False)])
+    for index in (exact, approximate):
+        index.add(db)
+    _, truth = exact.search(queries, 1)
+    _, found = approximate.search(queries, 10)
+    recall_at_1 = np.mean(found[:, 0] == truth[:, 0])
+    recall_in_10 = np.mean((found == truth).any(axis=1))
+    assert recall_at_1 >= 0.95, f"{kind} recall@1 vs flat {recall_at_1:.3f}"
+    assert recall_in_10 >= 0.98, f"{kind} recall@10 vs flat {recall_in_10:.3f}"
+
+
+@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+def test_stage_runs_with_approximate_index(query_db, kind):
+    root, queries, db, q_names, db_names = query_db
+    pairs = read_pairs(retrieve(root / "q.h5", root / "db.h5", root / f"{kind}.txt", top_k=5, index=kind))
+    expected = brute_force_pairs(queries, db, q_names, db_names, 5)
+    assert len(pairs) == len(expected)
+    assert np.mean([p in set(expected) for p in pairs]) >= 0.9
+
+
+def test_same_file_excludes_self_matches(tmp_path, rng):
+    db = rng.normal(size=(50, 32))
+    names = write_globals(tmp_path / "g.h5", db)
+    pairs = read_pairs(retrieve(tmp_path / "g.h5", tmp_path / "g.h5", tmp_path / "pairs.txt", top_k=3))
+    assert len(pairs) == 50 * 3
+    assert all(a != b for a, b in pairs)
+    # each image is its own best match, so dropping it from the top 4 leaves the expected top 3
+    with_self = brute_force_pairs(db, db, names, names, 4)
+    assert pairs == [p for p in with_self if p[0] != p[1]]
+
+
+def test_one_image_database(tmp_path, rng):
+    write_globals(tmp_path / "one.h5", rng.normal(size=(1, 16)), "db")
+    write_globals(tmp_path / "q.h5", rng.normal(size=(3, 16)), "q")
+    pairs = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "one.h5", tmp_path / "p.txt", top_k=5))
+    assert pairs == [(f"q/{i:05d}.jpg", "db/00000.jpg") for i in range(3)]
+    alone = read_pairs(retrieve(tmp_path / "one.h5", tmp_path / "one.h5", tmp_path / "self.txt", top_k=5))
+    assert alone == []
+
+
+def test_top_k_larger_than_database(tmp_path, rng):
+    write_globals(tmp_path / "db.h5", rng.normal(size=(4, 16)), "db")
+    write_globals(tmp_path / "q.h5", rng.normal(size=(2, 16)), "q")
+    pairs = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "p.txt", top_k=10))
+    assert len(pairs) == 2 * 4
+
+
+def test_mismatched_dims_name_both_files(tmp_path, rng):
+    write_globals(tmp_path / "q.h5", rng.normal(size=(2, 16)), "q")
+    write_globals(tmp_path / "db.h5", rng.normal(size=(3, 32)), "db")
+    with pytest.raises(RetrievalError) as err:
+        retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "p.txt", top_k=2)
+    message = str(err.value)
+    assert "q.h5" in message and "db.h5" in message and "16" in message and "32" in message
+
+
+def test_image_lists_select_and_validate(tmp_path, rng):
+    names = write_globals(tmp_path / "g.h5", rng.normal(size=(10, 16)))
+    (tmp_path / "queries.txt").write_text("\n".join(names[:2]) + "\n")
+    (tmp_path / "db.txt").write_text("\n".join(names[2:]) + "\n")
+    pairs = read_pairs(
+        retrieve(tmp_path / "g.h5", tmp_path / "g.h5", tmp_path / "p.txt", top_k=3,
+                 query_list=tmp_path / "queries.txt", db_list=tmp_path / "db.txt")
+    )
+    assert {a for a, _ in pairs} == set(names[:2]) and {b for _, b in pairs} <= set(names[2:])
+    (tmp_path / "bad.txt").write_text("nope.jpg\n")
+    with pytest.raises(RetrievalError, match="nope.jpg"):
+        retrieve(tmp_path / "g.h5", tmp_path / "g.h5", tmp_path / "p.txt", top_k=3, query_list=tmp_path / "bad.txt")
