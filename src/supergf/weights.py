@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from supergf.errors import SupergfError
+
 ENV_VAR = "SUPERGF_WEIGHTS_DIR"
 
 
@@ -78,7 +80,7 @@ KNOWN_WEIGHTS: dict[str, WeightFile] = {
 }
 
 
-class WeightsError(RuntimeError):
+class WeightsError(SupergfError, RuntimeError):
     pass
 
 

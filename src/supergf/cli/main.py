@@ -7,6 +7,8 @@ import argparse
 import sys
 from importlib import import_module
 
+from supergf.errors import SupergfError
+
 COMMANDS: dict[str, tuple[str, str]] = {
     "extract": ("extract", "local features (and, in the same pass, global descriptors) into hloc HDF5"),
     "models": ("models", "list the named SuperGF presets"),
@@ -54,7 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"supergf {name}", description=help_text)
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except SupergfError as err:
+        print(f"supergf {name}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

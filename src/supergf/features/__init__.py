@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from importlib import import_module
 
+from supergf.errors import SupergfError
 from supergf.features.base import Frontend, LocalFeatures
 
 FRONTENDS = {
@@ -18,7 +19,7 @@ FRONTENDS = {
 def get_frontend(name: str, **kwargs) -> Frontend:
     """Build the frontend `name` (one of FRONTENDS) with its keyword arguments."""
     if name not in FRONTENDS:
-        raise ValueError(f"unknown frontend {name!r}; choose one of {sorted(FRONTENDS)}")
+        raise SupergfError(f"unknown frontend {name!r}; choose one of {sorted(FRONTENDS)}")
     module, cls = FRONTENDS[name].split(":")
     return getattr(import_module(module), cls)(**kwargs)
 

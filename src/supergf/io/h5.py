@@ -19,11 +19,13 @@ from typing import Iterable
 import h5py
 import numpy as np
 
+from supergf.errors import SupergfError
+
 # One of these datasets marks an HDF5 group as an image entry.
 ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0")
 
 
-class ArtifactError(RuntimeError):
+class ArtifactError(SupergfError, RuntimeError):
     pass
 
 

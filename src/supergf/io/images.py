@@ -9,10 +9,12 @@ import cv2
 import numpy as np
 from PIL import Image, ImageFile
 
+from supergf.errors import SupergfError
+
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 
 
-class ImageReadError(RuntimeError):
+class ImageReadError(SupergfError, RuntimeError):
     def __init__(self, path: str | os.PathLike, reason: str):
         super().__init__(f"{path}: {reason}")
         self.path = str(path)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from supergf.errors import SupergfError
 from supergf.geometry import qvec_to_rotmat, rotmat_to_qvec
 
 # Number of parameters of each COLMAP camera model.
@@ -31,7 +32,7 @@ CAMERA_MODELS = {
 }
 
 
-class FormatError(ValueError):
+class FormatError(SupergfError, ValueError):
     pass
 
 

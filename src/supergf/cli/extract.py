@@ -1,0 +1,54 @@
+"""supergf extract: images -> local features (and global descriptors in the same pass)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from supergf.features import FRONTENDS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--images", required=True, help="folder of images; names are paths relative to it")
+    parser.add_argument("--image-list", help="text file naming the images to use, one per line")
+    parser.add_argument("--frontend", default="xfeat", choices=sorted(FRONTENDS))
+    parser.add_argument("--max-keypoints", type=int, default=2048)
+    parser.add_argument("--resize-max", type=int, help="downscale so the longer side is at most this")
+    parser.add_argument("--fp16", action="store_true", help="store descriptors and scores as float16")
+    parser.add_argument("--out", required=True, help="hloc features HDF5 to write or resume")
+    parser.add_argument("--global", dest="global_preset", help="also write global descriptors of this preset")
+    parser.add_argument("--global-out", help="hloc global-descriptor HDF5 (with --global)")
+    parser.add_argument("--allow-untrained", action="store_true", help="let an untrained --global preset run")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--checkpoint-every", type=int, default=64, help="images between crash-safe checkpoints")
+
+
+def run(args: argparse.Namespace) -> int:
+    from supergf.features.extract import extract_features
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    if args.global_preset and not args.global_out:
+        print("supergf extract: --global needs --global-out FILE", file=sys.stderr)
+        return 2
+    result = extract_features(
+        args.images,
+        args.out,
+        frontend=args.frontend,
+        image_list=args.image_list,
+        max_keypoints=args.max_keypoints,
+        resize_max=args.resize_max,
+        fp16=args.fp16,
+        global_preset=args.global_preset,
+        global_out=args.global_out,
+        allow_untrained=args.allow_untrained,
+        batch_size=args.batch_size,
+        checkpoint_every=args.checkpoint_every,
+    )
+    print(f"{result.extracted} extracted, {result.skipped} already done, {len(result.failed)} failed -> {result.path}")
+    if result.failed:
+        print("failed images:", file=sys.stderr)
+        for name, reason in result.failed.items():
+            print(f"  {name}: {reason}", file=sys.stderr)
+        return 1
+    return 0

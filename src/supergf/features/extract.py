@@ -1,0 +1,148 @@
+"""The extract stage: images -> hloc local features (and, in the same pass, global descriptors)."""
+
+from __future__ import annotations
+
+import logging
+import os
+from contextlib import nullcontext
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from supergf.errors import SupergfError
+from supergf.features import get_frontend
+from supergf.io.h5 import H5Writer
+from supergf.io.images import ImageReadError, list_images, read_image, resize_max
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ExtractResult:
+    """What the stage did. Usable as a path (os.PathLike) to the features file."""
+
+    path: Path
+    global_path: Path | None
+    extracted: int
+    skipped: int
+    failed: dict[str, str] = field(default_factory=dict)
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+
+@dataclass
+class _Loaded:
+    name: str
+    image: np.ndarray  # as given to the frontend (after resize_max)
+    original_size: tuple[int, int]  # (W, H) of the file
+
+
+def extract_features(
+    images_dir: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    frontend: str = "xfeat",
+    image_list: str | os.PathLike | None = None,
+    max_keypoints: int = 2048,
+    resize_max: int | None = None,
+    fp16: bool = False,
+    global_preset: str | None = None,
+    global_out: str | os.PathLike | None = None,
+    allow_untrained: bool = False,
+    batch_size: int = 4,
+    checkpoint_every: int = 64,
+    frontend_options: dict | None = None,
+    progress: bool = True,
+) -> ExtractResult:
+    """Extract features of every image under `images_dir` (or those in `image_list`) into `out_path`.
+
+    Images already in the output are skipped, so a rerun resumes. Unreadable images are logged one
+    line each and returned in `ExtractResult.failed`; the others are processed. With `global_preset`
+    the frontend runs once per image and feeds the global model too, written to `global_out`.
+    """
+    images_dir = Path(images_dir)
+    names = list_images(images_dir, image_list)
+    global_model = _load_global(global_preset, frontend, allow_untrained) if global_preset else None
+    if global_model is not None and global_out is None:
+        raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
+    local_writer = H5Writer(out_path, flush_every=checkpoint_every)
+    global_writer = H5Writer(global_out, flush_every=checkpoint_every) if global_model else None
+    todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
+    failed: dict[str, str] = {}
+    extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
+    with local_writer, (global_writer or nullcontext()):
+        batches = _batches(_load_all(images_dir, todo, resize_max, failed), batch_size)
+        with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
+            for batch in batches:
+                dense = bool(global_model and global_model.uses_dense)
+                features = extractor.extract([item.image for item in batch], max_keypoints=max_keypoints, dense=dense)
+                for item, feats in zip(batch, features):
+                    local_writer.add(item.name, feats.rescaled_to(item.original_size).to_hloc(fp16=fp16))
+                if global_model is not None:
+                    descriptors = global_model.describe(features)
+                    for item, desc in zip(batch, descriptors):
+                        global_writer.add(item.name, {"global_descriptor": desc.astype(np.float16 if fp16 else np.float32)})
+                bar.update(len(batch))
+            bar.update(len(todo) - bar.n)
+    for name, reason in failed.items():
+        log.error("could not read %s: %s", name, reason)
+    return ExtractResult(
+        path=Path(out_path),
+        global_path=Path(global_out) if global_model else None,
+        extracted=len(todo) - len(failed),
+        skipped=len(names) - len(todo),
+        failed=failed,
+    )
+
+
+def _load_global(preset: str, frontend: str, allow_untrained: bool):
+    from supergf.models.global_model import load_global_model
+
+    model = load_global_model(preset, allow_untrained=allow_untrained)
+    if model.frontend != frontend:
+        raise SupergfError(
+            f"global preset {preset!r} aggregates {model.frontend!r} features, but the frontend is {frontend!r}; "
+            f"use --frontend {model.frontend}"
+        )
+    return model
+
+
+def _load_all(root: Path, names: list[str], max_side: int | None, failed: dict[str, str]) -> Iterator[_Loaded]:
+    """Decode images in a background thread, a few ahead of the network."""
+
+    def load(name: str) -> _Loaded | None:
+        try:
+            image = read_image(root / name)
+        except ImageReadError as err:
+            failed[name] = err.reason
+            return None
+        original = (image.shape[1], image.shape[0])
+        return _Loaded(name, resize_max(image, max_side), original)
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        window = 8
+        pending = [pool.submit(load, n) for n in names[:window]]
+        for index in range(len(names)):
+            if index + window < len(names):
+                pending.append(pool.submit(load, names[index + window]))
+            item = pending[index].result()
+            pending[index] = None
+            if item is not None:
+                yield item
+
+
+def _batches(items: Iterator[_Loaded], batch_size: int) -> Iterator[list[_Loaded]]:
+    """Consecutive images of the same size, at most batch_size at a time."""
+    batch: list[_Loaded] = []
+    for item in items:
+        if batch and (len(batch) == batch_size or item.image.shape != batch[0].image.shape):
+            yield batch
+            batch = []
+        batch.append(item)
+    if batch:
+        yield batch

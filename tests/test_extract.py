@@ -1,0 +1,142 @@
+"""The extract stage end to end: hloc layout, resize, bad inputs, and kill-and-resume."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from supergf.cli.main import main
+from supergf.features.extract import extract_features
+from supergf.io.h5 import list_entries, read_entry
+
+
+def scene_image(seed: int, size=(240, 320)) -> np.ndarray:
+    """A textured picture with corners and blobs, so every detector finds points."""
+    rng = np.random.default_rng(seed)
+    image = np.full((*size, 3), 128, np.uint8)
+    for _ in range(40):
+        x, y = rng.integers(0, size[1]), rng.integers(0, size[0])
+        color = tuple(int(c) for c in rng.integers(0, 255, 3))
+        if rng.random() < 0.5:
+            cv2.rectangle(image, (x, y), (x + int(rng.integers(5, 40)), y + int(rng.integers(5, 40))), color, -1)
+        else:
+            cv2.circle(image, (x, y), int(rng.integers(3, 20)), color, -1)
+    return cv2.GaussianBlur(image, (3, 3), 0)
+
+
+@pytest.fixture
+def image_dir(tmp_path):
+    root = tmp_path / "images"
+    (root / "sub").mkdir(parents=True)
+    for i in range(6):
+        folder = root / "sub" if i % 2 else root
+        cv2.imwrite(str(folder / f"{i:02d}.jpg"), scene_image(i))
+    return root
+
+
+def test_hloc_layout_in_original_pixels(image_dir, tmp_path):
+    out = tmp_path / "f.h5"
+    result = extract_features(image_dir, out, frontend="sift", resize_max=160, max_keypoints=300, progress=False)
+    assert result.extracted == 6 and not result.failed and os.fspath(result) == str(out)
+    assert sorted(list_entries(out)) == ["00.jpg", "02.jpg", "04.jpg", "sub/01.jpg", "sub/03.jpg", "sub/05.jpg"]
+    group = read_entry(out, "sub/01.jpg")
+    n = group["keypoints"].shape[0]
+    assert 0 < n <= 300
+    assert group["descriptors"].shape == (128, n) and group["scores"].shape == (n,)
+    assert tuple(group["image_size"]) == (320, 240)
+    # keypoints refer to the original 320x240 image although the frontend saw 160x120
+    assert group["keypoints"][:, 0].max() > 200 and group["keypoints"].min() >= -0.5
+
+
+def test_resize_keeps_keypoints_on_the_same_structures(image_dir, tmp_path):
+    full = extract_features(image_dir, tmp_path / "a.h5", frontend="sift", progress=False)
+    half = extract_features(image_dir, tmp_path / "b.h5", frontend="sift", resize_max=160, progress=False)
+    kp_full = read_entry(full, "00.jpg")["keypoints"]
+    kp_half = read_entry(half, "00.jpg")["keypoints"]
+    nearest = np.linalg.norm(kp_half[:, None] - kp_full[None], axis=-1).min(1)
+    assert np.median(nearest) < 2.0
+
+
+def test_fp16_option(image_dir, tmp_path):
+    out = extract_features(image_dir, tmp_path / "f.h5", frontend="sift", fp16=True, progress=False)
+    with h5py.File(out) as f:
+        assert f["00.jpg"]["descriptors"].dtype == np.float16
+        assert f["00.jpg"]["keypoints"].dtype == np.float32
+
+
+def test_bad_images_are_reported_and_the_rest_processed(image_dir, tmp_path, capsys):
+    (image_dir / "empty.jpg").write_bytes(b"")
+    (image_dir / "text.png").write_text("not an image")
+    good = (image_dir / "00.jpg").read_bytes()
+    (image_dir / "cut.jpg").write_bytes(good[: len(good) // 3])
+    cv2.imwrite(str(image_dir / "gray.png"), cv2.cvtColor(scene_image(9), cv2.COLOR_BGR2GRAY))
+    cv2.imwrite(str(image_dir / "deep.png"), (scene_image(8).astype(np.uint16) * 257))
+    (tmp_path / "list.txt").write_text("00.jpg\nmissing.jpg\nempty.jpg\ntext.png\ncut.jpg\ngray.png\ndeep.png\n")
+    out = tmp_path / "f.h5"
+    status = main(["extract", "--images", str(image_dir), "--image-list", str(tmp_path / "list.txt"),
+                   "--frontend", "sift", "--out", str(out)])
+    assert status == 1
+    err = capsys.readouterr().err
+    for name, reason in [("missing.jpg", "not found"), ("empty.jpg", "empty"), ("text.png", "not an image"),
+                         ("cut.jpg", "truncated")]:
+        assert any(name in line and reason in line for line in err.splitlines()), (name, err)
+    assert sorted(list_entries(out)) == ["00.jpg", "deep.png", "gray.png"]
+
+
+def test_unknown_global_preset_is_one_line_error(image_dir, tmp_path, capsys):
+    status = main(["extract", "--images", str(image_dir), "--frontend", "sift", "--out", str(tmp_path / "f.h5"),
+                   "--global", "no-such-preset", "--global-out", str(tmp_path / "g.h5")])
+    assert status == 2
+    assert "no-such-preset" in capsys.readouterr().err
+
+
+def _extract_command(image_dir, out):
+    return [sys.executable, "-m", "supergf.cli.main", "extract", "--images", str(image_dir), "--frontend", "sift",
+            "--out", str(out), "--checkpoint-every", "1", "--batch-size", "1"]
+
+
+def _assert_valid_or_absent(out, names):
+    if out.exists():
+        for name in list_entries(out):
+            group = read_entry(out, name)
+            assert set(group) == {"keypoints", "descriptors", "scores", "image_size"}
+            assert group["descriptors"].shape[1] == group["keypoints"].shape[0]
+        assert set(list_entries(out)) <= set(names)
+
+
+def test_sigkill_at_any_moment_then_resume_equals_a_clean_run(tmp_path):
+    image_dir = tmp_path / "many"
+    image_dir.mkdir()
+    names = [f"{i:02d}.png" for i in range(24)]
+    for i, name in enumerate(names):
+        cv2.imwrite(str(image_dir / name), scene_image(i, size=(480, 640)))
+    clean = extract_features(image_dir, tmp_path / "clean.h5", frontend="sift", progress=False)
+
+    out = tmp_path / "killed.h5"
+    parts = tmp_path / "killed.h5.parts"
+    # Kill once during start-up, then each time a few more checkpoints have landed.
+    for wait_for_parts in [0, 3, 7, 12]:
+        proc = subprocess.Popen(_extract_command(image_dir, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60
+        while len(list(parts.glob("*.h5"))) < wait_for_parts and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if wait_for_parts == 0:
+            time.sleep(0.3)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+        _assert_valid_or_absent(out, names)
+    subprocess.run(_extract_command(image_dir, out), check=True, capture_output=True)
+    assert sorted(list_entries(out)) == sorted(list_entries(clean))
+    for name in names:
+        a, b = read_entry(clean, name), read_entry(out, name)
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])

@@ -1,0 +1,77 @@
+"""Reading images: every common kind is converted; every broken file is a clear, per-file error."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from supergf.io.images import ImageReadError, list_images, read_image, resize_max
+
+
+@pytest.fixture
+def photo(rng) -> np.ndarray:
+    return (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+
+
+def test_rgb_jpeg_and_png(tmp_path, photo):
+    Image.fromarray(photo).save(tmp_path / "a.png")
+    np.testing.assert_array_equal(read_image(tmp_path / "a.png"), photo)
+    Image.fromarray(photo).save(tmp_path / "a.jpg", quality=95)
+    assert read_image(tmp_path / "a.jpg").shape == (48, 64, 3)
+
+
+@pytest.mark.parametrize("mode", ["L", "RGBA", "CMYK", "P"])
+def test_modes_are_converted_to_rgb8(tmp_path, photo, mode):
+    path = tmp_path / ("a.jpg" if mode == "CMYK" else "a.png")
+    Image.fromarray(photo).convert(mode).save(path)
+    image = read_image(path)
+    assert image.shape == (48, 64, 3) and image.dtype == np.uint8
+    assert np.abs(image.astype(int) - photo.astype(int)).mean() < 60  # same picture, converted
+
+
+def test_16_bit_png_is_scaled_not_clipped(tmp_path):
+    ramp = np.tile(np.linspace(0, 65535, 64).astype(np.uint16), (32, 1))
+    Image.fromarray(ramp).save(tmp_path / "deep.png")
+    image = read_image(tmp_path / "deep.png")
+    assert image.shape == (32, 64, 3)
+    assert image[0, 0, 0] == 0 and image[0, -1, 0] == 255 and 100 < image[0, 32, 0] < 155
+
+
+@pytest.mark.parametrize(
+    "make, reason",
+    [
+        (lambda p: None, "file not found"),
+        (lambda p: p.write_bytes(b""), "empty"),
+        (lambda p: p.write_text("hello, I am text"), "not an image"),
+    ],
+)
+def test_bad_files_raise_with_reason(tmp_path, make, reason):
+    path = tmp_path / "bad.jpg"
+    make(path)
+    with pytest.raises(ImageReadError, match=reason) as err:
+        read_image(path)
+    assert "bad.jpg" in str(err.value)
+
+
+def test_truncated_jpeg_is_rejected(tmp_path, photo):
+    Image.fromarray(photo).save(tmp_path / "full.jpg", quality=95)
+    data = (tmp_path / "full.jpg").read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ImageReadError, match="truncated"):
+        read_image(tmp_path / "cut.jpg")
+
+
+def test_resize_max_bounds_the_longer_side_only_downwards(photo):
+    assert resize_max(photo, 32).shape == (24, 32, 3)
+    assert resize_max(photo, 1000) is photo
+
+
+def test_list_images_recurses_and_reads_lists(tmp_path, photo):
+    (tmp_path / "sub").mkdir()
+    Image.fromarray(photo).save(tmp_path / "sub" / "b.png")
+    Image.fromarray(photo).save(tmp_path / "a.jpg")
+    (tmp_path / "notes.txt").write_text("x")
+    assert list_images(tmp_path) == ["a.jpg", "sub/b.png"]
+    (tmp_path / "list.txt").write_text("sub/b.png PINHOLE 64 48 50 50 32 24\n\n# comment\n")
+    assert list_images(tmp_path, tmp_path / "list.txt") == ["sub/b.png"]
