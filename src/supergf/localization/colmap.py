@@ -6,8 +6,13 @@ Poses are world-to-camera (R (3x3), t (3,)), as in supergf.geometry.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 import numpy as np
 import pycolmap
+
+from supergf.io.text import Camera
 
 
 def _ransac_options(max_error_px: float, random_seed: int) -> pycolmap.RANSACOptions:
@@ -40,3 +45,270 @@ def estimate_homography(
     if abs(H[2, 2]) > 1e-12:
         H = H / H[2, 2]
     return H, np.asarray(result["inlier_mask"], dtype=bool)
+
+
+# hloc keypoints put pixel centres at integers, COLMAP at half-integers.
+COLMAP_PIXEL_OFFSET = 0.5
+
+
+def to_colmap_pixels(keypoints: np.ndarray) -> np.ndarray:
+    """(N, 2) hloc pixel coordinates -> COLMAP's, float64."""
+    return np.asarray(keypoints, dtype=np.float64).reshape(-1, 2) + COLMAP_PIXEL_OFFSET
+
+
+def to_pycolmap_camera(camera: Camera, camera_id: int = 1) -> pycolmap.Camera:
+    """A pycolmap camera from a supergf.io.text.Camera (COLMAP model name and parameters)."""
+    return pycolmap.Camera(
+        camera_id=camera_id,
+        model=camera.model,
+        width=camera.width,
+        height=camera.height,
+        params=np.asarray(camera.params, dtype=np.float64),
+    )
+
+
+def from_pycolmap_camera(camera: pycolmap.Camera) -> Camera:
+    return Camera(camera.model_name, int(camera.width), int(camera.height), np.array(camera.params, dtype=np.float64))
+
+
+def _rigid(R: np.ndarray, t: np.ndarray) -> pycolmap.Rigid3d:
+    return pycolmap.Rigid3d(np.c_[np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64).reshape(3, 1)])
+
+
+def _pose(rigid: pycolmap.Rigid3d) -> tuple[np.ndarray, np.ndarray]:
+    matrix = np.array(rigid.matrix(), dtype=np.float64)
+    return matrix[:, :3], matrix[:, 3]
+
+
+def build_reconstruction(
+    *,
+    cameras: dict[str, Camera],
+    keypoints: dict[str, np.ndarray],
+    poses: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> pycolmap.Reconstruction:
+    """A reconstruction without 3D points: one image per name of `keypoints`, in that order (ids 1..).
+
+    cameras:   {name: Camera}; images with identical intrinsics share one pycolmap camera.
+    keypoints: {name: (N, 2)} hloc pixel coordinates.
+    poses:     {name: (R, t)} world-to-camera; None leaves the images unposed (for incremental SfM).
+    """
+    reconstruction = pycolmap.Reconstruction()
+    camera_ids: dict[tuple, int] = {}
+    for image_id, (name, points) in enumerate(keypoints.items(), start=1):
+        camera = cameras[name]
+        key = (camera.model, camera.width, camera.height, tuple(np.round(camera.params, 9)))
+        if key not in camera_ids:
+            camera_ids[key] = len(camera_ids) + 1
+            reconstruction.add_camera_with_trivial_rig(to_pycolmap_camera(camera, camera_ids[key]))
+        image = pycolmap.Image(
+            name=name, keypoints=to_colmap_pixels(points), camera_id=camera_ids[key], image_id=image_id
+        )
+        if poses is None:
+            reconstruction.add_image_with_trivial_frame(image)
+        else:
+            reconstruction.add_image_with_trivial_frame(image, _rigid(*poses[name]))
+    return reconstruction
+
+
+def write_database(
+    path: Path,
+    *,
+    reconstruction: pycolmap.Reconstruction,
+    keypoints: dict[str, np.ndarray],
+    matches: dict[tuple[str, str], np.ndarray],
+    verified: bool,
+) -> Path:
+    """A COLMAP database with the cameras, rigs, images, frames and keypoints of `reconstruction`
+    (ids kept) and the two-view matches.
+
+    keypoints: {name: (N, 2)} hloc pixel coordinates, as given to `build_reconstruction`.
+    matches:  {(name0, name1): (M, 2) keypoint indices}.
+    verified: the matches are already geometrically verified (e.g. against known poses) and are
+              stored as the inliers of each pair; otherwise run `verify_database_matches` next.
+    """
+    path = Path(path)
+    path.unlink(missing_ok=True)
+    name_to_id = {image.name: image_id for image_id, image in reconstruction.images.items()}
+    database = pycolmap.Database.open(path)
+    try:
+        with pycolmap.DatabaseTransaction(database):
+            for camera in reconstruction.cameras.values():
+                database.write_camera(camera, use_camera_id=True)
+            for rig in reconstruction.rigs.values():
+                database.write_rig(rig, use_rig_id=True)
+            for frame in reconstruction.frames.values():
+                database.write_frame(frame, use_frame_id=True)
+            for image_id, image in reconstruction.images.items():
+                database.write_image(image, use_image_id=True)
+                database.write_keypoints(image_id, to_colmap_pixels(keypoints[image.name]).astype(np.float32))
+            for (name0, name1), pair_matches in matches.items():
+                pair_matches = np.asarray(pair_matches, dtype=np.uint32).reshape(-1, 2)
+                id0, id1 = name_to_id[name0], name_to_id[name1]
+                database.write_matches(id0, id1, pair_matches)
+                if verified:
+                    geometry = pycolmap.TwoViewGeometry()
+                    geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+                    geometry.inlier_matches = pair_matches
+                    database.write_two_view_geometry(id0, id1, geometry)
+    finally:
+        database.close()
+    return path
+
+
+def _pipeline_options(*, image_dir: Path | None, random_seed: int, num_threads: int) -> pycolmap.IncrementalPipelineOptions:
+    options = pycolmap.IncrementalPipelineOptions()
+    options.extract_colors = image_dir is not None
+    options.random_seed = int(random_seed)
+    options.num_threads = int(num_threads)
+    return options
+
+
+def triangulate_known_poses(
+    reconstruction: pycolmap.Reconstruction,
+    *,
+    database_path: Path,
+    output_dir: Path,
+    image_dir: Path | None = None,
+    random_seed: int = 0,
+    num_threads: int = -1,
+) -> pycolmap.Reconstruction:
+    """3D points of a posed `reconstruction` from the verified matches of `database_path`.
+
+    pycolmap's point triangulator keeps the poses and intrinsics fixed, triangulates, merges and
+    completes tracks, and bundle-adjusts the points only. The model is written to output_dir.
+    image_dir: the images, only to colour the points (None: grey points).
+    """
+    Path(output_dir).mkdir(parents=True, exist_ok=True)
+    return pycolmap.triangulate_points(
+        reconstruction,
+        database_path,
+        image_dir or output_dir,  # must exist even when colours are not extracted
+        output_dir,
+        clear_points=True,
+        options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
+        refine_intrinsics=False,
+    )
+
+
+def verify_database_matches(database_path: Path, *, pairs_path: Path, max_error_px: float = 4.0, random_seed: int = 0) -> None:
+    """Two-view geometric verification (F/E/H RANSAC) of the raw matches of the pairs in pairs_path."""
+    options = pycolmap.TwoViewGeometryOptions()
+    options.ransac.max_error = float(max_error_px)
+    options.ransac.random_seed = int(random_seed)
+    pycolmap.verify_matches(database_path, pairs_path, options)
+
+
+def incremental_sfm(
+    *,
+    database_path: Path,
+    output_dir: Path,
+    image_dir: Path | None = None,
+    random_seed: int = 0,
+    num_threads: int = -1,
+) -> pycolmap.Reconstruction | None:
+    """Unknown poses: pycolmap's incremental mapping on a verified database; the model with the most
+    registered images is written to output_dir and returned (None when nothing could be registered)."""
+    output_dir = Path(output_dir)
+    work_dir = output_dir / "incremental"
+    work_dir.mkdir(parents=True, exist_ok=True)
+    models = pycolmap.incremental_mapping(
+        database_path,
+        image_dir or work_dir,
+        work_dir,
+        options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
+    )
+    if not models:
+        return None
+    largest = max(models.values(), key=lambda model: model.num_reg_images())
+    largest.write(output_dir)
+    return largest
+
+
+@dataclass
+class ReferenceModel:
+    """A COLMAP model as arrays, ready for vectorised 2D-3D lifting.
+
+    cameras:       {name: Camera} intrinsics of each registered image (COLMAP convention).
+    poses:         {name: (R, t)} world-to-camera.
+    points3D:      (P, 3) float64 world points.
+    point3D_index: {name: (N,) int64} row in points3D of each keypoint of the image, -1 where the
+                   keypoint has no 3D point. N is the image's number of 2D points in the model.
+    """
+
+    cameras: dict[str, Camera]
+    poses: dict[str, tuple[np.ndarray, np.ndarray]]
+    points3D: np.ndarray
+    point3D_index: dict[str, np.ndarray]
+
+
+def load_model(model_dir: Path) -> ReferenceModel:
+    """Read a COLMAP model (binary or text) written by `supergf map`, hloc or COLMAP."""
+    model_dir = Path(model_dir)
+    if not any((model_dir / f"images{ext}").is_file() for ext in (".bin", ".txt")):
+        raise FileNotFoundError(f"{model_dir}: no COLMAP model (images.bin/.txt); build one with `supergf map`")
+    reconstruction = pycolmap.Reconstruction(model_dir)
+    point_ids = np.fromiter(reconstruction.points3D.keys(), dtype=np.int64, count=reconstruction.num_points3D())
+    points3D = np.array([reconstruction.points3D[int(i)].xyz for i in point_ids], dtype=np.float64).reshape(-1, 3)
+    # pycolmap exposes observations only as objects: one pass over the tracks gives flat arrays.
+    observations = np.array(
+        [
+            (element.image_id, element.point2D_idx, row)
+            for row, point_id in enumerate(point_ids)
+            for element in reconstruction.points3D[int(point_id)].track.elements
+        ],
+        dtype=np.int64,
+    ).reshape(-1, 3)
+    cameras, poses, point3D_index = {}, {}, {}
+    for image_id in reconstruction.reg_image_ids():
+        image = reconstruction.images[image_id]
+        cameras[image.name] = from_pycolmap_camera(image.camera)
+        poses[image.name] = _pose(image.cam_from_world())
+        index = np.full(image.num_points2D(), -1, dtype=np.int64)
+        mine = observations[observations[:, 0] == image_id]
+        index[mine[:, 1]] = mine[:, 2]
+        point3D_index[image.name] = index
+    return ReferenceModel(cameras=cameras, poses=poses, points3D=points3D, point3D_index=point3D_index)
+
+
+@dataclass
+class AbsolutePose:
+    """Result of `estimate_absolute_pose`: world-to-camera (R, t) and the (M,) inlier mask."""
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+def estimate_absolute_pose(
+    keypoints: np.ndarray,
+    points3D: np.ndarray,
+    camera: Camera,
+    *,
+    max_error_px: float = 12.0,
+    min_inliers: int = 12,
+    random_seed: int = 0,
+) -> AbsolutePose | None:
+    """Camera pose from M 2D-3D correspondences: pycolmap's P3P LO-RANSAC, then non-linear refinement.
+
+    keypoints: (M, 2) hloc pixel coordinates; points3D: (M, 3) world points; camera: intrinsics.
+    Returns None with fewer than `min_inliers` inliers (or fewer than 4 correspondences).
+    """
+    keypoints = to_colmap_pixels(keypoints)
+    points3D = np.asarray(points3D, dtype=np.float64).reshape(-1, 3)
+    if len(keypoints) != len(points3D):
+        raise ValueError(f"estimate_absolute_pose: {len(keypoints)} keypoints but {len(points3D)} 3D points")
+    if len(keypoints) < max(4, min_inliers):
+        return None
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac = _ransac_options(max_error_px, random_seed)
+    result = pycolmap.estimate_and_refine_absolute_pose(
+        keypoints, points3D, to_pycolmap_camera(camera), estimation, pycolmap.AbsolutePoseRefinementOptions()
+    )
+    if result is None:
+        return None
+    pose = AbsolutePose(*_pose(result["cam_from_world"]), inliers=np.asarray(result["inlier_mask"], dtype=bool))
+    return pose if pose.num_inliers >= min_inliers else None
