@@ -124,15 +124,17 @@ def test_sigkill_at_any_moment_then_resume_equals_a_clean_run(tmp_path):
     parts = tmp_path / "killed.h5.parts"
     # Kill once during start-up, then each time a few more checkpoints have landed.
     for wait_for_parts in [0, 3, 7, 12]:
-        proc = subprocess.Popen(_extract_command(image_dir, out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 60
-        while len(list(parts.glob("*.h5"))) < wait_for_parts and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        if wait_for_parts == 0:
-            time.sleep(0.3)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+        log = tmp_path / "run.log"
+        with open(log, "w") as log_file:
+            proc = subprocess.Popen(_extract_command(image_dir, out), stdout=log_file, stderr=log_file)
+            deadline = time.monotonic() + 60
+            while len(list(parts.glob("*.h5"))) < wait_for_parts and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+            if wait_for_parts == 0:
+                time.sleep(0.3)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+        assert proc.returncode == -signal.SIGKILL, f"the run ended before it was killed:\n{log.read_text()}"
         _assert_valid_or_absent(out, names)
     subprocess.run(_extract_command(image_dir, out), check=True, capture_output=True)
     assert sorted(list_entries(out)) == sorted(list_entries(clean))
