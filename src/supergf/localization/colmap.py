@@ -312,3 +312,10 @@ def estimate_absolute_pose(
         return None
     pose = AbsolutePose(*_pose(result["cam_from_world"]), inliers=np.asarray(result["inlier_mask"], dtype=bool))
     return pose if pose.num_inliers >= min_inliers else None
+
+
+def rescale_camera(camera: Camera, size: tuple[int, int]) -> Camera:
+    """The same camera for an image resized to size (W, H): focal lengths and principal point scale."""
+    scaled = to_pycolmap_camera(camera)
+    scaled.rescale(int(size[0]), int(size[1]))
+    return from_pycolmap_camera(scaled)

@@ -1,0 +1,170 @@
+"""The localize stage: query features matched to retrieved database images -> 6-DoF query poses.
+
+Each query keypoint matched to a database keypoint that has a 3D point gives a 2D-3D
+correspondence; pycolmap's absolute-pose LO-RANSAC with refinement turns them into a pose. A query
+that fails is logged as failed and left out of the poses file: it never borrows a database pose.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from supergf.io.h5 import H5Reader
+from supergf.io.text import Camera, read_cameras, read_pairs, write_poses
+from supergf.localization import colmap
+from supergf.localization.inputs import (
+    LocalizationError,
+    camera_for_features,
+    keypoints_of,
+    pair_matches,
+    require_cameras,
+)
+
+
+@dataclass
+class QueryResult:
+    """The outcome for one query; R, t are world-to-camera and None when it failed."""
+
+    name: str
+    status: str  # "ok" or "failed"
+    reason: str
+    num_db_images: int
+    num_matches: int  # 2D-3D correspondences
+    num_inliers: int
+    time_s: float
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+
+    def log_line(self) -> str:
+        record = {k: v for k, v in asdict(self).items() if k not in ("R", "t")}
+        record["time_s"] = round(self.time_s, 4)
+        return json.dumps(record)
+
+
+def lift_matches(
+    model: colmap.ReferenceModel, db_matches: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """2D-3D correspondences of one query.
+
+    db_matches: {db name: (M, 2) (query keypoint index, db keypoint index)}.
+    Returns query keypoint indices (C,) and rows of model.points3D (C,), each (keypoint, point)
+    pair once, for the matched db keypoints that have a 3D point.
+    """
+    query_idx, point_idx = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)]
+    for db_name, matches in db_matches.items():
+        index = model.point3D_index.get(db_name)
+        if index is None:
+            continue  # a database image the model did not register
+        if len(matches) and matches[:, 1].max() >= len(index):
+            raise LocalizationError(
+                f"{db_name}: a match refers to keypoint {matches[:, 1].max()} but the model has {len(index)}; "
+                "the model and the features must come from the same extraction (rebuild the map)"
+            )
+        rows = index[matches[:, 1]]
+        has_point = rows >= 0
+        query_idx.append(matches[has_point, 0])
+        point_idx.append(rows[has_point])
+    pairs = np.unique(np.stack([np.concatenate(query_idx), np.concatenate(point_idx)], axis=1), axis=0)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def localize_query(
+    name: str,
+    *,
+    model: colmap.ReferenceModel,
+    keypoints: np.ndarray,
+    camera: Camera,
+    db_matches: dict[str, np.ndarray],
+    max_error_px: float = 12.0,
+    min_inliers: int = 12,
+) -> QueryResult:
+    """Pose of one query from its keypoints (N, 2) and its matches to database images."""
+    start = time.perf_counter()
+    query_idx, point_idx = lift_matches(model, db_matches)
+    counts = dict(name=name, num_db_images=len(db_matches), num_matches=len(query_idx))
+    pose = colmap.estimate_absolute_pose(
+        keypoints[query_idx], model.points3D[point_idx], camera, max_error_px=max_error_px, min_inliers=min_inliers
+    )
+    elapsed = time.perf_counter() - start
+    if pose is None:
+        reason = (
+            f"fewer than {min_inliers} PnP inliers from {len(query_idx)} 2D-3D matches"
+            if db_matches
+            else "no retrieved database image in the pairs file"
+        )
+        return QueryResult(status="failed", reason=reason, num_inliers=0, time_s=elapsed, **counts)
+    return QueryResult(
+        status="ok", reason="", num_inliers=pose.num_inliers, time_s=elapsed, R=pose.R, t=pose.t, **counts
+    )
+
+
+def log_path_for(poses_path: str | os.PathLike) -> Path:
+    """The JSON-lines log written next to a poses file: poses.txt -> poses.log.jsonl."""
+    poses_path = Path(poses_path)
+    return poses_path.with_name(poses_path.stem + ".log.jsonl")
+
+
+def localize(
+    *,
+    model_dir: str | os.PathLike,
+    queries_path: str | os.PathLike,
+    features_path: str | os.PathLike,
+    pairs_path: str | os.PathLike,
+    matches_path: str | os.PathLike,
+    out_path: str | os.PathLike,
+    max_error_px: float = 12.0,
+    min_inliers: int = 12,
+) -> Path:
+    """Localize every query of `queries_path` (`name MODEL W H params...`, hloc's query list with
+    intrinsics) against the model; write the poses of the localized ones to `out_path` and one JSON
+    line per query (status, reason, counts, time) to `log_path_for(out_path)`. Returns out_path.
+
+    pairs_path: query-database pairs (retrieval); matches_path: their matches; features_path holds
+    the keypoints of queries and database images.
+    """
+    model = colmap.load_model(Path(model_dir))
+    cameras = read_cameras(queries_path)
+    names = list(cameras)
+    require_cameras(cameras, names, queries_path)
+    retrieved = _retrieved_per_query(read_pairs(pairs_path), names)
+    results = []
+    with H5Reader(features_path) as features, H5Reader(matches_path) as matches:
+        for name in names:
+            db_matches = {db: pair_matches(matches, name, db) for db in retrieved[name]}
+            results.append(
+                localize_query(
+                    name,
+                    model=model,
+                    keypoints=keypoints_of(features, name),
+                    camera=camera_for_features(cameras[name], features, name),
+                    db_matches=db_matches,
+                    max_error_px=max_error_px,
+                    min_inliers=min_inliers,
+                )
+            )
+    return write_results(results, out_path)
+
+
+def _retrieved_per_query(pairs: list[tuple[str, str]], names: list[str]) -> dict[str, list[str]]:
+    retrieved: dict[str, list[str]] = {name: [] for name in names}
+    for query, db in pairs:
+        if query in retrieved and db not in retrieved[query]:
+            retrieved[query].append(db)
+    return retrieved
+
+
+def write_results(results: list[QueryResult], out_path: str | os.PathLike) -> Path:
+    """Poses of the successful queries to out_path, every query's log line next to it."""
+    out_path = Path(out_path)
+    write_poses(out_path, {r.name: (r.R, r.t) for r in results if r.status == "ok"})
+    log_path = log_path_for(out_path)
+    tmp = log_path.with_name(log_path.name + ".tmp")
+    tmp.write_text("".join(r.log_line() + "\n" for r in results))
+    os.replace(tmp, log_path)
+    return out_path

@@ -1,0 +1,129 @@
+"""The map stage: database features and matches -> a COLMAP reference model.
+
+With known database poses the model is triangulated with the poses fixed; without, pycolmap's
+incremental SfM estimates them (in its own arbitrary frame and scale).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from supergf.geometry import fundamental_from_poses, sampson_error
+from supergf.io.h5 import H5Reader
+from supergf.io.text import Camera, read_cameras, read_pairs, read_poses, write_pairs
+from supergf.localization import colmap
+from supergf.localization.inputs import (
+    LocalizationError,
+    camera_for_features,
+    keypoints_of,
+    pair_matches,
+    require_cameras,
+)
+
+log = logging.getLogger(__name__)
+
+DATABASE_NAME = "database.db"
+
+
+def build_map(
+    *,
+    features_path: str | os.PathLike,
+    pairs_path: str | os.PathLike,
+    matches_path: str | os.PathLike,
+    cameras_path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    db_poses_path: str | os.PathLike | None = None,
+    image_dir: str | os.PathLike | None = None,
+    max_epipolar_error_px: float = 4.0,
+    random_seed: int = 0,
+) -> Path:
+    """Write a COLMAP model of the database images to `out_dir` and return `out_dir`.
+
+    cameras_path:  `name MODEL W H params...` for every database image (COLMAP convention).
+    db_poses_path: `name qw qx qy qz tx ty tz` world-to-camera; the database images are those listed.
+                   None: incremental SfM over the images of cameras_path.
+    max_epipolar_error_px: with known poses, matches farther than this Sampson distance from the
+                   epipolar line are dropped before triangulation.
+    image_dir:     the database images, only to colour the 3D points.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cameras = read_cameras(cameras_path)
+    poses = read_poses(db_poses_path) if db_poses_path is not None else None
+    names = list(poses) if poses is not None else list(cameras)
+    require_cameras(cameras, names, cameras_path)
+    pairs = _database_pairs(read_pairs(pairs_path), set(names), pairs_path)
+    with H5Reader(features_path) as features, H5Reader(matches_path) as matches:
+        keypoints = {name: keypoints_of(features, name) for name in names}
+        cameras = {name: camera_for_features(cameras[name], features, name) for name in names}
+        pair_to_matches = {(a, b): pair_matches(matches, a, b) for a, b in pairs}
+    if poses is not None:
+        pair_to_matches = {
+            pair: _epipolar_inliers(m, pair, keypoints=keypoints, cameras=cameras, poses=poses, max_error_px=max_epipolar_error_px)
+            for pair, m in pair_to_matches.items()
+        }
+    reconstruction = colmap.build_reconstruction(cameras=cameras, keypoints=keypoints, poses=poses)
+    database_path = colmap.write_database(
+        out_dir / DATABASE_NAME,
+        reconstruction=reconstruction,
+        keypoints=keypoints,
+        matches=pair_to_matches,
+        verified=poses is not None,
+    )
+    image_dir = Path(image_dir) if image_dir is not None else None
+    if poses is not None:
+        model = colmap.triangulate_known_poses(
+            reconstruction, database_path=database_path, output_dir=out_dir, image_dir=image_dir, random_seed=random_seed
+        )
+    else:
+        model = _incremental(database_path, pairs, out_dir=out_dir, image_dir=image_dir, random_seed=random_seed)
+    log.info("map: %d images, %d 3D points -> %s", model.num_reg_images(), model.num_points3D(), out_dir)
+    return out_dir
+
+
+def _database_pairs(pairs: list[tuple[str, str]], names: set[str], pairs_path) -> list[tuple[str, str]]:
+    """Pairs of distinct database images, each unordered pair once."""
+    outside = sorted({n for pair in pairs for n in pair} - names)
+    if outside:
+        raise LocalizationError(
+            f"{pairs_path}: {len(outside)} image(s) that are not database images, e.g. {outside[:3]}; "
+            "give the database-database pairs (or add those images' poses and cameras)"
+        )
+    unique = dict.fromkeys(tuple(sorted(pair)) for pair in pairs if pair[0] != pair[1])
+    if not unique:
+        raise LocalizationError(f"{pairs_path}: no pairs of distinct database images")
+    return list(unique)
+
+
+def _epipolar_inliers(
+    matches: np.ndarray,
+    pair: tuple[str, str],
+    *,
+    keypoints: dict[str, np.ndarray],
+    cameras: dict[str, Camera],
+    poses: dict[str, tuple[np.ndarray, np.ndarray]],
+    max_error_px: float,
+) -> np.ndarray:
+    """The (M', 2) matches consistent with the known relative pose (distortion ignored)."""
+    a, b = pair
+    if len(matches) == 0:
+        return matches
+    F = fundamental_from_poses(cameras[a].K(), *poses[a], cameras[b].K(), *poses[b])
+    x0 = colmap.to_colmap_pixels(keypoints[a][matches[:, 0]])
+    x1 = colmap.to_colmap_pixels(keypoints[b][matches[:, 1]])
+    return matches[sampson_error(F, x0, x1) < max_error_px]
+
+
+def _incremental(database_path: Path, pairs, *, out_dir: Path, image_dir: Path | None, random_seed: int):
+    pairs_file = write_pairs(out_dir / "pairs-verified.txt", pairs)
+    colmap.verify_database_matches(database_path, pairs_path=pairs_file, random_seed=random_seed)
+    model = colmap.incremental_sfm(database_path=database_path, output_dir=out_dir, image_dir=image_dir, random_seed=random_seed)
+    if model is None:
+        raise LocalizationError(
+            f"{database_path}: incremental SfM registered no images; check the matches, or give --db-poses"
+        )
+    return model
