@@ -1,0 +1,120 @@
+"""The project's one adapter around kornia's LightGlue: LightGlue for ALIKED and LighterGlue for XFeat.
+
+Both networks are built from kornia's own architecture presets with `features=None` (so kornia
+downloads nothing) and loaded here with strict=True. The checkpoints lack exactly one tensor of
+kornia's module, `confidence_thresholds`: a buffer kornia computes from the layer count in
+__init__ (the early-stopping thresholds), not a learned weight. It is taken from the freshly built
+module; anything else missing or unexpected is an error.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from kornia.feature import LightGlue as KorniaLightGlue
+
+from supergf.weights import WeightsError, find_weights, load_state_dict
+
+
+@dataclass(frozen=True)
+class GluePreset:
+    kornia_features: str  # the key of kornia's LightGlue.features holding the architecture
+    weights: str  # file name known to supergf.weights
+    frontend: str  # the local features it was trained on
+    state_prefix: str = ""  # the checkpoint's prefix for the matcher's tensors
+
+
+PRESETS: dict[str, GluePreset] = {
+    "lightglue": GluePreset("aliked", "aliked_lightglue.pth", "aliked"),
+    # xfeat-lighterglue.pt also holds a copy of the XFeat extractor under `extractor.`; only `matcher.` is used
+    "lighterglue": GluePreset("xfeat", "xfeat-lighterglue.pt", "xfeat", state_prefix="matcher."),
+}
+
+# Buffers kornia derives from the configuration; published checkpoints do not store them.
+DERIVED_BUFFERS = ("confidence_thresholds",)
+
+
+class LightGlueMatcher:
+    """A pretrained LightGlue network matching the keypoints of one image pair at a time."""
+
+    def __init__(self, model: KorniaLightGlue, preset: GluePreset, device: str = "cpu"):
+        self.model = model.eval().to(device)
+        self.preset = preset
+        self.device = torch.device(device)
+
+    @property
+    def descriptor_dim(self) -> int:
+        return int(self.model.conf.input_dim)
+
+    @classmethod
+    def from_pretrained(
+        cls, name: str = "lightglue", *, weights: str | os.PathLike | None = None, device: str = "cpu", **conf
+    ) -> LightGlueMatcher:
+        """Build preset `name` ("lightglue" for ALIKED, "lighterglue" for XFeat) and load its weights strictly.
+
+        weights: an explicit checkpoint path; by default found by supergf.weights.find_weights.
+        conf: overrides of kornia's tuning knobs (filter_threshold, depth_confidence, width_confidence).
+        """
+        if name not in PRESETS:
+            raise ValueError(f"unknown LightGlue preset {name!r}; choose one of {sorted(PRESETS)}")
+        preset = PRESETS[name]
+        architecture = {k: v for k, v in KorniaLightGlue.features[preset.kornia_features].items() if k != "weights"}
+        model = KorniaLightGlue(features=None, **{**architecture, **conf})
+        path = find_weights(preset.weights, explicit=weights)
+        state = _matcher_state(load_state_dict(path), preset.state_prefix)
+        for buffer in DERIVED_BUFFERS:
+            state.setdefault(buffer, getattr(model, buffer))
+        try:
+            model.load_state_dict(state, strict=True)
+        except RuntimeError as err:
+            raise WeightsError(f"{path} does not fit the {name} network ({preset.kornia_features}): {err}") from err
+        return cls(model, preset, device)
+
+    @torch.inference_mode()
+    def match(
+        self,
+        keypoints0: np.ndarray,
+        descriptors0: np.ndarray,
+        size0: tuple[int, int],
+        keypoints1: np.ndarray,
+        descriptors1: np.ndarray,
+        size1: tuple[int, int],
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Match image 0 to image 1.
+
+        keypoints: (N, 2) pixels of the image of size (W, H); descriptors: (N, D) with D = descriptor_dim.
+        Returns matches0 (N0,) int64 (-1 = unmatched) and matching_scores0 (N0,) float32.
+        """
+        n0 = len(keypoints0)
+        if n0 == 0 or len(keypoints1) == 0:
+            return np.full(n0, -1, dtype=np.int64), np.zeros(n0, dtype=np.float32)
+        data = {
+            "image0": self._image(keypoints0, descriptors0, size0),
+            "image1": self._image(keypoints1, descriptors1, size1),
+        }
+        out = self.model(data)
+        return out["matches0"][0].cpu().numpy(), out["matching_scores0"][0].float().cpu().numpy()
+
+    def _image(self, keypoints: np.ndarray, descriptors: np.ndarray, size: tuple[int, int]) -> dict:
+        if descriptors.shape[-1] != self.descriptor_dim:
+            raise ValueError(
+                f"{self.preset.kornia_features} LightGlue takes {self.descriptor_dim}-d descriptors "
+                f"({self.preset.frontend} features), got {descriptors.shape[-1]}-d"
+            )
+        w, h = size
+        # kornia rejects keypoints outside the image; hloc's pixel centres can reach -0.5 at the border
+        keypoints = np.clip(keypoints, 0, [w - 1, h - 1])
+        return {
+            "keypoints": torch.as_tensor(keypoints, dtype=torch.float32, device=self.device)[None],
+            "descriptors": torch.as_tensor(descriptors, dtype=torch.float32, device=self.device)[None],
+            "image_size": torch.tensor([[w, h]], dtype=torch.float32, device=self.device),
+        }
+
+
+def _matcher_state(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    if not prefix:
+        return dict(state)
+    return {key[len(prefix) :]: value for key, value in state.items() if key.startswith(prefix)}

@@ -1,0 +1,137 @@
+"""The match stage: image pairs + hloc local features -> hloc matches HDF5.
+
+Each pair (n0, n1) becomes the group `names_to_pair(n0, n1)` with `matches0` (N0,) int32, the index
+of each keypoint's match in n1 or -1, and `matching_scores0` (N0,) float32. The output is written
+with H5Writer, so an interrupted run resumes where it stopped; a pair listed both ways, or already
+in the output either way, is matched once.
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from supergf.errors import SupergfError
+from supergf.io.h5 import H5Reader, H5Writer
+from supergf.io.text import read_pairs
+from supergf.matching.nn import nn_match
+
+MATCHERS = ("nn-mutual", "nn-ratio", "lightglue", "lighterglue")
+
+# (features0, features1) -> (matches0 (N0,), scores0 (N0,)); features are hloc groups as read from HDF5
+PairMatcher = Callable[[dict, dict], tuple[np.ndarray, np.ndarray]]
+
+
+class MatchError(SupergfError, ValueError):
+    pass
+
+
+def names_to_pair(name0: str, name1: str) -> str:
+    """hloc's key of the pair's group in a matches file."""
+    return name0.replace("/", "-") + "/" + name1.replace("/", "-")
+
+
+def match_features(
+    pairs_path: str | os.PathLike,
+    features_path: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    matcher: str = "nn-mutual",
+    features_db_path: str | os.PathLike | None = None,
+    ratio: float = 0.8,
+    weights: str | os.PathLike | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> Path:
+    """Match every pair of `pairs_path` into `out_path`.
+
+    features_path: hloc features of the first image of each pair (and of the second, unless
+    features_db_path holds those). ratio: Lowe's ratio for "nn-ratio". weights: an explicit
+    LightGlue checkpoint. Returns the output path.
+    """
+    pair_matcher = make_matcher(matcher, ratio=ratio, weights=weights, device=device)
+    pairs = read_pairs(pairs_path)
+    with H5Reader(features_path) as features0, _db_reader(features_path, features_db_path) as features1:
+        load0, load1 = _cached_loader(features0), _cached_loader(features1)
+        writer = H5Writer(out_path)
+        with writer:
+            for name0, name1 in tqdm(_todo(pairs, writer.done), desc=f"match {matcher}", disable=not progress):
+                feats0, feats1 = load0(name0), load1(name1)
+                _check_dims(feats0, feats1, name0, name1, features0.path, features1.path)
+                matches0, scores0 = pair_matcher(feats0, feats1)
+                writer.add(
+                    names_to_pair(name0, name1),
+                    {"matches0": matches0.astype(np.int32), "matching_scores0": scores0.astype(np.float32)},
+                )
+    return Path(out_path)
+
+
+def make_matcher(name: str, *, ratio: float = 0.8, weights=None, device: str = "cpu") -> PairMatcher:
+    """The pair matcher `name`, one of MATCHERS."""
+    if name == "nn-mutual":
+        return lambda f0, f1: _nn(f0, f1, mutual=True, ratio=None)
+    if name == "nn-ratio":
+        return lambda f0, f1: _nn(f0, f1, mutual=True, ratio=ratio)
+    if name in ("lightglue", "lighterglue"):
+        from supergf.matching.lightglue import LightGlueMatcher
+
+        glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device)
+        return lambda f0, f1: glue.match(
+            f0["keypoints"], f0["descriptors"].T, tuple(f0["image_size"]),
+            f1["keypoints"], f1["descriptors"].T, tuple(f1["image_size"]),
+        )
+    raise ValueError(f"unknown matcher {name!r}; choose one of {MATCHERS}")
+
+
+def _nn(feats0: dict, feats1: dict, *, mutual: bool, ratio: float | None) -> tuple[np.ndarray, np.ndarray]:
+    desc0, desc1 = (torch.nn.functional.normalize(_descriptors(f), dim=1) for f in (feats0, feats1))
+    matches0, scores0 = nn_match(desc0, desc1, mutual=mutual, ratio=ratio)
+    return matches0.numpy(), scores0.numpy()
+
+
+def _descriptors(feats: dict) -> torch.Tensor:
+    """hloc's (D, N) descriptors as (N, D) float32."""
+    return torch.from_numpy(np.ascontiguousarray(feats["descriptors"].T, dtype=np.float32))
+
+
+def _todo(pairs: list[tuple[str, str]], done: set[str]) -> list[tuple[str, str]]:
+    """The pairs not yet matched in either order, each once, in file order."""
+    seen = set(done)
+    todo = []
+    for name0, name1 in pairs:
+        if names_to_pair(name0, name1) in seen or names_to_pair(name1, name0) in seen:
+            continue
+        seen.add(names_to_pair(name0, name1))
+        todo.append((name0, name1))
+    return todo
+
+
+def _db_reader(features_path, features_db_path) -> H5Reader:
+    return H5Reader(features_db_path if features_db_path is not None else features_path)
+
+
+def _cached_loader(reader: H5Reader) -> Callable[[str], dict]:
+    # pairs come grouped by query, so a small cache serves the query side of every pair and the
+    # database images shared between neighbouring queries
+    @lru_cache(maxsize=64)
+    def load(name: str) -> dict:
+        if name not in reader or "keypoints" not in reader.file[name]:
+            raise MatchError(f"{reader.path}: no local features for {name!r}; extract that image first")
+        return reader.get(name)
+
+    return load
+
+
+def _check_dims(feats0: dict, feats1: dict, name0: str, name1: str, path0: Path, path1: Path) -> None:
+    d0, d1 = feats0["descriptors"].shape[0], feats1["descriptors"].shape[0]
+    if d0 != d1:
+        raise MatchError(
+            f"descriptor sizes differ: {name0} in {path0} is {d0}-d, {name1} in {path1} is {d1}-d; "
+            "extract both with the same --frontend"
+        )

@@ -1,0 +1,1 @@
+"""Global-descriptor retrieval (faiss) and its geometric re-ranking."""
