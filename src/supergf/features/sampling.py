@@ -1,4 +1,4 @@
-"""Keypoint helpers shared by the learned frontends: NMS, top-k and sampling maps at keypoints.
+"""Helpers shared by the learned frontends: batching by size, NMS, top-k and sampling maps at keypoints.
 
 Coordinates follow hloc: pixel centres sit at integers, so the image spans [-0.5, W - 0.5].
 A map of any resolution that covers the whole image is sampled with `align_corners=False`,
@@ -7,6 +7,9 @@ which puts the centre of its cell j at pixel (j + 0.5) * W / w - 0.5 (for stride
 
 from __future__ import annotations
 
+from collections import defaultdict
+
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -70,3 +73,11 @@ def space_to_depth_probabilities(logits: torch.Tensor, cell: int) -> torch.Tenso
     """
     probabilities = logits.softmax(dim=1)[:, :-1]
     return F.pixel_shuffle(probabilities, cell)[:, 0]
+
+
+def group_by_size(images: list[np.ndarray]) -> list[list[int]]:
+    """Indices of the images grouped by (H, W), so that each group runs as one batch."""
+    groups: dict[tuple[int, int], list[int]] = defaultdict(list)
+    for index, image in enumerate(images):
+        groups[image.shape[:2]].append(index)
+    return list(groups.values())

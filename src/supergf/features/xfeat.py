@@ -6,7 +6,6 @@ The module names mirror the layout of the upstream `xfeat.pt`, so that file load
 from __future__ import annotations
 
 import os
-from collections import defaultdict
 
 import numpy as np
 import torch
@@ -15,6 +14,7 @@ from torch import nn
 
 from supergf.features.base import Frontend, LocalFeatures, to_gray_float
 from supergf.features.sampling import (
+    group_by_size,
     local_maxima,
     sample_descriptors,
     sample_map,
@@ -122,14 +122,6 @@ class XFeatNet(nn.Module):
 def network_input_size(width: int, height: int) -> tuple[int, int]:
     """(W, H) rounded down to multiples of 32 (at least 32), the size the network sees."""
     return tuple(max(SIZE_MULTIPLE, side // SIZE_MULTIPLE * SIZE_MULTIPLE) for side in (width, height))
-
-
-def group_by_size(images: list[np.ndarray]) -> list[list[int]]:
-    """Indices of the images, grouped by (H, W), so that each group runs as one batch."""
-    groups: dict[tuple[int, int], list[int]] = defaultdict(list)
-    for index, image in enumerate(images):
-        groups[image.shape[:2]].append(index)
-    return list(groups.values())
 
 
 class XFeat(Frontend):
