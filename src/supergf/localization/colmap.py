@@ -6,13 +6,26 @@ Poses are world-to-camera (R (3x3), t (3,)), as in supergf.geometry.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pycolmap
 
 from supergf.io.text import Camera
+
+
+@contextmanager
+def _quiet(min_level: int = 2) -> Iterator[None]:
+    """COLMAP's glog output below `min_level` (2: errors) silenced for one call; the stages log for it."""
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = max(previous, min_level)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
 
 
 def _ransac_options(max_error_px: float, random_seed: int) -> pycolmap.RANSACOptions:
@@ -179,15 +192,16 @@ def triangulate_known_poses(
     image_dir: the images, only to colour the points (None: grey points).
     """
     Path(output_dir).mkdir(parents=True, exist_ok=True)
-    return pycolmap.triangulate_points(
-        reconstruction,
-        database_path,
-        image_dir or output_dir,  # must exist even when colours are not extracted
-        output_dir,
-        clear_points=True,
-        options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
-        refine_intrinsics=False,
-    )
+    with _quiet():
+        return pycolmap.triangulate_points(
+            reconstruction,
+            database_path,
+            image_dir or output_dir,  # must exist even when colours are not extracted
+            output_dir,
+            clear_points=True,
+            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
+            refine_intrinsics=False,
+        )
 
 
 def verify_database_matches(database_path: Path, *, pairs_path: Path, max_error_px: float = 4.0, random_seed: int = 0) -> None:
@@ -195,7 +209,8 @@ def verify_database_matches(database_path: Path, *, pairs_path: Path, max_error_
     options = pycolmap.TwoViewGeometryOptions()
     options.ransac.max_error = float(max_error_px)
     options.ransac.random_seed = int(random_seed)
-    pycolmap.verify_matches(database_path, pairs_path, options)
+    with _quiet():
+        pycolmap.verify_matches(database_path, pairs_path, options)
 
 
 def incremental_sfm(
@@ -211,12 +226,13 @@ def incremental_sfm(
     output_dir = Path(output_dir)
     work_dir = output_dir / "incremental"
     work_dir.mkdir(parents=True, exist_ok=True)
-    models = pycolmap.incremental_mapping(
-        database_path,
-        image_dir or work_dir,
-        work_dir,
-        options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
-    )
+    with _quiet():
+        models = pycolmap.incremental_mapping(
+            database_path,
+            image_dir or work_dir,
+            work_dir,
+            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
+        )
     if not models:
         return None
     largest = max(models.values(), key=lambda model: model.num_reg_images())

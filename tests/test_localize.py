@@ -1,0 +1,105 @@
+"""The localize stage on a generated scene: exact poses back, failures reported and never written."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from _localization_scene import CAMERA, features_entry, make_scene
+
+from supergf.geometry import pose_error
+from supergf.io.h5 import H5Writer
+from supergf.io.text import read_poses, write_cameras, write_pairs
+from supergf.localization.inputs import LocalizationError, names_to_pair
+from supergf.localization.localize import localize, log_path_for
+from supergf.localization.mapping import build_map
+
+DB = [f"img{i:02d}.jpg" for i in (0, 1, 3, 4, 6, 7)]
+QUERIES = ["img02.jpg", "img05.jpg"]
+
+
+@pytest.fixture
+def mapped(tmp_path, rng):
+    scene = make_scene(rng, num_images=8)
+    paths = scene.write(tmp_path, db=DB, queries=QUERIES, outlier_fraction=0.3, rng=rng)
+    paths["model"] = build_map(
+        features_path=paths["features"],
+        pairs_path=paths["db_pairs"],
+        matches_path=paths["matches"],
+        cameras_path=paths["cameras"],
+        db_poses_path=paths["db_poses"],
+        out_dir=tmp_path / "model",
+    )
+    return scene, paths
+
+
+def _localize(paths, out):
+    return localize(
+        model_dir=paths["model"],
+        queries_path=paths["queries"],
+        features_path=paths["features"],
+        pairs_path=paths["query_pairs"],
+        matches_path=paths["matches"],
+        out_path=out,
+    )
+
+
+def _log(poses_path) -> dict[str, dict]:
+    lines = log_path_for(poses_path).read_text().splitlines()
+    return {record["name"]: record for record in map(json.loads, lines)}
+
+
+def test_queries_localized_with_their_true_pose(mapped, tmp_path):
+    scene, paths = mapped
+    poses = read_poses(_localize(paths, tmp_path / "poses.txt"))
+    assert sorted(poses) == sorted(QUERIES)
+    for name in QUERIES:
+        dist, angle = pose_error(*poses[name], *scene.poses[name])
+        assert dist < 0.01 and angle < 0.1
+    log = _log(tmp_path / "poses.txt")
+    # 400 true correspondences (minus untriangulated points) among the lifted matches, 30% outliers per pair
+    assert all(log[n]["status"] == "ok" and 300 <= log[n]["num_inliers"] < log[n]["num_matches"] for n in QUERIES)
+    assert all(log[n]["num_db_images"] == len(DB) and log[n]["time_s"] >= 0 for n in QUERIES)
+
+
+def test_query_without_matches_is_failed_and_absent(mapped, tmp_path, rng):
+    scene, paths = mapped
+    cameras = {n: CAMERA for n in QUERIES + ["lost.jpg", "empty.jpg", "unpaired.jpg"]}
+    write_cameras(paths["queries"], cameras)
+    with H5Writer(paths["features"]) as writer:
+        writer.add("lost.jpg", features_entry(rng.uniform(0, 400, (50, 2))))
+        writer.add("empty.jpg", features_entry(np.zeros((0, 2))))
+        writer.add("unpaired.jpg", features_entry(rng.uniform(0, 400, (50, 2))))
+    with H5Writer(paths["matches"]) as writer:
+        for db in DB:
+            writer.add(names_to_pair("lost.jpg", db), {"matches0": np.full(50, -1), "matching_scores0": np.zeros(50)})
+            writer.add(names_to_pair("empty.jpg", db), {"matches0": np.zeros(0, int), "matching_scores0": np.zeros(0)})
+    pairs = [line.split() for line in paths["query_pairs"].read_text().splitlines()]
+    write_pairs(paths["query_pairs"], [tuple(p) for p in pairs] + [(q, db) for q in ("lost.jpg", "empty.jpg") for db in DB])
+    poses = read_poses(_localize(paths, tmp_path / "poses.txt"))
+    assert sorted(poses) == sorted(QUERIES)
+    log = _log(tmp_path / "poses.txt")
+    for name in ("lost.jpg", "empty.jpg", "unpaired.jpg"):
+        assert log[name]["status"] == "failed" and log[name]["num_inliers"] == 0 and log[name]["num_matches"] == 0
+    assert log["unpaired.jpg"]["reason"] == "no retrieved database image in the pairs file"
+    assert "PnP inliers" in log["lost.jpg"]["reason"]
+
+
+def test_matches_from_other_features_are_refused(mapped, tmp_path, rng):
+    scene, paths = mapped
+    with H5Writer(paths["features"]) as writer:
+        writer.add("other.jpg", features_entry(rng.uniform(0, 400, (10, 2))))
+    with H5Writer(paths["matches"]) as writer:
+        writer.add(names_to_pair("other.jpg", DB[0]), {"matches0": np.full(10, 10_000), "matching_scores0": np.ones(10)})
+    write_cameras(paths["queries"], {"other.jpg": CAMERA})
+    write_pairs(paths["query_pairs"], [("other.jpg", DB[0])])
+    with pytest.raises(LocalizationError, match="same extraction"):
+        _localize(paths, tmp_path / "poses.txt")
+
+
+def test_missing_pair_matches_name_the_file(mapped, tmp_path):
+    scene, paths = mapped
+    write_pairs(paths["query_pairs"], [(QUERIES[0], "img05.jpg")])  # a pair never matched
+    with pytest.raises(LocalizationError, match="matches.h5: no matches for the pair"):
+        _localize(paths, tmp_path / "poses.txt")

@@ -1,0 +1,71 @@
+"""The map stage on a generated scene with exact ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _localization_scene import make_scene
+
+from supergf.geometry import camera_center
+from supergf.io.text import write_pairs
+from supergf.localization.colmap import load_model
+from supergf.localization.inputs import LocalizationError
+from supergf.localization.mapping import build_map
+
+
+def _map(paths, out_dir, **kwargs):
+    return build_map(
+        features_path=paths["features"],
+        pairs_path=paths["db_pairs"],
+        matches_path=paths["matches"],
+        cameras_path=paths["cameras"],
+        out_dir=out_dir,
+        **kwargs,
+    )
+
+
+def test_triangulation_from_known_poses_recovers_points(tmp_path, rng):
+    scene = make_scene(rng)
+    db = list(scene.poses)
+    paths = scene.write(tmp_path, db=db, queries=[], outlier_fraction=0.2, rng=rng)
+    model = load_model(_map(paths, tmp_path / "model", db_poses_path=paths["db_poses"]))
+    assert sorted(model.poses) == sorted(db)
+    for name in db:
+        R, t = model.poses[name]
+        assert np.allclose(R, scene.poses[name][0], atol=1e-9) and np.allclose(t, scene.poses[name][1], atol=1e-9)
+    # keypoint i of every image observes scene point i
+    index = model.point3D_index[db[0]]
+    observed = index >= 0
+    assert observed.mean() > 0.9
+    errors = np.linalg.norm(model.points3D[index[observed]] - scene.points[observed], axis=1)
+    # a few random matches that happen to lie on the epipolar lines survive, as in real data
+    assert np.median(errors) < 0.02 and np.mean(errors > 0.1) < 0.02
+
+
+def test_incremental_sfm_without_poses_recovers_the_shape(tmp_path, rng):
+    scene = make_scene(rng)
+    db = list(scene.poses)
+    paths = scene.write(tmp_path, db=db, queries=[], rng=rng)
+    model = load_model(_map(paths, tmp_path / "model"))
+    assert sorted(model.poses) == sorted(db)
+    centres = np.array([camera_center(*model.poses[n]) for n in db])
+    true = np.array([camera_center(*scene.poses[n]) for n in db])
+    # free SfM has its own similarity frame: compare distance ratios between camera centres
+    ratio = np.linalg.norm(centres[1:] - centres[0], axis=1) / np.linalg.norm(true[1:] - true[0], axis=1)
+    assert np.ptp(ratio) / ratio.mean() < 0.01
+
+
+def test_pairs_with_a_non_database_image_name_the_file(tmp_path, rng):
+    scene = make_scene(rng, num_images=3)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
+    write_pairs(paths["db_pairs"], [("img00.jpg", "elsewhere.jpg")])
+    with pytest.raises(LocalizationError, match="pairs-db.txt.*elsewhere.jpg"):
+        _map(paths, tmp_path / "model", db_poses_path=paths["db_poses"])
+
+
+def test_missing_camera_names_the_file(tmp_path, rng):
+    scene = make_scene(rng, num_images=3)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
+    paths["cameras"].write_text(paths["cameras"].read_text().splitlines()[0] + "\n")
+    with pytest.raises(LocalizationError, match="cameras.txt: no camera for 2"):
+        _map(paths, tmp_path / "model", db_poses_path=paths["db_poses"])
