@@ -1,0 +1,33 @@
+"""`supergf models`: the table of named presets."""
+
+from __future__ import annotations
+
+import argparse
+
+from supergf.models.registry import PRESETS, Preset
+
+COLUMNS = ("preset", "head", "frontend", "input", "in_dim", "dim", "resolution", "trained", "license")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trained-only", action="store_true", help="list only presets usable without extra weights")
+
+
+def preset_row(preset: Preset) -> tuple[str, ...]:
+    w, h = preset.resolution
+    return (preset.name, preset.head, preset.frontend, preset.input_kind, str(preset.in_dim), str(preset.out_dim),
+            f"{w}x{h}", "yes" if preset.trained else ("not needed" if preset.training_free else "no"), preset.license)
+
+
+def format_table(presets: list[Preset]) -> str:
+    rows = [COLUMNS] + [preset_row(p) for p in presets]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(COLUMNS))]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows)
+
+
+def run(args: argparse.Namespace) -> int:
+    presets = [p for p in PRESETS.values() if p.trained or p.training_free or not args.trained_only]
+    print(format_table(presets))
+    if not any(p.trained for p in presets):
+        print("\nNo preset has trained weights yet: `supergf train` makes them; load_global_model refuses untrained ones.")
+    return 0

@@ -1,0 +1,152 @@
+"""What every global-descriptor head shares: its input kind and self-describing safetensors files.
+
+A weight file holds the fp16 tensors plus, in its metadata, the class name and the constructor
+keyword arguments as JSON, so `from_pretrained(path)` rebuilds the exact architecture before it
+loads the tensors strictly. This module is the only one that imports safetensors.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from importlib import import_module
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+InputKind = Literal["dense", "sparse"]
+
+CLASS_KEY = "supergf_class"
+CONFIG_KEY = "supergf_config"
+
+# Every head class by name, so a file can be loaded without knowing its class in advance.
+HEAD_CLASSES = {
+    "SuperGFDense": "supergf.models.supergf_dense",
+    "SuperGFSparse": "supergf.models.supergf_sparse",
+    "GeMHead": "supergf.models.gem_head",
+    "NetVLAD": "supergf.models.netvlad",
+    "VLAD": "supergf.models.vlad",
+}
+
+
+class ModelFileError(ValueError):
+    """A weight file that does not describe the model asked for."""
+
+
+def config_of(arguments: dict[str, Any]) -> dict[str, Any]:
+    """The constructor keyword arguments from `locals()` at the top of an `__init__`, as JSON types
+    (tuples become lists), so a config compares equal to its round trip through a file."""
+    return json.loads(json.dumps({k: v for k, v in arguments.items() if k not in ("self", "__class__")}))
+
+
+class GlobalHead(nn.Module):
+    """A module that turns one image's local features into one L2-normalised global descriptor.
+
+    Subclasses set `input_kind` ("dense": forward takes a (B, D, h, w) map; "sparse": forward
+    takes a `SparseBatch`), store their constructor arguments in `self.config` and define
+    `out_dim` (the descriptor length) and `in_dim` (the local descriptor length they expect).
+    """
+
+    input_kind: InputKind
+    config: dict[str, Any]
+
+    @property
+    def in_dim(self) -> int:
+        return int(self.config["in_dim"])
+
+    @property
+    def out_dim(self) -> int:
+        raise NotImplementedError
+
+    def check_dim(self, dim: int) -> None:
+        if dim != self.in_dim:
+            raise ValueError(
+                f"{type(self).__name__} expects {self.in_dim}-d local descriptors, got {dim}-d: "
+                "use the frontend this head (or preset) was built for"
+            )
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def save_pretrained(self, path: str | os.PathLike) -> Path:
+        """Write fp16 tensors and the JSON config to `path` (a .safetensors file)."""
+        from safetensors.torch import save_file
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tensors = {
+            name: (t.half() if t.is_floating_point() else t).contiguous()
+            for name, t in self.state_dict().items()
+        }
+        metadata = {"format": "pt", CLASS_KEY: type(self).__name__, CONFIG_KEY: json.dumps(self.config)}
+        save_file(tensors, str(path), metadata=metadata)
+        return path
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike) -> GlobalHead:
+        """The model stored in `path`, loaded strictly, in eval mode.
+
+        Called on a subclass, the file must hold that class; called on GlobalHead, any head.
+        """
+        path = Path(path)
+        class_name, config = read_header(path)
+        if cls is not GlobalHead and class_name != cls.__name__:
+            raise ModelFileError(
+                f"{path} holds a {class_name}, not a {cls.__name__}; "
+                f"load it with {class_name}.from_pretrained or pick the right file"
+            )
+        model = head_class(class_name)(**config)
+        load_tensors_into(model, path)
+        return model.eval()
+
+
+def head_class(class_name: str) -> type[GlobalHead]:
+    if class_name not in HEAD_CLASSES:
+        raise ModelFileError(f"unknown head class {class_name!r}; known: {sorted(HEAD_CLASSES)}")
+    return getattr(import_module(HEAD_CLASSES[class_name]), class_name)
+
+
+def read_header(path: Path) -> tuple[str, dict[str, Any]]:
+    """(class name, constructor config) from a SuperGF safetensors file's metadata."""
+    from safetensors import safe_open
+
+    if not path.is_file():
+        raise ModelFileError(f"weights file {path} does not exist; check the path")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except Exception as err:
+        raise ModelFileError(
+            f"{path} is not a safetensors file ({err}); SuperGF heads load only files written by save_pretrained"
+        ) from err
+    if CLASS_KEY not in metadata or CONFIG_KEY not in metadata:
+        raise ModelFileError(
+            f"{path} has no SuperGF metadata ({CLASS_KEY}, {CONFIG_KEY}); "
+            "it was not written by save_pretrained: re-export the model with save_pretrained"
+        )
+    return metadata[CLASS_KEY], json.loads(metadata[CONFIG_KEY])
+
+
+def load_tensors_into(model: GlobalHead, path: Path) -> None:
+    """Load `path` into `model` strictly; wrong names or shapes raise a ModelFileError."""
+    from safetensors.torch import load_file
+
+    stored = load_file(str(path))
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(stored))
+    unexpected = sorted(set(stored) - set(expected))
+    wrong_shape = [
+        f"{k}: file {tuple(stored[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in sorted(set(stored) & set(expected))
+        if stored[k].shape != expected[k].shape
+    ]
+    if missing or unexpected or wrong_shape:
+        raise ModelFileError(
+            f"{path} does not fit {type(model).__name__}({model.config}): "
+            f"missing {missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {wrong_shape[:5]}; "
+            "use the file saved for this configuration (or the preset it was trained as)"
+        )
+    state = {k: stored[k].to(expected[k].dtype) for k in expected}
+    model.load_state_dict(state, strict=True)

@@ -1,0 +1,130 @@
+"""One-pass global descriptors: a preset's head applied to the frontend's LocalFeatures."""
+
+from __future__ import annotations
+
+import inspect
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from supergf.features.base import LocalFeatures
+from supergf.models.base import GlobalHead, ModelFileError, config_of, head_class, read_header
+from supergf.models.inputs import SparseBatch
+from supergf.models.registry import Preset, get_preset
+from supergf.weights import sha256_of
+
+
+class UntrainedModelError(RuntimeError):
+    """A preset with no trained weights was asked for without allow_untrained=True."""
+
+
+class GlobalModel:
+    """A preset's head in eval mode. frontend, uses_dense, dim and resolution tell the caller
+    which local features to extract; describe() turns them into global descriptors."""
+
+    def __init__(self, *, preset: Preset, head: GlobalHead, batch_size: int = 8) -> None:
+        self.preset = preset
+        self.head = head.eval()
+        self.batch_size = batch_size
+
+    @property
+    def frontend(self) -> str:
+        return self.preset.frontend
+
+    @property
+    def uses_dense(self) -> bool:
+        return self.preset.input_kind == "dense"
+
+    @property
+    def dim(self) -> int:
+        return self.head.out_dim
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        return self.preset.resolution
+
+    @torch.no_grad()
+    def describe(self, features: list[LocalFeatures]) -> np.ndarray:
+        """Global descriptors (B, dim) float32, unit L2 norm, one row per entry of `features`."""
+        if not features:
+            return np.zeros((0, self.dim), dtype=np.float32)
+        out = torch.zeros(len(features), self.dim)
+        for indices, chunk in self._batches(features):
+            out[indices] = self.head(chunk).float()
+        return out.numpy()
+
+    def _batches(self, features: list[LocalFeatures]):
+        """(indices, head input) per batch: dense maps grouped by shape, sparse sets padded."""
+        if not self.uses_dense:
+            for start in range(0, len(features), self.batch_size):
+                part = features[start : start + self.batch_size]
+                yield list(range(start, start + len(part))), SparseBatch.from_features(part)
+            return
+        groups: dict[tuple[int, ...], list[int]] = {}
+        for i, f in enumerate(features):
+            if f.dense is None:
+                raise ValueError(
+                    f"image {i} has no dense map, but preset {self.preset.name} reads one: extract with dense=True"
+                )
+            groups.setdefault(tuple(f.dense.shape), []).append(i)
+        for indices in groups.values():
+            for start in range(0, len(indices), self.batch_size):
+                part = indices[start : start + self.batch_size]
+                yield part, torch.stack([features[i].dense.float() for i in part])
+
+
+def load_global_model(
+    preset: str, *, allow_untrained: bool = False, weights: str | os.PathLike | None = None
+) -> GlobalModel:
+    """The GlobalModel of `preset` (see `supergf models`).
+
+    weights: a .safetensors file from save_pretrained to use instead of the preset's own; its
+    architecture must be the preset's. allow_untrained: accept a preset with no trained weights
+    and use random ones (for tests and timing only: its descriptors mean nothing).
+    """
+    spec = get_preset(preset)
+    if weights is not None:
+        return GlobalModel(preset=spec, head=_load_checked(spec, Path(weights)))
+    if spec.trained:
+        return GlobalModel(preset=spec, head=_load_checked(spec, _verified_package_file(spec)))
+    if spec.training_free:
+        return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs))
+    if not allow_untrained:
+        raise UntrainedModelError(
+            f"preset {preset!r} has no trained weights yet; pass weights=<file.safetensors> "
+            "(--global-weights on the command line), pick a trained preset from `supergf models`, "
+            "or pass allow_untrained=True to use random weights for tests or timing"
+        )
+    warnings.warn(f"preset {preset!r} runs with RANDOM weights: its global descriptors are meaningless", stacklevel=2)
+    return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs))
+
+
+def _verified_package_file(spec: Preset) -> Path:
+    path = spec.weight_file
+    if not path.is_file():
+        raise ModelFileError(f"{path} is missing from the installed package; reinstall supergf or pass weights=")
+    actual = sha256_of(path)
+    if actual != spec.sha256:
+        raise ModelFileError(f"{path}: sha256 {actual} is not the registered {spec.sha256}; reinstall supergf")
+    return path
+
+
+def _load_checked(spec: Preset, path: Path) -> GlobalHead:
+    class_name, config = read_header(path)
+    expected = config_of(_full_config(spec))
+    if class_name != spec.head or config != expected:
+        raise ModelFileError(
+            f"{path} holds {class_name}({config}), but preset {spec.name} is {spec.head}({expected}); "
+            "pass the file trained for this preset, or the preset that matches the file"
+        )
+    return GlobalHead.from_pretrained(path)
+
+
+def _full_config(spec: Preset) -> dict:
+    """The preset's head config with the constructor's defaults filled in, as save_pretrained writes it."""
+    parameters = inspect.signature(head_class(spec.head).__init__).parameters
+    defaults = {k: p.default for k, p in parameters.items() if p.default is not inspect.Parameter.empty}
+    return {**defaults, **spec.head_kwargs}

@@ -1,0 +1,135 @@
+"""Named presets: which head, fed by which frontend, at which resolution, with which weights.
+
+When a preset is trained, its weights go to src/supergf/weights/<preset>.safetensors and its
+sha256 is added as ONE line to TRAINED_SHA256 below; nothing else changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from supergf.models.base import InputKind
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+
+# preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
+TRAINED_SHA256: dict[str, str] = {}
+
+PAPER_RESOLUTION = (640, 480)
+
+
+@dataclass(frozen=True)
+class Preset:
+    """name; head (a class in supergf.models.base.HEAD_CLASSES) and its keyword arguments;
+    frontend (a key of supergf.features.FRONTENDS) and whether the head reads its dense map;
+    resolution (W, H) the frontend's input is resized to; licence of the preset's pieces."""
+
+    name: str
+    head: str
+    head_kwargs: dict[str, Any]
+    frontend: str
+    input_kind: InputKind
+    resolution: tuple[int, int]
+    license: str
+    description: str = field(default="", compare=False)
+    # True when the head's initial state is the method itself (GeM with p=3): nothing random to refuse.
+    training_free: bool = False
+
+    @property
+    def in_dim(self) -> int:
+        return int(self.head_kwargs["in_dim"])
+
+    @property
+    def out_dim(self) -> int:
+        """Length of the global descriptor (SuperGF: out_dim; (Net)VLAD: clusters * in_dim; GeM: in_dim)."""
+        if "out_dim" in self.head_kwargs:
+            return int(self.head_kwargs["out_dim"])
+        return self.in_dim * int(self.head_kwargs.get("clusters", 1))
+
+    @property
+    def weight_file(self) -> Path:
+        return WEIGHTS_DIR / f"{self.name}.safetensors"
+
+    @property
+    def sha256(self) -> str | None:
+        return TRAINED_SHA256.get(self.name)
+
+    @property
+    def trained(self) -> bool:
+        return self.sha256 is not None
+
+
+@dataclass(frozen=True)
+class FrontendInput:
+    """What a frontend feeds the heads: the frontend name and descriptor dim per input kind."""
+
+    dense_frontend: str
+    dense_dim: int
+    sparse_frontend: str
+    sparse_dim: int
+    license: str
+
+
+FRONTEND_INPUTS = {
+    "xfeat": FrontendInput("xfeat", 64, "xfeat", 64, "Apache-2.0 (XFeat weights)"),
+    "sift": FrontendInput("dsift", 128, "sift", 128, "Apache-2.0 (OpenCV SIFT, patent expired)"),
+    "superpoint": FrontendInput(
+        "superpoint", 128, "superpoint", 256, "non-commercial if the Magic Leap SuperPoint weights are used"
+    ),
+    "aliked": FrontendInput("aliked", 128, "aliked", 128, "BSD-3-Clause (ALIKED weights)"),
+}
+
+# The paper's configuration (Sec. 3, 4.1) and a CPU variant: half width, a quarter of the dense
+# tokens (tokenizer stride 4), 128 clusters refined 3 times.
+SUPERGF_CONFIGS = {
+    "": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024},
+    "-lite": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 512},
+}
+DENSE_EXTRA = {"": {"tokenizer_stride": 2}, "-lite": {"tokenizer_stride": 4}}
+SPARSE_EXTRA = {"": {"slots": 512, "iterations": 6}, "-lite": {"slots": 128, "iterations": 3}}
+
+
+def _supergf_presets() -> list[Preset]:
+    presets = []
+    for key, source in FRONTEND_INPUTS.items():
+        for suffix, config in SUPERGF_CONFIGS.items():
+            presets.append(Preset(
+                f"supergf-dense-{key}{suffix}", "SuperGFDense",
+                {"in_dim": source.dense_dim, **config, **DENSE_EXTRA[suffix]},
+                source.dense_frontend, "dense", PAPER_RESOLUTION, source.license,
+                f"SuperGF-dense{suffix} on the {source.dense_frontend} dense map",
+            ))
+            presets.append(Preset(
+                f"supergf-sparse-{key}{suffix}", "SuperGFSparse",
+                {"in_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
+                source.sparse_frontend, "sparse", PAPER_RESOLUTION, source.license,
+                f"SuperGF-sparse{suffix} on {source.sparse_frontend} keypoints",
+            ))
+    return presets
+
+
+def _baseline_presets() -> list[Preset]:
+    presets = []
+    for key, source in FRONTEND_INPUTS.items():
+        dense = {"in_dim": source.dense_dim, "input_kind": "dense"}
+        sparse = {"in_dim": source.sparse_dim, "input_kind": "sparse"}
+        presets += [
+            Preset(f"gem-{key}", "GeMHead", dense, source.dense_frontend, "dense", PAPER_RESOLUTION,
+                   source.license, "GeM of the dense map (baseline)", training_free=True),
+            Preset(f"netvlad-{key}", "NetVLAD", {**dense, "clusters": 64}, source.dense_frontend, "dense",
+                   PAPER_RESOLUTION, source.license, "NetVLAD K=64 on the dense map (baseline)"),
+            Preset(f"vlad-{key}", "VLAD", {**sparse, "clusters": 64}, source.sparse_frontend, "sparse",
+                   PAPER_RESOLUTION, source.license, "VLAD over a k-means vocabulary of keypoint descriptors (baseline)"),
+        ]
+    return presets
+
+
+PRESETS: dict[str, Preset] = {p.name: p for p in _supergf_presets() + _baseline_presets()}
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; `supergf models` lists them: {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,52 @@
+"""Slot-attention clustering of a variable-size token set into N ordered clusters (eqs. 3-5)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class SlotClustering(nn.Module):
+    """zeta^0 = learned templates; zeta^l = phi(t; zeta^{l-1}) applied `iterations` times.
+
+    phi = psi + MLP(LN(psi)), psi = alpha V + zeta^{l-1},
+    alpha = L1-normalise over keypoints(softmax over slots(Q K^T / sqrt(dim))),
+    Q = W_q LN(zeta), K = W_k LN(t), V = W_v LN(t). The softmax runs over the slots so that
+    slots compete for each keypoint; the L1 step then makes each slot's map a weighted mean over
+    keypoints (a softmax over keypoints would already sum to one, leaving the L1 step void).
+    One phi is shared by all iterations.
+    """
+
+    def __init__(self, *, in_dim: int, dim: int, slots: int, iterations: int, mlp_dim: int) -> None:
+        super().__init__()
+        self.iterations = iterations
+        self.templates = nn.Parameter(torch.randn(slots, dim) * dim**-0.5)
+        self.norm_input = nn.LayerNorm(in_dim)
+        self.norm_slots = nn.LayerNorm(dim)
+        self.to_q = nn.Linear(dim, dim)
+        self.to_k = nn.Linear(in_dim, dim)
+        self.to_v = nn.Linear(in_dim, dim)
+        self.norm_mlp = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, mlp_dim), nn.GELU(), nn.Linear(mlp_dim, dim))
+        self.scale = dim**-0.5
+
+    def attention(self, queries: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """alpha (B, slots, M): queries (B, slots, dim), keys (B, M, dim), mask (B, M) bool.
+
+        Padded keypoints get zero weight; a slot with no keypoint at all gets an all-zero map.
+        """
+        logits = torch.einsum("bsd,bmd->bsm", queries, keys) * self.scale
+        weights = logits.softmax(dim=1) * mask.unsqueeze(1).to(logits.dtype)
+        return weights / weights.sum(dim=-1, keepdim=True).clamp(min=1e-8)
+
+    def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """tokens (B, M, in_dim), mask (B, M) -> clusters zeta^L (B, slots, dim), alpha (B, slots, M)."""
+        normed = self.norm_input(tokens)
+        keys, values = self.to_k(normed), self.to_v(normed)
+        slots = self.templates.unsqueeze(0).expand(tokens.shape[0], -1, -1)
+        alpha = tokens.new_zeros(tokens.shape[0], slots.shape[1], tokens.shape[1])
+        for _ in range(self.iterations):
+            alpha = self.attention(self.to_q(self.norm_slots(slots)), keys, mask)
+            psi = alpha @ values + slots
+            slots = psi + self.mlp(self.norm_mlp(psi))
+        return slots, alpha

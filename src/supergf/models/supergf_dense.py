@@ -1,0 +1,70 @@
+"""SuperGF-dense: a dense local-descriptor map -> one global descriptor (eqs. 1, 6, 7)."""
+
+from __future__ import annotations
+
+import math
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from supergf.models.base import GlobalHead, InputKind, config_of
+from supergf.models.gem import GeM
+from supergf.models.transformer import SkipEncoder
+
+
+class SuperGFDense(GlobalHead):
+    """Tokenizer (7x7 conv, ReLU, + position embedding), skip-connected ViT encoder, MLP, GeM, L2.
+
+    in_dim:           D' of the dense map (xfeat 64, dense SIFT / SuperPoint / ALIKED 128).
+    dim:              token width D (paper 512).
+    depth, heads, mlp_dim: encoder layers, attention heads and MLP hidden width (paper 3, 8, 1024).
+    out_dim:          descriptor length (paper 1024).
+    tokenizer_stride: stride of the 7x7 conv (paper 2: H/8 -> H/16).
+    train_size:       (W, H) of the images the position embedding is learned at; other sizes get
+                      it bilinearly resized to their token grid.
+    dense_stride:     image pixels per dense cell of the frontend (8).
+    """
+
+    input_kind: InputKind = "dense"
+
+    def __init__(
+        self,
+        *,
+        in_dim: int,
+        dim: int = 512,
+        depth: int = 3,
+        heads: int = 8,
+        mlp_dim: int = 1024,
+        out_dim: int = 1024,
+        tokenizer_stride: int = 2,
+        train_size: tuple[int, int] = (640, 480),
+        dense_stride: int = 8,
+        gem_p: float = 3.0,
+    ) -> None:
+        super().__init__()
+        self.config = config_of(locals())
+        self.tokenizer = nn.Conv2d(in_dim, dim, kernel_size=7, stride=tokenizer_stride, padding=3)
+        grid_h, grid_w = (math.ceil(math.ceil(s / dense_stride) / tokenizer_stride) for s in train_size[::-1])
+        self.position = nn.Parameter(torch.randn(1, dim, grid_h, grid_w) * 0.02)
+        self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
+        self.gem = GeM(p=gem_p)
+
+    @property
+    def out_dim(self) -> int:
+        return int(self.config["out_dim"])
+
+    def tokens(self, dense: torch.Tensor) -> torch.Tensor:
+        """T_raw of eq. 1: dense (B, in_dim, h, w) -> tokens (B, ceil(h/s) * ceil(w/s), dim)."""
+        raw = F.relu(self.tokenizer(dense))
+        position = self.position
+        if position.shape[-2:] != raw.shape[-2:]:
+            position = F.interpolate(position, size=raw.shape[-2:], mode="bilinear", align_corners=False)
+        return (raw + position).flatten(2).transpose(1, 2)
+
+    def forward(self, dense: torch.Tensor) -> torch.Tensor:
+        """dense (B, in_dim, h, w), any h, w >= 1 -> descriptors (B, out_dim), unit L2 norm."""
+        if dense.ndim != 4:
+            raise ValueError(f"SuperGFDense expects a (B, {self.in_dim}, h, w) map, got {tuple(dense.shape)}")
+        self.check_dim(dense.shape[1])
+        out = self.encoder(self.tokens(dense))
+        return F.normalize(self.gem(out), dim=-1)

@@ -1,0 +1,272 @@
+"""SuperGF heads, baselines, weight files, presets and the one-pass GlobalModel."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from supergf.cli.main import main as cli_main
+from supergf.features import FRONTENDS, LocalFeatures
+from supergf.models.base import GlobalHead, ModelFileError
+from supergf.models.gem_head import GeMHead
+from supergf.models.global_model import UntrainedModelError, load_global_model
+from supergf.models.inputs import SparseBatch
+from supergf.models.netvlad import NetVLAD
+from supergf.models.registry import PRESETS, get_preset
+from supergf.models.supergf_dense import SuperGFDense
+from supergf.models.supergf_sparse import SuperGFSparse
+from supergf.models.vlad import VLAD
+
+SMALL = {"dim": 32, "depth": 2, "heads": 4, "mlp_dim": 64, "out_dim": 48}
+
+
+def small_dense() -> SuperGFDense:
+    torch.manual_seed(0)
+    return SuperGFDense(in_dim=16, **SMALL).eval()
+
+
+def small_sparse() -> SuperGFSparse:
+    torch.manual_seed(0)
+    model = SuperGFSparse(in_dim=16, slots=8, iterations=3, **SMALL).eval()
+    # Give the positional encoding weight, so padding and ordering bugs could show.
+    torch.nn.init.normal_(model.positional.mlp[-1].weight, std=0.5)
+    return model
+
+
+def random_features(n: int, *, dim: int = 16, size: tuple[int, int] = (640, 480), seed: int = 0) -> LocalFeatures:
+    g = torch.Generator().manual_seed(seed)
+    return LocalFeatures(
+        keypoints=torch.rand(n, 2, generator=g) * torch.tensor(size, dtype=torch.float32),
+        scores=torch.rand(n, generator=g),
+        descriptors=torch.nn.functional.normalize(torch.randn(n, dim, generator=g), dim=-1),
+        image_size=size,
+    )
+
+
+def assert_unit_rows(x: torch.Tensor) -> None:
+    assert torch.isfinite(x).all()
+    torch.testing.assert_close(x.norm(dim=-1), torch.ones(x.shape[0]), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("hw", [(60, 80), (30, 40), (7, 13), (1, 1)])
+def test_dense_shapes_at_any_size(hw):
+    out = small_dense()(torch.randn(2, 16, *hw))
+    assert out.shape == (2, 48)
+    assert_unit_rows(out)
+
+
+def test_dense_paper_config_at_640x480():
+    model = SuperGFDense(in_dim=64).eval()
+    assert model.position.shape[-2:] == (30, 40)
+    with torch.no_grad():
+        out = model(torch.randn(1, 64, 60, 80))
+    assert out.shape == (1, 1024)
+    assert_unit_rows(out)
+
+
+def test_dense_batch_equals_one_by_one_and_is_deterministic():
+    model = small_dense()
+    maps = torch.randn(3, 16, 20, 24)
+    with torch.no_grad():
+        batched = model(maps)
+        single = torch.cat([model(m[None]) for m in maps])
+        torch.testing.assert_close(batched, single, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(model(maps), batched, atol=0, rtol=0)
+
+
+def test_dense_rejects_wrong_channels():
+    with pytest.raises(ValueError, match="16-d local descriptors, got 8-d"):
+        small_dense()(torch.randn(1, 8, 10, 10))
+
+
+def test_sparse_batch_with_padding_equals_one_by_one():
+    model = small_sparse()
+    features = [random_features(n, seed=n) for n in (5, 40, 0, 1)]
+    with torch.no_grad():
+        batched = model(SparseBatch.from_features(features))
+        single = torch.cat([model(SparseBatch.from_features([f])) for f in features])
+    assert batched.shape == (4, 48)
+    assert_unit_rows(batched)
+    torch.testing.assert_close(batched, single, atol=1e-5, rtol=1e-4)
+
+
+def test_sparse_is_invariant_to_keypoint_order():
+    model = small_sparse()
+    f = random_features(50)
+    order = torch.randperm(50, generator=torch.Generator().manual_seed(1))
+    shuffled = LocalFeatures(f.keypoints[order], f.scores[order], f.descriptors[order], f.image_size)
+    with torch.no_grad():
+        a, alpha = model.forward_with_attention(SparseBatch.from_features([f]))
+        b, alpha_shuffled = model.forward_with_attention(SparseBatch.from_features([shuffled]))
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(alpha[..., order], alpha_shuffled, atol=1e-5, rtol=1e-4)
+
+
+def test_sparse_attention_maps_are_normalised_and_zero_on_padding():
+    model = small_sparse()
+    batch = SparseBatch.from_features([random_features(10), random_features(3, seed=2)])
+    _, alpha = model.forward_with_attention(batch)
+    assert alpha.shape == (2, 8, 10)
+    assert (alpha[1, :, 3:] == 0).all()
+    torch.testing.assert_close(alpha.sum(-1), torch.ones(2, 8), atol=1e-5, rtol=0)
+
+
+def test_sparse_zero_and_one_keypoint_give_finite_descriptors():
+    model = small_sparse()
+    with torch.no_grad():
+        for n in (0, 1):
+            assert_unit_rows(model(SparseBatch.from_features([random_features(n)])))
+
+
+def test_sparse_gradients_reach_every_parameter():
+    model = small_sparse().train()
+    descriptors, alpha = model.forward_with_attention(SparseBatch.from_features([random_features(20)]))
+    (descriptors.sum() + alpha.square().sum()).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+
+
+def test_sparse_batch_rejects_mixed_descriptor_dims():
+    with pytest.raises(ValueError, match="descriptor dims differ"):
+        SparseBatch.from_features([random_features(3, dim=16), random_features(3, dim=8)])
+
+
+def test_baselines_on_dense_and_sparse_inputs():
+    descriptors = torch.cat([random_features(200, seed=s).descriptors for s in range(3)])
+    sparse = SparseBatch.from_features([random_features(30), random_features(0)])
+    dense = torch.randn(2, 16, 6, 8)
+    heads = [
+        GeMHead(in_dim=16),
+        NetVLAD(in_dim=16, clusters=8).initialise(descriptors),
+        VLAD(in_dim=16, clusters=8, input_kind="sparse").fit(descriptors),
+    ]
+    for head in heads:
+        for inputs in (dense, sparse):
+            out = head(inputs)
+            assert out.shape == (2, head.out_dim)
+            assert torch.isfinite(out).all()
+        assert_unit_rows(head(dense))
+
+
+def test_vlad_refuses_before_fit_and_needs_enough_descriptors():
+    with pytest.raises(RuntimeError, match="call fit"):
+        VLAD(in_dim=16, clusters=8)(torch.randn(1, 16, 4, 4))
+    with pytest.raises(ValueError, match="at least 8 descriptors"):
+        VLAD(in_dim=16, clusters=8).fit(torch.randn(5, 16))
+
+
+def test_vlad_matches_hand_computed_single_cluster():
+    vlad = VLAD(in_dim=2, clusters=1)
+    vlad.centroids.copy_(torch.tensor([[1.0, 0.0]]))
+    vlad.fitted.fill_(True)
+    tokens = torch.tensor([[[0.0, 1.0], [0.0, -1.0], [1.0, 0.0]]])  # residuals (-1,1), (-1,-1), (0,0)
+    out = vlad(SparseBatch(tokens, torch.ones(1, 3), tokens, torch.ones(1, 3, dtype=torch.bool)))
+    torch.testing.assert_close(out, torch.tensor([[-1.0, 0.0]]))
+
+
+@pytest.mark.parametrize("make", [small_dense, small_sparse, lambda: VLAD(in_dim=16, clusters=4).fit(torch.randn(50, 16))])
+def test_save_load_round_trip(tmp_path, make):
+    model = make()
+    path = model.save_pretrained(tmp_path / "head.safetensors")
+    loaded = type(model).from_pretrained(path)
+    assert loaded.config == model.config
+    for name, tensor in model.state_dict().items():
+        expected = tensor.half().to(tensor.dtype) if tensor.is_floating_point() else tensor
+        torch.testing.assert_close(loaded.state_dict()[name], expected, atol=0, rtol=0)
+    assert isinstance(GlobalHead.from_pretrained(path), type(model))
+
+
+def test_loading_rejects_wrong_files_with_the_file_and_fix(tmp_path):
+    not_safetensors = tmp_path / "xfeat.pt"
+    not_safetensors.write_bytes(b"\x80\x04 a torch pickle")
+    with pytest.raises(ModelFileError, match=r"xfeat\.pt is not a safetensors file"):
+        SuperGFDense.from_pretrained(not_safetensors)
+
+    bare = tmp_path / "bare.safetensors"
+    save_file({"w": torch.zeros(2)}, str(bare))
+    with pytest.raises(ModelFileError, match="no SuperGF metadata.*save_pretrained"):
+        SuperGFDense.from_pretrained(bare)
+
+    sparse_file = small_sparse().save_pretrained(tmp_path / "sparse.safetensors")
+    with pytest.raises(ModelFileError, match="holds a SuperGFSparse, not a SuperGFDense"):
+        SuperGFDense.from_pretrained(sparse_file)
+
+    with pytest.raises(ModelFileError, match="does not exist"):
+        SuperGFDense.from_pretrained(tmp_path / "missing.safetensors")
+
+
+def test_loading_rejects_wrong_shapes(tmp_path):
+    small_dense().save_pretrained(tmp_path / "a.safetensors")
+    tensors = {k: v.half() for k, v in SuperGFDense(in_dim=8, **SMALL).state_dict().items()}
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "a.safetensors"), framework="pt") as f:
+        metadata = f.metadata()
+    save_file(tensors, str(tmp_path / "b.safetensors"), metadata=metadata)
+    with pytest.raises(ModelFileError, match=r"b\.safetensors does not fit SuperGFDense.*tokenizer\.weight"):
+        SuperGFDense.from_pretrained(tmp_path / "b.safetensors")
+
+
+@pytest.mark.filterwarnings("ignore:preset .* RANDOM weights")
+def test_every_preset_names_a_known_frontend_and_builds():
+    for preset in PRESETS.values():
+        assert preset.frontend in FRONTENDS, preset.name
+        if preset.name.endswith("-lite") or not preset.name.startswith("supergf"):  # paper sizes: built elsewhere
+            assert load_global_model(preset.name, allow_untrained=True).dim == preset.out_dim
+
+
+def test_paper_presets_have_the_brief_input_dims():
+    dims = {
+        "supergf-dense-xfeat": 64, "supergf-sparse-xfeat": 64, "supergf-dense-sift": 128, "supergf-sparse-sift": 128,
+        "supergf-dense-superpoint": 128, "supergf-sparse-superpoint": 256, "supergf-dense-aliked": 128,
+        "supergf-sparse-aliked": 128,
+    }
+    for name, dim in dims.items():
+        assert get_preset(name).in_dim == dim and get_preset(name).resolution == (640, 480)
+    assert get_preset("supergf-dense-sift").frontend == "dsift"
+
+
+def test_untrained_preset_refuses():
+    with pytest.raises(UntrainedModelError, match="no trained weights yet.*allow_untrained=True"):
+        load_global_model("supergf-dense-xfeat")
+    with pytest.raises(KeyError, match="supergf models"):
+        load_global_model("supergf-dense-nonsense")
+    assert load_global_model("gem-xfeat").dim == 64  # GeM with p=3 needs no training
+
+
+def test_global_model_describes_mixed_dense_sizes_in_order():
+    with pytest.warns(UserWarning, match="RANDOM weights"):
+        model = load_global_model("supergf-dense-xfeat-lite", allow_untrained=True)
+    assert (model.frontend, model.uses_dense, model.dim, model.resolution) == ("xfeat", True, 512, (640, 480))
+    maps = [torch.randn(64, 60, 80), torch.randn(64, 30, 40), torch.randn(64, 60, 80)]
+    features = [random_features(4, dim=64) for _ in maps]
+    for f, m in zip(features, maps):
+        f.dense = m
+    out = model.describe(features)
+    assert out.shape == (3, 512) and out.dtype == "float32"
+    single = model.describe([features[1]])
+    torch.testing.assert_close(torch.from_numpy(out[1:2]), torch.from_numpy(single), atol=1e-5, rtol=1e-4)
+    features[0].dense = None
+    with pytest.raises(ValueError, match="dense=True"):
+        model.describe(features)
+    assert model.describe([]).shape == (0, 512)
+
+
+def test_global_model_sparse_with_explicit_weights(tmp_path):
+    preset = get_preset("supergf-sparse-xfeat-lite")
+    torch.manual_seed(0)
+    head = SuperGFSparse(**preset.head_kwargs)
+    path = head.save_pretrained(tmp_path / "trained.safetensors")
+    model = load_global_model(preset.name, weights=path)
+    out = model.describe([random_features(n, dim=64, seed=n) for n in (0, 12, 300)])
+    assert out.shape == (3, 512)
+    assert_unit_rows(torch.from_numpy(out))
+    with pytest.raises(ModelFileError, match="preset supergf-dense-xfeat-lite is SuperGFDense"):
+        load_global_model("supergf-dense-xfeat-lite", weights=path)
+
+
+def test_models_command_lists_presets(capsys):
+    assert cli_main(["models"]) == 0
+    table = capsys.readouterr().out
+    for name in ("supergf-dense-xfeat", "supergf-sparse-superpoint", "netvlad-xfeat", "vlad-aliked"):
+        assert name in table
