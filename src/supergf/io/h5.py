@@ -22,7 +22,7 @@ import numpy as np
 from supergf.errors import SupergfError
 
 # One of these datasets marks an HDF5 group as an image entry.
-ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0")
+ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0", "dense")
 
 
 class ArtifactError(SupergfError, RuntimeError):

@@ -1,0 +1,106 @@
+"""The frozen frontend's outputs, extracted once per dataset, frontend and resolution.
+
+Entries live in an hloc-style HDF5 file (crash-safe and resumable through H5Writer) named by a
+key over everything that changes them: frontend, resolution, keypoint budget, input kind and the
+image files (names, sizes, modification times). A change of any of these makes a new cache.
+In memory the cache is one padded fp16 tensor set, indexed by image number.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from supergf.features import get_frontend
+from supergf.io.h5 import H5Reader, H5Writer
+from supergf.io.images import read_image
+from supergf.models.inputs import SparseBatch, normalise_keypoints
+
+
+@dataclass
+class CachedFeatures:
+    """All images' head inputs. Dense: maps (N, D, h, w). Sparse: padded keypoints (N, K, 2)
+    normalised, scores (N, K), descriptors (N, K, D), mask (N, K). Stored fp16, served fp32."""
+
+    input_kind: str
+    dense: torch.Tensor | None = None
+    keypoints: torch.Tensor | None = None
+    scores: torch.Tensor | None = None
+    descriptors: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return len(self.dense if self.input_kind == "dense" else self.mask)
+
+    def batch(self, indices: torch.Tensor):
+        """The head input of images `indices`: a (B, D, h, w) map or a SparseBatch."""
+        if self.input_kind == "dense":
+            return self.dense[indices].float()
+        return SparseBatch(
+            keypoints=self.keypoints[indices].float(),
+            scores=self.scores[indices].float(),
+            descriptors=self.descriptors[indices].float(),
+            mask=self.mask[indices],
+        )
+
+
+def cache_key(*, frontend: str, resolution: tuple[int, int], max_keypoints: int, input_kind: str, paths: list[Path]) -> str:
+    files = [(str(p), p.stat().st_size, int(p.stat().st_mtime)) for p in paths]
+    blob = json.dumps([frontend, list(resolution), max_keypoints, input_kind, files])
+    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def build_cache(
+    paths: list[Path],
+    cache_dir: Path,
+    *,
+    frontend: str,
+    resolution: tuple[int, int],
+    max_keypoints: int,
+    input_kind: str,
+    progress: bool = True,
+) -> CachedFeatures:
+    """Extract what is missing from the cache file, then load all of it."""
+    key = cache_key(frontend=frontend, resolution=resolution, max_keypoints=max_keypoints,
+                    input_kind=input_kind, paths=paths)
+    cache_file = cache_dir / f"{frontend}-{input_kind}-{resolution[0]}x{resolution[1]}-{key}.h5"
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    names = [str(i) for i in range(len(paths))]
+    with H5Writer(cache_file) as writer:
+        todo = [i for i, name in enumerate(names) if name not in writer.done]
+        extractor = get_frontend(frontend) if todo else None
+        for i in tqdm(todo, desc=f"cache {frontend} features", unit="img", disable=not progress):
+            image = cv2.resize(read_image(paths[i]), resolution, interpolation=cv2.INTER_AREA)
+            feats = extractor.extract([image], max_keypoints=max_keypoints, dense=input_kind == "dense")[0]
+            if input_kind == "dense":
+                writer.add(names[i], {"dense": feats.dense.numpy().astype(np.float16)})
+            else:
+                writer.add(names[i], feats.to_hloc(fp16=True))
+    return _load(cache_file, len(paths), input_kind, resolution)
+
+
+def _load(cache_file: Path, count: int, input_kind: str, resolution: tuple[int, int]) -> CachedFeatures:
+    with H5Reader(cache_file) as reader:
+        entries = [reader.get(str(i)) for i in range(count)]
+    if input_kind == "dense":
+        return CachedFeatures("dense", dense=torch.from_numpy(np.stack([e["dense"] for e in entries])))
+    k = max(1, max(len(e["keypoints"]) for e in entries))
+    d = entries[0]["descriptors"].shape[0]
+    keypoints = torch.zeros(count, k, 2, dtype=torch.float16)
+    scores = torch.zeros(count, k, dtype=torch.float16)
+    descriptors = torch.zeros(count, k, d, dtype=torch.float16)
+    mask = torch.zeros(count, k, dtype=torch.bool)
+    for i, e in enumerate(entries):
+        n = len(e["keypoints"])
+        keypoints[i, :n] = normalise_keypoints(torch.from_numpy(e["keypoints"]).float(), resolution).half()
+        scores[i, :n] = torch.from_numpy(e["scores"].astype(np.float16))
+        descriptors[i, :n] = torch.from_numpy(e["descriptors"].T.astype(np.float16))
+        mask[i, :n] = True
+    return CachedFeatures("sparse", keypoints=keypoints, scores=scores, descriptors=descriptors, mask=mask)

@@ -1,0 +1,95 @@
+"""Training configuration: a YAML file shipped in supergf/configs, plus `key=value` overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from supergf.errors import SupergfError
+
+
+class ConfigError(SupergfError, ValueError):
+    pass
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; stored in every checkpoint."""
+
+    preset: str = "supergf-dense-xfeat-lite"  # a name from supergf.models.registry
+    dataset: str = ""  # a folder: synthetic town output, MSLS, VPR folder, ...
+    dataset_format: str = "auto"
+    out_dir: str = "runs/train"
+    cache_dir: str = ""  # default: <out_dir>/cache
+    resolution: tuple[int, int] = (320, 240)  # (W, H) of the frontend input
+    max_keypoints: int = 1024
+    head_overrides: dict[str, Any] = field(default_factory=dict)  # e.g. {"dim": 128}
+    epochs: int = 10
+    steps_per_epoch: int = 100
+    queries_per_step: int = 4  # paper: 4
+    soft_negatives: int = 2  # paper: alpha = 2, 0 < S < 0.5
+    negatives: int = 100  # paper: beta = 100, S = 0
+    positive_threshold: float = 0.5
+    mining_pool: int = 1000  # random S = 0 candidates per query, of which the most similar are kept
+    refresh_every: int = 50  # steps between refreshes of the database-descriptor cache
+    lr: float = 1e-4
+    lr_min: float = 1e-6
+    weight_decay: float = 1e-4
+    ap_bins: int = 25
+    decorrelation_weight: float = 0.1  # sparse heads only (eq. 10)
+    val_fraction: float = 0.1  # held-out queries for per-epoch validation
+    seed: int = 0
+    threads: int = 0  # torch threads per process; 0 keeps torch's default
+
+    def __post_init__(self) -> None:
+        self.resolution = tuple(int(v) for v in self.resolution)
+
+    @property
+    def cache_path(self) -> Path:
+        return Path(self.cache_dir) if self.cache_dir else Path(self.out_dir) / "cache"
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainConfig:
+        return cls(**json.loads(text))
+
+
+def shipped_configs() -> list[str]:
+    return sorted(p.name for p in resources.files("supergf.configs").iterdir() if p.name.endswith(".yaml"))
+
+
+def load_config(path: str | Path, overrides: list[str] = ()) -> TrainConfig:
+    """The config in `path` (a file, or the name of a shipped config) with `key=value` overrides applied."""
+    text = _read_config_text(path)
+    try:
+        values = yaml.safe_load(text) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML ({err})") from err
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(f"override {item!r} must look like key=value")
+        values[key.strip()] = yaml.safe_load(raw)
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{path}: unknown keys {unknown}; known keys: {sorted(known)}")
+    return TrainConfig(**values)
+
+
+def _read_config_text(path: str | Path) -> str:
+    candidate = Path(path)
+    if candidate.is_file():
+        return candidate.read_text()
+    shipped = resources.files("supergf.configs") / str(path)
+    if shipped.is_file():
+        return shipped.read_text()
+    raise ConfigError(f"config {path} not found; give a YAML file or one of the shipped configs {shipped_configs()}")

@@ -1,0 +1,218 @@
+"""The training loop (paper Sec. 3.4): AP loss on FoV soft labels (+ attention decorrelation for
+sparse heads), AdamW, learning rate decaying by a cosine from lr to lr_min."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from supergf.losses import ap_loss, attention_decorrelation_loss
+from supergf.models.base import GlobalHead, head_class
+from supergf.models.registry import get_preset
+from supergf.training import distributed
+from supergf.training.cache import CachedFeatures, build_cache
+from supergf.training.checkpoint import TrainState, load_checkpoint, save_checkpoint
+from supergf.training.config import TrainConfig
+from supergf.training.data import TrainingData, open_training_data
+from supergf.training.plots import plot_curves
+from supergf.training.sampler import sample_step
+
+log = logging.getLogger(__name__)
+CHECKPOINT = "checkpoint.safetensors"
+
+
+@dataclass
+class TrainResult:
+    model_path: Path
+    best_path: Path
+    metrics_path: Path
+    curves_path: Path
+    best_recall_at_1: float
+    skipped_steps: int
+    seconds: float
+
+
+def build_head(config: TrainConfig) -> GlobalHead:
+    preset = get_preset(config.preset)
+    torch.manual_seed(config.seed)
+    return head_class(preset.head)(**{**preset.head_kwargs, **config.head_overrides})
+
+
+def learning_rate(config: TrainConfig, step: int) -> float:
+    total = max(1, config.epochs * config.steps_per_epoch)
+    return config.lr_min + 0.5 * (config.lr - config.lr_min) * (1 + math.cos(math.pi * min(step, total) / total))
+
+
+def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train `config.preset`'s head on `config.dataset`; writes everything to config.out_dir."""
+    started = time.monotonic()
+    rank, world = distributed.init_from_env()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if config.queries_per_step % world:
+        raise ValueError(f"queries_per_step={config.queries_per_step} must be a multiple of the {world} processes")
+    out_dir = Path(config.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = open_training_data(config)
+    features = _cached_features(config, data, rank, world, progress)
+    head = build_head(config)
+    model = DistributedDataParallel(TrainingView(head)) if world > 1 else TrainingView(head)
+    optimizer = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    state, descriptors, best = TrainState(), None, -1.0
+    metrics_path = out_dir / "metrics.jsonl"
+    if resume and (out_dir / CHECKPOINT).exists():
+        state, extra = load_checkpoint(out_dir / CHECKPOINT, model=head, optimizer=optimizer)
+        descriptors, best = extra.get("descriptors"), float(extra["best"].item())
+        if rank == 0:
+            _truncate_metrics(metrics_path, state.step)
+    elif rank == 0:
+        metrics_path.write_text("")
+    total = config.epochs * config.steps_per_epoch
+    bar = tqdm(total=total, initial=state.step, desc=f"train {config.preset}", unit="step",
+               disable=not progress or rank != 0)
+    while state.step < total:
+        if descriptors is None or state.step % config.refresh_every == 0:
+            descriptors = describe_all(head, features, rank, world)
+        record = _train_step(config, data, features, model, head, optimizer, state, descriptors, rank, world)
+        state.step += 1
+        bar.update(1)
+        if rank == 0:
+            _append(metrics_path, record)
+        if state.step % config.steps_per_epoch == 0:
+            descriptors = describe_all(head, features, rank, world)
+            best = _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_path, rank)
+    bar.close()
+    distributed.barrier(world)
+    distributed.shutdown()
+    return TrainResult(
+        model_path=out_dir / "model.safetensors",
+        best_path=out_dir / "best.safetensors",
+        metrics_path=metrics_path,
+        curves_path=out_dir / "curves.png",
+        best_recall_at_1=best,
+        skipped_steps=state.skipped_steps,
+        seconds=time.monotonic() - started,
+    )
+
+
+def _cached_features(config, data, rank, world, progress) -> CachedFeatures:
+    """Rank 0 builds the cache; the others wait for it, then every rank loads it."""
+    preset = get_preset(config.preset)
+    kwargs = dict(frontend=preset.frontend, resolution=config.resolution, max_keypoints=config.max_keypoints,
+                  input_kind=preset.input_kind)
+    if rank == 0:
+        features = build_cache(data.paths, config.cache_path, progress=progress, **kwargs)
+    distributed.barrier(world)
+    if rank != 0:
+        features = build_cache(data.paths, config.cache_path, progress=False, **kwargs)
+    return features
+
+
+class TrainingView(torch.nn.Module):
+    """The head as DDP needs it: one forward giving descriptors (B, D) and, for sparse heads,
+    the attention maps (B, slots, M) of eq. 10 (None for dense heads)."""
+
+    def __init__(self, head: GlobalHead) -> None:
+        super().__init__()
+        self.head = head
+
+    def forward(self, batch) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.head.input_kind == "sparse":
+            return self.head.forward_with_attention(batch)
+        return self.head(batch), None
+
+
+def _train_step(config, data, features, model, head, optimizer, state, descriptors, rank, world) -> dict:
+    started = time.monotonic()
+    torch.manual_seed(config.seed * 1_000_003 + state.step)
+    head.train()
+    tuples = sample_step(data, config, state.step, descriptors).shard(rank, world)
+    images, inverse = np.unique(np.concatenate([tuples.query_images, tuples.candidates.ravel()]), return_inverse=True)
+    batch = features.batch(torch.from_numpy(images))
+    desc, attention = model(batch)
+    b = len(tuples.query_images)
+    query_desc = desc[torch.from_numpy(inverse[:b])]
+    candidate_desc = desc[torch.from_numpy(inverse[b:])].view(b, -1, desc.shape[1])
+    similarities = torch.einsum("bd,bld->bl", query_desc, candidate_desc)
+    loss_ap = ap_loss(similarities, torch.from_numpy(tuples.labels), bins=config.ap_bins)
+    loss = loss_ap
+    loss_attn = torch.zeros(())
+    if attention is not None and config.decorrelation_weight > 0:
+        loss_attn = attention_decorrelation_loss(attention, batch.mask)
+        loss = loss + config.decorrelation_weight * loss_attn
+    optimizer.zero_grad(set_to_none=True)
+    skip = distributed.any_true(not torch.isfinite(loss).item(), world)
+    if not skip:
+        loss.backward()
+        grads_finite = all(torch.isfinite(p.grad).all() for p in head.parameters() if p.grad is not None)
+        skip = distributed.any_true(not grads_finite, world)
+    if skip:
+        state.skipped_steps += 1
+        optimizer.zero_grad(set_to_none=True)
+    else:
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(config, state.step)
+        optimizer.step()
+    return {"kind": "step", "step": state.step + 1, "loss": float(loss.detach()), "ap_loss": float(loss_ap.detach()),
+            "decorrelation": float(loss_attn.detach()), "lr": learning_rate(config, state.step), "skipped": skip,
+            "seconds": round(time.monotonic() - started, 4)}
+
+
+@torch.no_grad()
+def describe_all(head: GlobalHead, features: CachedFeatures, rank: int, world: int, chunk: int = 64) -> torch.Tensor:
+    """Descriptors (N images, D) under the current weights; each rank computes its share."""
+    head.eval()
+    mine = torch.arange(rank, len(features), world)
+    parts = [head(features.batch(mine[i : i + chunk])) for i in range(0, len(mine), chunk)]
+    local = torch.cat(parts) if parts else torch.zeros(0, head.out_dim)
+    return distributed.gather_rows(local.float(), mine, len(features), world)
+
+
+def recall_at(data: TrainingData, descriptors: torch.Tensor, queries: np.ndarray, ks=(1, 5, 10)) -> dict[str, float]:
+    """Recall@k (%) of `queries` against the whole database: a hit when a positive is in the top k."""
+    db = descriptors[: data.num_db]
+    top = min(max(ks), data.num_db)
+    ranked = (descriptors[data.query_image(queries)] @ db.T).topk(top, dim=1).indices.numpy()
+    hits = np.array([np.isin(ranked[i], data.positives(q)) for i, q in enumerate(queries)])
+    return {f"R@{k}": float(100.0 * hits[:, :k].any(axis=1).mean()) for k in ks}
+
+
+def _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_path, rank) -> float:
+    """Validate, export, checkpoint (rank 0 writes); returns the best R@1 so far."""
+    epoch = state.step // config.steps_per_epoch
+    recall = recall_at(data, descriptors, data.val_queries)
+    best = max(best, recall["R@1"])
+    if rank == 0:
+        out_dir = Path(config.out_dir)
+        head.save_pretrained(out_dir / "model.safetensors")
+        if recall["R@1"] >= best:
+            head.save_pretrained(out_dir / "best.safetensors")
+        save_checkpoint(out_dir / CHECKPOINT, config=config, state=state, model=head, optimizer=optimizer,
+                        extra={"descriptors": descriptors, "best": torch.tensor([best])})
+        _append(metrics_path, {"kind": "val", "epoch": epoch, "step": state.step, **recall,
+                               "skipped_steps": state.skipped_steps})
+        plot_curves(metrics_path, out_dir / "curves.png")
+        log.info("epoch %d: %s", epoch, recall)
+    return best
+
+
+def _append(path: Path, record: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop the records a killed run wrote after its last checkpoint."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
+    path.write_text("".join(line + "\n" for line in kept))

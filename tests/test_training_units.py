@@ -1,0 +1,109 @@
+"""Training pieces on their own: config, schedule, tuple sampling, checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy import sparse
+
+from supergf.training.checkpoint import TrainState, load_checkpoint, save_checkpoint
+from supergf.training.config import ConfigError, TrainConfig, load_config, shipped_configs
+from supergf.training.data import split_queries
+from supergf.training.sampler import sample_step
+from supergf.training.trainer import build_head, learning_rate
+
+
+def test_shipped_config_with_overrides():
+    assert "tiny.yaml" in shipped_configs()
+    config = load_config("tiny.yaml", ["negatives=3", "resolution=[64, 48]", "head_overrides={dim: 32}"])
+    assert config.negatives == 3 and config.resolution == (64, 48) and config.head_overrides == {"dim": 32}
+    assert TrainConfig.from_json(config.to_json()) == config
+
+
+@pytest.mark.parametrize("bad", [["nonsense=1"], ["no_equals_sign"]])
+def test_bad_overrides_are_clear(bad):
+    with pytest.raises(ConfigError):
+        load_config("tiny.yaml", bad)
+
+
+def test_missing_config_names_the_shipped_ones():
+    with pytest.raises(ConfigError, match="tiny.yaml"):
+        load_config("does-not-exist.yaml")
+
+
+def test_learning_rate_decays_from_lr_to_lr_min():
+    config = TrainConfig(epochs=2, steps_per_epoch=50, lr=1e-4, lr_min=1e-6)
+    rates = [learning_rate(config, s) for s in range(101)]
+    assert rates[0] == pytest.approx(1e-4) and rates[-1] == pytest.approx(1e-6)
+    assert all(a >= b for a, b in zip(rates, rates[1:]))
+
+
+def banded_labels(num_q: int, num_db: int) -> sparse.csr_matrix:
+    """Query i sees db i fully, db i +- 1 half, db i +- 2 a little."""
+    rows, cols, vals = [], [], []
+    for q in range(num_q):
+        for offset, value in [(0, 0.9), (-1, 0.4), (1, 0.4), (-2, 0.1), (2, 0.1)]:
+            if 0 <= q + offset < num_db:
+                rows.append(q), cols.append(q + offset), vals.append(value)
+    return sparse.csr_matrix((vals, (rows, cols)), shape=(num_q, num_db), dtype=np.float32)
+
+
+@pytest.fixture
+def data():
+    labels = banded_labels(30, 40)
+    paths = [Path(f"{i}.jpg") for i in range(70)]
+    return split_queries(paths=paths, num_db=40, labels=labels, val_fraction=0.2, positive_threshold=0.5, seed=0)
+
+
+def test_split_is_disjoint_and_seeded(data):
+    assert len(data.val_queries) == 6 and len(data.train_queries) == 24
+    assert not set(data.val_queries) & set(data.train_queries)
+
+
+def test_tuples_follow_the_paper(data):
+    config = TrainConfig(negatives=10, soft_negatives=2, queries_per_step=4, mining_pool=40)
+    tuples = sample_step(data, config, step=3, descriptors=None)
+    assert tuples.candidates.shape == (4, 13) and tuples.labels.shape == (4, 13)
+    for q_img, cands, labels in zip(tuples.query_images, tuples.candidates, tuples.labels):
+        q = q_img - data.num_db
+        truth = data.labels.getrow(q).toarray().ravel()
+        assert truth[cands[0]] >= 0.5 and labels[0] == truth[cands[0]]
+        assert np.all((truth[cands[1:3]] > 0) & (truth[cands[1:3]] < 0.5))
+        assert np.all(truth[cands[3:]] == 0) and np.all(labels[3:] == 0)
+    again = sample_step(data, config, step=3, descriptors=None)
+    np.testing.assert_array_equal(tuples.candidates, again.candidates)
+
+
+def test_hard_negatives_are_the_most_similar(data):
+    config = TrainConfig(negatives=3, soft_negatives=2, queries_per_step=1, mining_pool=40)
+    descriptors = torch.nn.functional.normalize(torch.randn(70, 8), dim=1)
+    tuples = sample_step(data, config, step=0, descriptors=descriptors)
+    q_img = tuples.query_images[0]
+    truth = data.labels.getrow(q_img - data.num_db).toarray().ravel()
+    negatives = np.flatnonzero(truth == 0)
+    similarity = (descriptors[negatives] @ descriptors[q_img]).numpy()
+    expected = set(negatives[np.argsort(-similarity)[:3]])
+    assert set(tuples.candidates[0, 3:]) == expected
+
+
+def test_checkpoint_round_trip(tmp_path):
+    config = load_config("tiny.yaml")
+    head = build_head(config)
+    optimizer = torch.optim.AdamW(head.parameters(), lr=1e-3)
+    head(torch.randn(2, head.in_dim, 6, 8)).sum().backward()
+    optimizer.step()
+    path = save_checkpoint(tmp_path / "c.safetensors", config=config, state=TrainState(step=7, skipped_steps=1),
+                           model=head, optimizer=optimizer, extra={"descriptors": torch.ones(3, 2)})
+    head2 = build_head(config)
+    optimizer2 = torch.optim.AdamW(head2.parameters(), lr=1e-3)
+    state, extra = load_checkpoint(path, model=head2, optimizer=optimizer2)
+    assert state == TrainState(step=7, skipped_steps=1)
+    torch.testing.assert_close(extra["descriptors"], torch.ones(3, 2))
+    for a, b in zip(head.state_dict().values(), head2.state_dict().values()):
+        torch.testing.assert_close(a, b)
+    first = next(iter(optimizer.state.values()))
+    second = next(iter(optimizer2.state.values()))
+    torch.testing.assert_close(first["exp_avg"], second["exp_avg"])
