@@ -1,0 +1,118 @@
+"""RobotCar Seasons (visuallocalization.net layout, as used by hloc):
+
+    root/images/<condition>/{left,rear,right}/<timestamp>.jpg
+        conditions: overcast-reference (database), dawn, dusk, night, night-rain, overcast-summer,
+        overcast-winter, rain, snow, sun (queries)
+    root/intrinsics/{left,rear,right}_intrinsics.txt     lines `fx V`, `fy V`, `cx V`, `cy V`; 1024x1024
+    root/3D-models/all-merged/all.nvm                    reference model (names end .png; images are .jpg)
+
+Database items carry the reference poses; queries carry intrinsics, read from hloc-style query
+lists `name MODEL W H params...` when given, else from the intrinsics files. Query poses are
+withheld by the benchmark, so there is no query ground truth.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from supergf.data.readers.base import (
+    DatasetFormatError,
+    Item,
+    VPRDataset,
+    list_image_files,
+    natural_key,
+    require_dir,
+    require_file,
+)
+from supergf.data.readers.sfm_text import read_colmap_text_model, read_nvm_poses
+from supergf.io.text import Camera, FormatError, read_cameras
+
+REFERENCE_CONDITION = "overcast-reference"
+CAMERAS = ("left", "rear", "right")
+IMAGE_SIZE = 1024  # every RobotCar Seasons image is 1024 x 1024
+INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")
+NO_QUERY_GROUND_TRUTH = "RobotCar Seasons withholds the query poses; submit poses to visuallocalization.net"
+
+
+def read_robotcar_seasons(
+    root: str | os.PathLike,
+    *,
+    reference_model: str | os.PathLike | None = None,
+    query_lists: Sequence[str | os.PathLike] = (),
+) -> VPRDataset:
+    """Read the reference model (a COLMAP text folder or an .nvm; default 3D-models/all-merged/all.nvm)
+    as the database and every non-reference condition (or the `query_lists`) as queries."""
+    root = Path(root)
+    image_dir = require_dir(root / "images", "RobotCar Seasons images/<condition>/<camera>/<timestamp>.jpg")
+    intrinsics = {side: read_intrinsics(root / "intrinsics" / f"{side}_intrinsics.txt") for side in CAMERAS}
+    model = Path(reference_model) if reference_model is not None else root / "3D-models" / "all-merged" / "all.nvm"
+    database = _database(model, image_dir, intrinsics)
+    queries = _queries_from_lists(query_lists, image_dir) if query_lists else _queries_from_folders(image_dir, intrinsics)
+    return VPRDataset("robotcar-seasons", root, image_dir, database, queries, None, NO_QUERY_GROUND_TRUTH)
+
+
+def read_intrinsics(path: Path) -> Camera:
+    """PINHOLE camera of one `<side>_intrinsics.txt` (lines `fx V`, `fy V`, `cx V`, `cy V`)."""
+    require_file(path, "RobotCar Seasons intrinsics with lines `fx V`, `fy V`, `cx V`, `cy V`")
+    values = dict(line.split()[:2] for line in path.read_text().splitlines() if len(line.split()) >= 2)
+    missing = [k for k in INTRINSICS_KEYS if k not in values]
+    if missing:
+        raise DatasetFormatError(f"{path}: missing {', '.join(missing)}; expected lines `fx V`, `fy V`, `cx V`, `cy V`")
+    try:
+        params = np.array([values[k] for k in INTRINSICS_KEYS], dtype=np.float64)
+    except ValueError:
+        raise DatasetFormatError(f"{path}: fx, fy, cx, cy must be numbers") from None
+    return Camera("PINHOLE", IMAGE_SIZE, IMAGE_SIZE, params)
+
+
+def _database(model: Path, image_dir: Path, intrinsics: dict[str, Camera]) -> list[Item]:
+    if model.is_dir():
+        entries = read_colmap_text_model(model)
+    else:
+        entries = {
+            name: (pose, Camera("SIMPLE_RADIAL", IMAGE_SIZE, IMAGE_SIZE, np.array([f, IMAGE_SIZE / 2, IMAGE_SIZE / 2, k])))
+            for name, (pose, f, k) in read_nvm_poses(model).items()
+        }
+    items = []
+    for name in sorted(entries, key=natural_key):
+        pose, model_camera = entries[name]
+        jpg = str(Path(name).with_suffix(".jpg").as_posix())
+        flags = _flags(jpg, model)
+        items.append(Item(jpg, image_dir / jpg, pose=pose, camera=intrinsics.get(flags["camera"], model_camera), flags=flags))
+    return items
+
+
+def _queries_from_folders(image_dir: Path, intrinsics: dict[str, Camera]) -> list[Item]:
+    conditions = sorted(p.name for p in image_dir.iterdir() if p.is_dir() and p.name != REFERENCE_CONDITION)
+    items = []
+    for condition in conditions:
+        for path in list_image_files(image_dir / condition, what=f"{condition}/<camera>/<timestamp>.jpg"):
+            name = path.relative_to(image_dir).as_posix()
+            flags = _flags(name, image_dir)
+            if flags["camera"] not in intrinsics:
+                raise DatasetFormatError(f"{path}: expected images/<condition>/<{'|'.join(CAMERAS)}>/<timestamp>.jpg")
+            items.append(Item(name, path, camera=intrinsics[flags["camera"]], flags=flags))
+    return items
+
+
+def _queries_from_lists(lists: Sequence[str | os.PathLike], image_dir: Path) -> list[Item]:
+    items = []
+    for query_list in lists:
+        try:
+            cameras = read_cameras(query_list)
+        except FormatError as err:
+            raise DatasetFormatError(str(err)) from None
+        items += [Item(n, image_dir / n, camera=c, flags=_flags(n, Path(query_list))) for n, c in cameras.items()]
+    return items
+
+
+def _flags(name: str, source: Path) -> dict[str, object]:
+    """condition, camera and timestamp from `<condition>/<camera>/<timestamp>.jpg`."""
+    parts = Path(name).parts
+    if len(parts) != 3 or not Path(parts[2]).stem.isdigit():
+        raise DatasetFormatError(f"{source}: image {name!r} is not named <condition>/<camera>/<timestamp>.jpg")
+    return {"condition": parts[0], "camera": parts[1], "timestamp": int(Path(parts[2]).stem)}
