@@ -11,7 +11,7 @@ import numpy as np
 from supergf.geometry import project
 from supergf.io.h5 import H5Writer
 from supergf.io.text import Camera, write_cameras, write_pairs, write_poses
-from supergf.localization.inputs import names_to_pair
+from supergf.matching.match import names_to_pair
 
 CAMERA = Camera("PINHOLE", 640, 480, np.array([500.0, 500.0, 320.0, 240.0]))
 

@@ -11,7 +11,8 @@ from _localization_scene import CAMERA, features_entry, make_scene
 from supergf.geometry import pose_error
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_poses, write_cameras, write_pairs
-from supergf.localization.inputs import LocalizationError, names_to_pair
+from supergf.localization.inputs import LocalizationError
+from supergf.matching.match import names_to_pair
 from supergf.localization.localize import localize, log_path_for
 from supergf.localization.mapping import build_map
 

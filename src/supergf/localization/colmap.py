@@ -288,11 +288,13 @@ def load_model(model_dir: Path) -> ReferenceModel:
 
 @dataclass
 class AbsolutePose:
-    """Result of `estimate_absolute_pose`: world-to-camera (R, t) and the (M,) inlier mask."""
+    """Result of `estimate_absolute_pose`: world-to-camera (R, t), the (M,) inlier mask and the camera
+    (its focal length estimated when asked for)."""
 
     R: np.ndarray
     t: np.ndarray
     inliers: np.ndarray
+    camera: Camera
 
     @property
     def num_inliers(self) -> int:
@@ -306,11 +308,14 @@ def estimate_absolute_pose(
     *,
     max_error_px: float = 12.0,
     min_inliers: int = 12,
+    estimate_focal: bool = False,
     random_seed: int = 0,
 ) -> AbsolutePose | None:
-    """Camera pose from M 2D-3D correspondences: pycolmap's P3P LO-RANSAC, then non-linear refinement.
+    """Camera pose from M 2D-3D correspondences: pycolmap's LO-RANSAC (P3P, or P4Pf with
+    estimate_focal), then non-linear refinement (of the focal length too with estimate_focal).
 
-    keypoints: (M, 2) hloc pixel coordinates; points3D: (M, 3) world points; camera: intrinsics.
+    keypoints: (M, 2) hloc pixel coordinates; points3D: (M, 3) world points; camera: intrinsics
+    (with estimate_focal, only the principal point and distortion are trusted).
     Returns None with fewer than `min_inliers` inliers (or fewer than 4 correspondences).
     """
     keypoints = to_colmap_pixels(keypoints)
@@ -321,12 +326,18 @@ def estimate_absolute_pose(
         return None
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.ransac = _ransac_options(max_error_px, random_seed)
-    result = pycolmap.estimate_and_refine_absolute_pose(
-        keypoints, points3D, to_pycolmap_camera(camera), estimation, pycolmap.AbsolutePoseRefinementOptions()
-    )
+    estimation.estimate_focal_length = estimate_focal
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = estimate_focal
+    query_camera = to_pycolmap_camera(camera)  # refined in place when estimate_focal
+    result = pycolmap.estimate_and_refine_absolute_pose(keypoints, points3D, query_camera, estimation, refinement)
     if result is None:
         return None
-    pose = AbsolutePose(*_pose(result["cam_from_world"]), inliers=np.asarray(result["inlier_mask"], dtype=bool))
+    pose = AbsolutePose(
+        *_pose(result["cam_from_world"]),
+        inliers=np.asarray(result["inlier_mask"], dtype=bool),
+        camera=from_pycolmap_camera(query_camera),
+    )
     return pose if pose.num_inliers >= min_inliers else None
 
 

@@ -12,15 +12,11 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
 from supergf.io.text import Camera
 from supergf.localization.colmap import rescale_camera
+from supergf.matching.match import names_to_pair
 
 
 class LocalizationError(SupergfError, ValueError):
     pass
-
-
-def names_to_pair(name0: str, name1: str) -> str:
-    """hloc's key of the matches group of an image pair."""
-    return name0.replace("/", "-") + "/" + name1.replace("/", "-")
 
 
 def pair_matches(matches: H5Reader, name0: str, name1: str) -> np.ndarray:

@@ -40,10 +40,13 @@ class QueryResult:
     time_s: float
     R: np.ndarray | None = None
     t: np.ndarray | None = None
+    camera: Camera | None = None  # as used for the pose (focal length estimated when asked for)
 
     def log_line(self) -> str:
-        record = {k: v for k, v in asdict(self).items() if k not in ("R", "t")}
+        record = {k: v for k, v in asdict(self).items() if k not in ("R", "t", "camera")}
         record["time_s"] = round(self.time_s, 4)
+        if self.camera is not None:
+            record["camera"] = [self.camera.model, self.camera.width, self.camera.height, *map(float, self.camera.params)]
         return json.dumps(record)
 
 
@@ -83,13 +86,22 @@ def localize_query(
     db_matches: dict[str, np.ndarray],
     max_error_px: float = 12.0,
     min_inliers: int = 12,
+    estimate_focal: bool = False,
 ) -> QueryResult:
-    """Pose of one query from its keypoints (N, 2) and its matches to database images."""
+    """Pose of one query from its keypoints (N, 2) and its matches to database images.
+
+    estimate_focal: the camera's focal length is a guess; estimate it with the pose.
+    """
     start = time.perf_counter()
     query_idx, point_idx = lift_matches(model, db_matches)
     counts = dict(name=name, num_db_images=len(db_matches), num_matches=len(query_idx))
     pose = colmap.estimate_absolute_pose(
-        keypoints[query_idx], model.points3D[point_idx], camera, max_error_px=max_error_px, min_inliers=min_inliers
+        keypoints[query_idx],
+        model.points3D[point_idx],
+        camera,
+        max_error_px=max_error_px,
+        min_inliers=min_inliers,
+        estimate_focal=estimate_focal,
     )
     elapsed = time.perf_counter() - start
     if pose is None:
@@ -100,8 +112,23 @@ def localize_query(
         )
         return QueryResult(status="failed", reason=reason, num_inliers=0, time_s=elapsed, **counts)
     return QueryResult(
-        status="ok", reason="", num_inliers=pose.num_inliers, time_s=elapsed, R=pose.R, t=pose.t, **counts
+        status="ok",
+        reason="",
+        num_inliers=pose.num_inliers,
+        time_s=elapsed,
+        R=pose.R,
+        t=pose.t,
+        camera=pose.camera,
+        **counts,
     )
+
+
+def guess_camera(image_size: tuple[int, int]) -> Camera:
+    """Intrinsics of an image without calibration or EXIF: COLMAP's prior, a SIMPLE_RADIAL camera
+    with focal length 1.2 x the longer side, the principal point at the centre and no distortion.
+    Use it with estimate_focal=True."""
+    width, height = int(image_size[0]), int(image_size[1])
+    return Camera("SIMPLE_RADIAL", width, height, np.array([1.2 * max(width, height), width / 2, height / 2, 0.0]))
 
 
 def log_path_for(poses_path: str | os.PathLike) -> Path:
@@ -120,13 +147,15 @@ def localize(
     out_path: str | os.PathLike,
     max_error_px: float = 12.0,
     min_inliers: int = 12,
+    estimate_focal: bool = False,
 ) -> Path:
     """Localize every query of `queries_path` (`name MODEL W H params...`, hloc's query list with
     intrinsics) against the model; write the poses of the localized ones to `out_path` and one JSON
     line per query (status, reason, counts, time) to `log_path_for(out_path)`. Returns out_path.
 
     pairs_path: query-database pairs (retrieval); matches_path: their matches; features_path holds
-    the keypoints of queries and database images.
+    the query keypoints (the database side comes from the model). estimate_focal: the query focal
+    lengths are guesses (see `guess_camera`); estimate each with its pose.
     """
     model = colmap.load_model(Path(model_dir))
     cameras = read_cameras(queries_path)
@@ -146,6 +175,7 @@ def localize(
                     db_matches=db_matches,
                     max_error_px=max_error_px,
                     min_inliers=min_inliers,
+                    estimate_focal=estimate_focal,
                 )
             )
     return write_results(results, out_path)

@@ -1,0 +1,89 @@
+"""The one-call pipeline on real photos with metric ground truth: Strecha fountain-P11, 8 images
+mapped with their GT poses, 3 localized; errors must be within 0.25 m and 2 degrees."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from supergf.eval.localization import evaluate_poses, read_strecha_cameras
+from supergf.io.text import read_poses, write_cameras, write_poses
+from supergf.localization.localize import log_path_for
+from supergf.localization.pipeline import run_pipeline
+
+NAMES = [f"{i:04d}.jpg" for i in range(11)]
+QUERIES = ["0002.jpg", "0005.jpg", "0008.jpg"]
+DATABASE = [n for n in NAMES if n not in QUERIES]
+
+
+def _xfeat_available() -> str | None:
+    """Why XFeat + LighterGlue cannot run here, or None when they can."""
+    if importlib.util.find_spec("supergf.features.xfeat") is None:
+        return "supergf.features.xfeat is not importable"
+    weights = os.environ.get("SUPERGF_WEIGHTS_DIR")
+    if not weights or not (Path(weights) / "xfeat.pt").is_file():
+        return "SUPERGF_WEIGHTS_DIR has no xfeat.pt"
+    return None
+
+
+def _link_images(source: Path, target: Path, names: list[str]) -> Path:
+    target.mkdir(parents=True)
+    for name in names:
+        (target / name).symlink_to(source / name)
+    return target
+
+
+def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool, **options) -> tuple[dict, dict]:
+    cameras, poses = read_strecha_cameras(strecha_dir / "gt_dense_cameras", NAMES)
+    write_cameras(tmp_path / "cameras.txt", {n: cameras[n] for n in DATABASE})
+    write_cameras(tmp_path / "query-cameras.txt", {n: cameras[n] for n in QUERIES})
+    write_poses(tmp_path / "db-poses.txt", {n: poses[n] for n in DATABASE})
+    poses_path = run_pipeline(
+        db_dir=_link_images(strecha_dir / "images", tmp_path / "db", DATABASE),
+        db_poses_path=tmp_path / "db-poses.txt",
+        cameras_path=tmp_path / "cameras.txt",
+        queries_dir=_link_images(strecha_dir / "images", tmp_path / "queries", QUERIES),
+        query_cameras_path=tmp_path / "query-cameras.txt" if with_query_cameras else None,
+        out_dir=tmp_path / "out",
+        resize_max=1024,
+        **options,
+    )
+    result = evaluate_poses(read_poses(poses_path), {n: poses[n] for n in QUERIES})
+    log = [json.loads(line) for line in log_path_for(poses_path).read_text().splitlines()]
+    print(json.dumps(result["errors"]))  # shown with -s; recorded in docs/localization.md
+    return result, {record["name"]: record for record in log}
+
+
+def _assert_localized(result: dict) -> None:
+    assert result["num_localized"] == len(QUERIES)
+    for name, error in result["errors"].items():
+        assert error["position"] < 0.25 and error["rotation_deg"] < 2.0, name
+    assert result["recall"]["0.25m,2deg"] == 1.0
+
+
+def test_sift_pipeline_localizes_held_out_images(strecha_dir, tmp_path):
+    result, log = _strecha_run(
+        strecha_dir, tmp_path, with_query_cameras=True, frontend="sift", matcher="nn-ratio", max_keypoints=4096
+    )
+    _assert_localized(result)
+    assert all(log[n]["num_db_images"] == len(DATABASE) for n in QUERIES)  # exhaustive: no --global given
+
+
+@pytest.mark.slow
+def test_sift_pipeline_without_query_intrinsics(strecha_dir, tmp_path):
+    result, log = _strecha_run(
+        strecha_dir, tmp_path, with_query_cameras=False, frontend="sift", matcher="nn-ratio", max_keypoints=4096
+    )
+    _assert_localized(result)
+    for name in QUERIES:  # the focal length estimated from a 1.2 x 3072 px guess; GT is 2759.5 px
+        assert abs(log[name]["camera"][3] - 2759.48) / 2759.48 < 0.02
+
+
+@pytest.mark.skipif(_xfeat_available() is not None, reason=f"SKIPPED LOUDLY: {_xfeat_available()}")
+def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_path):
+    result, _ = _strecha_run(strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue")
+    _assert_localized(result)
