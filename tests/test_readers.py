@@ -153,7 +153,8 @@ def write_msls_side(folder: Path, rows: list[dict], *, geo: bool = True) -> None
 
 
 def msls_row(key: str, east: float, north: float, ca: float, *, night=False, pano=False, view="Forward") -> dict:
-    return {"key": key, "seq": "s" + key[0], "e": east, "n": north, "ca": ca, "night": night, "pano": pano, "view": view}
+    seq = "s" + key[0]
+    return {"key": key, "seq": seq, "e": east, "n": north, "ca": ca, "night": night, "pano": pano, "view": view}
 
 
 @pytest.fixture
@@ -170,7 +171,10 @@ def msls_root(tmp_path) -> Path:
     )
     write_msls_side(
         city / "query",
-        [msls_row("q0", 350001.0, 6170000.0, 10.0, night=True), msls_row("q1", 350990.0, 6170000.0, 0.0, view="Sideways")],
+        [
+            msls_row("q0", 350001.0, 6170000.0, 10.0, night=True),
+            msls_row("q1", 350990.0, 6170000.0, 0.0, view="Sideways"),
+        ],
     )
     write_msls_side(tmp_path / "test" / "miami" / "query", [msls_row("t0", 0, 0, 0)], geo=False)
     write_msls_side(tmp_path / "test" / "miami" / "database", [msls_row("t1", 0, 0, 0)], geo=False)
@@ -320,13 +324,14 @@ def test_tokyo247_dbstruct_with_timestamps(tmp_path):
     assert detect_format(tmp_path) == "tokyo247"
     dataset = open_dataset(tmp_path)
     assert dataset.database[1].flags["timestamp"] == 201002.0
+    assert dataset.database[1].flags["panorama_index"] == 0  # 12 cutouts per panorama
     assert dataset.queries[0].flags["timestamp"] == 201412.0
     assert dataset.positives(0).tolist() == [0]
 
 
 def test_mat_without_dbstruct_or_fields_or_images(tmp_path):
     scipy.io.savemat(tmp_path / "tokyo247.mat", {"something": np.zeros(3)})
-    with pytest.raises(DatasetFormatError, match=r"tokyo247\.mat: no struct 'dbStruct'; found variables \['something'\]"):
+    with pytest.raises(DatasetFormatError, match=r"tokyo247\.mat: no struct 'dbStruct'; found variables \['something'"):
         open_dataset(tmp_path, format="tokyo247")
     scipy.io.savemat(tmp_path / "tokyo247.mat", {"dbStruct": {"dbImageFns": cell(["a.jpg"])}})
     with pytest.raises(DatasetFormatError, match="dbStruct lacks field"):
@@ -398,6 +403,12 @@ def test_vpr_bench_bad_ground_truth(tmp_path):
     write_lines(tmp_path / "ground_truth.csv", ["query_index,query_file,positive_ref_indices", "0,query/0.jpg,0 4"])
     with pytest.raises(DatasetFormatError, match=r"ground_truth\.csv: query 0 lists ref indices outside \[0, 1\)"):
         open_dataset(tmp_path)
+    write_lines(tmp_path / "ground_truth.csv", ["query_index,query_file,positive_ref_indices", "0,query/7.jpg,0"])
+    with pytest.raises(DatasetFormatError, match=r"lists query/7\.jpg where the images sort as query/0\.jpg"):
+        open_dataset(tmp_path)
+    write_lines(tmp_path / "ground_truth.csv", ["query_index,positives", "0,0"])
+    with pytest.raises(DatasetFormatError, match=r"missing column\(s\) positive_ref_indices"):
+        open_dataset(tmp_path)
 
 
 # --- Strecha (real files) -------------------------------------------------------------------------------
@@ -445,13 +456,14 @@ def nvm_line(name: str, R: np.ndarray, centre: np.ndarray, focal: float = 400.0)
 @pytest.fixture
 def robotcar_root(tmp_path) -> Path:
     for side, fx in (("left", 400.0), ("rear", 401.0), ("right", 402.0)):
-        write_lines(tmp_path / "intrinsics" / f"{side}_intrinsics.txt", [f"fx {fx}", f"fy {fx}", "cx 508.2", "cy 498.9"])
+        lines = [f"fx {fx}", f"fy {fx}", "cx 508.2", "cy 498.9"]
+        write_lines(tmp_path / "intrinsics" / f"{side}_intrinsics.txt", lines)
     names = ["overcast-reference/rear/1417176458999821.png", "overcast-reference/left/1417176459999821.png"]
     for name in names:
         touch(tmp_path / "images" / Path(name).with_suffix(".jpg"))
     R = qvec_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2]))
-    lines = ["NVM_V3", "", "2", nvm_line(names[0], R, np.array([1.0, 2.0, 3.0])), nvm_line(names[1], np.eye(3), np.zeros(3))]
-    write_lines(tmp_path / "3D-models" / "all-merged" / "all.nvm", lines + ["", "0", "", "0"])
+    cameras = [nvm_line(names[0], R, np.array([1.0, 2.0, 3.0])), nvm_line(names[1], np.eye(3), np.zeros(3))]
+    write_lines(tmp_path / "3D-models" / "all-merged" / "all.nvm", ["NVM_V3", "", "2", *cameras, "", "0", "", "0"])
     for condition in ("night", "dusk"):
         for side in ("left", "rear"):
             touch(tmp_path / "images" / condition / side / "1418235223450115.jpg")

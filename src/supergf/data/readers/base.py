@@ -149,7 +149,7 @@ def fov_overlap_labels(
     radius: float = 50.0,
     fov_deg: float = 90.0,
     samples: int = 16,
-    chunk_pairs: int = 65536,
+    chunk_pairs: int = 2048,
 ) -> sparse.csr_matrix:
     """Field-of-view overlap of every query and database view, (Nq, Nd) float32 in [0, 1].
 
@@ -157,7 +157,8 @@ def fov_overlap_labels(
     `fov_deg` centred on its heading (N,) [compass degrees], radius `radius` [m]. The label is
     area(sector_q ∩ sector_d) / area(sector), estimated on a fixed area-uniform grid of
     samples x samples points in the query sector. Pairs further apart than 2 * radius cannot
-    overlap and are never evaluated (the result is sparse).
+    overlap and are never evaluated (the result is sparse); the rest are evaluated `chunk_pairs`
+    at a time, small enough for the (chunk, samples^2) temporaries to stay in cache.
     """
     query_positions = np.asarray(query_positions, dtype=np.float64).reshape(-1, 2)
     database_positions = np.asarray(database_positions, dtype=np.float64).reshape(-1, 2)
@@ -187,25 +188,30 @@ def fov_overlap_labels(
     return sparse.csr_matrix((values[keep].astype(np.float32), (rows[keep], cols[keep])), shape=shape)
 
 
-def _sector_grid(radius: float, fov: float, samples: int) -> tuple[np.ndarray, np.ndarray]:
-    """Polar sample points (r, angle offset from the heading) covering a sector with equal area each."""
+def _sector_grid(radius: float, fov: float, samples: int) -> np.ndarray:
+    """(M, 2) points of an area-uniform polar grid over a sector facing north from the origin, as
+    (right, forward) offsets in metres."""
     u = (np.arange(samples) + 0.5) / samples
-    r = radius * np.sqrt(u)  # equal-area rings
-    offset = (u - 0.5) * fov
-    rr, oo = np.meshgrid(r, offset, indexing="ij")
-    return rr.ravel(), oo.ravel()
+    r, angle = np.meshgrid(radius * np.sqrt(u), (u - 0.5) * fov, indexing="ij")  # sqrt: equal-area rings
+    return np.stack([(r * np.sin(angle)).ravel(), (r * np.cos(angle)).ravel()], axis=1)
 
 
-def _sector_overlap(pq, hq, pd, hd, grid, radius: float, fov: float) -> np.ndarray:
-    """Fraction of each query sector's grid points (P pairs) that fall in the database sector."""
-    r, offset = grid
-    angle = hq[:, None] + offset[None, :]  # (P, M) compass angles of the points
-    east = pq[:, 0:1] + r * np.sin(angle) - pd[:, 0:1]
-    north = pq[:, 1:2] + r * np.cos(angle) - pd[:, 1:2]
-    bearing = np.arctan2(east, north)  # compass angle from the database camera
-    off_axis = np.abs((bearing - hd[:, None] + np.pi) % (2 * np.pi) - np.pi)
-    inside = (east**2 + north**2 <= radius**2) & (off_axis <= fov / 2)
-    return inside.mean(axis=1)
+def _sector_overlap(pq, hq, pd, hd, grid: np.ndarray, radius: float, fov: float) -> np.ndarray:
+    """Fraction of each query sector's grid points (P pairs) that fall in the database sector.
+
+    Rotations are applied per pair, not per point, and the angular test is a dot product
+    (v . u >= |v| cos(fov / 2)), so the (P, M) work is multiply-adds in float32.
+    """
+    sin_q, cos_q = np.sin(hq).astype(np.float32), np.cos(hq).astype(np.float32)
+    right, forward = grid[:, 0].astype(np.float32), grid[:, 1].astype(np.float32)
+    offset = (pq - pd).astype(np.float32)
+    # Compass rotation: heading h maps (right, forward) to east = r cos h + f sin h, north = -r sin h + f cos h.
+    east = offset[:, :1] + cos_q[:, None] * right + sin_q[:, None] * forward
+    north = offset[:, 1:] - sin_q[:, None] * right + cos_q[:, None] * forward
+    along = east * np.sin(hd).astype(np.float32)[:, None] + north * np.cos(hd).astype(np.float32)[:, None]
+    norm_sq = east * east + north * north
+    inside = (norm_sq <= radius * radius) & (along >= np.sqrt(norm_sq) * np.float32(np.cos(fov / 2)))
+    return np.count_nonzero(inside, axis=1) / inside.shape[1]
 
 
 # --- small helpers shared by the readers -------------------------------------------------------

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +86,7 @@ def read_msls(
     label_files = [label_dir / f"{city}_gt.h5" for city in names]
     source = None
     if all(f.is_file() for f in label_files):
-        source = lambda: _gcl_labels(label_files, sides)  # noqa: E731
+        source = partial(_gcl_labels, label_files, sides)
     elif gcl_labels is not None:
         missing = next(f for f in label_files if not f.is_file())
         raise DatasetFormatError(f"{missing}: missing GCL label file; expected one `<city>_gt.h5` per city")

@@ -30,10 +30,14 @@ def read_dbstruct(
     database_dirs: Sequence[Path],
     query_dirs: Sequence[Path],
     positive_dist: float | None,
+    cutouts_per_panorama: int | None = None,
 ) -> VPRDataset:
     """Items of a dbStruct file; images are looked up in the first of `*_dirs` that holds the first one.
 
     positive_dist: metres; None takes the file's posDistThr (25 m when absent).
+    cutouts_per_panorama: where the database lists each panorama's cutouts consecutively (Tokyo
+    24/7: 12), database flags get `panorama_index` = index // cutouts, for the benchmark's
+    one-result-per-panorama suppression.
     """
     struct = load_struct(mat_path, "dbStruct")
     missing = [f for f in REQUIRED_FIELDS if f not in struct]
@@ -48,8 +52,8 @@ def read_dbstruct(
     q_dir = _image_folder(query_dirs, q_names, mat_path, "query")
     which = str(struct.get("whichSet", ""))
     db_times, q_times = struct.get("dbTimeStamp"), struct.get("qTimeStamp")
-    database = _items(db_dir, db_names, utm_db, root, which, db_times)
-    queries = _items(q_dir, q_names, utm_q, root, which, q_times)
+    database = _items(db_dir, db_names, utm_db, root, which, db_times, cutouts_per_panorama)
+    queries = _items(q_dir, q_names, utm_q, root, which, q_times, None)
     radius = float(struct.get("posDistThr", 25.0)) if positive_dist is None else positive_dist
     ground_truth = RadiusGroundTruth(utm_db, utm_q, default_dist=radius, unit="m")
     return VPRDataset(format, root, root, database, queries, ground_truth)
@@ -77,10 +81,14 @@ def _image_folder(candidates: Sequence[Path], names: list[str], mat_path: Path, 
     raise DatasetFormatError(f"{mat_path}: the first {what} image {names[0]!r} is not in any of: {tried}")
 
 
-def _items(folder: Path, names: list[str], utm: np.ndarray, root: Path, which: str, times) -> list[Item]:
+def _items(folder: Path, names: list[str], utm: np.ndarray, root: Path, which: str, times, cutouts) -> list[Item]:
     stamps = None if times is None else np.atleast_1d(np.asarray(times, dtype=np.float64))
     items = []
     for i, name in enumerate(names):
-        flags = {"set": which} if stamps is None else {"set": which, "timestamp": float(stamps[i])}
+        flags: dict[str, object] = {"set": which}
+        if stamps is not None:
+            flags["timestamp"] = float(stamps[i])
+        if cutouts:
+            flags["panorama_index"] = i // cutouts
         items.append(Item(relative_name(folder / name, root), folder / name, position=utm[i], flags=flags))
     return items

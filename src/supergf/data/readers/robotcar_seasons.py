@@ -51,7 +51,10 @@ def read_robotcar_seasons(
     intrinsics = {side: read_intrinsics(root / "intrinsics" / f"{side}_intrinsics.txt") for side in CAMERAS}
     model = Path(reference_model) if reference_model is not None else root / "3D-models" / "all-merged" / "all.nvm"
     database = _database(model, image_dir, intrinsics)
-    queries = _queries_from_lists(query_lists, image_dir) if query_lists else _queries_from_folders(image_dir, intrinsics)
+    if query_lists:
+        queries = _queries_from_lists(query_lists, image_dir)
+    else:
+        queries = _queries_from_folders(image_dir, intrinsics)
     return VPRDataset("robotcar-seasons", root, image_dir, database, queries, None, NO_QUERY_GROUND_TRUTH)
 
 
@@ -61,7 +64,9 @@ def read_intrinsics(path: Path) -> Camera:
     values = dict(line.split()[:2] for line in path.read_text().splitlines() if len(line.split()) >= 2)
     missing = [k for k in INTRINSICS_KEYS if k not in values]
     if missing:
-        raise DatasetFormatError(f"{path}: missing {', '.join(missing)}; expected lines `fx V`, `fy V`, `cx V`, `cy V`")
+        raise DatasetFormatError(
+            f"{path}: missing {', '.join(missing)}; expected lines `fx V`, `fy V`, `cx V`, `cy V`"
+        )
     try:
         params = np.array([values[k] for k in INTRINSICS_KEYS], dtype=np.float64)
     except ValueError:
@@ -70,19 +75,23 @@ def read_intrinsics(path: Path) -> Camera:
 
 
 def _database(model: Path, image_dir: Path, intrinsics: dict[str, Camera]) -> list[Item]:
+    """Reference images with their model poses and their camera's intrinsics (the model's own
+    camera for an image of an unknown camera; NVM stores only the focal, the centre is the middle)."""
     if model.is_dir():
         entries = read_colmap_text_model(model)
     else:
+        centre = IMAGE_SIZE / 2
         entries = {
-            name: (pose, Camera("SIMPLE_RADIAL", IMAGE_SIZE, IMAGE_SIZE, np.array([f, IMAGE_SIZE / 2, IMAGE_SIZE / 2, k])))
+            name: (pose, Camera("SIMPLE_RADIAL", IMAGE_SIZE, IMAGE_SIZE, np.array([f, centre, centre, k])))
             for name, (pose, f, k) in read_nvm_poses(model).items()
         }
     items = []
     for name in sorted(entries, key=natural_key):
         pose, model_camera = entries[name]
-        jpg = str(Path(name).with_suffix(".jpg").as_posix())
+        jpg = Path(name).with_suffix(".jpg").as_posix()  # the model was built on .png, the images are .jpg
         flags = _flags(jpg, model)
-        items.append(Item(jpg, image_dir / jpg, pose=pose, camera=intrinsics.get(flags["camera"], model_camera), flags=flags))
+        camera = intrinsics.get(flags["camera"], model_camera)
+        items.append(Item(jpg, image_dir / jpg, pose=pose, camera=camera, flags=flags))
     return items
 
 

@@ -47,12 +47,12 @@ def read_strecha(
     names = {item.name for item in items}
     unknown = sorted(set(queries) - names)
     if unknown:
-        raise DatasetFormatError(f"{image_dir}: no image {unknown[0]!r} to hold out as a query; images: {sorted(names)}")
+        raise DatasetFormatError(
+            f"{image_dir}: no image {unknown[0]!r} to hold out as a query; images: {sorted(names)}"
+        )
     database = [i for i in items if i.name not in queries]
     query_items = [i for i in items if i.name in queries]
-    ground_truth = RadiusGroundTruth(
-        _centres(database), _centres(query_items), default_dist=positive_dist, unit="m"
-    )
+    ground_truth = RadiusGroundTruth(_centres(database), _centres(query_items), default_dist=positive_dist, unit="m")
     return VPRDataset("strecha", root, image_dir, database, query_items, ground_truth)
 
 

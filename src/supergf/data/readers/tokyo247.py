@@ -1,5 +1,7 @@
 """Tokyo 24/7 (NetVLAD's dbStruct file; the same parser serves TokyoTM).
 
+The database lists 12 cutouts per panorama in a row; flags['panorama_index'] groups them.
+
     root/tokyo247.mat   (or root/datasets/tokyo247.mat)
     database images: root/images/<dbImageFns>  or root/<dbImageFns>
     query images:    root/query/<qImageFns>    or root/queries/<qImageFns>, root/<qImageFns>
@@ -12,6 +14,8 @@ from pathlib import Path
 
 from supergf.data.readers.base import DatasetFormatError, VPRDataset
 from supergf.data.readers.netvlad_mat import read_dbstruct
+
+CUTOUTS_PER_PANORAMA = 12
 
 
 def read_tokyo247(
@@ -35,4 +39,5 @@ def read_tokyo247(
         database_dirs=[root / "images", root],
         query_dirs=[root / "query", root / "queries", root],
         positive_dist=positive_dist,
+        cutouts_per_panorama=CUTOUTS_PER_PANORAMA,
     )

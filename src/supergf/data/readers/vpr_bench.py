@@ -33,7 +33,7 @@ def read_vpr_bench(root: str | os.PathLike) -> VPRDataset:
     root = Path(root)
     database = [Item(relative_name(p, root), p) for p in list_image_files(root / "ref", what="VPR-Bench ref images")]
     queries = [Item(relative_name(p, root), p) for p in list_image_files(root / "query", what="VPR-Bench queries")]
-    source, lists = _ground_truth(root)
+    source, lists = _ground_truth(root, [q.name for q in queries])
     if len(lists) != len(queries):
         raise DatasetFormatError(f"{source}: ground truth for {len(lists)} queries, but query/ holds {len(queries)}")
     bad = [i for i, p in enumerate(lists) if len(p) and (p.min() < 0 or p.max() >= len(database))]
@@ -42,23 +42,30 @@ def read_vpr_bench(root: str | os.PathLike) -> VPRDataset:
     return VPRDataset("vpr-bench", root, root, database, queries, ListGroundTruth(lists, source=source))
 
 
-def _ground_truth(root: Path) -> tuple[Path, list[np.ndarray]]:
+def _ground_truth(root: Path, query_names: list[str]) -> tuple[Path, list[np.ndarray]]:
     csv_path, npy_path = root / "ground_truth.csv", root / "ground_truth_new.npy"
     if csv_path.is_file():
-        return csv_path, _from_csv(csv_path)
+        return csv_path, _from_csv(csv_path, query_names)
     if npy_path.is_file():
         return npy_path, _from_npy(npy_path)
     raise DatasetFormatError(f"{root}: no ground truth; expected {csv_path.name} or {npy_path.name}")
 
 
-def _from_csv(path: Path) -> list[np.ndarray]:
+def _from_csv(path: Path, query_names: list[str]) -> list[np.ndarray]:
+    """Lists in query order; the optional query_file column must name the same images."""
     table = read_csv_columns(path, CSV_COLUMNS)
     try:
         order = np.array(table["query_index"], dtype=np.int64)
         lists = [np.array(cell.split(), dtype=np.int64) for cell in table["positive_ref_indices"]]
     except ValueError:
         raise DatasetFormatError(f"{path}: query_index and positive_ref_indices must hold integers") from None
-    return _ordered(path, order, lists)
+    lists = _ordered(path, order, lists)
+    if "query_file" in table:
+        files = [table["query_file"][i] for i in np.argsort(order)]
+        wrong = [(f, n) for f, n in zip(files, query_names) if f != n]
+        if wrong:
+            raise DatasetFormatError(f"{path}: lists {wrong[0][0]} where the images sort as {wrong[0][1]}")
+    return lists
 
 
 def _from_npy(path: Path) -> list[np.ndarray]:
