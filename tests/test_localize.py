@@ -104,3 +104,18 @@ def test_missing_pair_matches_name_the_file(mapped, tmp_path):
     write_pairs(paths["query_pairs"], [(QUERIES[0], "img05.jpg")])  # a pair never matched
     with pytest.raises(LocalizationError, match="matches.h5: no matches for the pair"):
         _localize(paths, tmp_path / "poses.txt")
+
+
+def test_map_and_localize_commands(tmp_path, rng, capsys):
+    from supergf.cli.main import main
+
+    scene = make_scene(rng, num_images=8)
+    paths = scene.write(tmp_path, db=DB, queries=QUERIES, outlier_fraction=0.1, rng=rng)
+    assert main(["map", "--db-poses", str(paths["db_poses"]), "--cameras", str(paths["cameras"]),
+                 "--features", str(paths["features"]), "--pairs", str(paths["db_pairs"]),
+                 "--matches", str(paths["matches"]), "--out", str(tmp_path / "model")]) == 0
+    assert main(["localize", "--model", str(tmp_path / "model"), "--queries", str(paths["queries"]),
+                 "--features", str(paths["features"]), "--pairs", str(paths["query_pairs"]),
+                 "--matches", str(paths["matches"]), "--out", str(tmp_path / "poses.txt")]) == 0
+    assert "localized 2/2 queries" in capsys.readouterr().out
+    assert sorted(read_poses(tmp_path / "poses.txt")) == sorted(QUERIES)

@@ -1,0 +1,58 @@
+"""supergf pipeline: a mapped area and new photos -> the photos' 6-DoF poses, in one call."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from supergf.features import FRONTENDS
+from supergf.localization.pipeline import RETRIEVAL_MODES
+from supergf.matching.match import MATCHERS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--db", required=True, help="folder of the database images")
+    parser.add_argument("--db-poses", required=True, help="their world-to-camera poses `name qw qx qy qz tx ty tz`")
+    parser.add_argument("--cameras", required=True, help="their intrinsics `name MODEL W H params...`")
+    parser.add_argument("--queries", required=True, help="folder of the images to localize")
+    parser.add_argument("--query-cameras", help="query intrinsics; without: guessed, and each focal length estimated")
+    parser.add_argument("--out", required=True, help="output folder; poses.txt and every intermediate go there")
+    parser.add_argument("--frontend", default="xfeat", choices=sorted(FRONTENDS))
+    parser.add_argument("--global", dest="global_preset", help="global-descriptor preset for retrieval (`supergf models`)")
+    parser.add_argument("--retrieval", choices=RETRIEVAL_MODES,
+                        help="default: global with --global, else exhaustive (small sets only)")
+    parser.add_argument("--matcher", default="lighterglue", choices=MATCHERS)
+    parser.add_argument("--top-k", type=int, default=10, help="database images retrieved per query")
+    parser.add_argument("--map-neighbours", type=int, default=10, help="pose neighbours matched per database image")
+    parser.add_argument("--max-keypoints", type=int, default=2048)
+    parser.add_argument("--resize-max", type=int, default=1024, help="longer image side given to the frontend")
+    parser.add_argument("--allow-untrained", action="store_true", help="let an untrained --global preset run (testing only)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from supergf.cli.localize import summary
+    from supergf.localization.localize import log_path_for
+    from supergf.localization.pipeline import run_pipeline
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    poses = run_pipeline(
+        db_dir=args.db,
+        db_poses_path=args.db_poses,
+        cameras_path=args.cameras,
+        queries_dir=args.queries,
+        query_cameras_path=args.query_cameras,
+        out_dir=args.out,
+        frontend=args.frontend,
+        global_preset=args.global_preset,
+        retrieval=args.retrieval,
+        matcher=args.matcher,
+        top_k=args.top_k,
+        map_neighbours=args.map_neighbours,
+        max_keypoints=args.max_keypoints,
+        resize_max=args.resize_max,
+        allow_untrained=args.allow_untrained,
+        progress=True,
+    )
+    print(f"poses -> {poses}")
+    print(summary(log_path_for(poses)))
+    return 0

@@ -1,0 +1,78 @@
+"""Pose recall and median errors, on poses with known errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from supergf.cli.main import main
+from supergf.eval.localization import evaluate_pose_files, evaluate_poses, read_strecha_cameras
+from supergf.geometry import qvec_to_rotmat
+from supergf.io.text import write_poses
+
+
+def _rotation_about_z(degrees: float) -> np.ndarray:
+    a = math.radians(degrees) / 2
+    return qvec_to_rotmat(np.array([math.cos(a), 0.0, 0.0, math.sin(a)]))
+
+
+def _shifted(R: np.ndarray, t: np.ndarray, metres: float, degrees: float):
+    """The pose turned by `degrees` about the camera z axis, its centre moved `metres` along x."""
+    R_new = _rotation_about_z(degrees) @ R
+    centre = -R.T @ t + np.array([metres, 0.0, 0.0])
+    return R_new, -R_new @ centre
+
+
+@pytest.fixture
+def gt():
+    return {f"q{i}": (np.eye(3), np.array([0.0, 0.0, float(i)])) for i in range(4)}
+
+
+def test_recall_and_medians(gt):
+    estimates = {
+        "q0": _shifted(*gt["q0"], 0.1, 1.0),  # within every threshold
+        "q1": _shifted(*gt["q1"], 0.4, 1.0),  # misses 0.25 m
+        "q2": _shifted(*gt["q2"], 0.1, 30.0),  # misses every rotation threshold
+    }  # q3 missing: a miss everywhere
+    result = evaluate_poses(estimates, gt)
+    assert result["recall"] == {"0.25m,2deg": 0.25, "0.5m,5deg": 0.5, "5m,10deg": 0.5}
+    assert result["num_queries"] == 4 and result["num_localized"] == 3
+    assert result["median_position_error"] == pytest.approx(0.1)
+    assert result["median_rotation_error_deg"] == pytest.approx(1.0)
+    assert result["errors"]["q2"]["rotation_deg"] == pytest.approx(30.0)
+
+
+def test_nothing_localized(gt):
+    result = evaluate_poses({}, gt, thresholds=((1.0, 1.0),))
+    assert result["recall"] == {"1m,1deg": 0.0}
+    assert math.isnan(result["median_position_error"]) and result["num_localized"] == 0
+
+
+def test_empty_ground_truth_is_an_error():
+    with pytest.raises(ValueError, match="no queries"):
+        evaluate_poses({}, {})
+
+
+def test_cli_prints_a_table_and_writes_json(gt, tmp_path, capsys):
+    write_poses(tmp_path / "gt.txt", gt)
+    write_poses(tmp_path / "poses.txt", {"q0": gt["q0"], "q1": _shifted(*gt["q1"], 1.0, 3.0)})
+    status = main(["eval-loc", "--poses", str(tmp_path / "poses.txt"), "--gt", str(tmp_path / "gt.txt"),
+                   "--thresholds", "0.25,2", "2,5", "--out", str(tmp_path / "eval.json")])
+    assert status == 0
+    printed = capsys.readouterr().out
+    assert "0.25m,2deg" in printed and "localized 2/4" in printed
+    saved = json.loads((tmp_path / "eval.json").read_text())
+    assert saved["recall"] == {"0.25m,2deg": 0.25, "2m,5deg": 0.5}
+    assert saved == evaluate_pose_files(tmp_path / "poses.txt", tmp_path / "gt.txt", thresholds=((0.25, 2), (2, 5)))
+
+
+def test_strecha_cameras_follow_the_readme(strecha_dir):
+    cameras, poses = read_strecha_cameras(strecha_dir / "gt_dense_cameras", ["0000.jpg"], max_side=1024)
+    camera, (R, t) = cameras["0000.jpg"], poses["0000.jpg"]
+    assert (camera.width, camera.height) == (1024, 683)
+    assert camera.params[0] == pytest.approx(2759.48 / 3, rel=1e-6)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)
+    assert np.allclose(-R.T @ t, [-7.28137, -7.57667, 0.204446], atol=1e-5)  # the centre C of the file
