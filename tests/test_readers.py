@@ -214,6 +214,22 @@ def test_msls_gcl_label_file_is_used_and_sliced_like_the_items(msls_root):
     assert np.allclose(sliced, fov[:, [0, 1, 3]])
 
 
+def test_msls_gcl_labels_of_two_cities_are_block_diagonal(msls_root):
+    sf = msls_root / "train_val" / "sf"
+    write_msls_side(sf / "database", [msls_row("e0", 550000.0, 4180000.0, 0.0)])
+    write_msls_side(sf / "query", [msls_row("r0", 550000.0, 4180000.0, 0.0)])
+    with h5py.File(msls_root / "train_val" / "cph_gt.h5", "w") as f:
+        f["fov"] = np.full((2, 4), 0.25, dtype=np.float32)
+    with h5py.File(msls_root / "train_val" / "sf_gt.h5", "w") as f:
+        f["fov"] = np.array([[0.75]], dtype=np.float32)
+    dataset = read_msls(msls_root, cities="val")
+    labels = dataset.soft_labels().toarray()
+    assert [q.flags["city"] for q in dataset.queries] == ["cph", "cph", "sf"]
+    assert labels.shape == (3, 5)
+    assert np.allclose(labels[:2, :4], 0.25) and labels[2, 4] == 0.75
+    assert labels[:2, 4].sum() == 0 and labels[2, :4].sum() == 0
+
+
 def test_msls_gcl_label_file_of_the_wrong_shape_or_missing(msls_root, tmp_path):
     labels = tmp_path / "labels"
     labels.mkdir()
@@ -435,6 +451,15 @@ def test_strecha_real_cameras_are_world_to_camera(strecha_dir):
     assert np.degrees(np.arccos(np.clip((to_target * axes).sum(1), -1, 1))).max() < 5.0
     positives = dataset.positives(0)
     assert positives.size and (np.linalg.norm(centres[positives] - centres[9], axis=1) <= 5.0).all()
+
+
+def test_strecha_without_queries_and_ground_truth_of_mismatched_dimensions(strecha_dir):
+    dataset = open_dataset(strecha_dir)
+    assert len(dataset.database) == 11 and dataset.queries == [] and dataset.all_positives() == []
+    from supergf.data.readers.base import RadiusGroundTruth
+
+    with pytest.raises(ValueError, match="3-D, queries 2-D"):
+        RadiusGroundTruth(np.zeros((4, 3)), np.zeros((2, 2)), default_dist=1.0, unit="m")
 
 
 def test_strecha_bad_camera_file_and_unknown_query(tmp_path, strecha_dir):

@@ -47,9 +47,11 @@ class RadiusGroundTruth:
 
     def __init__(self, database: np.ndarray, queries: np.ndarray, *, default_dist: float, unit: str):
         """database: (Nd, k), queries: (Nq, k) float coordinates."""
-        self.database = np.asarray(database, dtype=np.float64).reshape(len(database), -1)
-        self.queries = np.asarray(queries, dtype=np.float64).reshape(len(queries), -1)
-        if len(self.database) and len(self.queries) and self.database.shape[1] != self.queries.shape[1]:
+        self.database = np.asarray(database, dtype=np.float64)
+        self.queries = np.asarray(queries, dtype=np.float64)
+        if self.database.ndim != 2 or self.queries.ndim != 2:
+            raise ValueError(f"coordinates must be (N, k), got {self.database.shape} and {self.queries.shape}")
+        if self.database.shape[1] != self.queries.shape[1]:
             raise ValueError(f"database coordinates are {self.database.shape[1]}-D, queries {self.queries.shape[1]}-D")
         self.default_dist = float(default_dist)
         self.unit = unit
