@@ -55,8 +55,10 @@ def test_fov_overlap_is_symmetric_and_decreases_with_distance():
     assert (np.diff(along) <= 0).all() and along[0] == pytest.approx(1.0) and along[-1] < 0.2
 
 
-def test_fov_overlap_of_empty_sets():
+def test_fov_overlap_of_empty_sets_and_mismatched_headings():
     assert fov_overlap_labels(np.zeros((0, 2)), np.zeros(0), np.zeros((3, 2)), np.zeros(3)).shape == (0, 3)
+    with pytest.raises(ValueError, match="3 database positions but 1 / 2 headings"):
+        fov_overlap_labels(np.zeros((1, 2)), np.zeros(1), np.zeros((3, 2)), np.zeros(2))
 
 
 # --- VPR folder layout (VPR-methods-evaluation) --------------------------------------------------

@@ -120,16 +120,15 @@ class VPRDataset:
         else the FoV overlap derived from positions and headings (`fov_overlap_labels`)."""
         if self.soft_label_source is not None:
             return self.soft_label_source()
-        items = self.queries + self.database
-        if not items or any(i.position is None or i.heading is None for i in items):
+        if any(i.position is None or i.heading is None for i in self.queries + self.database):
             raise DatasetFormatError(
                 f"{self.root}: the {self.format} format gives no soft labels and not every image has a "
                 "position and a heading to derive them from"
             )
         return fov_overlap_labels(
-            np.stack([q.position for q in self.queries]),
+            np.array([q.position for q in self.queries]).reshape(-1, 2),
             np.array([q.heading for q in self.queries]),
-            np.stack([d.position for d in self.database]),
+            np.array([d.position for d in self.database]).reshape(-1, 2),
             np.array([d.heading for d in self.database]),
         )
 
@@ -165,27 +164,25 @@ def fov_overlap_labels(
     query_positions = np.asarray(query_positions, dtype=np.float64).reshape(-1, 2)
     database_positions = np.asarray(database_positions, dtype=np.float64).reshape(-1, 2)
     shape = (len(query_positions), len(database_positions))
+    if len(query_headings) != shape[0] or len(database_headings) != shape[1]:
+        raise ValueError(
+            f"{shape[0]} query / {shape[1]} database positions but "
+            f"{len(query_headings)} / {len(database_headings)} headings"
+        )
     if 0 in shape:
         return sparse.csr_matrix(shape, dtype=np.float32)
     hits = cKDTree(database_positions).query_ball_point(query_positions, r=2.0 * radius)
     rows = np.repeat(np.arange(shape[0]), [len(h) for h in hits])
     cols = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits])
     grid = _sector_grid(radius, np.radians(fov_deg), samples)
-    values = np.concatenate(
-        [
-            _sector_overlap(
-                query_positions[rows[s : s + chunk_pairs]],
-                np.radians(np.asarray(query_headings, dtype=np.float64)[rows[s : s + chunk_pairs]]),
-                database_positions[cols[s : s + chunk_pairs]],
-                np.radians(np.asarray(database_headings, dtype=np.float64)[cols[s : s + chunk_pairs]]),
-                grid,
-                radius,
-                np.radians(fov_deg),
-            )
-            for s in range(0, len(rows), chunk_pairs)
-        ]
-        or [np.zeros(0)]
-    )
+    q_heading = np.radians(np.asarray(query_headings, dtype=np.float64))
+    d_heading = np.radians(np.asarray(database_headings, dtype=np.float64))
+    values = np.zeros(len(rows))
+    for start in range(0, len(rows), chunk_pairs):
+        q, d = rows[start : start + chunk_pairs], cols[start : start + chunk_pairs]
+        values[start : start + chunk_pairs] = _sector_overlap(
+            query_positions[q], q_heading[q], database_positions[d], d_heading[d], grid, radius, np.radians(fov_deg)
+        )
     keep = values > 0
     return sparse.csr_matrix((values[keep].astype(np.float32), (rows[keep], cols[keep])), shape=shape)
 

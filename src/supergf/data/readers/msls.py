@@ -49,6 +49,7 @@ SUBTASKS = ("all", "s2w", "w2s", "o2n", "n2o", "d2n", "n2d")
 SEQ_COLUMNS = ("key", "sequence_key", "frame_number")
 POST_COLUMNS = ("key", "easting", "northing", "night", "view_direction")
 RAW_COLUMNS = ("key", "ca", "pano")
+NO_TEST_GROUND_TRUTH = "MSLS test cities have no public positions (evaluate on the MSLS server)"
 
 
 def read_msls(
@@ -76,25 +77,30 @@ def read_msls(
             items.extend(read[i] for i in kept)
             side += [np.array(kept, dtype=np.int64), len(read)]
         sides.append(tuple(side))
+    source = _label_source(Path(gcl_labels) if gcl_labels is not None else None, root, names, sides)
+    if all(q.position is None for q in queries):
+        return VPRDataset("msls", root, root, database, queries, None, NO_TEST_GROUND_TRUTH, source)
     ground_truth = RadiusGroundTruth(
         stack_or_nan([d.position for d in database], 2),
         stack_or_nan([q.position for q in queries], 2),
         default_dist=positive_dist,
         unit="m",
     )
-    label_dir = Path(gcl_labels) if gcl_labels is not None else root / "train_val"
-    label_files = [label_dir / f"{city}_gt.h5" for city in names]
-    source = None
-    if all(f.is_file() for f in label_files):
-        source = partial(_gcl_labels, label_files, sides)
-    elif gcl_labels is not None:
-        missing = next(f for f in label_files if not f.is_file())
-        raise DatasetFormatError(f"{missing}: missing GCL label file; expected one `<city>_gt.h5` per city")
-    no_gt = "MSLS test cities have no public positions (evaluate on the MSLS server)"
-    has_gt = any(q.position is not None for q in queries)
-    return VPRDataset(
-        "msls", root, root, database, queries, ground_truth if has_gt else None, no_gt if not has_gt else "", source
-    )
+    return VPRDataset("msls", root, root, database, queries, ground_truth, soft_label_source=source)
+
+
+CitySides = list[tuple[np.ndarray, int, np.ndarray, int]]  # kept query rows, #queries, kept db rows, #db
+
+
+def _label_source(label_dir: Path | None, root: Path, cities: list[str], sides: CitySides) -> partial | None:
+    """A loader of GCL's labels when every city has `<city>_gt.h5` in `label_dir` (default root/train_val)."""
+    files = [(label_dir or root / "train_val") / f"{city}_gt.h5" for city in cities]
+    missing = [f for f in files if not f.is_file()]
+    if not missing:
+        return partial(_gcl_labels, files, sides)
+    if label_dir is not None:
+        raise DatasetFormatError(f"{missing[0]}: missing GCL label file; expected one `<city>_gt.h5` per city")
+    return None
 
 
 def _city_names(root: Path, cities: str | Sequence[str]) -> list[str]:
@@ -174,11 +180,8 @@ def _subtasks(path: Path, keys: list[str]) -> list[frozenset[str]]:
     return [frozenset(np.array(SUBTASKS)[row]) for row in member]
 
 
-def _gcl_labels(files: list[Path], sides: list[tuple[np.ndarray, int, np.ndarray, int]]) -> sparse.csr_matrix:
-    """Block-diagonal (Nq, Nd) matrix of the per-city GCL FoV labels, restricted to the kept rows.
-
-    sides: per city (kept query rows, number of query rows, kept database rows, number of database rows).
-    """
+def _gcl_labels(files: list[Path], sides: CitySides) -> sparse.csr_matrix:
+    """Block-diagonal (Nq, Nd) matrix of the per-city GCL FoV labels, restricted to the kept rows."""
     blocks = []
     for path, (q, n_q, d, n_d) in zip(files, sides):
         with open_h5(path) as f:
