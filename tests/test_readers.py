@@ -259,6 +259,17 @@ def test_msls_csv_without_a_required_column_names_file_and_column(msls_root):
         read_msls(msls_root, cities=["cph"])
 
 
+def test_msls_csv_keys_out_of_order_or_bad_booleans(msls_root):
+    raw = msls_root / "train_val" / "cph" / "database" / "raw.csv"
+    header, *rows = raw.read_text().splitlines()
+    raw.write_text("\n".join([header, rows[1], rows[0], *rows[2:]]) + "\n")
+    with pytest.raises(DatasetFormatError, match=r"database/raw\.csv: its keys differ from seq_info\.csv"):
+        read_msls(msls_root, cities=["cph"])
+    raw.write_text("\n".join([header, *rows]).replace(",False", ",maybe") + "\n")
+    with pytest.raises(DatasetFormatError, match=r"raw\.csv: column pano must hold True/False, got 'maybe'"):
+        read_msls(msls_root, cities=["cph"])
+
+
 def test_msls_missing_city_names_the_expected_folder(msls_root):
     with pytest.raises(DatasetFormatError, match=r"train_val/london: missing folder"):
         read_msls(msls_root, cities=["london"])
