@@ -74,5 +74,5 @@ def test_strecha_cameras_follow_the_readme(strecha_dir):
     camera, (R, t) = cameras["0000.jpg"], poses["0000.jpg"]
     assert (camera.width, camera.height) == (1024, 683)
     assert camera.params[0] == pytest.approx(2759.48 / 3, rel=1e-6)
-    assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) == pytest.approx(1.0)
     assert np.allclose(-R.T @ t, [-7.28137, -7.57667, 0.204446], atol=1e-5)  # the centre C of the file

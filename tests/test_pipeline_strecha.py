@@ -8,10 +8,13 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from supergf.eval.localization import evaluate_poses, read_strecha_cameras
-from supergf.io.text import read_poses, write_cameras, write_poses
+from supergf.io.images import read_image
+from supergf.io.text import read_cameras, read_poses, write_cameras, write_poses
+from supergf.localization import Localizer
 from supergf.localization.localize import log_path_for
 from supergf.localization.pipeline import run_pipeline
 
@@ -37,7 +40,7 @@ def _link_images(source: Path, target: Path, names: list[str]) -> Path:
     return target
 
 
-def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool, **options) -> tuple[dict, dict]:
+def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool, **options) -> tuple[dict, dict, Path]:
     cameras, poses = read_strecha_cameras(strecha_dir / "gt_dense_cameras", NAMES)
     write_cameras(tmp_path / "cameras.txt", {n: cameras[n] for n in DATABASE})
     write_cameras(tmp_path / "query-cameras.txt", {n: cameras[n] for n in QUERIES})
@@ -55,7 +58,7 @@ def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool,
     result = evaluate_poses(read_poses(poses_path), {n: poses[n] for n in QUERIES})
     log = [json.loads(line) for line in log_path_for(poses_path).read_text().splitlines()]
     print(json.dumps(result["errors"]))  # shown with -s; recorded in docs/localization.md
-    return result, {record["name"]: record for record in log}
+    return result, {record["name"]: record for record in log}, poses_path
 
 
 def _assert_localized(result: dict) -> None:
@@ -65,19 +68,36 @@ def _assert_localized(result: dict) -> None:
     assert result["recall"]["0.25m,2deg"] == 1.0
 
 
-def test_sift_pipeline_localizes_held_out_images(strecha_dir, tmp_path):
-    result, log = _strecha_run(
-        strecha_dir, tmp_path, with_query_cameras=True, frontend="sift", matcher="nn-ratio", max_keypoints=4096
-    )
+SIFT = dict(frontend="sift", matcher="nn-ratio", max_keypoints=4096)
+
+
+@pytest.fixture(scope="module")
+def sift_run(strecha_dir, tmp_path_factory):
+    return _strecha_run(strecha_dir, tmp_path_factory.mktemp("strecha_sift"), with_query_cameras=True, **SIFT)
+
+
+def test_sift_pipeline_localizes_held_out_images(sift_run):
+    result, log, _ = sift_run
     _assert_localized(result)
     assert all(log[n]["num_db_images"] == len(DATABASE) for n in QUERIES)  # exhaustive: no --global given
 
 
+def test_localizer_gives_the_pose_of_the_localize_stage(sift_run, strecha_dir):
+    _, _, poses_path = sift_run
+    out = poses_path.parent
+    localizer = Localizer(out / "model", out / "features-db.h5", resize_max=1024, **SIFT)
+    query_cameras = read_cameras(out / "queries.txt")
+    stage_poses = read_poses(poses_path)
+    for name in QUERIES[:2]:
+        result = localizer.localize(read_image(strecha_dir / "images" / name), query_cameras[name], name=name)
+        assert result.status == "ok"
+        assert np.allclose(result.R, stage_poses[name][0], atol=1e-6)
+        assert np.allclose(result.t, stage_poses[name][1], atol=1e-5)
+
+
 @pytest.mark.slow
 def test_sift_pipeline_without_query_intrinsics(strecha_dir, tmp_path):
-    result, log = _strecha_run(
-        strecha_dir, tmp_path, with_query_cameras=False, frontend="sift", matcher="nn-ratio", max_keypoints=4096
-    )
+    result, log, _ = _strecha_run(strecha_dir, tmp_path, with_query_cameras=False, **SIFT)
     _assert_localized(result)
     for name in QUERIES:  # the focal length estimated from a 1.2 x 3072 px guess; GT is 2759.5 px
         assert abs(log[name]["camera"][3] - 2759.48) / 2759.48 < 0.02
@@ -85,5 +105,5 @@ def test_sift_pipeline_without_query_intrinsics(strecha_dir, tmp_path):
 
 @pytest.mark.skipif(_xfeat_available() is not None, reason=f"SKIPPED LOUDLY: {_xfeat_available()}")
 def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_path):
-    result, _ = _strecha_run(strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue")
+    result, _, _ = _strecha_run(strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue")
     _assert_localized(result)

@@ -75,7 +75,8 @@ def read_strecha_cameras(camera_dir: str | os.PathLike, names: list[str], max_si
     """Cameras and world-to-camera poses of Strecha-format `.camera` files (`<name>.camera`).
 
     Each file holds K (3 lines), distortion (1 line, zero), R camera-to-world (3 lines), the centre C
-    and `W H`, so the pose is (R^T, -R^T C). K puts pixel centres at integers; COLMAP's principal
+    and `W H`, so the pose is (R^T, -R^T C). R is printed to 6 digits, so it is projected onto the
+    nearest rotation (otherwise its non-orthogonality reads as ~0.05 degree of rotation error). K puts pixel centres at integers; COLMAP's principal
     point is half a pixel further. max_side: the cameras of images downscaled to that longer side.
     """
     cameras, poses = {}, {}
@@ -90,5 +91,12 @@ def read_strecha_cameras(camera_dir: str | os.PathLike, names: list[str], max_si
         sx, sy = size[0] / w, size[1] / h
         params = np.array([K[0, 0] * sx, K[1, 1] * sy, (K[0, 2] + 0.5) * sx, (K[1, 2] + 0.5) * sy])
         cameras[name] = Camera("PINHOLE", size[0], size[1], params)
+        R = _nearest_rotation(R)
         poses[name] = (R.T, -R.T @ C)
     return cameras, poses
+
+
+def _nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation closest to M in the Frobenius norm (SVD projection)."""
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt

@@ -1,0 +1,114 @@
+"""A persistent localizer: the map, its features and its retrieval index are loaded once, then each
+new image (RGB array + camera) is localized without rebuilding or rereading anything."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from supergf.io.h5 import H5Reader
+from supergf.io.images import resize_max
+from supergf.io.text import Camera
+from supergf.localization import colmap
+from supergf.localization.inputs import LocalizationError
+from supergf.localization.localize import QueryResult, guess_camera, localize_query
+
+
+class Localizer:
+    """Localize single images against a map built by `supergf map` / `supergf pipeline`.
+
+    model_dir:          the COLMAP model.
+    features_path:      hloc features of the database images, as used to build the model
+                        (`features-db.h5` of a pipeline run).
+    global_preset, global_descriptors_path: retrieve the `top_k` nearest database images by
+                        these global descriptors (`global-db.h5` of a pipeline run); without, every
+                        registered database image is matched (small maps only).
+    frontend, matcher, max_keypoints, resize_max: as for the features of the map; they must match.
+    """
+
+    def __init__(
+        self,
+        model_dir: str | os.PathLike,
+        features_path: str | os.PathLike,
+        *,
+        frontend: str = "xfeat",
+        matcher: str = "lighterglue",
+        global_preset: str | None = None,
+        global_descriptors_path: str | os.PathLike | None = None,
+        top_k: int = 10,
+        max_keypoints: int = 2048,
+        resize_max: int | None = 1024,
+        allow_untrained: bool = False,
+        max_error_px: float = 12.0,
+        min_inliers: int = 12,
+    ) -> None:
+        from supergf.features import get_frontend
+        from supergf.matching.match import make_matcher
+
+        if (global_preset is None) != (global_descriptors_path is None):
+            raise LocalizationError("give both global_preset and global_descriptors_path, or neither (exhaustive)")
+        self.model = colmap.load_model(Path(model_dir))
+        self.db_names = list(self.model.poses)
+        with H5Reader(features_path) as features:
+            missing = [n for n in self.db_names if n not in features]
+            if missing:
+                raise LocalizationError(f"{features_path}: no features for database images {missing[:3]}; "
+                                        "pass the features the model was built from")
+            self.db_features = {n: features.get(n) for n in self.db_names}
+        self.frontend = get_frontend(frontend)
+        self.pair_matcher = make_matcher(matcher)
+        self.global_model, self.index = None, None
+        if global_preset is not None:
+            self._load_retrieval(global_preset, Path(global_descriptors_path), allow_untrained)
+        self.top_k = top_k
+        self.max_keypoints = max_keypoints
+        self.resize_max = resize_max
+        self.max_error_px = max_error_px
+        self.min_inliers = min_inliers
+
+    def _load_retrieval(self, preset: str, descriptors_path: Path, allow_untrained: bool) -> None:
+        from supergf.models.global_model import load_global_model
+        from supergf.retrieval.index import DescriptorIndex
+
+        self.global_model = load_global_model(preset, allow_untrained=allow_untrained)
+        with H5Reader(descriptors_path) as reader:
+            descriptors = np.stack([reader.get(n, "global_descriptor") for n in self.db_names]).astype(np.float32)
+        self.index = DescriptorIndex(descriptors.shape[1])
+        self.index.add(descriptors)
+
+    def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
+        """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None
+        guesses them (`guess_camera`) and estimates the focal length with the pose. The result's
+        time_s covers the whole call: features, retrieval, matching and pose."""
+        start = time.perf_counter()
+        height, width = image.shape[:2]
+        small = resize_max(image, self.resize_max)
+        dense = bool(self.global_model is not None and self.global_model.uses_dense)
+        features = self.frontend.extract([small], max_keypoints=self.max_keypoints, dense=dense)
+        query = features[0].rescaled_to((width, height)).to_hloc()
+        db_matches = {}
+        for db_name in self._retrieve(features):
+            matches0, _ = self.pair_matcher(query, self.db_features[db_name])
+            kept = np.flatnonzero(matches0 >= 0)
+            db_matches[db_name] = np.stack([kept, matches0[kept]], axis=1).astype(np.int64)
+        result = localize_query(
+            name,
+            model=self.model,
+            keypoints=query["keypoints"].astype(np.float64),
+            camera=camera if camera is not None else guess_camera((width, height)),
+            db_matches=db_matches,
+            max_error_px=self.max_error_px,
+            min_inliers=self.min_inliers,
+            estimate_focal=camera is None,
+        )
+        return replace(result, time_s=time.perf_counter() - start)
+
+    def _retrieve(self, features) -> list[str]:
+        if self.index is None:
+            return self.db_names
+        _, ids = self.index.search(self.global_model.describe(features), min(self.top_k, len(self.db_names)))
+        return [self.db_names[i] for i in ids[0] if i >= 0]
