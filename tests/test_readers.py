@@ -505,6 +505,8 @@ def robotcar_root(tmp_path) -> Path:
     for condition in ("night", "dusk"):
         for side in ("left", "rear"):
             touch(tmp_path / "images" / condition / side / "1418235223450115.jpg")
+    per_location = tmp_path / "3D-models" / "individual" / "queries_per_location"
+    write_lines(per_location / "queries_location_007.txt", ["night/rear/1418235223450115.jpg"])
     return tmp_path
 
 
@@ -522,6 +524,8 @@ def test_robotcar_database_poses_from_nvm_and_queries_with_intrinsics(robotcar_r
     assert rear.flags == {"condition": "overcast-reference", "camera": "rear", "timestamp": 1417176458999821}
     assert len(dataset.queries) == 4 and {q.flags["condition"] for q in dataset.queries} == {"night", "dusk"}
     assert all(q.pose is None and q.camera.width == 1024 for q in dataset.queries)
+    located = [q for q in dataset.queries if "location" in q.flags]
+    assert [(q.name, q.flags["location"]) for q in located] == [("night/rear/1418235223450115.jpg", 7)]
     with pytest.raises(DatasetFormatError, match="visuallocalization.net"):
         dataset.positives(0)
 

@@ -5,6 +5,7 @@
         overcast-winter, rain, snow, sun (queries)
     root/intrinsics/{left,rear,right}_intrinsics.txt     lines `fx V`, `fy V`, `cx V`, `cy V`; 1024x1024
     root/3D-models/all-merged/all.nvm                    reference model (names end .png; images are .jpg)
+    root/3D-models/individual/queries_per_location/<prefix>_<id>.txt   query names per location (optional)
 
 Database items carry the reference poses; queries carry intrinsics, read from hloc-style query
 lists `name MODEL W H params...` when given, else from the intrinsics files. Query poses are
@@ -51,10 +52,11 @@ def read_robotcar_seasons(
     intrinsics = {side: read_intrinsics(root / "intrinsics" / f"{side}_intrinsics.txt") for side in CAMERAS}
     model = Path(reference_model) if reference_model is not None else root / "3D-models" / "all-merged" / "all.nvm"
     database = _database(model, image_dir, intrinsics)
+    locations = read_query_locations(root / "3D-models" / "individual" / "queries_per_location")
     if query_lists:
-        queries = _queries_from_lists(query_lists, image_dir)
+        queries = _queries_from_lists(query_lists, image_dir, locations)
     else:
-        queries = _queries_from_folders(image_dir, intrinsics)
+        queries = _queries_from_folders(image_dir, intrinsics, locations)
     return VPRDataset("robotcar-seasons", root, image_dir, database, queries, None, NO_QUERY_GROUND_TRUTH)
 
 
@@ -72,6 +74,20 @@ def read_intrinsics(path: Path) -> Camera:
     except ValueError:
         raise DatasetFormatError(f"{path}: fx, fy, cx, cy must be numbers") from None
     return Camera("PINHOLE", IMAGE_SIZE, IMAGE_SIZE, params)
+
+
+def read_query_locations(folder: Path) -> dict[str, int]:
+    """{query name: location id} from the benchmark's per-location query lists `<prefix>_<id>.txt`
+    (one `<condition>/<camera>/<timestamp>.jpg` per line); empty where the folder is absent."""
+    if not folder.is_dir():
+        return {}
+    locations = {}
+    for path in sorted(folder.glob("*.txt")):
+        suffix = path.stem.rsplit("_", 1)[-1]
+        if not suffix.isdigit():
+            raise DatasetFormatError(f"{path}: expected a per-location query list named <prefix>_<location id>.txt")
+        locations.update((line.strip(), int(suffix)) for line in path.read_text().splitlines() if line.strip())
+    return locations
 
 
 def _database(model: Path, image_dir: Path, intrinsics: dict[str, Camera]) -> list[Item]:
@@ -95,27 +111,29 @@ def _database(model: Path, image_dir: Path, intrinsics: dict[str, Camera]) -> li
     return items
 
 
-def _queries_from_folders(image_dir: Path, intrinsics: dict[str, Camera]) -> list[Item]:
+def _queries_from_folders(image_dir: Path, intrinsics: dict[str, Camera], locations: dict[str, int]) -> list[Item]:
     conditions = sorted(p.name for p in image_dir.iterdir() if p.is_dir() and p.name != REFERENCE_CONDITION)
     items = []
     for condition in conditions:
         for path in list_image_files(image_dir / condition, what=f"{condition}/<camera>/<timestamp>.jpg"):
             name = path.relative_to(image_dir).as_posix()
-            flags = _flags(name, image_dir)
+            flags = _query_flags(name, image_dir, locations)
             if flags["camera"] not in intrinsics:
                 raise DatasetFormatError(f"{path}: expected images/<condition>/<{'|'.join(CAMERAS)}>/<timestamp>.jpg")
             items.append(Item(name, path, camera=intrinsics[flags["camera"]], flags=flags))
     return items
 
 
-def _queries_from_lists(lists: Sequence[str | os.PathLike], image_dir: Path) -> list[Item]:
+def _queries_from_lists(lists: Sequence[str | os.PathLike], image_dir: Path, locations: dict[str, int]) -> list[Item]:
     items = []
     for query_list in lists:
         try:
             cameras = read_cameras(query_list)
         except FormatError as err:
             raise DatasetFormatError(str(err)) from None
-        items += [Item(n, image_dir / n, camera=c, flags=_flags(n, Path(query_list))) for n, c in cameras.items()]
+        source = Path(query_list)
+        for name, camera in cameras.items():
+            items.append(Item(name, image_dir / name, camera=camera, flags=_query_flags(name, source, locations)))
     return items
 
 
@@ -125,3 +143,10 @@ def _flags(name: str, source: Path) -> dict[str, object]:
     if len(parts) != 3 or not Path(parts[2]).stem.isdigit():
         raise DatasetFormatError(f"{source}: image {name!r} is not named <condition>/<camera>/<timestamp>.jpg")
     return {"condition": parts[0], "camera": parts[1], "timestamp": int(Path(parts[2]).stem)}
+
+
+def _query_flags(name: str, source: Path, locations: dict[str, int]) -> dict[str, object]:
+    flags = _flags(name, source)
+    if name in locations:
+        flags["location"] = locations[name]
+    return flags
