@@ -98,3 +98,13 @@ def test_missing_matches_name_the_file_and_the_fix(scene):
     write_pairs(root / "more.txt", [("q/query.jpg", "db/true.jpg"), ("q/query.jpg", "q/query.jpg")])
     with pytest.raises(RerankError, match="matches.h5.*supergf match"):
         run(root, top=100, pairs="more.txt")
+
+
+def test_cli_match_then_rerank(scene):
+    from supergf.cli.main import main
+
+    root, _ = scene
+    common = ["--pairs", str(root / "pairs.txt"), "--features", str(root / "features.h5")]
+    assert main(["match", *common, "--matcher", "nn-ratio", "--out", str(root / "cli.h5")]) == 0
+    assert main(["rerank", *common, "--matches", str(root / "cli.h5"), "--top", "100", "--out", str(root / "cli.txt")]) == 0
+    assert read_pairs(root / "cli.txt")[0] == ("q/query.jpg", "db/true.jpg")

@@ -126,3 +126,14 @@ def test_image_lists_select_and_validate(tmp_path, rng):
     (tmp_path / "bad.txt").write_text("nope.jpg\n")
     with pytest.raises(RetrievalError, match="nope.jpg"):
         retrieve(tmp_path / "g.h5", tmp_path / "g.h5", tmp_path / "p.txt", top_k=3, query_list=tmp_path / "bad.txt")
+
+
+def test_cli(query_db, capsys):
+    from supergf.cli.main import main
+
+    root = query_db[0]
+    status = main(["retrieve", "--query", str(root / "q.h5"), "--db", str(root / "db.h5"), "--top-k", "3",
+                   "--index", "hnsw", "--out", str(root / "cli.txt")])
+    assert status == 0
+    assert len(read_pairs(root / "cli.txt")) == 40 * 3
+    assert "120 pairs" in capsys.readouterr().out

@@ -1,0 +1,226 @@
+"""Place-recognition evaluation (paper section 5): Recall@N of single-pass and two-stage retrieval.
+
+A query counts as recalled at N when one of its first N retrieved database images is a positive
+(within the format's distance threshold of the query, or in its ground-truth list).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from supergf.data.readers import VPRDataset, open_dataset
+from supergf.errors import SupergfError
+from supergf.io.text import read_pairs
+
+KS = (1, 5, 10, 20)
+FORMAT_ALIASES = {"pitts": "pitts30k", "tokyo": "tokyo247"}
+# readers whose database and query folders can be named (as --database / --queries)
+FOLDER_OPTIONS = {
+    "vpr-folder": ("database_folder", "queries_folder"),
+    "nordland": ("database_folder", "query_folder"),
+}
+
+
+class VPREvalError(SupergfError, ValueError):
+    pass
+
+
+def recall_at_k(
+    ranked_db_indices: np.ndarray, positives: Sequence[np.ndarray], ks: Sequence[int] = KS
+) -> dict[int, float]:
+    """Recall@k in percent for each k.
+
+    ranked_db_indices: (Q, K) int database indices per query, best first, -1 for no candidate.
+    positives: Q arrays of the database indices that are correct for each query.
+    Queries without any positive are left out (they cannot be recalled), as in the MSLS and
+    VPR-methods-evaluation protocols; k larger than K counts the K candidates there are.
+    """
+    ranked = np.asarray(ranked_db_indices, dtype=np.int64).reshape(len(positives), -1)
+    has_positive = np.array([len(p) > 0 for p in positives], dtype=bool)
+    if not has_positive.any():
+        raise ValueError("no query has a positive: recall is undefined")
+    counts = np.array([len(p) for p in positives])
+    # one code per (query, database index) pair, so a single isin tests every candidate at once
+    width = int(max(ranked.max(initial=-1), max((int(np.max(p)) for p in positives if len(p)), default=0))) + 1
+    positive_codes = np.repeat(np.arange(len(positives)), counts) * width + np.concatenate(
+        [np.asarray(p, dtype=np.int64) for p in positives]
+    )
+    candidate_codes = np.arange(len(ranked))[:, None] * width + ranked
+    hits = np.isin(candidate_codes, positive_codes) & (ranked >= 0)
+    first_hit = np.where(hits.any(axis=1), hits.argmax(axis=1), np.iinfo(np.int64).max)[has_positive]
+    return {int(k): float(100.0 * np.mean(first_hit < k)) for k in ks}
+
+
+def ranked_indices(pairs: list[tuple[str, str]], query_names: list[str], db_names: list[str], width: int) -> np.ndarray:
+    """(Q, width) database indices of each query's pairs in file order, -1 padded."""
+    db_index = {name: i for i, name in enumerate(db_names)}
+    rows: dict[str, list[int]] = {name: [] for name in query_names}
+    for query, candidate in pairs:
+        rows[query].append(db_index[candidate])
+    ranked = np.full((len(query_names), width), -1, dtype=np.int64)
+    for i, name in enumerate(query_names):
+        found = rows[name][:width]
+        ranked[i, : len(found)] = found
+    return ranked
+
+
+def load_dataset(
+    *,
+    dataset: str | os.PathLike | None = None,
+    database: str | os.PathLike | None = None,
+    queries: str | os.PathLike | None = None,
+    format: str | None = None,
+    reader_options: dict | None = None,
+) -> VPRDataset:
+    """A dataset from its root (`dataset`), or, for the folder formats, from its two image folders."""
+    format = FORMAT_ALIASES.get(format, format)
+    options = dict(reader_options or {})
+    if dataset is not None:
+        return open_dataset(dataset, format, **options)
+    if database is None or queries is None:
+        raise VPREvalError("give --dataset ROOT, or both --database DIR and --queries DIR")
+    format = format or "vpr-folder"
+    if format not in FOLDER_OPTIONS:
+        raise VPREvalError(
+            f"the {format} format is read from its root: pass --dataset ROOT instead of --database/--queries"
+        )
+    database, queries = Path(database).resolve(), Path(queries).resolve()
+    root = Path(os.path.commonpath([database, queries]))
+    if root in (database, queries):
+        raise VPREvalError(f"{database} and {queries} must be two separate folders (neither inside the other)")
+    database_key, queries_key = FOLDER_OPTIONS[format]
+    options[database_key], options[queries_key] = str(database.relative_to(root)), str(queries.relative_to(root))
+    return open_dataset(root, format, **options)
+
+
+def evaluate_vpr(
+    dataset: VPRDataset,
+    out_dir: str | os.PathLike,
+    *,
+    global_preset: str,
+    positive_dist: float | None = None,
+    rerank_top: int | None = None,
+    matcher: str = "nn-mutual",
+    max_keypoints: int = 2048,
+    resize_max: int | None = None,
+    index: str = "flat",
+    ks: Sequence[int] = KS,
+    allow_untrained: bool = False,
+) -> Path:
+    """Extract, retrieve (and, with `rerank_top`, match and re-rank), then write Recall@ks.
+
+    Writes into out_dir: features.h5, global.h5, pairs.txt (and matches.h5, reranked.txt),
+    recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
+    resize_max: longer image side for the frontend (default: the preset's, 640 as in the paper).
+    """
+    from supergf.features.extract import extract_features
+    from supergf.models.registry import get_preset
+    from supergf.retrieval.retrieve import retrieve
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    query_names, db_names = [q.name for q in dataset.queries], [d.name for d in dataset.database]
+    if not query_names or not db_names:
+        raise VPREvalError(f"{dataset.root}: {len(query_names)} queries and {len(db_names)} database images")
+    positives = dataset.all_positives(dist=positive_dist)
+    query_list = _write_list(out_dir / "queries.txt", query_names)
+    db_list = _write_list(out_dir / "db.txt", db_names)
+    preset = get_preset(global_preset)
+    seconds: dict[str, float] = {}
+
+    start = time.perf_counter()
+    features, global_path = out_dir / "features.h5", out_dir / "global.h5"
+    extract_features(
+        dataset.image_dir,
+        features,
+        frontend=preset.frontend,
+        image_list=_write_list(out_dir / "images.txt", query_names + db_names),
+        max_keypoints=max_keypoints,
+        resize_max=resize_max or max(preset.resolution),
+        global_preset=global_preset,
+        global_out=global_path,
+        allow_untrained=allow_untrained,
+    )
+    seconds["extract"] = time.perf_counter() - start
+
+    depth = max(max(ks), rerank_top or 0)
+    start = time.perf_counter()
+    pairs_path = retrieve(
+        global_path, global_path, out_dir / "pairs.txt", top_k=depth, index=index, query_list=query_list, db_list=db_list
+    )
+    seconds["retrieve"] = time.perf_counter() - start
+    pairs = read_pairs(pairs_path)
+    results = {"single-pass": recall_at_k(ranked_indices(pairs, query_names, db_names, depth), positives, ks)}
+    if rerank_top:
+        reranked, seconds["match"], seconds["rerank"] = _two_stage(pairs, out_dir, features, rerank_top, matcher)
+        results["two-stage"] = recall_at_k(ranked_indices(reranked, query_names, db_names, depth), positives, ks)
+    info = {
+        "preset": global_preset,
+        "matcher": matcher if rerank_top else None,
+        "rerank_top": rerank_top,
+        "positive_dist": positive_dist,
+        "seconds": seconds,
+    }
+    return _write_results(out_dir, results, dataset=dataset, positives=positives, info=info)
+
+
+def _two_stage(
+    pairs: list[tuple[str, str]], out_dir: Path, features: Path, top: int, matcher: str
+) -> tuple[list[tuple[str, str]], float, float]:
+    """Match each query's first `top` candidates and re-rank them; returns the pairs and the two timings."""
+    from supergf.io.text import write_pairs
+    from supergf.matching.match import match_features
+    from supergf.retrieval.rerank import rerank
+
+    rank_in_query: dict[str, int] = {}
+    head = []
+    for query, candidate in pairs:
+        rank_in_query[query] = rank_in_query.get(query, 0) + 1
+        if rank_in_query[query] <= top:
+            head.append((query, candidate))
+    head_path = write_pairs(out_dir / f"pairs-top{top}.txt", head)
+    start = time.perf_counter()
+    matches = match_features(head_path, features, out_dir / f"matches-{matcher}.h5", matcher=matcher)
+    match_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    reranked = rerank(out_dir / "pairs.txt", features, matches, out_dir / f"reranked-{matcher}.txt", top=top)
+    return read_pairs(reranked), match_seconds, time.perf_counter() - start
+
+
+def format_table(results: dict[str, dict[int, float]]) -> str:
+    """A plain-text table: one row per method, one column per k."""
+    ks = sorted({k for recalls in results.values() for k in recalls})
+    header = f"{'retrieval':<12}" + "".join(f"{'R@' + str(k):>8}" for k in ks)
+    rows = [f"{name:<12}" + "".join(f"{recalls[k]:>8.1f}" for k in ks) for name, recalls in results.items()]
+    return "\n".join([header, *rows]) + "\n"
+
+
+def _write_results(
+    out_dir: Path, results: dict[str, dict[int, float]], *, dataset: VPRDataset, positives: list, info: dict
+) -> Path:
+    (out_dir / "recall.txt").write_text(format_table(results))
+    record = {
+        "dataset": {
+            "format": dataset.format,
+            "root": str(dataset.root),
+            "queries": len(dataset.queries),
+            "database": len(dataset.database),
+            "queries_with_positives": sum(len(p) > 0 for p in positives),
+        },
+        **info,
+        "recall": {name: {f"R@{k}": value for k, value in recalls.items()} for name, recalls in results.items()},
+    }
+    path = out_dir / "recall.json"
+    path.write_text(json.dumps(record, indent=2) + "\n")
+    return path
+
+
+def _write_list(path: Path, names: list[str]) -> Path:
+    path.write_text("".join(name + "\n" for name in names))
+    return path

@@ -1,0 +1,93 @@
+"""VPR evaluation: the Recall@N computation on its own, dataset loading, and the whole flow on real images."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from supergf.eval.vpr import VPREvalError, format_table, load_dataset, ranked_indices, recall_at_k
+
+
+def test_recall_at_k_counts_the_first_positive():
+    ranked = np.array([[3, 1, 2], [0, 1, 2], [2, 0, 1], [1, 2, 0]])
+    positives = [np.array([1]), np.array([0, 2]), np.array([1]), np.array([5])]
+    recalls = recall_at_k(ranked, positives, ks=(1, 2, 3))
+    # query 0 hits at rank 2, query 1 at rank 1, query 2 at rank 3, query 3 never
+    assert recalls == {1: 25.0, 2: 50.0, 3: 75.0}
+
+
+def test_recall_at_k_beyond_the_candidates_and_with_padding():
+    ranked = np.array([[4, -1, -1], [-1, -1, -1]])
+    positives = [np.array([0]), np.array([0])]
+    assert recall_at_k(ranked, positives, ks=(1, 20)) == {1: 0.0, 20: 0.0}
+    assert recall_at_k(np.array([[1, 0, -1]]), [np.array([0])], ks=(1, 2, 20)) == {1: 0.0, 2: 100.0, 20: 100.0}
+
+
+def test_queries_without_positives_are_left_out():
+    ranked = np.array([[0, 1], [0, 1], [1, 0]])
+    positives = [np.array([0]), np.zeros(0, dtype=np.int64), np.array([0])]
+    assert recall_at_k(ranked, positives, ks=(1, 2)) == {1: 50.0, 2: 100.0}
+    with pytest.raises(ValueError, match="no query has a positive"):
+        recall_at_k(ranked, [np.zeros(0, dtype=np.int64)] * 3, ks=(1,))
+
+
+def test_ranked_indices_from_pairs():
+    pairs = [("q1", "b"), ("q1", "a"), ("q0", "c")]
+    ranked = ranked_indices(pairs, ["q0", "q1", "q2"], ["a", "b", "c"], width=2)
+    assert ranked.tolist() == [[2, -1], [1, 0], [-1, -1]]
+
+
+def test_format_table():
+    table = format_table({"single-pass": {1: 50.0, 5: 75.0}, "two-stage": {1: 62.5, 5: 75.0}})
+    assert table.splitlines() == [
+        "retrieval        R@1     R@5",
+        "single-pass     50.0    75.0",
+        "two-stage       62.5    75.0",
+    ]
+
+
+def vpr_folder_from_corridor(corridor_dir, root, count: int):
+    """The first `count` corridor places as a VPR folder dataset, 1 m apart along the east axis."""
+    for side, folder in (("ref", "database"), ("query", "queries")):
+        (root / folder).mkdir(parents=True)
+        for i in range(count):
+            shutil.copy(corridor_dir / side / f"{i:07d}.jpg", root / folder / f"@{i:.1f}@0.0@{side}{i}@.jpg")
+    return root / "database", root / "queries"
+
+
+def test_load_dataset_from_two_folders(tmp_path, corridor_dir):
+    database, queries = vpr_folder_from_corridor(corridor_dir, tmp_path / "set", 6)
+    dataset = load_dataset(database=database, queries=queries)
+    assert len(dataset.database) == len(dataset.queries) == 6
+    positives = dataset.all_positives(dist=1.5)
+    assert [len(p) for p in positives] == [2, 3, 3, 3, 3, 2]
+    with pytest.raises(VPREvalError, match="--dataset"):
+        load_dataset(database=database, queries=queries, format="msls")
+    with pytest.raises(VPREvalError, match="separate"):
+        load_dataset(database=database.parent, queries=queries)
+
+
+def test_two_stage_evaluation_on_real_images(tmp_path, corridor_dir, capsys):
+    """The whole flow through the command line: extract, retrieve, match, re-rank, recall."""
+    from supergf.cli.main import main
+
+    database, queries = vpr_folder_from_corridor(corridor_dir, tmp_path / "set", 16)
+    status = main([
+        "eval-vpr", "--database", str(database), "--queries", str(queries), "--global", "gem-xfeat",
+        "--positive-dist", "2.5", "--rerank", "5", "--matcher", "nn-mutual", "--max-keypoints", "512",
+        "--out", str(tmp_path / "out"),
+    ])
+    assert status == 0
+    assert "two-stage" in capsys.readouterr().out
+    out = tmp_path / "out" / "recall.json"
+    record = json.loads(out.read_text())
+    single, two = record["recall"]["single-pass"], record["recall"]["two-stage"]
+    assert record["dataset"]["queries_with_positives"] == 16
+    assert (tmp_path / "out" / "recall.txt").read_text().startswith("retrieval")
+    assert 0 < single["R@1"] <= single["R@5"] <= single["R@10"] <= single["R@20"] <= 100
+    # re-ranking only permutes each query's first 5 candidates, so recall from 5 on cannot change
+    assert {k: two[k] for k in ("R@5", "R@10", "R@20")} == {k: single[k] for k in ("R@5", "R@10", "R@20")}
+    assert two["R@1"] >= single["R@1"]
