@@ -222,7 +222,7 @@ class SuperPoint(Frontend):
                     scores=scores,
                     descriptors=sample_descriptors(descriptor_maps[b], keypoints, padded_size),
                     image_size=(width, height),
-                    dense=encoder[b] if dense else None,
+                    dense=encoder[b].clone() if dense else None,  # a view would pin the whole batch
                     dense_stride=CELL,
                 )
             )

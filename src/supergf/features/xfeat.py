@@ -172,34 +172,42 @@ class XFeat(Frontend):
         probabilities = space_to_depth_probabilities(logits, CELL)
         candidates = local_maxima(probabilities, nms_radius=self.nms_radius, threshold=self.detection_threshold)
         return [
-            self._sparse(
-                candidates[b], probabilities[b], reliability[b], dense_maps[b], net_size, max_keypoints, dense
+            top_features(
+                candidates[b],
+                probability=probabilities[b],
+                reliability=reliability[b],
+                dense_map=dense_maps[b],
+                net_size=net_size,
+                max_keypoints=max_keypoints,
+                keep_dense=dense,
             ).rescaled_to((width, height))
             for b in range(batch.shape[0])
         ]
 
-    def _sparse(
-        self,
-        pixels: torch.Tensor,
-        probability: torch.Tensor,
-        reliability: torch.Tensor,
-        dense_map: torch.Tensor,
-        net_size: tuple[int, int],
-        max_keypoints: int,
-        dense: bool,
-    ) -> LocalFeatures:
-        """Top-k keypoints of one image from its NMS survivors `pixels` (N, 2) (x, y).
 
-        probability (H, W), reliability (1, H/8, W/8), dense_map (64, H/8, W/8), at the network size.
-        """
-        keypoints = pixels.float()
-        scores = probability[pixels[:, 1], pixels[:, 0]] * sample_map(reliability, keypoints, net_size)[:, 0]
-        keypoints, scores = top_k(keypoints, scores, max_keypoints)
-        return LocalFeatures(
-            keypoints=keypoints,
-            scores=scores,
-            descriptors=sample_descriptors(dense_map, keypoints, net_size, mode="bicubic"),
-            image_size=net_size,
-            dense=dense_map if dense else None,
-            dense_stride=CELL,
-        )
+def top_features(
+    pixels: torch.Tensor,
+    *,
+    probability: torch.Tensor,
+    reliability: torch.Tensor,
+    dense_map: torch.Tensor,
+    net_size: tuple[int, int],
+    max_keypoints: int,
+    keep_dense: bool,
+) -> LocalFeatures:
+    """The `max_keypoints` best of one image's NMS survivors `pixels` (N, 2) int64 (x, y).
+
+    probability (H, W), reliability (1, H/8, W/8) and dense_map (64, H/8, W/8) are at the network
+    size `net_size` (W, H). Score = probability (at the pixel) x reliability (bilinear).
+    """
+    keypoints = pixels.float()
+    scores = probability[pixels[:, 1], pixels[:, 0]] * sample_map(reliability, keypoints, net_size)[:, 0]
+    keypoints, scores = top_k(keypoints, scores, max_keypoints)
+    return LocalFeatures(
+        keypoints=keypoints,
+        scores=scores,
+        descriptors=sample_descriptors(dense_map, keypoints, net_size, mode="bicubic"),
+        image_size=net_size,
+        dense=dense_map.clone() if keep_dense else None,  # a view would pin the whole batch
+        dense_stride=CELL,
+    )
