@@ -43,7 +43,7 @@ class SlotClustering(nn.Module):
         """tokens (B, M, in_dim), mask (B, M) -> clusters zeta^L (B, slots, dim), alpha (B, slots, M)."""
         normed = self.norm_input(tokens)
         keys, values = self.to_k(normed), self.to_v(normed)
-        slots = self.templates.unsqueeze(0).expand(tokens.shape[0], -1, -1)
+        slots = self.templates.repeat(tokens.shape[0], 1, 1)  # a copy, not a view: safe under no_grad hooks
         alpha = tokens.new_zeros(tokens.shape[0], slots.shape[1], tokens.shape[1])
         for _ in range(self.iterations):
             alpha = self.attention(self.to_q(self.norm_slots(slots)), keys, mask)
