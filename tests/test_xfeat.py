@@ -85,6 +85,21 @@ def test_wrong_checkpoint_is_rejected_naming_the_file(weights_dir, tmp_path, cha
         XFeat.from_pretrained(path)
 
 
+def test_network_equals_kornia_reference(xfeat, weights_dir, fountain_images):
+    """kornia 0.9.2 ships an independent XFeat implementation: the same file must give the same maps."""
+    import kornia.feature
+
+    reference = kornia.feature.XFeatModel()
+    reference.load_state_dict(torch.load(weights_dir / "xfeat.pt", map_location="cpu", weights_only=True))
+    image = torch.from_numpy(fountain_images[1][:416].copy()).float().mean(-1)[None, None] / 255
+    with torch.inference_mode():
+        descriptors, logits, reliability = reference.eval()(image)
+        dense, our_reliability, our_logits = xfeat.net(image)
+    assert torch.allclose(dense, torch.nn.functional.normalize(descriptors, dim=1), atol=1e-5)
+    assert torch.allclose(our_logits, logits, atol=1e-4)
+    assert torch.allclose(our_reliability, reliability, atol=1e-5)
+
+
 def test_not_a_state_dict_is_rejected(tmp_path):
     path = tmp_path / "list.pt"
     torch.save([torch.zeros(3)], path)
