@@ -28,7 +28,7 @@ def small_dense() -> SuperGFDense:
 
 def small_sparse() -> SuperGFSparse:
     torch.manual_seed(0)
-    model = SuperGFSparse(in_dim=16, slots=8, iterations=3, **SMALL).eval()
+    model = SuperGFSparse(desc_dim=16, slots=8, iterations=3, **SMALL).eval()
     # Give the positional encoding weight, so padding and ordering bugs could show.
     torch.nn.init.normal_(model.positional.mlp[-1].weight, std=0.5)
     return model
@@ -82,7 +82,8 @@ def test_dense_rejects_wrong_channels():
 
 def test_sparse_batch_with_padding_equals_one_by_one():
     model = small_sparse()
-    features = [random_features(n, seed=n) for n in (5, 40, 0, 1)]
+    sizes = [(640, 480), (480, 640), (101, 37), (1, 1)]
+    features = [random_features(n, size=size, seed=n) for n, size in zip((5, 40, 0, 1), sizes)]
     with torch.no_grad():
         batched = model(SparseBatch.from_features(features))
         single = torch.cat([model(SparseBatch.from_features([f])) for f in features])

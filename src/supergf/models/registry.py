@@ -39,7 +39,8 @@ class Preset:
 
     @property
     def in_dim(self) -> int:
-        return int(self.head_kwargs["in_dim"])
+        """Length of the local descriptors the head reads (SuperGFSparse names it desc_dim)."""
+        return int(self.head_kwargs.get("in_dim", self.head_kwargs.get("desc_dim")))
 
     @property
     def out_dim(self) -> int:
@@ -103,7 +104,7 @@ def _supergf_presets() -> list[Preset]:
             ))
             presets.append(Preset(
                 f"supergf-sparse-{key}{suffix}", "SuperGFSparse",
-                {"in_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
+                {"desc_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
                 source.sparse_frontend, "sparse", PAPER_RESOLUTION, source.license,
                 f"SuperGF-sparse{suffix} on {source.sparse_frontend} keypoints",
             ))

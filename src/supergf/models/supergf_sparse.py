@@ -32,7 +32,7 @@ class PositionalEncoding(nn.Module):
 class SuperGFSparse(GlobalHead):
     """Positional encoding, slot-attention clustering, skip-connected ViT encoder, MLP, GeM, L2.
 
-    in_dim:     local descriptor length d (xfeat 64, SIFT / ALIKED 128, SuperPoint 256); the K and V
+    desc_dim:   local descriptor length d (xfeat 64, SIFT / ALIKED 128, SuperPoint 256); the K and V
                 projections of the clustering lift it to `dim`.
     dim:        cluster / token width D (paper 512).
     slots, iterations: number of cluster templates N and refinement steps L (paper 512, 6).
@@ -45,7 +45,7 @@ class SuperGFSparse(GlobalHead):
     def __init__(
         self,
         *,
-        in_dim: int,
+        desc_dim: int,
         dim: int = 512,
         slots: int = 512,
         iterations: int = 6,
@@ -58,10 +58,14 @@ class SuperGFSparse(GlobalHead):
     ) -> None:
         super().__init__()
         self.config = config_of(locals())
-        self.positional = PositionalEncoding(in_dim=in_dim, hidden=enc_hidden)
-        self.clustering = SlotClustering(in_dim=in_dim, dim=dim, slots=slots, iterations=iterations, mlp_dim=mlp_dim)
+        self.positional = PositionalEncoding(in_dim=desc_dim, hidden=enc_hidden)
+        self.clustering = SlotClustering(in_dim=desc_dim, dim=dim, slots=slots, iterations=iterations, mlp_dim=mlp_dim)
         self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
         self.gem = GeM(p=gem_p)
+
+    @property
+    def in_dim(self) -> int:
+        return int(self.config["desc_dim"])
 
     @property
     def out_dim(self) -> int:
