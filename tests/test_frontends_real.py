@@ -170,7 +170,8 @@ def test_aliked_with_shuffled_weights_fails_the_thresholds(request, homography_p
     generator = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for parameter in frontend.model.parameters():
-            parameter.copy_(parameter.flatten()[torch.randperm(parameter.numel(), generator=generator)].view_as(parameter))
+            order = torch.randperm(parameter.numel(), generator=generator)
+            parameter.copy_(parameter.flatten()[order].view_as(parameter))
     features0, features1 = frontend.extract([image, warped], max_keypoints=MAX_KEYPOINTS)
     _, precision, _ = homography_scores(features0, features1, H)
     assert precision < HOMOGRAPHY_THRESHOLDS["aliked"][1] / 2

@@ -31,8 +31,8 @@ class ALIKED(Frontend):
                          kornia falls back to the maxima above the image mean when none passes; those
                          are dropped here, so a flat image has no keypoints.
     nms_radius:          maxima are strict within a (2r+1)^2 window.
-    batch_size:          images of one size run together; the full-resolution 128-channel map takes
-                         ~0.6 KB per pixel during a pass, so this bounds the memory.
+    batch_size:          images of one size run together. A pass holds full-resolution 128-channel
+                         maps: ~750 MiB of peak memory per 640x480 image, so this bounds the memory.
     """
 
     name = "aliked"
@@ -40,7 +40,7 @@ class ALIKED(Frontend):
     dense_dim = 128
 
     def __init__(
-        self, *, detection_threshold: float = 0.2, nms_radius: int = 2, batch_size: int = 4, device: str = "cpu"
+        self, *, detection_threshold: float = 0.2, nms_radius: int = 2, batch_size: int = 2, device: str = "cpu"
     ) -> None:
         # kornia loads strictly (weights_only) from the hub cache, under the name of its download URL
         install_in_hub_cache(f"{MODEL_NAME}.pth")
