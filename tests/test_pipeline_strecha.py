@@ -103,6 +103,7 @@ def test_sift_pipeline_without_query_intrinsics(strecha_dir, tmp_path):
         assert abs(log[name]["camera"][3] - 2759.48) / 2759.48 < 0.02
 
 
+@pytest.mark.slow  # about 2 min of CPU for LighterGlue on 52 pairs, several minutes on a shared machine
 @pytest.mark.skipif(_xfeat_available() is not None, reason=f"SKIPPED LOUDLY: {_xfeat_available()}")
 def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_path):
     result, _, _ = _strecha_run(strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue")
