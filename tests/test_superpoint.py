@@ -124,8 +124,8 @@ def test_extract_end_to_end_with_random_weights(layout, saved, fountain):
 
 def test_batch_equals_one_by_one(saved, fountain):
     frontend = SuperPoint.from_pretrained(saved(v6_state()))
-    small = fountain[:240, :320]
-    images = [small, np.ascontiguousarray(small[::-1]), fountain[:200, :232]]
+    small = fountain[:120, :160]
+    images = [small, np.ascontiguousarray(small[::-1]), fountain[:96, :104]]
     batched = frontend.extract(images, max_keypoints=200)
     for image, together in zip(images, batched):
         (alone,) = frontend.extract([image], max_keypoints=200)

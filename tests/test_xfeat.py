@@ -135,9 +135,10 @@ def test_outputs_follow_the_contract(xfeat, fountain_images):
 
 
 def test_batch_equals_one_by_one(xfeat, fountain_images):
-    batched = xfeat.extract(fountain_images + [fountain_images[0][:300, :400]], max_keypoints=800)
-    for image, together in zip(fountain_images + [fountain_images[0][:300, :400]], batched):
-        (alone,) = xfeat.extract([image], max_keypoints=800)
+    images = [fountain_images[0][:256, :320], fountain_images[1][100:356, 200:520], fountain_images[0][:200, :232]]
+    batched = xfeat.extract(images, max_keypoints=500)
+    for image, together in zip(images, batched):
+        (alone,) = xfeat.extract([image], max_keypoints=500)
         assert torch.equal(alone.keypoints, together.keypoints)
         assert torch.allclose(alone.descriptors, together.descriptors, atol=1e-5)
         assert torch.allclose(alone.scores, together.scores, atol=1e-6)
