@@ -271,3 +271,26 @@ def test_models_command_lists_presets(capsys):
     table = capsys.readouterr().out
     for name in ("supergf-dense-xfeat", "supergf-sparse-superpoint", "netvlad-xfeat", "vlad-aliked"):
         assert name in table
+
+
+@pytest.mark.shared
+def test_training_free_vlad_recognises_places_on_the_real_corridor_set(corridor_dir):
+    """Query i should retrieve a reference within i +- 2 (chance: about 5 in 111)."""
+    from supergf.features import get_frontend
+    from supergf.io.images import read_image
+
+    sift = get_frontend("sift")
+    queries, refs = (
+        sift.extract([read_image(p) for p in sorted((corridor_dir / side).glob("*.jpg"))], max_keypoints=1024)
+        for side in ("query", "ref")
+    )
+    vlad = VLAD(in_dim=128, clusters=32).fit(torch.cat([f.descriptors for f in refs]))
+    gem = GeMHead(in_dim=128, input_kind="sparse")
+
+    def recall_at_1(head) -> float:
+        similarity = head(SparseBatch.from_features(queries)) @ head(SparseBatch.from_features(refs)).T
+        return ((similarity.argmax(dim=1) - torch.arange(len(queries))).abs() <= 2).float().mean().item()
+
+    vlad_recall, gem_recall = recall_at_1(vlad), recall_at_1(gem)
+    assert vlad_recall > 0.3  # measured 0.48 with this seed; chance is about 0.045
+    assert vlad_recall > gem_recall
