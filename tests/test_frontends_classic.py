@@ -250,6 +250,13 @@ def test_aliked_batch_equals_one_by_one(aliked, photo):
         assert torch.allclose(alone.dense, together.dense, atol=1e-4)
 
 
+def test_aliked_dense_map_needs_one_full_cell(aliked):
+    tiny = np.zeros((5, 40, 3), np.uint8)
+    assert aliked.extract([tiny])[0].keypoints.shape == (0, 2)
+    with pytest.raises(ValueError, match="8x8"):
+        aliked.extract([tiny], dense=True)
+
+
 def test_aliked_dense_map_shape_and_norm(aliked, photo):
     image = photo[:203, :317]
     with_dense = aliked.extract([image], dense=True)[0]

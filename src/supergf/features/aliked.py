@@ -57,6 +57,11 @@ class ALIKED(Frontend):
 
     def extract(self, images: list[np.ndarray], max_keypoints: int = 2048, dense: bool = False) -> list[LocalFeatures]:
         """Features of each RGB uint8 (H, W, 3) image; same-size images are batched."""
+        if dense and any(min(image.shape[:2]) < DENSE_STRIDE for image in images):
+            raise ValueError(
+                f"the ALIKED dense map needs images of at least {DENSE_STRIDE}x{DENSE_STRIDE} px (one cell); "
+                "upscale the small images or extract them with dense=False"
+            )
         results: list[LocalFeatures | None] = [None] * len(images)
         for batch in _batches(images, self.batch_size):
             rgb = torch.stack([to_rgb_float(images[i]) for i in batch]).to(self.device)
@@ -64,7 +69,7 @@ class ALIKED(Frontend):
                 results[i] = features
         return results
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def extract_batch(self, rgb: torch.Tensor, max_keypoints: int, dense: bool) -> list[LocalFeatures]:
         """rgb (B, 3, H, W) in [0, 1] -> one LocalFeatures per image (on the CPU)."""
         height, width = rgb.shape[-2:]

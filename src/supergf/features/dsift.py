@@ -37,7 +37,7 @@ def _batches(images: list[np.ndarray], batch_size: int) -> list[list[int]]:
 class DenseSIFT(Frontend):
     """RootSIFT descriptors of every 8x8 cell; sparse output = the textured cells.
 
-    dense map:   (128, floor(H/8), floor(W/8)) RootSIFT, unit L2 per cell (zero where flat).
+    dense map:   (128, floor(H/8), floor(W/8)) RootSIFT, unit L2 per cell (~0 where flat).
     keypoints:   cell centres; scores = mean gradient magnitude (intensity in [0, 1] per pixel) over
                  the 16x16 descriptor window. Cells scoring <= min_contrast (flat, zero descriptor)
                  are left out, the rest are kept best first up to `max_keypoints`.
@@ -59,7 +59,10 @@ class DenseSIFT(Frontend):
         """Features of each RGB uint8 (H, W, 3) image, at least 16 px on each side."""
         for image in images:
             if min(image.shape[:2]) < WINDOW:
-                raise ValueError(f"dsift needs images of at least {WINDOW}x{WINDOW} px, got {image.shape[:2]}")
+                raise ValueError(
+                    f"dsift needs images of at least {WINDOW}x{WINDOW} px (one descriptor window), got "
+                    f"{image.shape[1]}x{image.shape[0]}; upscale the image or leave it out"
+                )
         results: list[LocalFeatures | None] = [None] * len(images)
         for batch in _batches(images, self.batch_size):
             gray = torch.stack([to_gray_float(images[i]) for i in batch])
@@ -69,16 +72,15 @@ class DenseSIFT(Frontend):
                 results[i] = self._sparse(dense_map, cell_contrast, image_size, max_keypoints, keep_dense=dense)
         return results
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def dense_maps(self, gray: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """gray (B, 1, H, W) in [0, 1] -> RootSIFT maps (B, 128, H/8, W/8), contrast (B, H/8, W/8)."""
-        height, width = gray.shape[-2:]
-        descriptors = self._descriptor(gray)[..., : height // STRIDE, : width // STRIDE]
+        descriptors = self._descriptor(gray)
         grad_y, grad_x = torch.gradient(gray, dim=(-2, -1))
         magnitude = torch.hypot(grad_x, grad_y)
         # a 16x16 mean at stride 8, padded by 4, is centred on each cell centre like the descriptor window
         contrast = F.avg_pool2d(magnitude, WINDOW, STRIDE, padding=(WINDOW - STRIDE) // 2)
-        return descriptors, contrast[:, 0, : height // STRIDE, : width // STRIDE]
+        return descriptors, contrast[:, 0]
 
     def _sparse(
         self,
