@@ -16,6 +16,8 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from supergf.errors import SupergfError
+
 InputKind = Literal["dense", "sparse"]
 
 CLASS_KEY = "supergf_class"
@@ -31,7 +33,7 @@ HEAD_CLASSES = {
 }
 
 
-class ModelFileError(ValueError):
+class ModelFileError(SupergfError, ValueError):
     """A weight file that does not describe the model asked for."""
 
 

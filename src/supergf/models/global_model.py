@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from supergf.errors import SupergfError
 from supergf.features.base import LocalFeatures
 from supergf.models.base import GlobalHead, ModelFileError, config_of, head_class, read_header
 from supergf.models.inputs import SparseBatch
@@ -17,7 +18,7 @@ from supergf.models.registry import Preset, get_preset
 from supergf.weights import sha256_of
 
 
-class UntrainedModelError(RuntimeError):
+class UntrainedModelError(SupergfError, RuntimeError):
     """A preset with no trained weights was asked for without allow_untrained=True."""
 
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from supergf.errors import SupergfError
 from supergf.models.base import InputKind
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
@@ -130,7 +131,12 @@ def _baseline_presets() -> list[Preset]:
 PRESETS: dict[str, Preset] = {p.name: p for p in _supergf_presets() + _baseline_presets()}
 
 
+class UnknownPresetError(SupergfError, KeyError):
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 def get_preset(name: str) -> Preset:
     if name not in PRESETS:
-        raise KeyError(f"unknown preset {name!r}; `supergf models` lists them: {', '.join(PRESETS)}")
+        raise UnknownPresetError(f"unknown preset {name!r}; `supergf models` lists them: {', '.join(PRESETS)}")
     return PRESETS[name]
