@@ -294,3 +294,38 @@ def test_training_free_vlad_recognises_places_on_the_real_corridor_set(corridor_
     vlad_recall, gem_recall = recall_at_1(vlad), recall_at_1(gem)
     assert vlad_recall > 0.3  # measured 0.48 with this seed; chance is about 0.045
     assert vlad_recall > gem_recall
+
+
+def test_sparse_head_learns_to_retrieve_with_the_paper_losses():
+    """A few AdamW steps on AP + decorrelation loss make noisy views of 6 places retrievable."""
+    from supergf.losses import ap_loss, attention_decorrelation_loss
+
+    places = [random_features(24, seed=100 + i) for i in range(6)]
+
+    def noisy_views(seed: int) -> SparseBatch:
+        g = torch.Generator().manual_seed(seed)
+        return SparseBatch.from_features([
+            LocalFeatures(p.keypoints + torch.randn(24, 2, generator=g) * 4, p.scores,
+                          p.descriptors + 0.15 * torch.randn(24, 16, generator=g), p.image_size)
+            for p in places
+        ])
+
+    model = small_sparse()
+    labels = torch.eye(6)
+    held_out = (noisy_views(-1), noisy_views(-2))
+
+    def held_out_loss() -> float:
+        with torch.no_grad():
+            return ap_loss(model(held_out[0]) @ model(held_out[1]).T, labels).item()
+
+    before = held_out_loss()
+    optimiser = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for step in range(12):
+        queries, alpha = model.forward_with_attention(noisy_views(2 * step))
+        database = model(noisy_views(2 * step + 1))
+        loss = ap_loss(queries @ database.T, labels) + 0.1 * attention_decorrelation_loss(alpha)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    # At initialisation every image gets nearly the same descriptor: all pairs share one AP bin (measured 0.80 -> 0.49).
+    assert held_out_loss() < 0.75 * before
