@@ -95,8 +95,8 @@ def load_global_model(
         return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs))
     if not allow_untrained:
         raise UntrainedModelError(
-            f"preset {preset!r} has no trained weights yet; pass weights=<file.safetensors> "
-            "(--global-weights on the command line), pick a trained preset from `supergf models`, "
+            f"preset {preset!r} has no trained weights yet; pass weights=<file.safetensors> from "
+            "save_pretrained, pick a trained preset from `supergf models`, "
             "or pass allow_untrained=True to use random weights for tests or timing"
         )
     warnings.warn(f"preset {preset!r} runs with RANDOM weights: its global descriptors are meaningless", stacklevel=2)
