@@ -6,7 +6,7 @@ sha256 is added as ONE line to TRAINED_SHA256 below; nothing else changes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,6 @@ class Preset:
     input_kind: InputKind
     resolution: tuple[int, int]
     license: str
-    description: str = field(default="", compare=False)
     # True when the head's initial state is the method itself (GeM with p=3): nothing random to refuse.
     training_free: bool = False
 
@@ -101,13 +100,11 @@ def _supergf_presets() -> list[Preset]:
                 f"supergf-dense-{key}{suffix}", "SuperGFDense",
                 {"in_dim": source.dense_dim, **config, **DENSE_EXTRA[suffix]},
                 source.dense_frontend, "dense", PAPER_RESOLUTION, source.license,
-                f"SuperGF-dense{suffix} on the {source.dense_frontend} dense map",
             ))
             presets.append(Preset(
                 f"supergf-sparse-{key}{suffix}", "SuperGFSparse",
                 {"desc_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
                 source.sparse_frontend, "sparse", PAPER_RESOLUTION, source.license,
-                f"SuperGF-sparse{suffix} on {source.sparse_frontend} keypoints",
             ))
     return presets
 
@@ -119,11 +116,11 @@ def _baseline_presets() -> list[Preset]:
         sparse = {"in_dim": source.sparse_dim, "input_kind": "sparse"}
         presets += [
             Preset(f"gem-{key}", "GeMHead", dense, source.dense_frontend, "dense", PAPER_RESOLUTION,
-                   source.license, "GeM of the dense map (baseline)", training_free=True),
+                   source.license, training_free=True),
             Preset(f"netvlad-{key}", "NetVLAD", {**dense, "clusters": 64}, source.dense_frontend, "dense",
-                   PAPER_RESOLUTION, source.license, "NetVLAD K=64 on the dense map (baseline)"),
+                   PAPER_RESOLUTION, source.license),
             Preset(f"vlad-{key}", "VLAD", {**sparse, "clusters": 64}, source.sparse_frontend, "sparse",
-                   PAPER_RESOLUTION, source.license, "VLAD over a k-means vocabulary of keypoint descriptors (baseline)"),
+                   PAPER_RESOLUTION, source.license),
         ]
     return presets
 
