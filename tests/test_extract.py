@@ -142,3 +142,38 @@ def test_sigkill_at_any_moment_then_resume_equals_a_clean_run(tmp_path):
         a, b = read_entry(clean, name), read_entry(out, name)
         for key in a:
             np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_one_pass_writes_local_and_global_features(image_dir, tmp_path, monkeypatch):
+    from supergf.features.sift import SIFT
+
+    calls = []
+    original = SIFT.extract
+    monkeypatch.setattr(SIFT, "extract", lambda self, images, **kw: calls.append(len(images)) or original(self, images, **kw))
+    result = extract_features(image_dir, tmp_path / "f.h5", frontend="sift", global_preset="gem-sift",
+                              global_out=tmp_path / "g.h5", progress=False)
+    assert sum(calls) == 6  # the frontend ran once per image for both outputs
+    assert sorted(list_entries(result.global_path)) == sorted(list_entries(result.path))
+    desc = read_entry(result.global_path, "sub/03.jpg")["global_descriptor"]
+    assert desc.shape == (128,) and abs(np.linalg.norm(desc) - 1) < 1e-4
+    other = read_entry(result.global_path, "00.jpg")["global_descriptor"]
+    assert not np.allclose(desc, other)
+
+
+def test_untrained_preset_refuses_without_allow_untrained(image_dir, tmp_path, capsys):
+    args = ["extract", "--images", str(image_dir), "--frontend", "sift", "--out", str(tmp_path / "f.h5"),
+            "--global", "supergf-dense-sift-lite", "--global-out", str(tmp_path / "g.h5")]
+    assert main(args) == 2
+    assert "no trained weights" in capsys.readouterr().err
+    assert not (tmp_path / "g.h5").exists()
+    with pytest.warns(UserWarning, match="RANDOM"):
+        assert main([*args, "--allow-untrained"]) == 0
+    assert read_entry(tmp_path / "g.h5", "00.jpg")["global_descriptor"].shape == (512,)
+
+
+def test_global_preset_for_another_frontend_is_refused(image_dir, tmp_path):
+    from supergf.errors import SupergfError
+
+    with pytest.raises(SupergfError, match="--frontend sift"):
+        extract_features(image_dir, tmp_path / "f.h5", frontend="dsift", global_preset="gem-sift",
+                         global_out=tmp_path / "g.h5", progress=False)

@@ -129,9 +129,11 @@ def test_sift_keypoints_have_pixel_centres_at_integers():
     assert np.all(np.abs(bias - 0.25) < 0.1)
 
 
-def test_sift_has_no_dense_map(photo):
-    with pytest.raises(ValueError, match="dsift"):
-        get_frontend("sift").extract([photo], dense=True)
+def test_sift_dense_map_is_the_dense_sift_map(photo):
+    sift = get_frontend("sift").extract([photo], dense=True)[0]
+    dsift = get_frontend("dsift").extract([photo], dense=True)[0]
+    torch.testing.assert_close(sift.dense, dsift.dense)
+    assert sift.num_keypoints > 0 and get_frontend("sift").extract([photo])[0].dense is None
 
 
 # ---------------------------------------------------------------- dsift

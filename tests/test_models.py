@@ -224,7 +224,8 @@ def test_paper_presets_have_the_brief_input_dims():
     }
     for name, dim in dims.items():
         assert get_preset(name).in_dim == dim and get_preset(name).resolution == (640, 480)
-    assert get_preset("supergf-dense-sift").frontend == "dsift"
+    # one SIFT pass gives the keypoints for matching and the dense-SIFT map for the global head
+    assert get_preset("supergf-dense-sift").frontend == "sift"
 
 
 def test_untrained_preset_refuses():

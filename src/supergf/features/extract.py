@@ -53,6 +53,7 @@ def extract_features(
     fp16: bool = False,
     global_preset: str | None = None,
     global_out: str | os.PathLike | None = None,
+    global_weights: str | os.PathLike | None = None,
     allow_untrained: bool = False,
     batch_size: int = 4,
     checkpoint_every: int = 64,
@@ -63,13 +64,17 @@ def extract_features(
 
     Images already in the output are skipped, so a rerun resumes. Unreadable images are logged one
     line each and returned in `ExtractResult.failed`; the others are processed. With `global_preset`
-    the frontend runs once per image and feeds the global model too, written to `global_out`.
+    the frontend runs once per image and feeds the global model too, written to `global_out`;
+    `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
+    640x480), the scale the head was trained at. `global_weights` replaces the preset's own file.
     """
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
-    global_model = _load_global(global_preset, frontend, allow_untrained) if global_preset else None
+    global_model = _load_global(global_preset, frontend, global_weights, allow_untrained) if global_preset else None
     if global_model is not None and global_out is None:
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
+    if global_model is not None and resize_max is None:
+        resize_max = max(global_model.resolution)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every)
     global_writer = H5Writer(global_out, flush_every=checkpoint_every) if global_model else None
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
@@ -100,10 +105,10 @@ def extract_features(
     )
 
 
-def _load_global(preset: str, frontend: str, allow_untrained: bool):
+def _load_global(preset: str, frontend: str, weights, allow_untrained: bool):
     from supergf.models.global_model import load_global_model
 
-    model = load_global_model(preset, allow_untrained=allow_untrained)
+    model = load_global_model(preset, weights=weights, allow_untrained=allow_untrained)
     if model.frontend != frontend:
         raise SupergfError(
             f"global preset {preset!r} aggregates {model.frontend!r} features, but the frontend is {frontend!r}; "

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import torch
 
-from supergf.features.base import Frontend, LocalFeatures, empty_features
+from supergf.features.base import Frontend, LocalFeatures, empty_features, to_gray_float
 
 
 def rootsift(descriptors: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
@@ -27,13 +27,17 @@ def rootsift(descriptors: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
 class SIFT(Frontend):
     """OpenCV SIFT: DoG keypoints, scores = DoG response, 128-d descriptors (RootSIFT by default).
 
+    With dense=True the same call also fills `dense` with the dense-SIFT map of the paper's
+    SuperGF-DenseSIFT (128, H/8, W/8; see supergf.features.dsift), so one extraction gives the
+    keypoints for matching and the map for the global descriptor.
+
     rootsift: RootSIFT descriptors; otherwise OpenCV's descriptors L2-normalised (nn_match needs unit rows).
     contrast_threshold, edge_threshold, n_octave_layers, sigma: OpenCV's detector settings.
     """
 
     name = "sift"
     descriptor_dim = 128
-    dense_dim = 0
+    dense_dim = 128
 
     def __init__(
         self,
@@ -45,6 +49,7 @@ class SIFT(Frontend):
         sigma: float = 1.6,
     ) -> None:
         self.rootsift = rootsift
+        self._dense_sift = None
         self._settings = dict(
             nOctaveLayers=n_octave_layers,
             contrastThreshold=contrast_threshold,
@@ -55,10 +60,19 @@ class SIFT(Frontend):
 
     def extract(self, images: list[np.ndarray], max_keypoints: int = 2048, dense: bool = False) -> list[LocalFeatures]:
         """Features of each RGB uint8 (H, W, 3) image; at most `max_keypoints` of the highest response."""
-        if dense:
-            raise ValueError("sift has no dense map; use frontend 'dsift' for dense SIFT")
         detector = cv2.SIFT_create(nfeatures=max(0, max_keypoints), **self._settings)
-        return [self._extract_one(detector, image, max_keypoints) for image in images]
+        features = [self._extract_one(detector, image, max_keypoints) for image in images]
+        if dense:
+            for feats, image in zip(features, images):
+                feats.dense = self._dense_map(image)
+        return features
+
+    def _dense_map(self, image: np.ndarray) -> torch.Tensor:
+        from supergf.features.dsift import DenseSIFT
+
+        if self._dense_sift is None:
+            self._dense_sift = DenseSIFT()
+        return self._dense_sift.dense_maps(to_gray_float(image)[None])[0][0]
 
     def _extract_one(self, detector: cv2.SIFT, image: np.ndarray, max_keypoints: int) -> LocalFeatures:
         height, width = image.shape[:2]

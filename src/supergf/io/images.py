@@ -54,7 +54,7 @@ def _to_rgb8(im: Image.Image) -> np.ndarray:
         span = max(array.max() - array.min(), 1e-12)
         gray = ((array - array.min()) / span * 255.0 + 0.5).astype(np.uint8)
         return np.repeat(gray[..., None], 3, axis=-1)
-    return np.ascontiguousarray(np.asarray(im.convert("RGB")))
+    return np.array(im.convert("RGB"))  # a writable copy: torch.from_numpy needs one
 
 
 def resize_max(image: np.ndarray, max_side: int | None) -> np.ndarray:

@@ -75,7 +75,7 @@ class FrontendInput:
 
 FRONTEND_INPUTS = {
     "xfeat": FrontendInput("xfeat", 64, "xfeat", 64, "Apache-2.0 (XFeat weights)"),
-    "sift": FrontendInput("dsift", 128, "sift", 128, "Apache-2.0 (OpenCV SIFT, patent expired)"),
+    "sift": FrontendInput("sift", 128, "sift", 128, "Apache-2.0 (OpenCV SIFT, patent expired)"),
     "superpoint": FrontendInput(
         "superpoint", 128, "superpoint", 256, "non-commercial if the Magic Leap SuperPoint weights are used"
     ),
