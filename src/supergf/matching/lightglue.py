@@ -102,7 +102,8 @@ class LightGlueMatcher:
         if descriptors.shape[-1] != self.descriptor_dim:
             raise ValueError(
                 f"{self.preset.kornia_features} LightGlue takes {self.descriptor_dim}-d descriptors "
-                f"({self.preset.frontend} features), got {descriptors.shape[-1]}-d"
+                f"({self.preset.frontend} features), got {descriptors.shape[-1]}-d; use the matcher of your frontend: "
+                + ", ".join(f"{name} for {p.frontend}" for name, p in PRESETS.items())
             )
         w, h = size
         # kornia rejects keypoints outside the image; hloc's pixel centres can reach -0.5 at the border
