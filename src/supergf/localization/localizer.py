@@ -91,7 +91,7 @@ class Localizer:
         features = self.frontend.extract([small], max_keypoints=self.max_keypoints, dense=dense)
         query = features[0].rescaled_to((width, height)).to_hloc()
         db_matches = {}
-        for db_name in self._retrieve(features):
+        for db_name in self.retrieve(small, features):
             matches0, _ = self.pair_matcher(query, self.db_features[db_name])
             kept = np.flatnonzero(matches0 >= 0)
             db_matches[db_name] = np.stack([kept, matches0[kept]], axis=1).astype(np.int64)
@@ -107,7 +107,10 @@ class Localizer:
         )
         return replace(result, time_s=time.perf_counter() - start)
 
-    def _retrieve(self, features) -> list[str]:
+    def retrieve(self, image: np.ndarray, features: list) -> list[str]:
+        """Names of the database images to match: the `top_k` nearest by the global descriptor of
+        the query's features (one frontend pass), or all without a global preset. image: the RGB
+        array given to the frontend. Override to plug in another retrieval."""
         if self.index is None:
             return self.db_names
         _, ids = self.index.search(self.global_model.describe(features), min(self.top_k, len(self.db_names)))
