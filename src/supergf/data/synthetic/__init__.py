@@ -1,0 +1,11 @@
+"""A procedural town with exact ground truth: poses, intrinsics, metric depth and FoV-overlap
+labels for every image, under day, dusk, night, overcast and season conditions.
+
+`render_town(preset, out_dir, seed)` writes it to disk (docs/synthetic.md has the layout);
+nothing is rendered or imported from OpenGL until it is called.
+"""
+
+from supergf.data.synthetic.labels import Overlaps, fov_overlap, read_overlaps
+from supergf.data.synthetic.town import PRESETS, render_town
+
+__all__ = ["PRESETS", "Overlaps", "fov_overlap", "read_overlaps", "render_town"]

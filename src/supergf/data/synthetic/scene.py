@@ -1,0 +1,260 @@
+"""A procedural town: a grid of streets and junctions, blocks lined with textured buildings
+(windows, doors, shopfronts), sidewalks, road markings, trees, street lamps, signs and parking
+spots. World frame: metres, z up, x east, y north; the ground is z = 0."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from supergf.data.synthetic.geometry import box_faces, quads
+
+ROAD_HALF_WIDTH = 4.5  # asphalt from the centreline
+SIDEWALK_EDGE = 7.0  # building line starts here
+FLOOR_HEIGHT = 3.0
+LANE_PARKING = 3.4  # parked cars' centre from the street centreline
+
+# Mesh kinds, see shaders.py.
+PLAIN, FOLIAGE, GROUND, GLASS, LAMP, ROAD = 0, 1, 2, 3, 4, 5
+
+
+@dataclass
+class TownLayout:
+    """nx x ny blocks of `block` metres between streets of width 2 * SIDEWALK_EDGE."""
+
+    nx: int
+    ny: int
+    block: float = 36.0
+
+    @property
+    def pitch(self) -> float:
+        return self.block + 2 * SIDEWALK_EDGE
+
+    def junctions(self) -> np.ndarray:
+        """(nx + 1) * (ny + 1) street crossings (J, 2), index i * (ny + 1) + j at (i, j) * pitch."""
+        i, j = np.meshgrid(np.arange(self.nx + 1), np.arange(self.ny + 1), indexing="ij")
+        return np.stack([i.ravel(), j.ravel()], axis=1) * self.pitch
+
+    def streets(self) -> list[tuple[int, int]]:
+        """Street segments as pairs of junction indices."""
+        index = lambda i, j: i * (self.ny + 1) + j  # noqa: E731
+        along_x = [(index(i, j), index(i + 1, j)) for i in range(self.nx) for j in range(self.ny + 1)]
+        along_y = [(index(i, j), index(i, j + 1)) for i in range(self.nx + 1) for j in range(self.ny)]
+        return along_x + along_y
+
+
+@dataclass
+class Town:
+    """Static geometry grouped by material ("category/index") and what traversals vary."""
+
+    layout: TownLayout
+    meshes: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    lamps: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    parking: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (P, 3) x, y, yaw
+
+    def add(self, material: str, vertices: np.ndarray) -> None:
+        if len(vertices):
+            self.meshes.setdefault(material, []).append(vertices)
+
+    def vertices(self) -> dict[str, np.ndarray]:
+        return {material: np.concatenate(parts) for material, parts in self.meshes.items()}
+
+
+def build_town(layout: TownLayout, texture_counts: dict[str, int], rng: np.random.Generator) -> Town:
+    """The static town of `layout`; texture_counts gives how many textures each category has."""
+    town = Town(layout=layout)
+    pick = lambda category: f"{category}/{rng.integers(texture_counts[category])}"  # noqa: E731
+    _add_ground(town, pick)
+    for start, end in layout.streets():
+        _add_street_furniture(town, layout.junctions()[[start, end]], rng, pick)
+    for i in range(layout.nx):
+        for j in range(layout.ny):
+            _add_block(town, np.array([i, j]) * layout.pitch + SIDEWALK_EDGE, layout.block, rng, pick)
+    return town
+
+
+def _horizontal(x0: float, y0: float, x1: float, y1: float, z: float) -> tuple[np.ndarray, ...]:
+    return np.array([[x0, y0, z]]), np.array([[x1 - x0, 0, 0]]), np.array([[0, y1 - y0, 0]])
+
+
+def _add_ground(town: Town, pick) -> None:
+    layout = town.layout
+    far = 400.0
+    span_x, span_y = layout.nx * layout.pitch, layout.ny * layout.pitch
+    town.add(pick("grass"), quads(*_horizontal(-far, -far, span_x + far, span_y + far, -0.02), uv_period=[[4, 4]], flags=[[0, GROUND]]))
+    edge = SIDEWALK_EDGE
+    town.add(pick("road"), quads(*_horizontal(-edge, -edge, span_x + edge, span_y + edge, 0.0), uv_period=[[6, 6]], flags=[[0, ROAD]]))
+    blocks = np.stack(np.meshgrid(np.arange(layout.nx), np.arange(layout.ny), indexing="ij"), -1).reshape(-1, 2) * layout.pitch
+    inner = SIDEWALK_EDGE - ROAD_HALF_WIDTH
+    for lo, z, category, kind in ((blocks + ROAD_HALF_WIDTH, 0.03, "ground", GROUND), (blocks + SIDEWALK_EDGE, 0.05, "grass", GROUND)):
+        size = layout.block + 2 * inner if category == "ground" else layout.block
+        origin = np.concatenate([lo, np.full((len(lo), 1), z)], axis=1)
+        town.add(pick(category), quads(origin, [[size, 0, 0]], [[0, size, 0]], uv_period=[[2.5, 2.5]], flags=[[0, kind]]))
+    town.add("paint/0", _road_markings(town.layout))
+
+
+def _road_markings(layout: TownLayout) -> np.ndarray:
+    """Dashed centre lines: 3 m dashes every 6 m, clear of the junctions."""
+    junctions = layout.junctions()
+    origins, edges_u, edges_v = [], [], []
+    for start, end in layout.streets():
+        a, b = junctions[start], junctions[end]
+        direction = (b - a) / np.linalg.norm(b - a)
+        offsets = np.arange(SIDEWALK_EDGE + 1.0, np.linalg.norm(b - a) - SIDEWALK_EDGE - 3.0, 6.0)
+        side = np.array([-direction[1], direction[0]]) * 0.075
+        starts = a + offsets[:, None] * direction - side
+        origins.append(np.concatenate([starts, np.full((len(starts), 1), 0.01)], axis=1))
+        edges_u.append(np.tile(np.append(direction * 3.0, 0), (len(starts), 1)))
+        edges_v.append(np.tile(np.append(side * 2, 0), (len(starts), 1)))
+    return quads(np.concatenate(origins), np.concatenate(edges_u), np.concatenate(edges_v), flags=[[0, ROAD]])
+
+
+def _positions_along(a: np.ndarray, b: np.ndarray, spacing: tuple[float, float], offset: float, rng) -> tuple[np.ndarray, float]:
+    """Points at random spacing along the street a -> b, `offset` metres to its left, clear of junctions."""
+    length = float(np.linalg.norm(b - a))
+    direction = (b - a) / length
+    steps = rng.uniform(*spacing, size=int(length / spacing[0]) + 1)
+    s = SIDEWALK_EDGE + 2.0 + np.cumsum(steps) - steps[0]
+    s = s[s < length - SIDEWALK_EDGE - 2.0]
+    left = np.array([-direction[1], direction[0]])
+    return a + s[:, None] * direction + offset * left, float(np.arctan2(direction[1], direction[0]))
+
+
+def _add_street_furniture(town: Town, ends: np.ndarray, rng, pick) -> None:
+    a, b = ends
+    trees, _ = _positions_along(a, b, (9.0, 16.0), SIDEWALK_EDGE - 1.0, rng)
+    _add_trees(town, trees, rng, pick)
+    lamps, _ = _positions_along(a, b, (18.0, 24.0), -(SIDEWALK_EDGE - 1.2), rng)
+    _add_lamps(town, lamps, pick)
+    signs, heading = _positions_along(a, b, (25.0, 60.0), -(SIDEWALK_EDGE - 0.8), rng)
+    _add_signs(town, signs, heading, rng, pick)
+    spots = [_positions_along(a, b, (5.5, 7.0), side * LANE_PARKING, rng) for side in (1, -1)]
+    new = [np.concatenate([xy, np.full((len(xy), 1), yaw)], axis=1) for xy, yaw in spots]
+    town.parking = np.concatenate([town.parking, *new])
+
+
+def _add_boxes(town: Town, wall_material: str, top_material: str | None, center, size, yaw, tint, kind=PLAIN, uv_period=None) -> None:
+    walls, tops = box_faces(center, size, yaw)
+    wall_tint = np.repeat(np.asarray(tint).reshape(-1, 3), 4, axis=0)
+    town.add(wall_material, quads(*walls, uv_period=uv_period, tint=wall_tint, flags=[[0, kind]]))
+    if top_material is not None:
+        town.add(top_material, quads(*tops, tint=tint, flags=[[0, kind]]))
+
+
+def _add_trees(town: Town, xy: np.ndarray, rng, pick) -> None:
+    count = len(xy)
+    if count == 0:
+        return
+    trunk_height = rng.uniform(2.0, 3.0, count)
+    center = np.concatenate([xy, np.zeros((count, 1))], axis=1)
+    _add_boxes(town, pick("bark"), None, center, np.stack([np.full(count, 0.35), np.full(count, 0.35), trunk_height], 1), rng.uniform(0, np.pi, count), np.ones((count, 3)), uv_period=[[1.0, 2.0]])
+    width, height = rng.uniform(3.5, 5.5, count), rng.uniform(4.0, 6.5, count)
+    yaw = rng.uniform(0, np.pi, count)
+    for extra in (0.0, np.pi / 2):  # two crossed billboards per crown
+        direction = np.stack([np.cos(yaw + extra), np.sin(yaw + extra), np.zeros(count)], 1)
+        origin = center - direction * width[:, None] / 2
+        origin[:, 2] = trunk_height - 0.8
+        up = np.zeros((count, 3))
+        up[:, 2] = height
+        tint = rng.uniform(0.8, 1.1, (count, 3))
+        materials = np.array([pick("foliage") for _ in range(count)])
+        for material in np.unique(materials):
+            chosen = materials == material
+            town.add(str(material), quads(origin[chosen], direction[chosen] * width[chosen, None], up[chosen], tint=tint[chosen], flags=[[0, FOLIAGE]]))
+
+
+def _add_lamps(town: Town, xy: np.ndarray, pick) -> None:
+    count = len(xy)
+    if count == 0:
+        return
+    center = np.concatenate([xy, np.zeros((count, 1))], axis=1)
+    grey = np.full((count, 3), 0.45)
+    _add_boxes(town, pick("misc"), None, center, np.tile([0.16, 0.16, 5.0], (count, 1)), np.zeros(count), grey, uv_period=[[1.0, 1.0]])
+    _add_boxes(town, "paint/0", "paint/0", center + [0, 0, 5.0], np.tile([0.6, 0.35, 0.2], (count, 1)), np.zeros(count), np.ones((count, 3)), kind=LAMP)
+    town.lamps = np.concatenate([town.lamps, center + [0, 0, 4.9]])
+
+
+def _add_signs(town: Town, xy: np.ndarray, heading: float, rng, pick) -> None:
+    count = len(xy)
+    if count == 0:
+        return
+    center = np.concatenate([xy, np.zeros((count, 1))], axis=1)
+    _add_boxes(town, pick("misc"), None, center, np.tile([0.08, 0.08, 2.4], (count, 1)), np.zeros(count), np.full((count, 3), 0.5), uv_period=[[1.0, 1.0]])
+    across = np.array([-np.sin(heading), np.cos(heading), 0.0])  # the sign faces along the street
+    size = rng.uniform(0.7, 1.1, count)
+    origin = center - across * size[:, None] / 2
+    origin[:, 2] = 2.4
+    up = np.zeros((count, 3))
+    up[:, 2] = size
+    town.add(pick("sign"), quads(origin, across * size[:, None], up))
+
+
+def _add_block(town: Town, corner: np.ndarray, block: float, rng, pick) -> None:
+    """Buildings along the four sides of the block whose south-west corner is `corner` (2,)."""
+    c = np.asarray(corner, dtype=np.float64)
+    sides = [  # (start, direction along the side, inward normal): counter-clockwise
+        (c, np.array([1.0, 0]), np.array([0, 1.0])),
+        (c + [block, 0], np.array([0, 1.0]), np.array([-1.0, 0])),
+        (c + [block, block], np.array([-1.0, 0]), np.array([0, -1.0])),
+        (c + [0, block], np.array([0, -1.0]), np.array([1.0, 0])),
+    ]
+    for start, along, inward in sides:
+        s = 0.0
+        while s < block - 6.0:
+            width = min(rng.uniform(8.0, 16.0), block - s)
+            if rng.random() > 0.12:  # the rest stay empty lots
+                _add_building(town, start + along * s + inward * rng.uniform(0, 1.5), along, inward, width, rng, pick)
+            s += width + (rng.uniform(0.5, 2.0) if rng.random() < 0.3 else 0.0)
+
+
+def _add_building(town: Town, front_left: np.ndarray, along: np.ndarray, inward: np.ndarray, width: float, rng, pick) -> None:
+    depth = rng.uniform(8.0, 13.0)
+    floors = int(rng.integers(2, 7))
+    height = floors * FLOOR_HEIGHT + rng.uniform(0.3, 1.0)
+    center = np.append(front_left + along * width / 2 + inward * depth / 2, 0.0)
+    yaw = np.arctan2(along[1], along[0])
+    tint = rng.uniform(0.8, 1.1, 3)
+    _add_boxes(town, pick("facade"), pick("roof"), center[None], [[width, depth, height]], [yaw], tint, uv_period=[[4.0, 4.0]])
+    # The front wall looks at the street (-inward); openings sit 4 cm in front of it.
+    origin = np.append(front_left - inward * 0.04, 0.0)
+    _add_openings(town, origin, np.append(along, 0.0), width, floors, rng, pick)
+
+
+def _add_openings(town: Town, origin: np.ndarray, along: np.ndarray, width: float, floors: int, rng, pick) -> None:
+    """Windows on the upper floors, a door and a shopfront or windows on the ground floor."""
+    columns = max(1, int(width // 3.0))
+    spacing = width / columns
+    col, floor = np.meshgrid(np.arange(columns), np.arange(1, floors), indexing="ij")
+    col, floor = col.ravel(), floor.ravel()
+    window_w, window_h = rng.uniform(1.0, 1.6), rng.uniform(1.3, 1.8)
+    up = np.array([0, 0, 1.0])
+    starts = origin + along * ((col[:, None] + 0.5) * spacing - window_w / 2) + up * (floor[:, None] * FLOOR_HEIGHT + 0.9)
+    lit = rng.random(len(starts))
+    flags = np.stack([lit, np.full(len(lit), GLASS)], 1)
+    town.add(pick("window"), quads(starts, np.tile(along * window_w, (len(starts), 1)), np.tile(up * window_h, (len(starts), 1)), flags=flags))
+    door_at = rng.uniform(0.3, max(0.4, width - 1.5))
+    town.add(pick("door"), quads(origin + along * door_at, along * 1.1, up * 2.2))
+    if width > 6.0 and rng.random() < 0.45:
+        shop_start = door_at + 1.6 if door_at < width / 2 else 0.4
+        shop_width = min(width * 0.55, width - shop_start - 0.3)
+        if shop_width > 1.5:
+            town.add(pick("shopfront"), quads(origin + along * shop_start + up * 0.4, along * shop_width, up * 2.3, flags=[[rng.random(), GLASS]]))
+
+
+def parked_cars(town: Town, rng: np.random.Generator, occupancy: float, texture_counts: dict[str, int]) -> dict[str, np.ndarray]:
+    """Car boxes on a random `occupancy` fraction of the parking spots: what moves between traversals."""
+    spots = town.parking[rng.random(len(town.parking)) < occupancy]
+    count = len(spots)
+    if count == 0:
+        return {}
+    cars = Town(layout=town.layout)
+    yaw = spots[:, 2] + np.where(rng.random(count) < 0.5, 0.0, np.pi)
+    body_center = np.concatenate([spots[:, :2], np.full((count, 1), 0.3)], axis=1)
+    paint = rng.uniform(0.15, 1.0, (count, 3))
+    body_material = f"misc/{rng.integers(texture_counts['misc'])}"
+    _add_boxes(cars, body_material, body_material, body_center, np.tile([4.3, 1.8, 0.8], (count, 1)), yaw, paint, uv_period=[[4.3, 1.0]])
+    cabin_material = f"window/{rng.integers(texture_counts['window'])}"
+    offset = np.stack([np.cos(yaw), np.sin(yaw), np.zeros(count)], 1) * -0.3
+    _add_boxes(cars, cabin_material, body_material, body_center + offset + [0, 0, 0.8], np.tile([2.3, 1.6, 0.6], (count, 1)), yaw, paint * 0.6 + 0.2, uv_period=[[1.2, 0.6]])
+    return cars.vertices()
