@@ -119,3 +119,15 @@ def test_map_and_localize_commands(tmp_path, rng, capsys):
                  "--matches", str(paths["matches"]), "--out", str(tmp_path / "poses.txt")]) == 0
     assert "localized 2/2 queries" in capsys.readouterr().out
     assert sorted(read_poses(tmp_path / "poses.txt")) == sorted(QUERIES)
+
+
+def test_matches_from_other_query_features_are_refused(mapped, tmp_path, rng):
+    scene, paths = mapped
+    with H5Writer(paths["features"]) as writer:
+        writer.add("few.jpg", features_entry(rng.uniform(0, 400, (5, 2))))
+    with H5Writer(paths["matches"]) as writer:  # 400 entries: made for another extraction of few.jpg
+        writer.add(names_to_pair("few.jpg", DB[0]), scene.matches_entry(0.0, rng))
+    write_cameras(paths["queries"], {"few.jpg": CAMERA})
+    write_pairs(paths["query_pairs"], [("few.jpg", DB[0])])
+    with pytest.raises(LocalizationError, match="few.jpg: a match refers to query keypoint"):
+        _localize(paths, tmp_path / "poses.txt")

@@ -94,6 +94,11 @@ def localize_query(
     """
     start = time.perf_counter()
     query_idx, point_idx = lift_matches(model, db_matches)
+    if len(query_idx) and query_idx.max() >= len(keypoints):
+        raise LocalizationError(
+            f"{name}: a match refers to query keypoint {query_idx.max()} but the query has {len(keypoints)}; "
+            "match with the same features file that is given to localize"
+        )
     counts = dict(name=name, num_db_images=len(db_matches), num_matches=len(query_idx))
     pose = colmap.estimate_absolute_pose(
         keypoints[query_idx],
