@@ -56,9 +56,12 @@ def projection_matrix(K: np.ndarray, width: int, height: int, near: float, far: 
 
 
 class GLRenderer:
-    """Offscreen renderer of width x height views; one per process and image size."""
+    """Offscreen renderer of width x height views; one per process and image size.
 
-    def __init__(self, width: int, height: int, near: float = 0.1, far: float = 1000.0) -> None:
+    lod_bias: mipmap level offset of every texture lookup (negative = sharper, more aliasing).
+    """
+
+    def __init__(self, width: int, height: int, near: float = 0.1, far: float = 1000.0, lod_bias: float = -1.0) -> None:
         try:
             self.ctx = moderngl.create_standalone_context(backend="egl")
         except Exception as err:  # moderngl raises bare Exceptions for missing EGL/Mesa
@@ -67,6 +70,7 @@ class GLRenderer:
                 "(e.g. apt-get install libegl1 libgl1-mesa-dri) or run on a machine with a GPU driver."
             ) from None
         self.width, self.height, self.near, self.far = width, height, near, far
+        self.lod_bias = lod_bias
         self.scene_program = self.ctx.program(vertex_shader=SCENE_VERTEX, fragment_shader=SCENE_FRAGMENT)
         self.sky_program = self.ctx.program(vertex_shader=SKY_VERTEX, fragment_shader=SKY_FRAGMENT)
         quad = np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype="f4")
@@ -120,7 +124,7 @@ class GLRenderer:
     def _set_common(self, program: moderngl.Program, R, t, K, uniforms: dict[str, object]) -> None:
         # GLSL matrices are column-major: the bytes of M.T (row-major) are M's columns.
         matrices = {"u_R": np.asarray(R), "u_K_inv": np.linalg.inv(K)}
-        values = {"u_t": tuple(float(v) for v in t), "u_size": (float(self.width), float(self.height)), **uniforms}
+        values = {"u_t": tuple(float(v) for v in t), "u_size": (float(self.width), float(self.height)), "u_lod_bias": self.lod_bias, **uniforms}
         for name, matrix in matrices.items():
             if name in program:
                 program[name].write(matrix.astype("f4").T.copy().tobytes())

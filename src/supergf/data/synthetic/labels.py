@@ -119,3 +119,40 @@ def read_overlaps(path: str | os.PathLike) -> Overlaps:
             db_index=data["db_index"],
             overlap=data["overlap"],
         )
+
+
+def transfer_points(
+    points: np.ndarray,
+    depth0: np.ndarray,
+    K0: np.ndarray,
+    pose0: tuple[np.ndarray, np.ndarray],
+    depth1: np.ndarray,
+    K1: np.ndarray,
+    pose1: tuple[np.ndarray, np.ndarray],
+    *,
+    relative_tolerance: float = 0.03,
+    absolute_tolerance: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where pixels of image 0 land in image 1: the ground truth of a correspondence.
+
+    points: (N, 2) pixels of image 0 (centres at integers); depth0, depth1: z-depth maps (0 = sky);
+    poses (R, t) world-to-camera. Returns the pixels (N, 2) in image 1 and a (N,) bool mask of the
+    points that have a surface, land inside image 1 and are not occluded there (depth agreement as
+    in fov_overlap). The depth of each point is read at its nearest pixel.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    h0, w0 = depth0.shape
+    col = np.clip(np.round(points[:, 0]).astype(int), 0, w0 - 1)
+    row = np.clip(np.round(points[:, 1]).astype(int), 0, h0 - 1)
+    z0 = depth0[row, col].astype(np.float64)
+    rays = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ np.linalg.inv(K0).T
+    world = (rays * z0[:, None] - pose0[1]) @ pose0[0]
+    cam1 = world @ pose1[0].T + pose1[1]
+    z1 = cam1[:, 2]
+    pixels = (cam1 @ K1.T)[:, :2] / np.maximum(z1, 1e-9)[:, None]
+    h1, w1 = depth1.shape
+    c1, r1 = np.round(pixels[:, 0]).astype(int), np.round(pixels[:, 1]).astype(int)
+    inside = (z0 > 0) & (z1 > 1e-6) & (c1 >= 0) & (c1 < w1) & (r1 >= 0) & (r1 < h1)
+    seen = depth1[np.clip(r1, 0, h1 - 1), np.clip(c1, 0, w1 - 1)]
+    visible = inside & (seen > 0) & (np.abs(seen - z1) < relative_tolerance * z1 + absolute_tolerance)
+    return pixels, visible

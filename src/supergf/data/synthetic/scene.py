@@ -62,15 +62,19 @@ class Town:
 
 
 def build_town(layout: TownLayout, texture_counts: dict[str, int], rng: np.random.Generator) -> Town:
-    """The static town of `layout`; texture_counts gives how many textures each category has."""
+    """The static town of `layout`; texture_counts gives how many textures each category has.
+
+    A ring of blocks surrounds the street grid, so that every street has buildings on both sides.
+    """
     town = Town(layout=layout)
     pick = lambda category: f"{category}/{rng.integers(texture_counts[category])}"  # noqa: E731
-    _add_ground(town, pick)
+    i, j = np.meshgrid(np.arange(-1, layout.nx + 1), np.arange(-1, layout.ny + 1), indexing="ij")
+    blocks = np.stack([i.ravel(), j.ravel()], axis=1) * layout.pitch + SIDEWALK_EDGE
+    _add_ground(town, blocks, pick)
     for start, end in layout.streets():
         _add_street_furniture(town, layout.junctions()[[start, end]], rng, pick)
-    for i in range(layout.nx):
-        for j in range(layout.ny):
-            _add_block(town, np.array([i, j]) * layout.pitch + SIDEWALK_EDGE, layout.block, rng, pick)
+    for corner in blocks:
+        _add_block(town, corner, layout.block, rng, pick)
     return town
 
 
@@ -78,19 +82,20 @@ def _horizontal(x0: float, y0: float, x1: float, y1: float, z: float) -> tuple[n
     return np.array([[x0, y0, z]]), np.array([[x1 - x0, 0, 0]]), np.array([[0, y1 - y0, 0]])
 
 
-def _add_ground(town: Town, pick) -> None:
-    layout = town.layout
+def _add_ground(town: Town, blocks: np.ndarray, pick) -> None:
+    """Grass to the horizon, asphalt between the blocks, a sidewalk and a lawn in each block.
+
+    blocks: (B, 2) south-west corners of the blocks' building land.
+    """
     far = 400.0
-    span_x, span_y = layout.nx * layout.pitch, layout.ny * layout.pitch
-    town.add(pick("grass"), quads(*_horizontal(-far, -far, span_x + far, span_y + far, -0.02), uv_period=[[4, 4]], flags=[[0, GROUND]]))
-    edge = SIDEWALK_EDGE
-    town.add(pick("road"), quads(*_horizontal(-edge, -edge, span_x + edge, span_y + edge, 0.0), uv_period=[[6, 6]], flags=[[0, ROAD]]))
-    blocks = np.stack(np.meshgrid(np.arange(layout.nx), np.arange(layout.ny), indexing="ij"), -1).reshape(-1, 2) * layout.pitch
-    inner = SIDEWALK_EDGE - ROAD_HALF_WIDTH
-    for lo, z, category, kind in ((blocks + ROAD_HALF_WIDTH, 0.03, "ground", GROUND), (blocks + SIDEWALK_EDGE, 0.05, "grass", GROUND)):
-        size = layout.block + 2 * inner if category == "ground" else layout.block
-        origin = np.concatenate([lo, np.full((len(lo), 1), z)], axis=1)
-        town.add(pick(category), quads(origin, [[size, 0, 0]], [[0, size, 0]], uv_period=[[2.5, 2.5]], flags=[[0, kind]]))
+    lo, hi = blocks.min(axis=0) - SIDEWALK_EDGE, blocks.max(axis=0) + town.layout.block + SIDEWALK_EDGE
+    town.add(pick("grass"), quads(*_horizontal(lo[0] - far, lo[1] - far, hi[0] + far, hi[1] + far, -0.02), uv_period=[[4, 4]], flags=[[0, GROUND]]))
+    town.add(pick("road"), quads(*_horizontal(lo[0], lo[1], hi[0], hi[1], 0.0), uv_period=[[6, 6]], flags=[[0, ROAD]]))
+    sidewalk = SIDEWALK_EDGE - ROAD_HALF_WIDTH
+    for corner, margin, z, category in ((blocks - sidewalk, sidewalk, 0.03, "ground"), (blocks, 0.0, 0.05, "grass")):
+        size = town.layout.block + 2 * margin
+        origin = np.concatenate([corner, np.full((len(corner), 1), z)], axis=1)
+        town.add(pick(category), quads(origin, [[size, 0, 0]], [[0, size, 0]], uv_period=[[2.5, 2.5]], flags=[[0, GROUND]]))
     town.add("paint/0", _road_markings(town.layout))
 
 
@@ -215,7 +220,7 @@ def _add_building(town: Town, front_left: np.ndarray, along: np.ndarray, inward:
     center = np.append(front_left + along * width / 2 + inward * depth / 2, 0.0)
     yaw = np.arctan2(along[1], along[0])
     tint = rng.uniform(0.8, 1.1, 3)
-    _add_boxes(town, pick("facade"), pick("roof"), center[None], [[width, depth, height]], [yaw], tint, uv_period=[[4.0, 4.0]])
+    _add_boxes(town, pick("facade"), pick("roof"), center[None], [[width, depth, height]], [yaw], tint, uv_period=[[3.0, 3.0]])
     # The front wall looks at the street (-inward); openings sit 4 cm in front of it.
     origin = np.append(front_left - inward * 0.04, 0.0)
     _add_openings(town, origin, np.append(along, 0.0), width, floors, rng, pick)
@@ -223,7 +228,7 @@ def _add_building(town: Town, front_left: np.ndarray, along: np.ndarray, inward:
 
 def _add_openings(town: Town, origin: np.ndarray, along: np.ndarray, width: float, floors: int, rng, pick) -> None:
     """Windows on the upper floors, a door and a shopfront or windows on the ground floor."""
-    columns = max(1, int(width // 3.0))
+    columns = max(1, int(width // 2.5))
     spacing = width / columns
     col, floor = np.meshgrid(np.arange(columns), np.arange(1, floors), indexing="ij")
     col, floor = col.ravel(), floor.ravel()

@@ -64,6 +64,7 @@ SCENE_FRAGMENT = """
 #version 330
 #define MAX_LAMPS 16
 uniform sampler2D u_texture;
+uniform float u_lod_bias;
 uniform mat3 u_R;
 uniform vec3 u_t;
 uniform vec3 u_ambient;
@@ -91,7 +92,8 @@ layout(location = 0) out vec4 f_color;
 layout(location = 1) out float f_depth;
 
 void main() {
-    vec4 texel = texture(u_texture, v_uv);
+    // A negative LOD bias keeps detail that isotropic mipmapping blurs away at grazing angles.
+    vec4 texel = texture(u_texture, v_uv, u_lod_bias);
     if (texel.a < 0.5) discard;
     int kind = int(v_flags.y + 0.5);
     vec3 albedo = texel.rgb * v_tint;

@@ -13,6 +13,8 @@ from supergf.errors import SupergfError
 
 CATEGORIES = ("facade", "window", "door", "shopfront", "roof", "ground", "road", "grass", "foliage", "bark", "sign", "misc")
 PROCEDURAL_SIZE = 256
+MIN_CONTRAST = 35.0  # grey-level std below which a photo is stretched (at most MAX_STRETCH times)
+MAX_STRETCH = 3.0
 
 
 class TextureError(SupergfError):
@@ -22,7 +24,7 @@ class TextureError(SupergfError):
 TextureLibrary = dict[str, list[np.ndarray]]  # category -> RGBA uint8 (H, W, 4) images
 
 
-def load_textures(textures_dir: Path | None, rng: np.random.Generator, per_category: int = 6) -> TextureLibrary:
+def load_textures(textures_dir: Path | None, rng: np.random.Generator, per_category: int = 8) -> TextureLibrary:
     """Up to `per_category` textures of each category, picked by `rng`; procedural when `textures_dir` is None.
 
     Tree billboards need alpha, so only foliage photos with a mask are used.
@@ -63,7 +65,22 @@ def _read_texture(textures_dir: Path, row: dict[str, str]) -> np.ndarray:
         if mask is None or mask.shape != alpha.shape:
             raise TextureError(f"{textures_dir / row['alpha_mask']}: missing or not the size of {path}")
         alpha = mask
-    return np.dstack([bgr[..., ::-1], alpha])
+    return np.dstack([_stretch_contrast(bgr[..., ::-1], alpha > 127), alpha])
+
+
+def _stretch_contrast(rgb: np.ndarray, opaque: np.ndarray) -> np.ndarray:
+    """Scale deviations from the mean colour so that the grey std reaches MIN_CONTRAST.
+
+    Game textures are authored for strong in-engine lighting; under this renderer's plain
+    Lambert shading many look flat, which starves keypoint detectors.
+    """
+    pixels = rgb[opaque].astype(np.float32)
+    if len(pixels) == 0:
+        return rgb
+    std = float(pixels.mean(axis=1).std())
+    gain = np.clip(MIN_CONTRAST / max(std, 1e-3), 1.0, MAX_STRETCH)
+    mean = pixels.mean(axis=0)
+    return np.clip(mean + (rgb.astype(np.float32) - mean) * gain, 0, 255).astype(np.uint8)
 
 
 def _noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:

@@ -64,8 +64,8 @@ class Motion:
     tilt_jitter_deg: float
 
 
-CAR_LANE = Motion(offset=(1.8, 2.2), height=(1.55, 1.6), heading_jitter_deg=2.0, tilt_jitter_deg=0.5)
-QUERY_CAR = Motion(offset=(-2.5, 3.0), height=(1.4, 1.7), heading_jitter_deg=12.0, tilt_jitter_deg=2.0)
+CAR_LANE = Motion(offset=(1.1, 1.5), height=(1.55, 1.6), heading_jitter_deg=2.0, tilt_jitter_deg=0.5)
+QUERY_CAR = Motion(offset=(-2.0, 2.0), height=(1.4, 1.7), heading_jitter_deg=12.0, tilt_jitter_deg=2.0)
 WALKER = Motion(offset=(4.8, 6.0), height=(1.6, 1.8), heading_jitter_deg=20.0, tilt_jitter_deg=3.0)
 
 
