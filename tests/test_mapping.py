@@ -69,3 +69,17 @@ def test_missing_camera_names_the_file(tmp_path, rng):
     paths["cameras"].write_text(paths["cameras"].read_text().splitlines()[0] + "\n")
     with pytest.raises(LocalizationError, match="cameras.txt: no camera for 2"):
         _map(paths, tmp_path / "model", db_poses_path=paths["db_poses"])
+
+
+def test_covisible_pairs_from_poses():
+    from _localization_scene import look_at
+
+    from supergf.localization.pipeline import covisible_pairs
+
+    target = np.array([0.0, 0.0, 10.0])
+    poses = {f"c{i}": look_at(np.array([float(x), 0.0, 0.0]), target) for i, x in enumerate([0, 1, 3, 7])}
+    poses["back"] = look_at(np.array([0.5, 0.0, 0.0]), np.array([0.5, 0.0, -10.0]))  # faces away
+    assert covisible_pairs(poses, num_neighbours=1) == [("c0", "c1"), ("c1", "c2"), ("c2", "c3")]
+    all_pairs = covisible_pairs(poses, num_neighbours=10)
+    assert len(all_pairs) == 6 and not any("back" in pair for pair in all_pairs)
+    assert covisible_pairs({"only": poses["c0"]}) == []
