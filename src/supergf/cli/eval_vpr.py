@@ -16,6 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--queries", help="folder of query images (vpr-folder, nordland)")
     parser.add_argument("--format", choices=FORMATS, help="dataset layout (default: detected, or vpr-folder)")
     parser.add_argument("--global", dest="global_preset", required=True, help="global-descriptor preset")
+    parser.add_argument("--global-weights", help="a .safetensors file for --global (default: its trained weights)")
     parser.add_argument("--positive-dist", type=float, help="metres within which a database image is correct")
     parser.add_argument("--rerank", type=int, help="also re-rank each query's top N by homography inliers")
     parser.add_argument("--matcher", default="nn-mutual", choices=MATCHERS, help="matcher of the re-ranking")
@@ -34,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
         dataset,
         args.out,
         global_preset=args.global_preset,
+        global_weights=args.global_weights,
         positive_dist=args.positive_dist,
         rerank_top=args.rerank,
         matcher=args.matcher,

@@ -104,6 +104,7 @@ def evaluate_vpr(
     out_dir: str | os.PathLike,
     *,
     global_preset: str,
+    global_weights: str | os.PathLike | None = None,
     positive_dist: float | None = None,
     rerank_top: int | None = None,
     matcher: str = "nn-mutual",
@@ -117,6 +118,7 @@ def evaluate_vpr(
 
     Writes into out_dir: features.h5, global.h5, pairs.txt (and matches.h5, reranked.txt),
     recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
+    global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
     resize_max: longer image side for the frontend (default: the preset's, 640 as in the paper).
     """
     from supergf.features.extract import extract_features
@@ -142,9 +144,10 @@ def evaluate_vpr(
         frontend=preset.frontend,
         image_list=_write_list(out_dir / "images.txt", query_names + db_names),
         max_keypoints=max_keypoints,
-        resize_max=resize_max or max(preset.resolution),
+        resize_max=resize_max,
         global_preset=global_preset,
         global_out=global_path,
+        global_weights=global_weights,
         allow_untrained=allow_untrained,
     )
     seconds["extract"] = time.perf_counter() - start
@@ -162,6 +165,7 @@ def evaluate_vpr(
         results["two-stage"] = recall_at_k(ranked_indices(reranked, query_names, db_names, depth), positives, ks)
     info = {
         "preset": global_preset,
+        "global_weights": str(global_weights) if global_weights else None,
         "matcher": matcher if rerank_top else None,
         "rerank_top": rerank_top,
         "positive_dist": positive_dist,
