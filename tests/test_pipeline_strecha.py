@@ -45,11 +45,13 @@ def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool,
     write_cameras(tmp_path / "cameras.txt", {n: cameras[n] for n in DATABASE})
     write_cameras(tmp_path / "query-cameras.txt", {n: cameras[n] for n in QUERIES})
     write_poses(tmp_path / "db-poses.txt", {n: poses[n] for n in DATABASE})
+    queries_dir = _link_images(strecha_dir / "images", tmp_path / "queries", QUERIES)
+    (queries_dir / "broken.jpg").write_bytes(b"not a JPEG")  # an unreadable photo among the new ones
     poses_path = run_pipeline(
         db_dir=_link_images(strecha_dir / "images", tmp_path / "db", DATABASE),
         db_poses_path=tmp_path / "db-poses.txt",
         cameras_path=tmp_path / "cameras.txt",
-        queries_dir=_link_images(strecha_dir / "images", tmp_path / "queries", QUERIES),
+        queries_dir=queries_dir,
         query_cameras_path=tmp_path / "query-cameras.txt" if with_query_cameras else None,
         out_dir=tmp_path / "out",
         resize_max=1024,
@@ -61,8 +63,10 @@ def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool,
     return result, {record["name"]: record for record in log}, poses_path
 
 
-def _assert_localized(result: dict) -> None:
+def _assert_localized(result: dict, log: dict, poses_path: Path) -> None:
     assert result["num_localized"] == len(QUERIES)
+    assert log["broken.jpg"]["status"] == "failed" and log["broken.jpg"]["reason"].startswith("unreadable image")
+    assert "broken.jpg" not in read_poses(poses_path)
     for name, error in result["errors"].items():
         assert error["position"] < 0.25 and error["rotation_deg"] < 2.0, name
     assert result["recall"]["0.25m,2deg"] == 1.0
@@ -77,8 +81,8 @@ def sift_run(strecha_dir, tmp_path_factory):
 
 
 def test_sift_pipeline_localizes_held_out_images(sift_run):
-    result, log, _ = sift_run
-    _assert_localized(result)
+    result, log, poses_path = sift_run
+    _assert_localized(result, log, poses_path)
     assert all(log[n]["num_db_images"] == len(DATABASE) for n in QUERIES)  # exhaustive: no --global given
 
 
@@ -97,8 +101,8 @@ def test_localizer_gives_the_pose_of_the_localize_stage(sift_run, strecha_dir):
 
 @pytest.mark.slow
 def test_sift_pipeline_without_query_intrinsics(strecha_dir, tmp_path):
-    result, log, _ = _strecha_run(strecha_dir, tmp_path, with_query_cameras=False, **SIFT)
-    _assert_localized(result)
+    result, log, poses_path = _strecha_run(strecha_dir, tmp_path, with_query_cameras=False, **SIFT)
+    _assert_localized(result, log, poses_path)
     for name in QUERIES:  # the focal length estimated from a 1.2 x 3072 px guess; GT is 2759.5 px
         assert abs(log[name]["camera"][3] - 2759.48) / 2759.48 < 0.02
 
@@ -106,5 +110,7 @@ def test_sift_pipeline_without_query_intrinsics(strecha_dir, tmp_path):
 @pytest.mark.slow  # about 2 min of CPU for LighterGlue on 52 pairs, several minutes on a shared machine
 @pytest.mark.skipif(_xfeat_available() is not None, reason=f"SKIPPED LOUDLY: {_xfeat_available()}")
 def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_path):
-    result, _, _ = _strecha_run(strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue")
-    _assert_localized(result)
+    result, log, poses_path = _strecha_run(
+        strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue"
+    )
+    _assert_localized(result, log, poses_path)

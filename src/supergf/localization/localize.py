@@ -194,6 +194,19 @@ def _retrieved_per_query(pairs: list[tuple[str, str]], names: list[str]) -> dict
     return retrieved
 
 
+def unreadable_query(name: str, reason: str) -> QueryResult:
+    """The result of a query whose image could not be read."""
+    return QueryResult(name=name, status="failed", reason=f"unreadable image: {reason}",
+                       num_db_images=0, num_matches=0, num_inliers=0, time_s=0.0)
+
+
+def append_results(results: list[QueryResult], out_path: str | os.PathLike) -> Path:
+    """Add the log lines of queries that never reached localization (their poses stay absent)."""
+    with open(log_path_for(out_path), "a") as log:
+        log.write("".join(r.log_line() + "\n" for r in results))
+    return Path(out_path)
+
+
 def write_results(results: list[QueryResult], out_path: str | os.PathLike) -> Path:
     """Poses of the successful queries to out_path, every query's log line next to it."""
     out_path = Path(out_path)

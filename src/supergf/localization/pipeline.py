@@ -20,7 +20,7 @@ from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import read_cameras, read_poses, write_cameras, write_pairs
 from supergf.localization.inputs import LocalizationError
-from supergf.localization.localize import guess_camera, localize
+from supergf.localization.localize import append_results, guess_camera, localize, unreadable_query
 from supergf.localization.mapping import build_map
 
 log = logging.getLogger(__name__)
@@ -69,7 +69,8 @@ def run_pipeline(
     progress: bool = False,
 ) -> Path:
     """Localize every image of `queries_dir` in the area mapped by the images of `db_dir`; returns
-    `out_dir/poses.txt` (failed queries are absent; `out_dir/poses.log.jsonl` says why).
+    `out_dir/poses.txt` (failed queries, unreadable ones included, are absent;
+    `out_dir/poses.log.jsonl` says why).
 
     db_poses_path:      world-to-camera poses of the database images (they name the images used).
     cameras_path:       intrinsics of the database images.
@@ -124,7 +125,7 @@ def run_pipeline(
     match_features(query_pairs, out / "features-query.h5", out / "matches-query.h5", matcher=matcher,
                    features_db_path=out / "features-db.h5", progress=progress)
     queries_path, estimate_focal = _query_cameras(query_cameras_path, out, query_names)
-    return localize(
+    poses_path = localize(
         model_dir=model_dir,
         queries_path=queries_path,
         features_path=out / "features-query.h5",
@@ -133,6 +134,7 @@ def run_pipeline(
         out_path=out / "poses.txt",
         estimate_focal=estimate_focal,
     )
+    return append_results([unreadable_query(n, r) for n, r in query_extract.failed.items()], poses_path)
 
 
 def _write_list(path: Path, names: list[str]) -> Path:
