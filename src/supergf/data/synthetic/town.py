@@ -187,11 +187,14 @@ def _render_all(spec: Preset, out_dir: Path, settings: dict, seed: int) -> dict[
             renderer.set_dynamic(parked_cars(town, rng, occupancy=0.5, texture_counts=texture_counts))
             shots = [s for s in database + queries if s.traversal == traversal]
             condition = get_condition(traversal.split("_", 1)[1])
-            with ThreadPoolExecutor(max_workers=2) as writers:
+            with ThreadPoolExecutor(max_workers=2) as writers:  # JPEG and zlib release the GIL
+                pending = []
                 for shot in tqdm(shots, desc=traversal, unit="img", leave=False):
                     image, depth = renderer.render(shot.R, shot.t, K, condition, rng)
-                    writers.submit(_save_view, out_dir, shot.name, image, depth)
+                    pending.append(writers.submit(_save_view, out_dir, shot.name, image, depth))
                     label_depths[shot.name] = subsample_depth(depth, K, factor)[0]
+                for done in pending:
+                    done.result()  # re-raises a failed write
     finally:
         renderer.release()
     label_K = subsample_depth(np.zeros((1, 1)), K, factor)[1]
