@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 
@@ -21,6 +22,8 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     config = load_config(args.config, args.overrides)
     result = train(config, resume=args.resume, progress=not args.no_progress)
+    if os.environ.get("RANK", "0") != "0":
+        return 0
     print(f"trained {config.preset} in {result.seconds:.0f} s: best validation R@1 {result.best_recall_at_1:.1f}%, "
           f"{result.skipped_steps} non-finite steps skipped -> {result.model_path}")
     return 0

@@ -17,7 +17,7 @@ class TrainingData:
     """Images are numbered database first, then queries.
 
     labels: (Nq, Nd) sparse soft similarity in [0, 1] (FoV overlap, eq. 9's S).
-    train_queries / val_queries: query indices (0-based among queries); train ones have a positive.
+    train_queries / val_queries: query indices (0-based among queries), each with a positive and a negative.
     """
 
     paths: list[Path]
@@ -45,7 +45,7 @@ def open_training_data(config: TrainConfig) -> TrainingData:
 
     if not config.dataset:
         raise SupergfError("the config names no dataset: set dataset=<folder>")
-    dataset = open_dataset(config.dataset, format=config.dataset_format)
+    dataset = open_dataset(config.dataset, format=None if config.dataset_format == "auto" else config.dataset_format)
     labels = sparse.csr_matrix(dataset.soft_labels(), dtype=np.float32)
     if labels.shape != (len(dataset.queries), len(dataset.database)):
         raise SupergfError(
@@ -65,11 +65,16 @@ def open_training_data(config: TrainConfig) -> TrainingData:
 def split_queries(
     *, paths: list[Path], num_db: int, labels: sparse.csr_matrix, val_fraction: float, positive_threshold: float, seed: int
 ) -> TrainingData:
-    """Hold out a seeded random `val_fraction` of the queries that have a positive."""
-    has_positive = np.flatnonzero((labels >= positive_threshold).sum(axis=1).A1 > 0)
-    if len(has_positive) < 2:
-        raise SupergfError(f"only {len(has_positive)} queries have a positive (S >= {positive_threshold}); need >= 2")
-    order = np.random.default_rng(seed).permutation(has_positive)
+    """Hold out a seeded random `val_fraction` of the usable queries: those with a positive
+    (S >= positive_threshold) and at least one negative (S = 0)."""
+    has_positive = (labels >= positive_threshold).sum(axis=1).A1 > 0
+    has_negative = np.diff(labels.indptr) < labels.shape[1]
+    usable = np.flatnonzero(has_positive & has_negative)
+    if len(usable) < 2:
+        raise SupergfError(
+            f"only {len(usable)} queries have both a positive (S >= {positive_threshold}) and a negative (S = 0); need >= 2"
+        )
+    order = np.random.default_rng(seed).permutation(usable)
     num_val = max(1, int(round(val_fraction * len(order))))
     return TrainingData(
         paths=paths,

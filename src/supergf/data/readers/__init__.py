@@ -21,6 +21,7 @@ READERS = {
     "vpr-bench": "supergf.data.readers.vpr_bench:read_vpr_bench",
     "robotcar-seasons": "supergf.data.readers.robotcar_seasons:read_robotcar_seasons",
     "strecha": "supergf.data.readers.strecha:read_strecha",
+    "synthetic": "supergf.data.readers.synthetic:read_synthetic",
 }
 
 
@@ -30,6 +31,7 @@ def detect_format(root: str | os.PathLike) -> str:
     if not root.is_dir():
         raise DatasetFormatError(f"{root}: missing folder; expected a dataset root")
     signatures = [
+        ("synthetic", (root / "manifest.json").is_file() and (root / "overlaps.npz").is_file()),
         ("msls", any((root / split).is_dir() for split in ("train_val", "test")) and bool(_msls_cities(root))),
         ("robotcar-seasons", (root / "intrinsics").is_dir() and (root / "images" / "overcast-reference").is_dir()),
         ("strecha", (root / "gt_dense_cameras").is_dir()),

@@ -1,0 +1,143 @@
+"""The trainer end to end on a tiny rendered town: outputs, exact resume, DDP, non-finite steps,
+feature-cache invalidation. Uses SIFT's dense-SIFT map, so no pretrained weights are needed."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from supergf.data.synthetic import render_town
+from supergf.models.base import GlobalHead
+from supergf.training import trainer
+from supergf.training.config import load_config
+
+PRESET = "supergf-dense-sift-lite"
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory):
+    return render_town("town-tiny", tmp_path_factory.mktemp("town") / "tiny", seed=3)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+def tiny_overrides(town, out_dir, cache_dir, **extra) -> list[str]:
+    values = {"preset": PRESET, "dataset": str(town), "out_dir": str(out_dir), "cache_dir": str(cache_dir),
+              "threads": 1, **extra}
+    return [f"{k}={v}" for k, v in values.items()]
+
+
+def model_tensors(out_dir) -> dict[str, torch.Tensor]:
+    stored = load_file(str(out_dir / "checkpoint.safetensors"))
+    return {k: v for k, v in stored.items() if k.startswith("model.")}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(town, cache_dir, tmp_path_factory):
+    out_dir = tmp_path_factory.mktemp("run")
+    config = load_config("tiny.yaml", tiny_overrides(town, out_dir, cache_dir, epochs=3))
+    return trainer.train(config, progress=False), out_dir
+
+
+def test_outputs_metrics_curves_and_a_loadable_model(uninterrupted):
+    result, out_dir = uninterrupted
+    records = [json.loads(line) for line in result.metrics_path.read_text().splitlines()]
+    assert [r["step"] for r in records if r["kind"] == "step"] == list(range(1, 13))
+    validations = [r for r in records if r["kind"] == "val"]
+    assert [v["epoch"] for v in validations] == [1, 2, 3] and all(0 <= v["R@1"] <= 100 for v in validations)
+    assert all(np.isfinite(r["loss"]) for r in records if r["kind"] == "step")
+    assert result.curves_path.stat().st_size > 1000 and result.skipped_steps == 0
+    head = GlobalHead.from_pretrained(result.model_path)
+    desc = head(torch.rand(2, 128, 15, 20))
+    assert desc.shape == (2, 64) and torch.allclose(desc.norm(dim=1), torch.ones(2), atol=1e-3)
+
+
+def test_training_changes_the_weights(uninterrupted, town, cache_dir):
+    _, out_dir = uninterrupted
+    config = load_config("tiny.yaml", tiny_overrides(town, out_dir, cache_dir))
+    initial = trainer.build_head(config).state_dict()
+    trained = model_tensors(out_dir)
+    assert any(not torch.equal(initial[k], trained["model." + k]) for k in initial)
+
+
+def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, town, cache_dir, tmp_path):
+    _, reference = uninterrupted
+    out_dir = tmp_path / "killed"
+    command = [sys.executable, "-m", "supergf.training", "--config", "tiny.yaml", "--no-progress",
+               *tiny_overrides(town, out_dir, cache_dir, epochs=3)]
+    metrics = out_dir / "metrics.jsonl"
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    # kill in the middle of epoch 2, after the epoch-1 checkpoint
+    while proc.poll() is None and time.monotonic() < deadline:
+        if metrics.exists() and '"step": 6,' in metrics.read_text():
+            break
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    subprocess.run([*command, "--resume"], check=True, capture_output=True)
+    expected, resumed = model_tensors(reference), model_tensors(out_dir)
+    for key in expected:
+        assert torch.equal(expected[key], resumed[key]), key
+    steps = [json.loads(line)["step"] for line in metrics.read_text().splitlines()]
+    assert steps == [json.loads(line)["step"] for line in (reference / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_non_finite_loss_is_skipped_and_counted(town, cache_dir, tmp_path, monkeypatch):
+    real_ap_loss = trainer.ap_loss
+    calls = []
+
+    def poisoned(similarities, labels, bins):
+        calls.append(1)
+        loss = real_ap_loss(similarities, labels, bins=bins)
+        return loss * float("nan") if len(calls) == 3 else loss
+
+    monkeypatch.setattr(trainer, "ap_loss", poisoned)
+    config = load_config("tiny.yaml", tiny_overrides(town, tmp_path, cache_dir, epochs=1))
+    result = trainer.train(config, progress=False)
+    assert result.skipped_steps == 1
+    assert all(torch.isfinite(v).all() for v in model_tensors(tmp_path).values())
+    skipped = [json.loads(line) for line in result.metrics_path.read_text().splitlines() if '"skipped": true' in line]
+    assert [r["step"] for r in skipped] == [3]
+
+
+def test_feature_cache_is_reused_and_invalidated_by_resolution(town, cache_dir, tmp_path, monkeypatch):
+    from supergf.features.sift import SIFT
+
+    calls = []
+    original = SIFT.extract
+    monkeypatch.setattr(SIFT, "extract", lambda self, images, **kw: calls.append(1) or original(self, images, **kw))
+    config = load_config("tiny.yaml", tiny_overrides(town, tmp_path / "a", cache_dir, epochs=1))
+    trainer.train(config, progress=False)
+    assert calls == []  # the module's earlier runs filled this cache
+    other = load_config("tiny.yaml", tiny_overrides(town, tmp_path / "b", cache_dir, epochs=1, resolution="[96, 72]"))
+    trainer.train(other, progress=False)
+    assert len(calls) == 40  # every image again, at the new resolution
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="torchrun with gloo is exercised on Linux")
+def test_torchrun_two_processes_match_one(uninterrupted, town, cache_dir, tmp_path):
+    _, reference = uninterrupted
+    out_dir = tmp_path / "ddp"
+    torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
+    subprocess.run(
+        [torchrun, "--nproc_per_node=2", "--master_port=29533", "-m", "supergf.training", "--config", "tiny.yaml",
+         "--no-progress", *tiny_overrides(town, out_dir, cache_dir, epochs=3)],
+        check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    expected, distributed = model_tensors(reference), model_tensors(out_dir)
+    for key in expected:
+        torch.testing.assert_close(distributed[key], expected[key], atol=2e-3, rtol=0)
