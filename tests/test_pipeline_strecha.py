@@ -15,6 +15,7 @@ from supergf.eval.localization import evaluate_poses, read_strecha_cameras
 from supergf.io.images import read_image
 from supergf.io.text import read_cameras, read_poses, write_cameras, write_poses
 from supergf.localization import Localizer
+from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import log_path_for
 from supergf.localization.pipeline import run_pipeline
 
@@ -114,3 +115,26 @@ def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_p
         strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue"
     )
     _assert_localized(result, log, poses_path)
+
+
+def test_global_retrieval_without_a_preset_is_refused(tmp_path):
+    with pytest.raises(LocalizationError, match="needs --global PRESET"):
+        run_pipeline(db_dir=tmp_path, db_poses_path=tmp_path / "p.txt", cameras_path=tmp_path / "c.txt",
+                     queries_dir=tmp_path, out_dir=tmp_path / "out", retrieval="global")
+    with pytest.raises(LocalizationError, match="unknown retrieval"):
+        run_pipeline(db_dir=tmp_path, db_poses_path=tmp_path / "p.txt", cameras_path=tmp_path / "c.txt",
+                     queries_dir=tmp_path, out_dir=tmp_path / "out", retrieval="random")
+
+
+def test_exhaustive_retrieval_refuses_large_sets(tmp_path, monkeypatch):
+    import supergf.localization.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "MAX_EXHAUSTIVE_PAIRS", 5)
+    write_poses(tmp_path / "db-poses.txt", {f"db{i}.jpg": (np.eye(3), np.zeros(3)) for i in range(3)})
+    queries = tmp_path / "queries"
+    queries.mkdir()
+    for i in range(2):
+        (queries / f"q{i}.jpg").write_bytes(b"")
+    with pytest.raises(LocalizationError, match="2 x 3 pairs; give --global PRESET"):
+        pipeline.run_pipeline(db_dir=tmp_path, db_poses_path=tmp_path / "db-poses.txt",
+                              cameras_path=tmp_path / "c.txt", queries_dir=queries, out_dir=tmp_path / "out")
