@@ -274,14 +274,15 @@ def load_model(model_dir: Path) -> ReferenceModel:
         ],
         dtype=np.int64,
     ).reshape(-1, 3)
+    observations = observations[np.argsort(observations[:, 0], kind="stable")]
     cameras, poses, point3D_index = {}, {}, {}
     for image_id in reconstruction.reg_image_ids():
         image = reconstruction.images[image_id]
         cameras[image.name] = from_pycolmap_camera(image.camera)
         poses[image.name] = _pose(image.cam_from_world())
         index = np.full(image.num_points2D(), -1, dtype=np.int64)
-        mine = observations[observations[:, 0] == image_id]
-        index[mine[:, 1]] = mine[:, 2]
+        first, last = np.searchsorted(observations[:, 0], [image_id, image_id + 1])
+        index[observations[first:last, 1]] = observations[first:last, 2]
         point3D_index[image.name] = index
     return ReferenceModel(cameras=cameras, poses=poses, points3D=points3D, point3D_index=point3D_index)
 
