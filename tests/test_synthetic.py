@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from supergf.cli.main import main as cli_main
-from supergf.data.synthetic import PRESETS, fov_overlap, read_overlaps, render_town, transfer_points
+from supergf.data.synthetic import PRESETS, correct_matches, fov_overlap, read_overlaps, render_town, transfer_points
 from supergf.data.synthetic.conditions import CONDITIONS
 from supergf.data.synthetic.geometry import quads
 from supergf.data.synthetic.gl import GLRenderer
@@ -304,23 +304,20 @@ def view_pairs(textures_dir):
     return K, pairs
 
 
-def correct_matches(frontend, K, pair, condition: str, threshold_px: float = 3.0) -> int:
-    """Mutual-NN matches whose keypoint in the second view lies within threshold_px of where the
-    ground truth (depth transfer with an occlusion test) puts the first view's keypoint."""
+def count_correct(frontend, K, pair, condition: str) -> int:
+    """Mutual-NN matches of the pair under `condition` that the depth ground truth confirms (3 px)."""
     image0, depth0, pose0, seen, pose1 = pair
     image1, depth1 = seen[condition]
     f0, f1 = frontend.extract([image0, image1], max_keypoints=2048)
     matches, _ = nn_match(f0.descriptors, f1.descriptors, mutual=True)
     valid = (matches >= 0).numpy()
-    p0 = f0.keypoints.numpy()[valid]
-    p1 = f1.keypoints.numpy()[matches.numpy()[valid]]
-    landed, visible = transfer_points(p0, depth0, K, pose0, depth1, K, pose1)
-    return int((visible & (np.linalg.norm(landed - p1, axis=1) < threshold_px)).sum())
+    p0, p1 = f0.keypoints.numpy()[valid], f1.keypoints.numpy()[matches.numpy()[valid]]
+    return int(correct_matches(p0, p1, depth0, K, pose0, depth1, K, pose1, threshold_px=3.0).sum())
 
 
 def _ladder(frontend, view_pairs) -> dict[str, list[int]]:
     K, pairs = view_pairs
-    return {c: [correct_matches(frontend, K, pair, c) for pair in pairs] for c in ("day", "dusk", "night")}
+    return {c: [count_correct(frontend, K, pair, c) for pair in pairs] for c in ("day", "dusk", "night")}
 
 
 def test_sift_matches_day_views_and_night_is_much_harder_than_dusk(view_pairs):

@@ -5,7 +5,7 @@ labels for every image, under day, dusk, night, overcast and season conditions.
 nothing is rendered (and no OpenGL context made) until it is called.
 """
 
-from supergf.data.synthetic.labels import Overlaps, fov_overlap, read_overlaps, transfer_points
+from supergf.data.synthetic.labels import Overlaps, correct_matches, fov_overlap, read_overlaps, transfer_points
 from supergf.data.synthetic.town import PRESETS, render_town
 
-__all__ = ["PRESETS", "Overlaps", "fov_overlap", "read_overlaps", "render_town", "transfer_points"]
+__all__ = ["PRESETS", "Overlaps", "correct_matches", "fov_overlap", "read_overlaps", "render_town", "transfer_points"]

@@ -156,3 +156,20 @@ def transfer_points(
     seen = depth1[np.clip(r1, 0, h1 - 1), np.clip(c1, 0, w1 - 1)]
     visible = inside & (seen > 0) & (np.abs(seen - z1) < relative_tolerance * z1 + absolute_tolerance)
     return pixels, visible
+
+
+def correct_matches(
+    points0: np.ndarray,
+    points1: np.ndarray,
+    depth0: np.ndarray,
+    K0: np.ndarray,
+    pose0: tuple[np.ndarray, np.ndarray],
+    depth1: np.ndarray,
+    K1: np.ndarray,
+    pose1: tuple[np.ndarray, np.ndarray],
+    threshold_px: float = 3.0,
+) -> np.ndarray:
+    """(N,) bool: which matches points0[i] <-> points1[i] (both (N, 2) pixels) are right, i.e. the
+    ground truth (transfer_points) puts points0[i] visible and within threshold_px of points1[i]."""
+    landed, visible = transfer_points(points0, depth0, K0, pose0, depth1, K1, pose1)
+    return visible & (np.linalg.norm(landed - np.asarray(points1, dtype=np.float64).reshape(-1, 2), axis=1) < threshold_px)

@@ -19,6 +19,7 @@ class TownRenderer:
     def __init__(self, town: Town, library: TextureLibrary, width: int, height: int) -> None:
         self.town = town
         self.gl = GLRenderer(width, height)
+        self.texture_counts = {category: len(images) for category, images in library.items()}
         library = {**library, "paint": [PAINT]}
         self.textures = {f"{category}/{i}": self.gl.texture(image) for category, images in library.items() for i, image in enumerate(images)}
         self.static = [self.gl.mesh(vertices, self.textures[material]) for material, vertices in town.vertices().items()]

@@ -177,30 +177,35 @@ def _render_all(spec: Preset, out_dir: Path, settings: dict, seed: int) -> dict[
     town = build_town(layout, texture_counts, np.random.default_rng([seed, 2]))
     database, queries = plan_shots(spec, layout, np.random.default_rng([seed, 3]))
     K = intrinsics(width, height)
-    renderer = TownRenderer(town, library, width, height)
-    label_depths: dict[str, np.ndarray] = {}
     factor = max(1, width // LABEL_WIDTH)
+    renderer = TownRenderer(town, library, width, height)
     try:
-        traversals = dict.fromkeys(s.traversal for s in database + queries)
-        for index, traversal in enumerate(traversals):
-            rng = np.random.default_rng([seed, 4, index])
-            renderer.set_dynamic(parked_cars(town, rng, occupancy=0.5, texture_counts=texture_counts))
-            shots = [s for s in database + queries if s.traversal == traversal]
-            condition = get_condition(traversal.split("_", 1)[1])
-            with ThreadPoolExecutor(max_workers=2) as writers:  # JPEG and zlib release the GIL
-                pending = []
-                for shot in tqdm(shots, desc=traversal, unit="img", leave=False):
-                    image, depth = renderer.render(shot.R, shot.t, K, condition, rng)
-                    pending.append(writers.submit(_save_view, out_dir, shot.name, image, depth))
-                    label_depths[shot.name] = subsample_depth(depth, K, factor)[0]
-                for done in pending:
-                    done.result()  # re-raises a failed write
+        label_depths = _render_traversals(renderer, database + queries, K, out_dir, seed=seed, label_factor=factor)
     finally:
         renderer.release()
-    label_K = subsample_depth(np.zeros((1, 1)), K, factor)[1]
     _write_ground_truth(out_dir, database, queries, K, (width, height))
+    label_K = subsample_depth(np.zeros((1, 1)), K, factor)[1]
     write_overlaps(out_dir / "overlaps.npz", compute_overlaps(database, queries, label_depths, label_K))
     return {"database": len(database), "queries": len(queries)}
+
+
+def _render_traversals(renderer: TownRenderer, shots: list[Shot], K: np.ndarray, out_dir: Path, *, seed: int, label_factor: int) -> dict[str, np.ndarray]:
+    """Render and save every shot, traversal by traversal, each with its own parked cars and noise;
+    returns the label-resolution depth of every shot by name."""
+    label_depths: dict[str, np.ndarray] = {}
+    for index, traversal in enumerate(dict.fromkeys(s.traversal for s in shots)):
+        rng = np.random.default_rng([seed, 4, index])
+        renderer.set_dynamic(parked_cars(renderer.town, rng, occupancy=0.5, texture_counts=renderer.texture_counts))
+        condition = get_condition(traversal.split("_", 1)[1])
+        with ThreadPoolExecutor(max_workers=2) as writers:  # JPEG and zlib release the GIL
+            pending = []
+            for shot in tqdm([s for s in shots if s.traversal == traversal], desc=traversal, unit="img", leave=False):
+                image, depth = renderer.render(shot.R, shot.t, K, condition, rng)
+                pending.append(writers.submit(_save_view, out_dir, shot.name, image, depth))
+                label_depths[shot.name] = subsample_depth(depth, K, label_factor)[0]
+            for done in pending:
+                done.result()  # re-raises a failed write
+    return label_depths
 
 
 def _save_view(out_dir: Path, name: str, image: np.ndarray, depth: np.ndarray) -> None:
