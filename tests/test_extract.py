@@ -162,13 +162,13 @@ def test_one_pass_writes_local_and_global_features(image_dir, tmp_path, monkeypa
 
 def test_untrained_preset_refuses_without_allow_untrained(image_dir, tmp_path, capsys):
     args = ["extract", "--images", str(image_dir), "--frontend", "sift", "--out", str(tmp_path / "f.h5"),
-            "--global", "supergf-dense-sift-lite", "--global-out", str(tmp_path / "g.h5")]
+            "--global", "supergf-dense-sift-paper", "--global-out", str(tmp_path / "g.h5")]
     assert main(args) == 2
     assert "no trained weights" in capsys.readouterr().err
     assert not (tmp_path / "g.h5").exists()
     with pytest.warns(UserWarning, match="RANDOM"):
         assert main([*args, "--allow-untrained"]) == 0
-    assert read_entry(tmp_path / "g.h5", "00.jpg")["global_descriptor"].shape == (512,)
+    assert read_entry(tmp_path / "g.h5", "00.jpg")["global_descriptor"].shape == (1024,)
 
 
 def test_global_preset_for_another_frontend_is_refused(image_dir, tmp_path):

@@ -212,25 +212,26 @@ def test_loading_rejects_wrong_shapes(tmp_path):
 def test_every_preset_names_a_known_frontend_and_builds():
     for preset in PRESETS.values():
         assert preset.frontend in FRONTENDS, preset.name
-        if preset.name.endswith("-lite") or not preset.name.startswith("supergf"):  # paper sizes: built elsewhere
+        if not preset.name.endswith("-paper"):  # paper sizes: built elsewhere
             assert load_global_model(preset.name, allow_untrained=True).dim == preset.out_dim
 
 
-def test_paper_presets_have_the_brief_input_dims():
+def test_presets_have_the_brief_input_dims_and_resolutions():
     dims = {
         "supergf-dense-xfeat": 64, "supergf-sparse-xfeat": 64, "supergf-dense-sift": 128, "supergf-sparse-sift": 128,
         "supergf-dense-superpoint": 128, "supergf-sparse-superpoint": 256, "supergf-dense-aliked": 128,
         "supergf-sparse-aliked": 128,
     }
     for name, dim in dims.items():
-        assert get_preset(name).in_dim == dim and get_preset(name).resolution == (640, 480)
+        assert get_preset(name).in_dim == dim and get_preset(name).resolution == (320, 240)
+        assert get_preset(name + "-paper").in_dim == dim and get_preset(name + "-paper").resolution == (640, 480)
     # one SIFT pass gives the keypoints for matching and the dense-SIFT map for the global head
     assert get_preset("supergf-dense-sift").frontend == "sift"
 
 
 def test_untrained_preset_refuses():
     with pytest.raises(UntrainedModelError, match="no trained weights yet.*allow_untrained=True"):
-        load_global_model("supergf-dense-xfeat")
+        load_global_model("supergf-dense-xfeat-paper")
     with pytest.raises(KeyError, match="supergf models"):
         load_global_model("supergf-dense-nonsense")
     assert load_global_model("gem-xfeat").dim == 64  # GeM with p=3 needs no training
@@ -238,24 +239,24 @@ def test_untrained_preset_refuses():
 
 def test_global_model_describes_mixed_dense_sizes_in_order():
     with pytest.warns(UserWarning, match="RANDOM weights"):
-        model = load_global_model("supergf-dense-xfeat-lite", allow_untrained=True)
-    assert (model.frontend, model.uses_dense, model.dim, model.resolution) == ("xfeat", True, 512, (640, 480))
+        model = load_global_model("supergf-dense-xfeat-paper", allow_untrained=True)
+    assert (model.frontend, model.uses_dense, model.dim, model.resolution) == ("xfeat", True, 1024, (640, 480))
     maps = [torch.randn(64, 60, 80), torch.randn(64, 30, 40), torch.randn(64, 60, 80)]
     features = [random_features(4, dim=64) for _ in maps]
     for f, m in zip(features, maps):
         f.dense = m
     out = model.describe(features)
-    assert out.shape == (3, 512) and out.dtype == "float32"
+    assert out.shape == (3, 1024) and out.dtype == "float32"
     single = model.describe([features[1]])
     torch.testing.assert_close(torch.from_numpy(out[1:2]), torch.from_numpy(single), atol=1e-5, rtol=1e-4)
     features[0].dense = None
     with pytest.raises(ValueError, match="dense=True"):
         model.describe(features)
-    assert model.describe([]).shape == (0, 512)
+    assert model.describe([]).shape == (0, 1024)
 
 
 def test_global_model_sparse_with_explicit_weights(tmp_path):
-    preset = get_preset("supergf-sparse-xfeat-lite")
+    preset = get_preset("supergf-sparse-xfeat")
     torch.manual_seed(0)
     head = SuperGFSparse(**preset.head_kwargs)
     path = head.save_pretrained(tmp_path / "trained.safetensors")
@@ -263,8 +264,8 @@ def test_global_model_sparse_with_explicit_weights(tmp_path):
     out = model.describe([random_features(n, dim=64, seed=n) for n in (0, 12, 300)])
     assert out.shape == (3, 512)
     assert_unit_rows(torch.from_numpy(out))
-    with pytest.raises(ModelFileError, match="preset supergf-dense-xfeat-lite is SuperGFDense"):
-        load_global_model("supergf-dense-xfeat-lite", weights=path)
+    with pytest.raises(ModelFileError, match="preset supergf-dense-xfeat is SuperGFDense"):
+        load_global_model("supergf-dense-xfeat", weights=path)
 
 
 def test_models_command_lists_presets(capsys):

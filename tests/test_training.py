@@ -20,7 +20,7 @@ from supergf.models.base import GlobalHead
 from supergf.training import trainer
 from supergf.training.config import load_config
 
-PRESET = "supergf-dense-sift-lite"
+PRESET = "supergf-dense-sift"
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 # Smoke-test config: a few seconds on a tiny synthetic town. Not for real models.
-preset: supergf-dense-xfeat-lite
+preset: supergf-dense-xfeat
 resolution: [160, 120]
 max_keypoints: 256
 head_overrides: {dim: 64, heads: 2, mlp_dim: 128, out_dim: 64}

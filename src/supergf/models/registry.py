@@ -19,6 +19,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 TRAINED_SHA256: dict[str, str] = {}
 
 PAPER_RESOLUTION = (640, 480)
+CPU_RESOLUTION = (320, 240)
 
 
 @dataclass(frozen=True)
@@ -82,14 +83,17 @@ FRONTEND_INPUTS = {
     "aliked": FrontendInput("aliked", 128, "aliked", 128, "BSD-3-Clause (ALIKED weights)"),
 }
 
-# The paper's configuration (Sec. 3, 4.1) and a CPU variant: half width, a quarter of the dense
-# tokens (tokenizer stride 4), 128 clusters refined 3 times.
+# Two configurations per frontend. The plain names are the models trained and shipped here: the
+# paper's architecture at half width and half resolution (320x240), a quarter of the dense tokens
+# (tokenizer stride 4) and 128 clusters refined 3 times, sized for CPUs and for a short training
+# on 2 cores. "-paper" is the configuration of the paper (Sec. 3, 4.1) at 640x480, untrained here.
 SUPERGF_CONFIGS = {
-    "": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024},
-    "-lite": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 512},
+    "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 512},
+    "-paper": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024},
 }
-DENSE_EXTRA = {"": {"tokenizer_stride": 2}, "-lite": {"tokenizer_stride": 4}}
-SPARSE_EXTRA = {"": {"slots": 512, "iterations": 6}, "-lite": {"slots": 128, "iterations": 3}}
+DENSE_EXTRA = {"": {"tokenizer_stride": 4}, "-paper": {"tokenizer_stride": 2}}
+SPARSE_EXTRA = {"": {"slots": 128, "iterations": 3}, "-paper": {"slots": 512, "iterations": 6}}
+CONFIG_RESOLUTION = {"": CPU_RESOLUTION, "-paper": PAPER_RESOLUTION}
 
 
 def _supergf_presets() -> list[Preset]:
@@ -99,12 +103,12 @@ def _supergf_presets() -> list[Preset]:
             presets.append(Preset(
                 f"supergf-dense-{key}{suffix}", "SuperGFDense",
                 {"in_dim": source.dense_dim, **config, **DENSE_EXTRA[suffix]},
-                source.dense_frontend, "dense", PAPER_RESOLUTION, source.license,
+                source.dense_frontend, "dense", CONFIG_RESOLUTION[suffix], source.license,
             ))
             presets.append(Preset(
                 f"supergf-sparse-{key}{suffix}", "SuperGFSparse",
                 {"desc_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
-                source.sparse_frontend, "sparse", PAPER_RESOLUTION, source.license,
+                source.sparse_frontend, "sparse", CONFIG_RESOLUTION[suffix], source.license,
             ))
     return presets
 
@@ -115,12 +119,12 @@ def _baseline_presets() -> list[Preset]:
         dense = {"in_dim": source.dense_dim, "input_kind": "dense"}
         sparse = {"in_dim": source.sparse_dim, "input_kind": "sparse"}
         presets += [
-            Preset(f"gem-{key}", "GeMHead", dense, source.dense_frontend, "dense", PAPER_RESOLUTION,
+            Preset(f"gem-{key}", "GeMHead", dense, source.dense_frontend, "dense", CPU_RESOLUTION,
                    source.license, training_free=True),
             Preset(f"netvlad-{key}", "NetVLAD", {**dense, "clusters": 64}, source.dense_frontend, "dense",
-                   PAPER_RESOLUTION, source.license),
+                   CPU_RESOLUTION, source.license),
             Preset(f"vlad-{key}", "VLAD", {**sparse, "clusters": 64}, source.sparse_frontend, "sparse",
-                   PAPER_RESOLUTION, source.license),
+                   CPU_RESOLUTION, source.license),
         ]
     return presets
 

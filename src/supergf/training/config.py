@@ -22,7 +22,7 @@ class ConfigError(SupergfError, ValueError):
 class TrainConfig:
     """Everything a training run depends on; stored in every checkpoint."""
 
-    preset: str = "supergf-dense-xfeat-lite"  # a name from supergf.models.registry
+    preset: str = "supergf-dense-xfeat"  # a name from supergf.models.registry
     dataset: str = ""  # a folder: synthetic town output, MSLS, VPR folder, ...
     dataset_format: str = "auto"
     out_dir: str = "runs/train"

@@ -50,25 +50,28 @@ def fov_overlap(
     (else something occludes it). The denominator is the query's surface pixels.
     """
     h, w = query_depth.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
-    z = query_depth.double().reshape(-1)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
+    z = query_depth.float().reshape(-1)
     surface = z > 0
     if db_depth.shape[0] == 0 or not bool(surface.any()):
         return torch.zeros(db_depth.shape[0], dtype=torch.float32)
-    rays = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(z)], dim=1)[surface] @ torch.linalg.inv(query_K.double()).T
-    world = (rays * z[surface, None] - query_t.double()) @ query_R.double()  # R^T (x - t) as row vectors
-    cam = torch.einsum("bij,pj->bpi", db_R.double(), world) + db_t.double()[:, None]
-    depth_in_db = cam[..., 2]
-    pixels = torch.einsum("bij,bpj->bpi", db_K.double(), cam)
-    pixels = pixels[..., :2] / depth_in_db.clamp(min=1e-9)[..., None]
-    col, row = pixels[..., 0].round().long(), pixels[..., 1].round().long()
+    # Float64 only for the 3x3 algebra; float32 keeps town-sized coordinates to 0.1 mm.
+    rays = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(z)], dim=1)[surface] @ torch.linalg.inv(query_K.double()).T.float()
+    world = (rays * z[surface, None] - query_t.float()) @ query_R.float()  # R^T (x - t) as row vectors
+    # Project straight to pixels: P = K [R | t] of each database image, (B, 3, 4).
+    projection = torch.cat([db_K.double() @ db_R.double(), (db_K.double() @ db_t.double()[..., None])], dim=2).float()
+    homogeneous = torch.cat([world, torch.ones_like(world[:, :1])], dim=1)
+    pixels = torch.matmul(homogeneous, projection.transpose(1, 2))  # (B, P, 3): (z u, z v, z)
+    depth_in_db = pixels[..., 2]
+    col = (pixels[..., 0] / depth_in_db.clamp(min=1e-6)).round().long()
+    row = (pixels[..., 1] / depth_in_db.clamp(min=1e-6)).round().long()
     height, width = db_depth.shape[1:]
     inside = (depth_in_db > 1e-6) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    flat = (row.clamp(0, height - 1) * width + col.clamp(0, width - 1))
-    seen_depth = torch.gather(db_depth.double().reshape(len(db_depth), -1), 1, flat)
+    flat = row.clamp(0, height - 1) * width + col.clamp(0, width - 1)
+    seen_depth = torch.gather(db_depth.float().reshape(len(db_depth), -1), 1, flat)
     agrees = (seen_depth - depth_in_db).abs() < relative_tolerance * depth_in_db + absolute_tolerance
     visible = inside & agrees & (seen_depth > 0)
-    return (visible.sum(dim=1).double() / surface.sum()).float()
+    return visible.sum(dim=1).float() / surface.sum()
 
 
 @dataclass

@@ -29,6 +29,7 @@ from supergf.io.text import Camera, write_cameras, write_poses
 logger = logging.getLogger(__name__)
 FORMAT_VERSION = 1
 LABEL_WIDTH = 160  # overlap labels are computed on depth subsampled to about this width
+QUERY_LABEL_STRIDE = 3  # queries are sampled at every 3rd label pixel (~2000 points: overlap to ~1 %)
 CANDIDATE_RADIUS = 60.0  # metres: database images farther from a query get overlap 0 without a test
 
 
@@ -234,14 +235,14 @@ def compute_overlaps(database: list[Shot], queries: list[Shot], depths: dict[str
     """FoV overlap of every query with every database image within CANDIDATE_RADIUS of it.
 
     depths: label-resolution z-depth of every shot by name; K: their intrinsics. Queries are
-    sampled at every second label pixel.
+    sampled at every QUERY_LABEL_STRIDE-th label pixel.
     """
     centers = np.stack([-s.R.T @ s.t for s in database])
     db_depth = torch.from_numpy(np.stack([depths[s.name] for s in database]))
     db_R = torch.from_numpy(np.stack([s.R for s in database]))
     db_t = torch.from_numpy(np.stack([s.t for s in database]))
     K_t = torch.from_numpy(K)
-    query_depth, query_K = zip(*(subsample_depth(depths[q.name], K, 2) for q in queries)) if queries else ((), ())
+    query_depth, query_K = zip(*(subsample_depth(depths[q.name], K, QUERY_LABEL_STRIDE) for q in queries)) if queries else ((), ())
     rows, cols, values = [], [], []
     for qi, query in enumerate(queries):
         near = np.flatnonzero(np.linalg.norm(centers - (-query.R.T @ query.t), axis=1) < CANDIDATE_RADIUS)
