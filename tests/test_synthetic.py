@@ -57,7 +57,8 @@ def test_projection_convention_matches_pixel_centres():
     try:
         white = renderer.texture(np.full((4, 4, 4), 255, np.uint8))
         square = quads([[-1.0, -0.6, 10.0]], [[2.0, 0, 0]], [[0, 1.2, 0]])
-        color, depth = renderer.render([renderer.mesh(square, white)], np.eye(3), np.zeros(3), K, CONDITIONS["day"].uniforms(np.zeros((0, 3))))
+        uniforms = CONDITIONS["day"].uniforms(np.zeros((0, 3)))
+        color, depth = renderer.render([renderer.mesh(square, white)], np.eye(3), np.zeros(3), K, uniforms)
     finally:
         renderer.release()
     v, u = np.mgrid[0:height, 0:width]
@@ -201,7 +202,9 @@ def test_overlap_with_itself_is_one(tiny):
 def test_overlap_is_zero_facing_away_and_zero_without_surfaces():
     K = intrinsics(64, 48)
     wall = np.full((48, 64), 10.0, np.float32)
-    (R0, t0), (R1, t1) = [(r[0], t[0]) for r, t in [look_at_pose(np.zeros((1, 3)), np.array([yaw]), np.zeros(1), np.zeros(1)) for yaw in (0.0, np.pi)]]
+    (R0, t0), (R1, t1) = [
+        (R[0], t[0]) for R, t in (look_at_pose(np.zeros((1, 3)), np.array([yaw]), np.zeros(1), np.zeros(1)) for yaw in (0.0, np.pi))
+    ]
     query = _as_torch(wall, K, (R0, t0))
     db = [a[None] for a in _as_torch(wall, K, (R1, t1))]
     assert fov_overlap(*query, *db).item() == 0.0
@@ -265,12 +268,12 @@ def test_procedural_textures_render_a_textured_town():
         R, t = look_at_pose(np.array([[10.0, -1.3, 1.6]]), np.array([0.0]), np.zeros(1), np.zeros(1))
         K = intrinsics(160, 120)
         image, depth = renderer.render(R[0], t[0], K, CONDITIONS["day"], rng)
-        dark, _ = renderer.render(R[0], t[0], K, CONDITIONS["night"], rng)
+        light = {c: renderer.radiance(R[0], t[0], K, CONDITIONS[c])[0].mean() for c in ("day", "dusk", "night")}
     finally:
         renderer.release()
-    assert image.shape == (120, 160, 3) and image.std() > 20
+    assert image.shape == (120, 160, 3) and image.dtype == np.uint8 and image.std() > 20
     assert 0.3 < (depth > 0).mean() < 1.0  # buildings and ground below, sky above
-    assert dark.mean() < 0.5 * image.mean()
+    assert light["day"] > light["dusk"] > 3 * light["night"]  # before the sensor's gain and noise
 
 
 # ---------------------------------------------------------------- realism: matching under exact ground truth

@@ -13,11 +13,12 @@ from supergf.geometry import camera_center, rotmat_to_qvec
 
 # Field order of the VPR image names (gmberton's datasets_vg / VPR-methods-evaluation):
 # @utm_east@utm_north@utm_zone_number@utm_zone_letter@latitude@longitude@pano_id@tile_num@heading@pitch@roll@height@timestamp@note@.jpg
+Pose = tuple[np.ndarray, np.ndarray]  # world-to-camera (R (3, 3), t (3,))
 UTM_ZONE = ("00", "S")  # not a real zone: the town's metric x/y stand in for UTM east/north
 
 
 def write_colmap_text_model(
-    model_dir: str | os.PathLike, names: list[str], K: np.ndarray, size: tuple[int, int], poses: dict[str, tuple[np.ndarray, np.ndarray]]
+    model_dir: str | os.PathLike, names: list[str], K: np.ndarray, size: tuple[int, int], poses: dict[str, Pose]
 ) -> Path:
     """cameras.txt (one shared PINHOLE camera), images.txt (known poses, empty 2D point lines) and an
     empty points3D.txt: what COLMAP's point_triangulator and hloc's triangulation take as input."""
@@ -57,7 +58,7 @@ def vpr_file_name(name: str, R: np.ndarray, t: np.ndarray) -> str:
 
 
 def export_vpr_layout(
-    vpr_dir: str | os.PathLike, images_dir: Path, db_poses: dict[str, tuple[np.ndarray, np.ndarray]], query_poses: dict[str, tuple[np.ndarray, np.ndarray]]
+    vpr_dir: str | os.PathLike, images_dir: Path, db_poses: dict[str, Pose], query_poses: dict[str, Pose]
 ) -> Path:
     """vpr_dir/database and vpr_dir/queries with the images hard-linked (copied across file systems)."""
     vpr_dir = Path(vpr_dir)

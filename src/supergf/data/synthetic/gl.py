@@ -124,7 +124,12 @@ class GLRenderer:
     def _set_common(self, program: moderngl.Program, R, t, K, uniforms: dict[str, object]) -> None:
         # GLSL matrices are column-major: the bytes of M.T (row-major) are M's columns.
         matrices = {"u_R": np.asarray(R), "u_K_inv": np.linalg.inv(K)}
-        values = {"u_t": tuple(float(v) for v in t), "u_size": (float(self.width), float(self.height)), "u_lod_bias": self.lod_bias, **uniforms}
+        values = {
+            "u_t": tuple(float(v) for v in t),
+            "u_size": (float(self.width), float(self.height)),
+            "u_lod_bias": self.lod_bias,
+            **uniforms,
+        }
         for name, matrix in matrices.items():
             if name in program:
                 program[name].write(matrix.astype("f4").T.copy().tobytes())

@@ -21,7 +21,9 @@ class TownRenderer:
         self.gl = GLRenderer(width, height)
         self.texture_counts = {category: len(images) for category, images in library.items()}
         library = {**library, "paint": [PAINT]}
-        self.textures = {f"{category}/{i}": self.gl.texture(image) for category, images in library.items() for i, image in enumerate(images)}
+        self.textures = {
+            f"{category}/{i}": self.gl.texture(image) for category, images in library.items() for i, image in enumerate(images)
+        }
         self.static = [self.gl.mesh(vertices, self.textures[material]) for material, vertices in town.vertices().items()]
         self.dynamic: list[Mesh] = []
 
@@ -41,7 +43,9 @@ class TownRenderer:
         lamps = self.town.lamps[np.argsort(np.linalg.norm(self.town.lamps - center, axis=1))]
         return self.gl.render(self.static + self.dynamic, R, t, K, condition.uniforms(lamps))
 
-    def render(self, R: np.ndarray, t: np.ndarray, K: np.ndarray, condition: Condition, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def render(
+        self, R: np.ndarray, t: np.ndarray, K: np.ndarray, condition: Condition, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The camera's RGB uint8 image (H, W, 3) under `condition` and the z-depth (H, W) float32."""
         rgb, depth = self.radiance(R, t, K, condition)
         return condition.sensor(rgb, rng), depth

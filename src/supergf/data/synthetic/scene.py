@@ -89,7 +89,8 @@ def _add_ground(town: Town, blocks: np.ndarray, pick) -> None:
     """
     far = 400.0
     lo, hi = blocks.min(axis=0) - SIDEWALK_EDGE, blocks.max(axis=0) + town.layout.block + SIDEWALK_EDGE
-    town.add(pick("grass"), quads(*_horizontal(lo[0] - far, lo[1] - far, hi[0] + far, hi[1] + far, -0.02), uv_period=[[4, 4]], flags=[[0, GROUND]]))
+    horizon = _horizontal(lo[0] - far, lo[1] - far, hi[0] + far, hi[1] + far, -0.02)
+    town.add(pick("grass"), quads(*horizon, uv_period=[[4, 4]], flags=[[0, GROUND]]))
     town.add(pick("road"), quads(*_horizontal(lo[0], lo[1], hi[0], hi[1], 0.0), uv_period=[[6, 6]], flags=[[0, ROAD]]))
     sidewalk = SIDEWALK_EDGE - ROAD_HALF_WIDTH
     for corner, margin, z, category in ((blocks - sidewalk, sidewalk, 0.03, "ground"), (blocks, 0.0, 0.05, "grass")):
@@ -139,7 +140,24 @@ def _add_street_furniture(town: Town, ends: np.ndarray, rng, pick) -> None:
     town.parking = np.concatenate([town.parking, *new])
 
 
-def _add_boxes(town: Town, wall_material: str, top_material: str | None, center, size, yaw, tint, kind=PLAIN, uv_period=None) -> None:
+def _add_boxes(
+    town: Town,
+    wall_material: str,
+    top_material: str | None,
+    center: np.ndarray,
+    size: np.ndarray,
+    *,
+    yaw: np.ndarray | float = 0.0,
+    tint: np.ndarray | float = 1.0,
+    kind: int = PLAIN,
+    uv_period: list | None = None,
+) -> None:
+    """B boxes (see geometry.box_faces): walls in wall_material, tops in top_material (None: open)."""
+    center = np.atleast_2d(center)
+    count = len(center)
+    size = np.broadcast_to(np.asarray(size, np.float64), (count, 3))
+    yaw = np.broadcast_to(np.asarray(yaw, np.float64), (count,))
+    tint = np.broadcast_to(np.asarray(tint, np.float64), (count, 3))
     walls, tops = box_faces(center, size, yaw)
     wall_tint = np.repeat(np.asarray(tint).reshape(-1, 3), 4, axis=0)
     town.add(wall_material, quads(*walls, uv_period=uv_period, tint=wall_tint, flags=[[0, kind]]))
@@ -153,7 +171,8 @@ def _add_trees(town: Town, xy: np.ndarray, rng, pick) -> None:
         return
     trunk_height = rng.uniform(2.0, 3.0, count)
     center = np.concatenate([xy, np.zeros((count, 1))], axis=1)
-    _add_boxes(town, pick("bark"), None, center, np.stack([np.full(count, 0.35), np.full(count, 0.35), trunk_height], 1), rng.uniform(0, np.pi, count), np.ones((count, 3)), uv_period=[[1.0, 2.0]])
+    trunk_size = np.stack([np.full(count, 0.35), np.full(count, 0.35), trunk_height], 1)
+    _add_boxes(town, pick("bark"), None, center, trunk_size, yaw=rng.uniform(0, np.pi, count), uv_period=[[1.0, 2.0]])
     width, height = rng.uniform(3.5, 5.5, count), rng.uniform(4.0, 6.5, count)
     yaw = rng.uniform(0, np.pi, count)
     for extra in (0.0, np.pi / 2):  # two crossed billboards per crown
@@ -166,7 +185,8 @@ def _add_trees(town: Town, xy: np.ndarray, rng, pick) -> None:
         materials = np.array([pick("foliage") for _ in range(count)])
         for material in np.unique(materials):
             chosen = materials == material
-            town.add(str(material), quads(origin[chosen], direction[chosen] * width[chosen, None], up[chosen], tint=tint[chosen], flags=[[0, FOLIAGE]]))
+            crowns = quads(origin[chosen], direction[chosen] * width[chosen, None], up[chosen], tint=tint[chosen], flags=[[0, FOLIAGE]])
+            town.add(str(material), crowns)
 
 
 def _add_lamps(town: Town, xy: np.ndarray, pick) -> None:
@@ -174,9 +194,8 @@ def _add_lamps(town: Town, xy: np.ndarray, pick) -> None:
     if count == 0:
         return
     center = np.concatenate([xy, np.zeros((count, 1))], axis=1)
-    grey = np.full((count, 3), 0.45)
-    _add_boxes(town, pick("misc"), None, center, np.tile([0.16, 0.16, 5.0], (count, 1)), np.zeros(count), grey, uv_period=[[1.0, 1.0]])
-    _add_boxes(town, "paint/0", "paint/0", center + [0, 0, 5.0], np.tile([0.6, 0.35, 0.2], (count, 1)), np.zeros(count), np.ones((count, 3)), kind=LAMP)
+    _add_boxes(town, pick("misc"), None, center, [0.16, 0.16, 5.0], tint=0.45, uv_period=[[1.0, 1.0]])
+    _add_boxes(town, "paint/0", "paint/0", center + [0, 0, 5.0], [0.6, 0.35, 0.2], kind=LAMP)
     town.lamps = np.concatenate([town.lamps, center + [0, 0, 4.9]])
 
 
@@ -185,7 +204,7 @@ def _add_signs(town: Town, xy: np.ndarray, heading: float, rng, pick) -> None:
     if count == 0:
         return
     center = np.concatenate([xy, np.zeros((count, 1))], axis=1)
-    _add_boxes(town, pick("misc"), None, center, np.tile([0.08, 0.08, 2.4], (count, 1)), np.zeros(count), np.full((count, 3), 0.5), uv_period=[[1.0, 1.0]])
+    _add_boxes(town, pick("misc"), None, center, [0.08, 0.08, 2.4], tint=0.5, uv_period=[[1.0, 1.0]])
     across = np.array([-np.sin(heading), np.cos(heading), 0.0])  # the sign faces along the street
     size = rng.uniform(0.7, 1.1, count)
     origin = center - across * size[:, None] / 2
@@ -220,7 +239,7 @@ def _add_building(town: Town, front_left: np.ndarray, along: np.ndarray, inward:
     center = np.append(front_left + along * width / 2 + inward * depth / 2, 0.0)
     yaw = np.arctan2(along[1], along[0])
     tint = rng.uniform(0.8, 1.1, 3)
-    _add_boxes(town, pick("facade"), pick("roof"), center[None], [[width, depth, height]], [yaw], tint, uv_period=[[3.0, 3.0]])
+    _add_boxes(town, pick("facade"), pick("roof"), center, [width, depth, height], yaw=yaw, tint=tint, uv_period=[[3.0, 3.0]])
     # The front wall looks at the street (-inward); openings sit 4 cm in front of it.
     origin = np.append(front_left - inward * 0.04, 0.0)
     _add_openings(town, origin, np.append(along, 0.0), width, floors, rng, pick)
@@ -237,14 +256,15 @@ def _add_openings(town: Town, origin: np.ndarray, along: np.ndarray, width: floa
     starts = origin + along * ((col[:, None] + 0.5) * spacing - window_w / 2) + up * (floor[:, None] * FLOOR_HEIGHT + 0.9)
     lit = rng.random(len(starts))
     flags = np.stack([lit, np.full(len(lit), GLASS)], 1)
-    town.add(pick("window"), quads(starts, np.tile(along * window_w, (len(starts), 1)), np.tile(up * window_h, (len(starts), 1)), flags=flags))
+    town.add(pick("window"), quads(starts, along * window_w, up * window_h, flags=flags))
     door_at = rng.uniform(0.3, max(0.4, width - 1.5))
     town.add(pick("door"), quads(origin + along * door_at, along * 1.1, up * 2.2))
     if width > 6.0 and rng.random() < 0.45:
         shop_start = door_at + 1.6 if door_at < width / 2 else 0.4
         shop_width = min(width * 0.55, width - shop_start - 0.3)
         if shop_width > 1.5:
-            town.add(pick("shopfront"), quads(origin + along * shop_start + up * 0.4, along * shop_width, up * 2.3, flags=[[rng.random(), GLASS]]))
+            material = pick("shopfront")
+            town.add(material, quads(origin + along * shop_start + up * 0.4, along * shop_width, up * 2.3, flags=[[rng.random(), GLASS]]))
 
 
 def parked_cars(town: Town, rng: np.random.Generator, occupancy: float, texture_counts: dict[str, int]) -> dict[str, np.ndarray]:
@@ -258,8 +278,9 @@ def parked_cars(town: Town, rng: np.random.Generator, occupancy: float, texture_
     body_center = np.concatenate([spots[:, :2], np.full((count, 1), 0.3)], axis=1)
     paint = rng.uniform(0.15, 1.0, (count, 3))
     body_material = f"misc/{rng.integers(texture_counts['misc'])}"
-    _add_boxes(cars, body_material, body_material, body_center, np.tile([4.3, 1.8, 0.8], (count, 1)), yaw, paint, uv_period=[[4.3, 1.0]])
+    _add_boxes(cars, body_material, body_material, body_center, [4.3, 1.8, 0.8], yaw=yaw, tint=paint, uv_period=[[4.3, 1.0]])
     cabin_material = f"window/{rng.integers(texture_counts['window'])}"
     offset = np.stack([np.cos(yaw), np.sin(yaw), np.zeros(count)], 1) * -0.3
-    _add_boxes(cars, cabin_material, body_material, body_center + offset + [0, 0, 0.8], np.tile([2.3, 1.6, 0.6], (count, 1)), yaw, paint * 0.6 + 0.2, uv_period=[[1.2, 0.6]])
+    cabin_center = body_center + offset + [0, 0, 0.8]
+    _add_boxes(cars, cabin_material, body_material, cabin_center, [2.3, 1.6, 0.6], yaw=yaw, tint=paint * 0.6 + 0.2, uv_period=[[1.2, 0.6]])
     return cars.vertices()

@@ -126,7 +126,9 @@ def _reusable(out_dir: Path, settings: dict, overwrite: bool) -> bool:
     if same and manifest.get("complete"):
         return True
     if not same and manifest.get("complete") and not overwrite:
-        raise SynthError(f"{out_dir}: holds a town rendered with other settings ({manifest_path}); choose another --out or pass --overwrite")
+        raise SynthError(
+            f"{out_dir}: holds a town rendered with other settings ({manifest_path}); choose another --out or pass --overwrite"
+        )
     return False
 
 
@@ -190,7 +192,9 @@ def _render_all(spec: Preset, out_dir: Path, settings: dict, seed: int) -> dict[
     return {"database": len(database), "queries": len(queries)}
 
 
-def _render_traversals(renderer: TownRenderer, shots: list[Shot], K: np.ndarray, out_dir: Path, *, seed: int, label_factor: int) -> dict[str, np.ndarray]:
+def _render_traversals(
+    renderer: TownRenderer, shots: list[Shot], K: np.ndarray, out_dir: Path, *, seed: int, label_factor: int
+) -> dict[str, np.ndarray]:
     """Render and save every shot, traversal by traversal, each with its own parked cars and noise;
     returns the label-resolution depth of every shot by name."""
     label_depths: dict[str, np.ndarray] = {}
