@@ -30,8 +30,9 @@ SEED = 0
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory, textures_dir) -> Path:
-    return render_town("town-tiny", tmp_path_factory.mktemp("town") / "tiny", seed=SEED, textures=textures_dir)
+def tiny(tmp_path_factory) -> Path:
+    """town-tiny with procedural textures: geometry and files do not need ../shared (realism tests below do)."""
+    return render_town("town-tiny", tmp_path_factory.mktemp("town") / "tiny", seed=SEED)
 
 
 def load_depth(out: Path, name: str) -> np.ndarray:
@@ -164,7 +165,7 @@ def test_vpr_layout_names_carry_metric_positions(tiny):
 
 def test_rendering_again_reuses_and_other_settings_refuse(tiny):
     stamp = (tiny / "images" / "db_day" / "00000.jpg").stat().st_mtime_ns
-    assert render_town("town-tiny", tiny, seed=SEED, textures=json.loads((tiny / "manifest.json").read_text())["textures"]) == tiny
+    assert render_town("town-tiny", tiny, seed=SEED) == tiny
     assert (tiny / "images" / "db_day" / "00000.jpg").stat().st_mtime_ns == stamp
     with pytest.raises(SynthError, match="other settings"):
         render_town("town-tiny", tiny, seed=SEED + 1)
@@ -172,8 +173,8 @@ def test_rendering_again_reuses_and_other_settings_refuse(tiny):
         render_town("town-huge", tiny)
 
 
-def test_cli_reuses_a_complete_output_and_checks_size(tiny, capsys, textures_dir):
-    assert cli_main(["synth", "--preset", "town-tiny", "--out", str(tiny), "--seed", str(SEED), "--textures", str(textures_dir)]) == 0
+def test_cli_reuses_a_complete_output_and_checks_size(tiny, capsys):
+    assert cli_main(["synth", "--preset", "town-tiny", "--out", str(tiny), "--seed", str(SEED)]) == 0
     assert str(tiny) in capsys.readouterr().out
     with pytest.raises(SystemExit):
         cli_main(["synth", "--preset", "town-tiny", "--out", str(tiny), "--size", "640by480"])
@@ -339,3 +340,18 @@ def test_xfeat_matches_day_views_and_night_is_much_harder_than_dusk(view_pairs, 
     assert min(ladder["day"]) >= 100, ladder
     assert sum(ladder["day"]) > sum(ladder["dusk"]) > sum(ladder["night"]), ladder
     assert sum(ladder["night"]) < 0.5 * sum(ladder["dusk"]), ladder
+
+
+def test_cli_presets_are_the_library_presets():
+    from supergf.cli.synth import PRESET_NAMES
+
+    assert set(PRESET_NAMES) == set(PRESETS)
+
+
+def test_correct_matches_of_no_matches_is_empty():
+    K = intrinsics(64, 48)
+    pose = (np.eye(3), np.zeros(3))
+    wall = np.full((48, 64), 5.0, np.float32)
+    assert correct_matches(np.zeros((0, 2)), np.zeros((0, 2)), wall, K, pose, wall, K, pose).shape == (0,)
+    same = np.array([[10.0, 20.0], [30.0, 7.0]])
+    assert correct_matches(same, same, wall, K, pose, wall, K, pose).all()
