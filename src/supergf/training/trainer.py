@@ -79,16 +79,17 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     total = config.epochs * config.steps_per_epoch
     bar = tqdm(total=total, initial=state.step, desc=f"train {config.preset}", unit="step",
                disable=not progress or rank != 0)
+    refreshed_at = state.step if descriptors is not None else -1
     while state.step < total:
-        if descriptors is None or state.step % config.refresh_every == 0:
-            descriptors = describe_all(head, features, rank, world)
+        if refreshed_at < 0 or (state.step % config.refresh_every == 0 and refreshed_at != state.step):
+            descriptors, refreshed_at = describe_all(head, features, rank, world), state.step
         record = _train_step(config, data, features, model, head, optimizer, state, descriptors, rank, world)
         state.step += 1
         bar.update(1)
         if rank == 0:
             _append(metrics_path, record)
         if state.step % config.steps_per_epoch == 0:
-            descriptors = describe_all(head, features, rank, world)
+            descriptors, refreshed_at = describe_all(head, features, rank, world), state.step
             best = _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_path, rank)
     bar.close()
     distributed.barrier(world)

@@ -1,0 +1,1 @@
+"""Evaluation: place-recognition recall, pose recall, and the paper's tables on a rendered town."""
