@@ -96,3 +96,17 @@ def test_decorrelation_ignores_padded_keypoints():
 def test_decorrelation_finite_without_keypoints():
     loss = attention_decorrelation_loss(torch.zeros(2, 8, 0))
     assert loss.item() == 0.0
+
+
+def test_adaptive_range_sees_the_order_inside_one_bin():
+    """Similarities squeezed into [0.97, 0.99] (one fixed bin) still rank when the range adapts."""
+    torch.manual_seed(0)
+    wide = torch.rand(6, 30) * 2 - 1
+    labels = (torch.rand(6, 30) < 0.2).float()
+    labels[:, 0] = 1.0
+    wide[:, 0], wide[:, 1] = 1.0, -1.0  # every list spans [-1, 1]
+    squeezed = 0.98 + 0.01 * wide
+    exact_range = quantised_ap(wide, labels, bins=25)
+    torch.testing.assert_close(quantised_ap(squeezed, labels, bins=25, adaptive_range=True), exact_range)
+    fixed = quantised_ap(squeezed, labels, bins=25)
+    assert (fixed - labels.sum(1) / labels.shape[1]).abs().max() < 0.05  # fixed bins: about the base rate

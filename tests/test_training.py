@@ -100,9 +100,9 @@ def test_non_finite_loss_is_skipped_and_counted(town, cache_dir, tmp_path, monke
     real_ap_loss = trainer.ap_loss
     calls = []
 
-    def poisoned(similarities, labels, bins):
+    def poisoned(similarities, labels, bins, adaptive_range):
         calls.append(1)
-        loss = real_ap_loss(similarities, labels, bins=bins)
+        loss = real_ap_loss(similarities, labels, bins=bins, adaptive_range=adaptive_range)
         return loss * float("nan") if len(calls) == 3 else loss
 
     monkeypatch.setattr(trainer, "ap_loss", poisoned)

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pipeline": ("pipeline", "all stages from image folders to query poses"),
     "eval-vpr": ("eval_vpr", "place-recognition recall on a benchmark layout"),
     "eval-loc": ("eval_loc", "pose recall and median errors against ground truth"),
+    "eval-town": ("eval_town", "the paper's three tables on a rendered town"),
     "train": ("train", "train a SuperGF aggregator"),
     "synth": ("synth", "render a synthetic town with exact ground truth"),
     "bench": ("bench", "run the speed benchmarks"),

@@ -13,9 +13,15 @@ from __future__ import annotations
 import torch
 
 
-def quantised_ap(similarities: torch.Tensor, labels: torch.Tensor, *, bins: int = 25) -> torch.Tensor:
+def quantised_ap(
+    similarities: torch.Tensor, labels: torch.Tensor, *, bins: int = 25, adaptive_range: bool = False
+) -> torch.Tensor:
     """Differentiable AP (B,) of each query's list: similarities (B, M) in [-1, 1], labels (B, M) in [0, 1].
 
+    adaptive_range: quantise each list over its own [min, max] (held constant for the gradient)
+    instead of [-1, 1]. A head trained from scratch starts with every similarity inside one or
+    two bins; there, tied bins make a constant descriptor as good as any ranking and training
+    collapses to it. Over the list's own range the bins always resolve the order.
     A query whose labels are all zero has no defined AP and gets NaN.
     """
     if similarities.shape != labels.shape or similarities.ndim != 2:
@@ -23,6 +29,10 @@ def quantised_ap(similarities: torch.Tensor, labels: torch.Tensor, *, bins: int 
     if bins < 2:
         raise ValueError(f"bins must be >= 2, got {bins}")
     labels = labels.to(similarities.dtype)
+    if adaptive_range:
+        low = similarities.detach().amin(dim=1, keepdim=True)
+        high = similarities.detach().amax(dim=1, keepdim=True)
+        similarities = (similarities - low) / (high - low).clamp(min=1e-6) * 2 - 1
     centres = torch.linspace(1.0, -1.0, bins, dtype=similarities.dtype, device=similarities.device)
     width = 2.0 / (bins - 1)
     # (B, M, bins): each item's weight in each bin, summing to 1 over bins inside [-1, 1].
@@ -35,13 +45,15 @@ def quantised_ap(similarities: torch.Tensor, labels: torch.Tensor, *, bins: int 
     return (precision * recall_step).sum(dim=-1)
 
 
-def ap_loss(similarities: torch.Tensor, labels: torch.Tensor, bins: int = 25) -> torch.Tensor:
+def ap_loss(
+    similarities: torch.Tensor, labels: torch.Tensor, bins: int = 25, adaptive_range: bool = False
+) -> torch.Tensor:
     """L_AP = 1 - mean AP over the queries with any positive (eq. 9): a scalar.
 
     similarities (B, M): cosine similarity of each query to its M database images;
     labels (B, M): their graded similarity labels in [0, 1]. With no positive anywhere, 0.
     """
-    ap = quantised_ap(similarities, labels, bins=bins)
+    ap = quantised_ap(similarities, labels, bins=bins, adaptive_range=adaptive_range)
     has_positive = labels.sum(dim=1) > 0
     if not bool(has_positive.any()):
         return similarities.sum() * 0.0

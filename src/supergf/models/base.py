@@ -69,6 +69,11 @@ class GlobalHead(nn.Module):
                 "use the frontend this head (or preset) was built for"
             )
 
+    def whitened(self, pooled: torch.Tensor) -> torch.Tensor:
+        """The optional learned whitening (supergf.models.whitening) of pooled descriptors."""
+        whitening = getattr(self, "whitening", None)
+        return pooled if whitening is None else whitening(pooled)
+
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 

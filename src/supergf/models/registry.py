@@ -86,9 +86,11 @@ FRONTEND_INPUTS = {
 # Two configurations per frontend. The plain names are the models trained and shipped here: the
 # paper's architecture at half width and half resolution (320x240), a quarter of the dense tokens
 # (tokenizer stride 4) and 128 clusters refined 3 times, sized for CPUs and for a short training
-# on 2 cores. "-paper" is the configuration of the paper (Sec. 3, 4.1) at 640x480, untrained here.
+# on 2 cores, plus a learned whitening after GeM (supergf.models.whitening: without it the AP loss
+# collapses a head trained from scratch). "-paper" is the paper's configuration (Sec. 3, 4.1) at
+# 640x480, untrained here.
 SUPERGF_CONFIGS = {
-    "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 512},
+    "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 512, "whiten": True},
     "-paper": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024},
 }
 DENSE_EXTRA = {"": {"tokenizer_stride": 4}, "-paper": {"tokenizer_stride": 2}}

@@ -10,6 +10,7 @@ from torch import nn
 from supergf.models.base import GlobalHead, InputKind, config_of
 from supergf.models.gem import GeM
 from supergf.models.transformer import SkipEncoder
+from supergf.models.whitening import Whitening
 
 
 class SuperGFDense(GlobalHead):
@@ -40,6 +41,7 @@ class SuperGFDense(GlobalHead):
         train_size: tuple[int, int] = (640, 480),
         dense_stride: int = 8,
         gem_p: float = 3.0,
+        whiten: bool = False,
     ) -> None:
         super().__init__()
         self.config = config_of(locals())
@@ -48,6 +50,7 @@ class SuperGFDense(GlobalHead):
         self.position = nn.Parameter(torch.randn(1, dim, grid_h, grid_w) * 0.02)
         self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
         self.gem = GeM(p=gem_p)
+        self.whitening = Whitening(out_dim) if whiten else None
 
     @property
     def out_dim(self) -> int:
@@ -66,5 +69,8 @@ class SuperGFDense(GlobalHead):
         if dense.ndim != 4:
             raise ValueError(f"SuperGFDense expects a (B, {self.in_dim}, h, w) map, got {tuple(dense.shape)}")
         self.check_dim(dense.shape[1])
-        out = self.encoder(self.tokens(dense))
-        return F.normalize(self.gem(out), dim=-1)
+        return F.normalize(self.whitened(self.pooled(dense)), dim=-1)
+
+    def pooled(self, dense: torch.Tensor) -> torch.Tensor:
+        """GeM of T_out (eq. 7 before the L2 normalisation): (B, out_dim)."""
+        return self.gem(self.encoder(self.tokens(dense)))

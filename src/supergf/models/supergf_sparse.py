@@ -11,6 +11,7 @@ from supergf.models.gem import GeM
 from supergf.models.inputs import SparseBatch
 from supergf.models.slot_attention import SlotClustering
 from supergf.models.transformer import SkipEncoder
+from supergf.models.whitening import Whitening
 
 
 class PositionalEncoding(nn.Module):
@@ -55,6 +56,7 @@ class SuperGFSparse(GlobalHead):
         out_dim: int = 1024,
         enc_hidden: int = 128,
         gem_p: float = 3.0,
+        whiten: bool = False,
     ) -> None:
         super().__init__()
         self.config = config_of(locals())
@@ -62,6 +64,7 @@ class SuperGFSparse(GlobalHead):
         self.clustering = SlotClustering(in_dim=desc_dim, dim=dim, slots=slots, iterations=iterations, mlp_dim=mlp_dim)
         self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
         self.gem = GeM(p=gem_p)
+        self.whitening = Whitening(out_dim) if whiten else None
 
     @property
     def in_dim(self) -> int:
@@ -76,11 +79,18 @@ class SuperGFSparse(GlobalHead):
 
         alpha is the last clustering iteration's map, zero on padding, for the decorrelation loss.
         """
+        pooled, alpha = self.pooled_with_attention(batch)
+        return F.normalize(self.whitened(pooled), dim=-1), alpha
+
+    def pooled_with_attention(self, batch: SparseBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """GeM of T_out before the L2 normalisation (B, out_dim), and alpha (B, slots, M)."""
         self.check_dim(batch.descriptor_dim)
         tokens = batch.descriptors + self.positional(batch.keypoints, batch.scores)
         clusters, alpha = self.clustering(tokens, batch.mask)
-        out = self.encoder(clusters)
-        return F.normalize(self.gem(out), dim=-1), alpha
+        return self.gem(self.encoder(clusters)), alpha
+
+    def pooled(self, batch: SparseBatch) -> torch.Tensor:
+        return self.pooled_with_attention(batch)[0]
 
     def forward(self, batch: SparseBatch) -> torch.Tensor:
         """batch (B images, M padded keypoints) -> descriptors (B, out_dim), unit L2 norm."""

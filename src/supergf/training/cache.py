@@ -52,7 +52,7 @@ class CachedFeatures:
 
 
 def cache_key(*, frontend: str, resolution: tuple[int, int], max_keypoints: int, input_kind: str, paths: list[Path]) -> str:
-    files = [(str(p), p.stat().st_size, int(p.stat().st_mtime)) for p in paths]
+    files = [(str(p.resolve()), p.stat().st_size, int(p.stat().st_mtime)) for p in paths]
     blob = json.dumps([frontend, list(resolution), max_keypoints, input_kind, files])
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 

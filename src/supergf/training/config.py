@@ -42,6 +42,7 @@ class TrainConfig:
     lr_min: float = 1e-6
     weight_decay: float = 1e-4
     ap_bins: int = 25
+    ap_adaptive_range: bool = False  # quantise over each list's own range (see losses.ap.quantised_ap)
     decorrelation_weight: float = 0.1  # sparse heads only (eq. 10)
     val_fraction: float = 0.1  # held-out queries for per-epoch validation
     seed: int = 0

@@ -65,6 +65,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     data = open_training_data(config)
     features = _cached_features(config, data, rank, world, progress)
     head = build_head(config)
+    if not (resume and (out_dir / CHECKPOINT).exists()):
+        fit_whitening(head, features, config.seed)
     model = DistributedDataParallel(TrainingView(head)) if world > 1 else TrainingView(head)
     optimizer = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     state, descriptors, best = TrainState(), None, -1.0
@@ -144,7 +146,8 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
     query_desc = desc[torch.from_numpy(inverse[:b])]
     candidate_desc = desc[torch.from_numpy(inverse[b:])].view(b, -1, desc.shape[1])
     similarities = torch.einsum("bd,bld->bl", query_desc, candidate_desc)
-    loss_ap = ap_loss(similarities, torch.from_numpy(tuples.labels), bins=config.ap_bins)
+    loss_ap = ap_loss(similarities, torch.from_numpy(tuples.labels), bins=config.ap_bins,
+                      adaptive_range=config.ap_adaptive_range)
     loss = loss_ap
     loss_attn = torch.zeros(())
     if attention is not None and config.decorrelation_weight > 0:
@@ -166,6 +169,17 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
     return {"kind": "step", "step": state.step + 1, "loss": float(loss.detach()), "ap_loss": float(loss_ap.detach()),
             "decorrelation": float(loss_attn.detach()), "lr": learning_rate(config, state.step), "skipped": skip,
             "seconds": round(time.monotonic() - started, 4)}
+
+
+@torch.no_grad()
+def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, samples: int = 1024, chunk: int = 64) -> None:
+    """Initialise a head's learned whitening from the pooled descriptors of a random image sample."""
+    if getattr(head, "whitening", None) is None:
+        return
+    head.eval()
+    picked = torch.from_numpy(np.random.default_rng([seed, 7]).permutation(len(features))[:samples])
+    pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk])) for i in range(0, len(picked), chunk)])
+    head.whitening.fit(pooled)
 
 
 @torch.no_grad()

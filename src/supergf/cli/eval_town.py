@@ -1,0 +1,43 @@
+"""supergf eval-town: the paper's three tables (single-pass, two-stage, localization by condition)
+on a town rendered by `supergf synth`, for one or more methods."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--town", required=True, help="a folder written by `supergf synth`")
+    parser.add_argument("--work", required=True, help="folder for the artifacts of every stage (resumable)")
+    parser.add_argument("--method", action="append", required=True, metavar="NAME:FRONTEND:PRESET:MATCHER[:WEIGHTS]",
+                        help="a table row, e.g. SuperGF-dense-XFeat:xfeat:supergf-dense-xfeat:lighterglue (repeat)")
+    parser.add_argument("--top-k", type=int, default=10, help="database images matched per query to localize")
+    parser.add_argument("--rerank-top", type=int, default=25, help="candidates re-ranked by homography inliers")
+    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--markdown", help="also write the tables to this Markdown file")
+    parser.add_argument("--allow-untrained", action="store_true")
+
+
+def parse_method(text: str):
+    from supergf.eval.town import Method
+
+    fields = text.split(":")
+    if len(fields) not in (4, 5):
+        raise argparse.ArgumentTypeError(f"--method {text!r}: expected NAME:FRONTEND:PRESET:MATCHER[:WEIGHTS]")
+    return Method(*fields)
+
+
+def run(args: argparse.Namespace) -> int:
+    from supergf.eval.town import evaluate_town, markdown_tables
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    methods = [parse_method(m) for m in args.method]
+    results = evaluate_town(args.town, args.work, methods, top_k=args.top_k, rerank_top=args.rerank_top,
+                            max_keypoints=args.max_keypoints, allow_untrained=args.allow_untrained)
+    tables = markdown_tables(results)
+    print(tables)
+    if args.markdown:
+        Path(args.markdown).write_text(tables)
+    return 0

@@ -1,0 +1,104 @@
+"""`supergf demo`: the whole pipeline on a built-in synthetic town, with tables and a report.
+
+Render (or reuse) a town -> one-pass extraction of local features and SuperGF global descriptors
+-> retrieval -> homography re-ranking -> reference map from the database's known poses ->
+localization -> the paper's three tables -> demo-output/report.html.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+
+from supergf.data.readers import open_dataset
+from supergf.data.synthetic import render_town
+from supergf.eval.report import map_figure, match_figure, retrieval_examples, write_html
+from supergf.eval.town import Method, evaluate_town, markdown_tables
+from supergf.models.registry import get_preset
+from supergf.weights import WeightsError, find_weights
+
+log = logging.getLogger(__name__)
+
+
+def choose_methods(frontend: str) -> tuple[list[Method], list[str]]:
+    """The demo's rows for `frontend`: SuperGF-dense if trained (else said so), and the GeM baseline."""
+    matcher = "lighterglue" if frontend == "xfeat" else "nn-ratio"
+    notes = []
+    methods = []
+    preset = get_preset(f"supergf-dense-{frontend}")
+    if preset.trained:
+        methods.append(Method(f"SuperGF-dense ({frontend})", frontend, preset.name, matcher))
+    else:
+        notes.append(f"{preset.name} has no trained weights in this installation, so its row is left out; "
+                     "see docs/models.md for the training status.")
+    methods.append(Method(f"GeM ({frontend} dense map)", frontend, f"gem-{frontend}", matcher))
+    return methods, notes
+
+
+def pick_frontend() -> tuple[str, str]:
+    """XFeat when its weights can be found or downloaded, else SIFT; with the reason."""
+    try:
+        find_weights("xfeat.pt")
+        return "xfeat", "frontend: XFeat (pretrained weights found)"
+    except WeightsError as err:
+        return "sift", f"frontend: SIFT, because the XFeat weights could not be found or downloaded ({err})"
+
+
+def textures_dir() -> Path | None:
+    """Real photo textures when ../shared/textures (or $SUPERGF_SHARED_DIR/textures) is there."""
+    shared = os.environ.get("SUPERGF_SHARED_DIR")
+    for candidate in ([Path(shared) / "textures"] if shared else []) + [Path.cwd().parent / "shared" / "textures"]:
+        if (candidate / "index.csv").is_file():
+            return candidate
+    return None
+
+
+def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", seed: int = 0,
+             frontend: str | None = None, top_k: int = 10, rerank_top: int = 20, progress: bool = True) -> Path:
+    """Run the demo into `out_dir`; returns the report's path."""
+    started = time.perf_counter()
+    out = Path(out_dir)
+    textures = textures_dir()
+    notes = [f"town: {town_preset}, seed {seed}, textures: {textures or 'procedural (no photo textures found)'}"]
+    town = render_town(town_preset, out / "town", seed=seed, textures=textures)
+    if frontend is None:
+        frontend, reason = pick_frontend()
+        notes.append(reason)
+    methods, method_notes = choose_methods(frontend)
+    notes += method_notes
+    print("\n".join(notes))
+    results = evaluate_town(town, out / "work", methods, top_k=top_k, rerank_top=rerank_top, progress=progress)
+    tables = markdown_tables(results)
+    print(tables)
+    figures = _figures(town, out, results[0])
+    notes.append(f"total time {time.perf_counter() - started:.0f} s")
+    report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
+                        results=results, figures=figures)
+    print(f"report: {report}")
+    return report
+
+
+def _figures(town: Path, out: Path, result) -> list[tuple[str, Path]]:
+    from supergf.localization.colmap import load_model
+
+    dataset = open_dataset(town, format="synthetic")
+    work = Path(result.work_dir)
+    figures_dir = out / "figures"
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    frontend_dir = next(p for p in work.parent.glob("local-*"))
+    matcher_files = sorted(frontend_dir.glob("matches-*.h5"))
+    matches = next(m for m in matcher_files if not m.name.startswith("matches-db"))
+    model_dir = next(frontend_dir.glob("model-*"))
+    night = [q for q in dataset.queries if q.flags["condition"] == "night"] or dataset.queries
+    first_pair = next(p for p in (work / "pairs-localize.txt").read_text().split("\n") if p.startswith(night[0].name + " "))
+    query_name, db_name = first_pair.split()
+    return [
+        ("Retrieval examples (green: correct place, red: wrong)",
+         retrieval_examples(dataset, work / "pairs-reranked.txt", figures_dir / "retrieval.png")),
+        (f"Matches of a night query with its first retrieved database image ({matches.stem})",
+         match_figure(dataset, query_name, db_name, frontend_dir / "features.h5", matches, figures_dir / "matches.png")),
+        ("Map points with ground-truth and estimated query cameras",
+         map_figure(load_model(model_dir).points3D, dataset, work / "poses.txt", figures_dir / "map.png")),
+    ]

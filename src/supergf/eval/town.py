@@ -1,0 +1,210 @@
+"""The paper's three tables on a rendered town (Tables 1-3 in form): single-pass retrieval,
+two-stage retrieval (homography re-ranking), and hierarchical localization, by query condition.
+
+Every method runs the real stages on the town's images: one-pass extraction (local features and
+the global descriptor), retrieval, matching, re-ranking, the reference map triangulated from the
+database's known poses, and localization. Artifacts land under `work_dir/<method>/`; the map is
+built once per frontend and matcher and shared by the methods that use them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from supergf.data.readers import open_dataset
+from supergf.eval.localization import evaluate_poses
+from supergf.eval.vpr import KS, ranked_indices, recall_at_k
+from supergf.features.extract import extract_features
+from supergf.io.text import read_pairs, read_poses, write_cameras, write_pairs
+from supergf.localization.localize import localize
+from supergf.localization.mapping import build_map
+from supergf.localization.pipeline import covisible_pairs
+from supergf.matching.match import match_features
+from supergf.retrieval.rerank import rerank
+from supergf.retrieval.retrieve import retrieve
+
+log = logging.getLogger(__name__)
+POSE_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # RobotCar Seasons' (m, deg), as in Table 3
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the tables: a frontend, a global preset (with optional weights), a matcher."""
+
+    name: str
+    frontend: str
+    global_preset: str
+    matcher: str = "nn-mutual"
+    global_weights: str | None = None
+
+
+@dataclass
+class MethodResult:
+    name: str
+    single_pass: dict[str, dict[int, float]] = field(default_factory=dict)  # condition -> {k: recall %}
+    two_stage: dict[str, dict[int, float]] = field(default_factory=dict)
+    localization: dict[str, dict[str, float]] = field(default_factory=dict)  # condition -> {"0.25m,2deg": %}
+    work_dir: str = ""
+
+
+def evaluate_town(
+    town_dir: str | os.PathLike,
+    work_dir: str | os.PathLike,
+    methods: list[Method],
+    *,
+    top_k: int = 10,
+    rerank_top: int = 25,
+    max_keypoints: int = 1024,
+    positive_dist: float | None = None,
+    allow_untrained: bool = False,
+    progress: bool = True,
+) -> list[MethodResult]:
+    """Run every method on the town at `town_dir` (from `supergf synth`) and score it.
+
+    top_k: database images matched per query for localization (the paper's top-n).
+    rerank_top: candidates re-ranked by homography inliers (the paper uses 100 on large databases).
+    positive_dist: metres for a retrieval to count as correct (default: the reader's, 25 m).
+    """
+    town = Path(town_dir)
+    dataset = open_dataset(town, format="synthetic")
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    lists = _image_lists(dataset, work)
+    results = []
+    for method in methods:
+        log.info("evaluating %s", method.name)
+        results.append(_evaluate_method(method, dataset, town, work, lists, top_k=top_k, rerank_top=rerank_top,
+                                        max_keypoints=max_keypoints, positive_dist=positive_dist,
+                                        allow_untrained=allow_untrained, progress=progress))
+    (work / "results.json").write_text(json.dumps([asdict(r) for r in results], indent=2))
+    return results
+
+
+@dataclass
+class _Lists:
+    all_images: Path
+    db: Path
+    queries: Path
+    cameras: Path
+
+
+def _image_lists(dataset, work: Path) -> _Lists:
+    db_names = [d.name for d in dataset.database]
+    query_names = [q.name for q in dataset.queries]
+    for path, names in [(work / "images-all.txt", db_names + query_names), (work / "images-db.txt", db_names),
+                        (work / "images-query.txt", query_names)]:
+        path.write_text("".join(n + "\n" for n in names))
+    cameras = write_cameras(work / "cameras-all.txt", {i.name: i.camera for i in dataset.database + dataset.queries})
+    return _Lists(work / "images-all.txt", work / "images-db.txt", work / "images-query.txt", cameras)
+
+
+def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, max_keypoints, positive_dist,
+                     allow_untrained, progress) -> MethodResult:
+    local_dir = work / f"local-{method.frontend}"
+    method_dir = work / method.name
+    method_dir.mkdir(parents=True, exist_ok=True)
+    features = local_dir / "features.h5"
+    extraction = extract_features(
+        town / "images", features, frontend=method.frontend, image_list=lists.all_images, max_keypoints=max_keypoints,
+        global_preset=method.global_preset, global_out=method_dir / "global.h5", global_weights=method.global_weights,
+        allow_untrained=allow_untrained, progress=progress,
+    )
+    if extraction.failed:
+        raise RuntimeError(f"{town / 'images'}: could not read {sorted(extraction.failed)[:3]}")
+    depth = max(top_k, rerank_top)
+    pairs = retrieve(method_dir / "global.h5", method_dir / "global.h5", method_dir / "pairs-retrieved.txt",
+                     top_k=depth, query_list=lists.queries, db_list=lists.db)
+    matches = local_dir / f"matches-{method.matcher}.h5"
+    head = _first_per_query(pairs, rerank_top, method_dir / "pairs-rerank-input.txt")
+    match_features(head, features, matches, matcher=method.matcher, progress=progress)
+    reranked = rerank(pairs, features, matches, method_dir / "pairs-reranked.txt", top=rerank_top, progress=progress)
+    result = MethodResult(method.name, work_dir=str(method_dir))
+    result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
+    result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
+    model = _reference_map(dataset, town, local_dir, features, method.matcher, lists, progress)
+    loc_pairs = _first_per_query(pairs, top_k, method_dir / "pairs-localize.txt")
+    match_features(loc_pairs, features, matches, matcher=method.matcher, progress=progress)
+    poses = localize(model_dir=model, queries_path=_query_cameras(dataset, method_dir), features_path=features,
+                     pairs_path=loc_pairs, matches_path=matches, out_path=method_dir / "poses.txt")
+    result.localization = _pose_recall_by_condition(dataset, poses)
+    return result
+
+
+def _first_per_query(pairs_path: Path, count: int, out_path: Path) -> Path:
+    kept, seen = [], {}
+    for query, db in read_pairs(pairs_path):
+        seen[query] = seen.get(query, 0) + 1
+        if seen[query] <= count:
+            kept.append((query, db))
+    return write_pairs(out_path, kept)
+
+
+def _reference_map(dataset, town, local_dir, features, matcher, lists, progress) -> Path:
+    model_dir = local_dir / f"model-{matcher}"
+    if (model_dir / "images.bin").exists() or (model_dir / "images.txt").exists():
+        return model_dir
+    db_poses = {d.name: d.pose for d in dataset.database}
+    db_pairs = write_pairs(local_dir / "pairs-db.txt", covisible_pairs(db_poses))
+    db_matches = local_dir / f"matches-db-{matcher}.h5"
+    match_features(db_pairs, features, db_matches, matcher=matcher, progress=progress)
+    return build_map(features_path=features, pairs_path=db_pairs, matches_path=db_matches,
+                     cameras_path=town / "db_with_intrinsics.txt", db_poses_path=town / "db_poses.txt",
+                     out_dir=model_dir)
+
+
+def _query_cameras(dataset, method_dir: Path) -> Path:
+    return write_cameras(method_dir / "queries.txt", {q.name: q.camera for q in dataset.queries})
+
+
+def conditions(dataset) -> dict[str, np.ndarray]:
+    """Query indices of each condition, in the order they appear."""
+    labels = np.array([q.flags["condition"] for q in dataset.queries])
+    return {c: np.flatnonzero(labels == c) for c in dict.fromkeys(labels)}
+
+
+def _recall_by_condition(dataset, pairs_path: Path, depth: int, positive_dist) -> dict[str, dict[int, float]]:
+    query_names = [q.name for q in dataset.queries]
+    ranked = ranked_indices(read_pairs(pairs_path), query_names, [d.name for d in dataset.database], depth)
+    positives = dataset.all_positives(dist=positive_dist)
+    return {c: recall_at_k(ranked[idx], [positives[i] for i in idx], KS) for c, idx in conditions(dataset).items()}
+
+
+def _pose_recall_by_condition(dataset, poses_path: Path) -> dict[str, dict[str, float]]:
+    estimated = read_poses(poses_path) if Path(poses_path).stat().st_size else {}
+    out = {}
+    for condition, idx in conditions(dataset).items():
+        truth = {dataset.queries[i].name: dataset.queries[i].pose for i in idx}
+        scores = evaluate_poses(estimated, truth, POSE_THRESHOLDS)
+        out[condition] = {k: 100.0 * v for k, v in scores["recall"].items()}
+    return out
+
+
+def markdown_tables(results: list[MethodResult]) -> str:
+    """The three tables as Markdown, conditions as column groups (the paper's layout)."""
+    conds = list(results[0].single_pass) if results else []
+    parts = []
+    for title, attribute, keys, label in [
+        ("Single-pass retrieval (recall %, paper Table 1)", "single_pass", (1, 5, 10), "R@{}"),
+        ("Two-stage retrieval: homography re-ranking (recall %, paper Table 2)", "two_stage", (1, 5, 10), "R@{}"),
+        ("Localization (recall % at 0.25 m/2°, 0.5 m/5°, 5 m/10°, paper Table 3)", "localization", None, "{}"),
+    ]:
+        header = ["method"] + [c for c in conds]
+        lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for r in results:
+            table = getattr(r, attribute)
+            cells = []
+            for c in conds:
+                values = table[c]
+                chosen = keys if keys is not None else list(values)
+                cells.append(" / ".join(f"{values[k]:.1f}" for k in chosen))
+            lines.append("| " + " | ".join([r.name, *cells]) + " |")
+        if keys is not None:
+            lines.append(f"\nEach cell: {' / '.join(label.format(k) for k in keys)}.")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"

@@ -1,0 +1,39 @@
+"""Learned whitening after GeM (Radenovic et al.'s learned whitening, as in Revaud et al.'s
+GeM-AP, the source of the paper's loss): a linear map with bias, initialised from the data.
+
+GeM outputs are non-negative, so at initialisation every image's descriptor shares one large
+common component and all cosine similarities sit near 1, inside one or two AP bins. There, a
+constant descriptor (every list tied) scores the base rate, better than a random ranking, and
+training with the AP loss collapses to it (see docs/model.md). Centring and whitening the
+pooled vectors spreads the similarities over [-1, 1] from the first step.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class Whitening(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(dim, dim)
+        nn.init.eye_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    def forward(self, pooled: torch.Tensor) -> torch.Tensor:
+        """pooled (B, dim) -> (B, dim), before the L2 normalisation."""
+        return self.linear(pooled)
+
+    @torch.no_grad()
+    def fit(self, pooled: torch.Tensor, shrink: float = 0.1) -> None:
+        """PCA whitening of samples pooled (N, dim): x -> diag(1/sqrt(lambda + s)) U^T (x - mean),
+        s = shrink * mean(lambda), so directions the sample barely spans are not blown up."""
+        mean = pooled.mean(dim=0)
+        centred = pooled - mean
+        covariance = centred.T @ centred / max(1, len(pooled) - 1)
+        eigvals, eigvecs = torch.linalg.eigh(covariance.double())
+        eigvals = eigvals.clamp(min=0)
+        weight = (eigvecs / (eigvals + shrink * eigvals.mean()).sqrt()).T.float()
+        self.linear.weight.copy_(weight)
+        self.linear.bias.copy_(-weight @ mean)

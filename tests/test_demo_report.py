@@ -1,0 +1,49 @@
+"""The demo end to end on the tiny town, and its report checked in a real headless Chromium."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+
+import pytest
+
+from supergf.eval.demo import run_demo
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+# Appended to a copy of the page: once everything has loaded it writes what the browser saw.
+PROBE = """<script>window.addEventListener('load', () => {
+  const images = [...document.images];
+  const shown = images.filter(i => i.complete && i.naturalWidth > 0).length;
+  document.body.insertAdjacentHTML('beforeend', `<p id="probe">images ${images.length} shown ${shown}</p>`);
+});</script>"""
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    return run_demo(tmp_path_factory.mktemp("demo"), town_preset="town-tiny", seed=3, frontend="sift", progress=False)
+
+
+def test_demo_writes_tables_and_figures(report):
+    page = report.read_text()
+    for heading in ["Single-pass retrieval", "Two-stage retrieval", "Localization recall"]:
+        assert heading in page
+    for figure in ["retrieval.png", "matches.png", "map.png"]:
+        assert (report.parent / "figures" / figure).stat().st_size > 5000
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="SKIPPED LOUDLY: Debian's chromium is not installed (.ci/run installs it)")
+def test_report_loads_in_headless_chromium_with_every_image(report, tmp_path):
+    probe = report.with_name("report-probe.html")
+    probe.write_text(report.read_text().replace("</body>", PROBE + "</body>"))
+    dom = subprocess.run(
+        [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000", "--dump-dom",
+         probe.as_uri()],
+        capture_output=True, text=True, timeout=120, check=True,
+    ).stdout
+    found = re.search(r'id="probe">images (\d+) shown (\d+)<', dom)
+    assert found, dom[-2000:]
+    total, shown = map(int, found.groups())
+    assert total == 3 and shown == total
