@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch.nn.functional as F
 from safetensors.torch import save_file
 
 from supergf.cli.main import main as cli_main
@@ -331,3 +332,27 @@ def test_sparse_head_learns_to_retrieve_with_the_paper_losses():
         optimiser.step()
     # At initialisation every image gets nearly the same descriptor: all pairs share one AP bin (measured 0.80 -> 0.49).
     assert held_out_loss() < 0.75 * before
+
+
+def test_whitening_fit_centres_and_whitens_the_sample():
+    from supergf.models.whitening import Whitening
+
+    torch.manual_seed(0)
+    common = torch.rand(16) * 5
+    pooled = common + torch.randn(400, 16) @ torch.diag(torch.linspace(0.1, 2.0, 16))
+    whitening = Whitening(16)
+    whitening.fit(pooled, shrink=0.0)
+    out = whitening(pooled)
+    torch.testing.assert_close(out.mean(0), torch.zeros(16), atol=1e-4, rtol=0)
+    torch.testing.assert_close(torch.cov(out.T), torch.eye(16), atol=1e-3, rtol=0)
+    before = F.normalize(pooled, dim=1) @ F.normalize(pooled, dim=1).T
+    after = F.normalize(out, dim=1) @ F.normalize(out, dim=1).T
+    assert before.mean() > 0.75 and after.mean().abs() < 0.05  # the common component is gone
+
+
+def test_whitened_head_saves_and_loads(tmp_path):
+    head = SuperGFDense(in_dim=8, dim=16, depth=1, heads=2, mlp_dim=32, out_dim=16, whiten=True).eval()
+    head.whitening.fit(torch.rand(64, 16))
+    x = torch.rand(2, 8, 6, 8)
+    loaded = SuperGFDense.from_pretrained(head.save_pretrained(tmp_path / "w.safetensors"))
+    torch.testing.assert_close(loaded(x), head(x), atol=2e-3, rtol=0)  # fp16 file
