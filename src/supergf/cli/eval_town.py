@@ -39,5 +39,22 @@ def run(args: argparse.Namespace) -> int:
     tables = markdown_tables(results)
     print(tables)
     if args.markdown:
-        Path(args.markdown).write_text(tables)
+        Path(args.markdown).write_text(markdown_header(args) + tables)
     return 0
+
+
+def markdown_header(args: argparse.Namespace) -> str:
+    import json
+    import shlex
+    import sys
+
+    manifest = json.loads((Path(args.town) / "manifest.json").read_text())
+    counts = manifest.get("counts", {})
+    command = "supergf eval-town " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    return (
+        "# Results on a rendered town\n\n"
+        f"Town: preset {manifest['preset']['name']}, seed {manifest['seed']}, {counts.get('database')} database images, "
+        f"{counts.get('queries')} queries. Top-{args.top_k} retrieved images are matched to localize; the first "
+        f"{args.rerank_top} are re-ranked by homography inliers. A retrieval is correct within 25 m.\n\n"
+        f"Written by:\n\n```\n{command}\n```\n\n"
+    )

@@ -12,6 +12,8 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 from supergf.data.readers import open_dataset
 from supergf.data.synthetic import render_town
 from supergf.eval.report import map_figure, match_figure, retrieval_examples, write_html
@@ -32,7 +34,7 @@ def choose_methods(frontend: str) -> tuple[list[Method], list[str]]:
         methods.append(Method(f"SuperGF-dense ({frontend})", frontend, preset.name, matcher))
     else:
         notes.append(f"{preset.name} has no trained weights in this installation, so its row is left out; "
-                     "see docs/models.md for the training status.")
+                     "see docs/training.md for the training status.")
     methods.append(Method(f"GeM ({frontend} dense map)", frontend, f"gem-{frontend}", matcher))
     return methods, notes
 
@@ -91,14 +93,25 @@ def _figures(town: Path, out: Path, result) -> list[tuple[str, Path]]:
     matcher_files = sorted(frontend_dir.glob("matches-*.h5"))
     matches = next(m for m in matcher_files if not m.name.startswith("matches-db"))
     model_dir = next(frontend_dir.glob("model-*"))
-    night = [q for q in dataset.queries if q.flags["condition"] == "night"] or dataset.queries
-    first_pair = next(p for p in (work / "pairs-localize.txt").read_text().split("\n") if p.startswith(night[0].name + " "))
-    query_name, db_name = first_pair.split()
+    query_name, db_name = _best_night_pair(dataset, work / "pairs-localize.txt", matches)
     return [
         ("Retrieval examples (green: correct place, red: wrong)",
          retrieval_examples(dataset, work / "pairs-reranked.txt", figures_dir / "retrieval.png")),
-        (f"Matches of a night query with its first retrieved database image ({matches.stem})",
+        (f"A night query matched to a retrieved database image ({matches.stem}; the pair with the most matches)",
          match_figure(dataset, query_name, db_name, frontend_dir / "features.h5", matches, figures_dir / "matches.png")),
         ("Map points with ground-truth and estimated query cameras",
          map_figure(load_model(model_dir).points3D, dataset, work / "poses.txt", figures_dir / "map.png")),
     ]
+
+
+def _best_night_pair(dataset, pairs_path: Path, matches_path: Path) -> tuple[str, str]:
+    """The night query/database pair (day when there is no night) with the most matches."""
+    from supergf.io.h5 import H5Reader
+    from supergf.io.text import read_pairs
+    from supergf.matching.match import names_to_pair
+
+    night = {q.name for q in dataset.queries if q.flags["condition"] == "night"} or {q.name for q in dataset.queries}
+    pairs = [p for p in read_pairs(pairs_path) if p[0] in night]
+    with H5Reader(matches_path) as matches:
+        counts = [int((matches.get(names_to_pair(q, d), "matches0") >= 0).sum()) for q, d in pairs]
+    return pairs[int(np.argmax(counts))]
