@@ -51,10 +51,15 @@ def markdown_header(args: argparse.Namespace) -> str:
     manifest = json.loads((Path(args.town) / "manifest.json").read_text())
     counts = manifest.get("counts", {})
     command = "supergf eval-town " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    textures = f" --textures {manifest['textures']}" if manifest.get("textures") else ""
+    render = f"supergf synth --preset {manifest['preset']['name']} --seed {manifest['seed']}{textures} --out {args.town}"
     return (
         "# Results on a rendered town\n\n"
         f"Town: preset {manifest['preset']['name']}, seed {manifest['seed']}, {counts.get('database')} database images, "
         f"{counts.get('queries')} queries. Top-{args.top_k} retrieved images are matched to localize; the first "
         f"{args.rerank_top} are re-ranked by homography inliers. A retrieval is correct within 25 m.\n\n"
-        f"Written by:\n\n```\n{command}\n```\n\n"
+        "Rendered and written by:\n\n"
+        f"```\n{render}\n{command}\n```\n\n"
+        "Rows: the methods as named; a model marked \"not shipped\" is a training run's file, not a preset's "
+        "weights (see docs/training.md).\n\n"
     )
