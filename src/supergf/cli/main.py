@@ -47,13 +47,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     name = argv[0]
     module_name, help_text = COMMANDS[name]
-    try:
-        module = import_module(f"supergf.cli.{module_name}")
-    except ModuleNotFoundError as err:
-        if err.name == f"supergf.cli.{module_name}":
-            print(f"supergf {name}: not yet implemented", file=sys.stderr)
-            return 2
-        raise
+    module = import_module(f"supergf.cli.{module_name}")
     parser = argparse.ArgumentParser(prog=f"supergf {name}", description=help_text)
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
