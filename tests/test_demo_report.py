@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -27,6 +28,9 @@ def report(tmp_path_factory):
 
 
 def test_demo_writes_tables_and_figures(report):
+    results = json.loads((report.parent / "work" / "results.json").read_text())
+    day = results[0]["single_pass"]["day"]
+    assert day["10"] > 0 and max(results[0]["localization"]["day"].values()) > 0  # it retrieved and localized
     page = report.read_text()
     for heading in ["Single-pass retrieval", "Two-stage retrieval", "Localization recall"]:
         assert heading in page

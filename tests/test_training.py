@@ -69,7 +69,18 @@ def test_training_changes_the_weights(uninterrupted, town, cache_dir):
     config = load_config("tiny.yaml", tiny_overrides(town, out_dir, cache_dir))
     initial = trainer.build_head(config).state_dict()
     trained = model_tensors(out_dir)
-    assert any(not torch.equal(initial[k], trained["model." + k]) for k in initial)
+    # the whitening is fitted from data before the first step: only the other weights show training
+    learned = [k for k in initial if not k.startswith("whitening.")]
+    assert sum(not torch.equal(initial[k], trained["model." + k]) for k in learned) > len(learned) // 2
+
+
+def test_resume_under_another_config_is_refused(uninterrupted, town, cache_dir):
+    from supergf.training.checkpoint import CheckpointError
+
+    _, out_dir = uninterrupted
+    changed = load_config("tiny.yaml", tiny_overrides(town, out_dir, cache_dir, epochs=3, lr=0.5))
+    with pytest.raises(CheckpointError, match="lr: 0.0001 -> 0.5"):
+        trainer.train(changed, resume=True, progress=False)
 
 
 def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, town, cache_dir, tmp_path):

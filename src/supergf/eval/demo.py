@@ -17,7 +17,7 @@ import numpy as np
 from supergf.data.readers import open_dataset
 from supergf.data.synthetic import render_town
 from supergf.eval.report import map_figure, match_figure, retrieval_examples, write_html
-from supergf.eval.town import Method, evaluate_town, markdown_tables
+from supergf.eval.town import Method, evaluate_town, local_dir, markdown_tables
 from supergf.models.registry import get_preset
 from supergf.weights import WeightsError, find_weights
 
@@ -58,7 +58,8 @@ def textures_dir() -> Path | None:
 
 
 def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", seed: int = 0,
-             frontend: str | None = None, top_k: int = 10, rerank_top: int = 20, progress: bool = True) -> Path:
+             frontend: str | None = None, top_k: int = 10, rerank_top: int = 20, max_keypoints: int = 1024,
+             progress: bool = True) -> Path:
     """Run the demo into `out_dir`; returns the report's path."""
     started = time.perf_counter()
     out = Path(out_dir)
@@ -71,10 +72,11 @@ def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", see
     methods, method_notes = choose_methods(frontend)
     notes += method_notes
     print("\n".join(notes))
-    results = evaluate_town(town, out / "work", methods, top_k=top_k, rerank_top=rerank_top, progress=progress)
+    results = evaluate_town(town, out / "work", methods, top_k=top_k, rerank_top=rerank_top,
+                            max_keypoints=max_keypoints, progress=progress)
     tables = markdown_tables(results)
     print(tables)
-    figures = _figures(town, out, results[0])
+    figures = _figures(town, out, methods[0], results[0], max_keypoints)
     notes.append(f"total time {time.perf_counter() - started:.0f} s")
     report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
                         results=results, figures=figures)
@@ -82,36 +84,37 @@ def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", see
     return report
 
 
-def _figures(town: Path, out: Path, result) -> list[tuple[str, Path]]:
+def _figures(town: Path, out: Path, method: Method, result, max_keypoints: int) -> list[tuple[str, Path]]:
     from supergf.localization.colmap import load_model
 
     dataset = open_dataset(town, format="synthetic")
     work = Path(result.work_dir)
+    local = local_dir(work.parent, method, max_keypoints)
+    matches = local / f"matches-{method.matcher}.h5"
     figures_dir = out / "figures"
     figures_dir.mkdir(parents=True, exist_ok=True)
-    frontend_dir = next(p for p in work.parent.glob("local-*"))
-    matcher_files = sorted(frontend_dir.glob("matches-*.h5"))
-    matches = next(m for m in matcher_files if not m.name.startswith("matches-db"))
-    model_dir = next(frontend_dir.glob("model-*"))
-    query_name, db_name = _best_night_pair(dataset, work / "pairs-localize.txt", matches)
-    return [
-        ("Retrieval examples (green: correct place, red: wrong)",
-         retrieval_examples(dataset, work / "pairs-reranked.txt", figures_dir / "retrieval.png")),
-        (f"A night query matched to a retrieved database image ({matches.stem}; the pair with the most matches)",
-         match_figure(dataset, query_name, db_name, frontend_dir / "features.h5", matches, figures_dir / "matches.png")),
-        ("Map points with ground-truth and estimated query cameras",
-         map_figure(load_model(model_dir).points3D, dataset, work / "poses.txt", figures_dir / "map.png")),
-    ]
+    figures = [("Retrieval examples (green: correct place, red: wrong)",
+                retrieval_examples(dataset, work / "pairs-reranked.txt", figures_dir / "retrieval.png"))]
+    pair = _best_night_pair(dataset, work / "pairs-localize.txt", matches)
+    if pair is not None:
+        figures.append((f"A night query matched to a retrieved database image ({method.matcher}; the pair with the most matches)",
+                        match_figure(dataset, *pair, local / "features.h5", matches, figures_dir / "matches.png")))
+    figures.append(("Map points with ground-truth and estimated query cameras",
+                    map_figure(load_model(local / f"model-{method.matcher}").points3D, dataset, work / "poses.txt",
+                               figures_dir / "map.png")))
+    return figures
 
 
-def _best_night_pair(dataset, pairs_path: Path, matches_path: Path) -> tuple[str, str]:
-    """The night query/database pair (day when there is no night) with the most matches."""
+def _best_night_pair(dataset, pairs_path: Path, matches_path: Path) -> tuple[str, str] | None:
+    """The night query/database pair (any query when there is no night) with the most matches."""
     from supergf.io.h5 import H5Reader
     from supergf.io.text import read_pairs
     from supergf.matching.match import names_to_pair
 
     night = {q.name for q in dataset.queries if q.flags["condition"] == "night"} or {q.name for q in dataset.queries}
     pairs = [p for p in read_pairs(pairs_path) if p[0] in night]
+    if not pairs:
+        return None
     with H5Reader(matches_path) as matches:
         counts = [int((matches.get(names_to_pair(q, d), "matches0") >= 0).sum()) for q, d in pairs]
     return pairs[int(np.argmax(counts))]

@@ -9,9 +9,11 @@ built once per frontend and matcher and shared by the methods that use them.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from supergf.localization.localize import localize
 from supergf.localization.mapping import build_map
 from supergf.localization.pipeline import covisible_pairs
 from supergf.matching.match import match_features
+from supergf.models.registry import get_preset
 from supergf.retrieval.rerank import rerank
 from supergf.retrieval.retrieve import retrieve
 
@@ -104,34 +107,53 @@ def _image_lists(dataset, work: Path) -> _Lists:
     return _Lists(work / "images-all.txt", work / "images-db.txt", work / "images-query.txt", cameras)
 
 
+def extraction_size(method: Method) -> int:
+    """Longer side the images are resized to: the preset's resolution, as `extract` does."""
+    return max(get_preset(method.global_preset).resolution)
+
+
+def local_dir(work: Path, method: Method, max_keypoints: int) -> Path:
+    """Local features, matches and map of one frontend at one size and keypoint budget."""
+    return work / f"local-{method.frontend}-{extraction_size(method)}px-{max_keypoints}kp"
+
+
+def method_dir(work: Path, method: Method) -> Path:
+    """A method's own artifacts, named by everything its global descriptors depend on, so a rerun
+    with other weights never reuses stale descriptors."""
+    weights = Path(method.global_weights) if method.global_weights else None
+    stamp = [method.global_preset, str(weights.resolve()), weights.stat().st_mtime_ns] if weights else [method.global_preset]
+    key = hashlib.sha1(json.dumps(stamp).encode()).hexdigest()[:8]
+    return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}"
+
+
 def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, max_keypoints, positive_dist,
                      allow_untrained, progress) -> MethodResult:
-    local_dir = work / f"local-{method.frontend}"
-    method_dir = work / method.name
-    method_dir.mkdir(parents=True, exist_ok=True)
-    features = local_dir / "features.h5"
+    local = local_dir(work, method, max_keypoints)
+    own = method_dir(work, method)
+    own.mkdir(parents=True, exist_ok=True)
+    features = local / "features.h5"
     extraction = extract_features(
         town / "images", features, frontend=method.frontend, image_list=lists.all_images, max_keypoints=max_keypoints,
-        global_preset=method.global_preset, global_out=method_dir / "global.h5", global_weights=method.global_weights,
-        allow_untrained=allow_untrained, progress=progress,
+        resize_max=extraction_size(method), global_preset=method.global_preset, global_out=own / "global.h5",
+        global_weights=method.global_weights, allow_untrained=allow_untrained, progress=progress,
     )
     if extraction.failed:
         raise RuntimeError(f"{town / 'images'}: could not read {sorted(extraction.failed)[:3]}")
     depth = max(top_k, rerank_top)
-    pairs = retrieve(method_dir / "global.h5", method_dir / "global.h5", method_dir / "pairs-retrieved.txt",
+    pairs = retrieve(own / "global.h5", own / "global.h5", own / "pairs-retrieved.txt",
                      top_k=depth, query_list=lists.queries, db_list=lists.db)
-    matches = local_dir / f"matches-{method.matcher}.h5"
-    head = _first_per_query(pairs, rerank_top, method_dir / "pairs-rerank-input.txt")
+    matches = local / f"matches-{method.matcher}.h5"
+    head = _first_per_query(pairs, rerank_top, own / "pairs-rerank-input.txt")
     match_features(head, features, matches, matcher=method.matcher, progress=progress)
-    reranked = rerank(pairs, features, matches, method_dir / "pairs-reranked.txt", top=rerank_top, progress=progress)
-    result = MethodResult(method.name, work_dir=str(method_dir))
+    reranked = rerank(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top, progress=progress)
+    result = MethodResult(method.name, work_dir=str(own))
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
-    model = _reference_map(dataset, town, local_dir, features, method.matcher, lists, progress)
-    loc_pairs = _first_per_query(pairs, top_k, method_dir / "pairs-localize.txt")
+    model = _reference_map(dataset, town, local, features, method.matcher, lists, progress)
+    loc_pairs = _first_per_query(pairs, top_k, own / "pairs-localize.txt")
     match_features(loc_pairs, features, matches, matcher=method.matcher, progress=progress)
-    poses = localize(model_dir=model, queries_path=_query_cameras(dataset, method_dir), features_path=features,
-                     pairs_path=loc_pairs, matches_path=matches, out_path=method_dir / "poses.txt")
+    poses = localize(model_dir=model, queries_path=_query_cameras(dataset, own), features_path=features,
+                     pairs_path=loc_pairs, matches_path=matches, out_path=own / "poses.txt")
     result.localization = _pose_recall_by_condition(dataset, poses)
     return result
 
@@ -147,7 +169,7 @@ def _first_per_query(pairs_path: Path, count: int, out_path: Path) -> Path:
 
 def _reference_map(dataset, town, local_dir, features, matcher, lists, progress) -> Path:
     model_dir = local_dir / f"model-{matcher}"
-    if (model_dir / "images.bin").exists() or (model_dir / "images.txt").exists():
+    if (model_dir / "points3D.bin").exists():  # written last: a complete model
         return model_dir
     db_poses = {d.name: d.pose for d in dataset.database}
     db_pairs = write_pairs(local_dir / "pairs-db.txt", covisible_pairs(db_poses))

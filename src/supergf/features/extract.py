@@ -66,7 +66,7 @@ def extract_features(
     line each and returned in `ExtractResult.failed`; the others are processed. With `global_preset`
     the frontend runs once per image and feeds the global model too, written to `global_out`;
     `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
-    640x480), the scale the head was trained at. `global_weights` replaces the preset's own file.
+    640x480; training resizes to exactly that resolution, the same for 4:3 images). `global_weights` replaces the preset's own file.
     """
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)

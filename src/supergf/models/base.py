@@ -2,7 +2,8 @@
 
 A weight file holds the fp16 tensors plus, in its metadata, the class name and the constructor
 keyword arguments as JSON, so `from_pretrained(path)` rebuilds the exact architecture before it
-loads the tensors strictly. This module is the only one that imports safetensors.
+loads the tensors strictly. Among the models, this module is the only one that imports safetensors
+(training checkpoints have their own, in supergf.training.checkpoint).
 """
 
 from __future__ import annotations

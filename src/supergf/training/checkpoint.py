@@ -56,6 +56,8 @@ def save_checkpoint(
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=metadata)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
     os.replace(tmp, path)
     return path
 
@@ -81,6 +83,18 @@ def load_checkpoint(path: Path, *, model: torch.nn.Module, optimizer: torch.opti
     return TrainState(**json.loads(metadata["state"])), extra
 
 
-def checkpoint_config(path: Path) -> TrainConfig:
+# Keys a resumed run may change without changing what it computes.
+RESUMABLE_CHANGES = {"out_dir", "cache_dir", "threads"}
+
+
+def check_resumable(path: Path, config: TrainConfig) -> None:
+    """Refuse to resume `path` under a config that would compute something else."""
     with safe_open(str(path), framework="pt") as f:
-        return TrainConfig.from_json((f.metadata() or {})["config"])
+        stored = json.loads((f.metadata() or {})["config"])
+    current = json.loads(config.to_json())
+    changed = sorted(k for k in set(stored) | set(current) if k not in RESUMABLE_CHANGES and stored.get(k) != current.get(k))
+    if changed:
+        raise CheckpointError(
+            f"{path} was trained with other settings ({', '.join(f'{k}: {stored.get(k)!r} -> {current.get(k)!r}' for k in changed)}); "
+            "resume with the same config, or start a new out_dir"
+        )

@@ -15,12 +15,13 @@ import torch
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
+from supergf.eval.vpr import recall_at_k
 from supergf.losses import ap_loss, attention_decorrelation_loss
 from supergf.models.base import GlobalHead, head_class
 from supergf.models.registry import get_preset
 from supergf.training import distributed
 from supergf.training.cache import CachedFeatures, build_cache
-from supergf.training.checkpoint import TrainState, load_checkpoint, save_checkpoint
+from supergf.training.checkpoint import TrainState, check_resumable, load_checkpoint, save_checkpoint
 from supergf.training.config import TrainConfig
 from supergf.training.data import TrainingData, open_training_data
 from supergf.training.plots import plot_curves
@@ -72,6 +73,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     state, descriptors, best = TrainState(), None, -1.0
     metrics_path = out_dir / "metrics.jsonl"
     if resume and (out_dir / CHECKPOINT).exists():
+        check_resumable(out_dir / CHECKPOINT, config)
         state, extra = load_checkpoint(out_dir / CHECKPOINT, model=head, optimizer=optimizer)
         descriptors, best = extra.get("descriptors"), float(extra["best"].item())
         if rank == 0:
@@ -197,8 +199,8 @@ def recall_at(data: TrainingData, descriptors: torch.Tensor, queries: np.ndarray
     db = descriptors[: data.num_db]
     top = min(max(ks), data.num_db)
     ranked = (descriptors[data.query_image(queries)] @ db.T).topk(top, dim=1).indices.numpy()
-    hits = np.array([np.isin(ranked[i], data.positives(q)) for i, q in enumerate(queries)])
-    return {f"R@{k}": float(100.0 * hits[:, :k].any(axis=1).mean()) for k in ks}
+    recall = recall_at_k(ranked, [data.positives(q) for q in queries], ks)
+    return {f"R@{k}": value for k, value in recall.items()}
 
 
 def _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_path, rank) -> float:
@@ -211,11 +213,12 @@ def _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_
         head.save_pretrained(out_dir / "model.safetensors")
         if recall["R@1"] >= best:
             head.save_pretrained(out_dir / "best.safetensors")
-        save_checkpoint(out_dir / CHECKPOINT, config=config, state=state, model=head, optimizer=optimizer,
-                        extra={"descriptors": descriptors, "best": torch.tensor([best])})
+        # the record before the checkpoint: a kill in between redoes the epoch and its record
         _append(metrics_path, {"kind": "val", "epoch": epoch, "step": state.step, **recall,
                                "skipped_steps": state.skipped_steps})
         plot_curves(metrics_path, out_dir / "curves.png")
+        save_checkpoint(out_dir / CHECKPOINT, config=config, state=state, model=head, optimizer=optimizer,
+                        extra={"descriptors": descriptors, "best": torch.tensor([best])})
         log.info("epoch %d: %s", epoch, recall)
     return best
 
@@ -226,8 +229,15 @@ def _append(path: Path, record: dict) -> None:
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop the records a killed run wrote after its last checkpoint."""
+    """Drop the records a killed run wrote after its last checkpoint, and a line torn by the kill."""
     if not path.exists():
         return
-    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if record["step"] <= step:
+            kept.append(line)
     path.write_text("".join(line + "\n" for line in kept))
