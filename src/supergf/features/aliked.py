@@ -63,7 +63,7 @@ class ALIKED(Frontend):
                 "upscale the small images or extract them with dense=False"
             )
         results: list[LocalFeatures | None] = [None] * len(images)
-        for batch in _batches(images, self.batch_size):
+        for batch in group_by_size(images, self.batch_size):
             rgb = torch.stack([to_rgb_float(images[i]) for i in batch]).to(self.device)
             for i, features in zip(batch, self.extract_batch(rgb, max_keypoints, dense)):
                 results[i] = features
@@ -93,10 +93,6 @@ class ALIKED(Frontend):
             for normalised, score, descriptor, dense_map in zip(keypoints, scores, descriptors, dense_maps)
         ]
 
-
-def _batches(images: list[np.ndarray], batch_size: int) -> list[list[int]]:
-    """Indices of same-size images, at most `batch_size` per batch."""
-    return [group[i : i + batch_size] for group in group_by_size(images) for i in range(0, len(group), batch_size)]
 
 
 def pooled_dense_map(feature_map: torch.Tensor) -> torch.Tensor:

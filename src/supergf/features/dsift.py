@@ -29,10 +29,6 @@ def grid_centres(height: int, width: int) -> torch.Tensor:
     return torch.stack([grid_x.flatten(), grid_y.flatten()], dim=1)
 
 
-def _batches(images: list[np.ndarray], batch_size: int) -> list[list[int]]:
-    """Indices of same-size images, at most `batch_size` per batch."""
-    return [group[i : i + batch_size] for group in group_by_size(images) for i in range(0, len(group), batch_size)]
-
 
 class DenseSIFT(Frontend):
     """RootSIFT descriptors of every 8x8 cell; sparse output = the textured cells.
@@ -64,7 +60,7 @@ class DenseSIFT(Frontend):
                     f"{image.shape[1]}x{image.shape[0]}; upscale the image or leave it out"
                 )
         results: list[LocalFeatures | None] = [None] * len(images)
-        for batch in _batches(images, self.batch_size):
+        for batch in group_by_size(images, self.batch_size):
             gray = torch.stack([to_gray_float(images[i]) for i in batch])
             maps, contrast = self.dense_maps(gray)
             image_size = (gray.shape[-1], gray.shape[-2])

@@ -75,9 +75,12 @@ def space_to_depth_probabilities(logits: torch.Tensor, cell: int) -> torch.Tenso
     return F.pixel_shuffle(probabilities, cell)[:, 0]
 
 
-def group_by_size(images: list[np.ndarray]) -> list[list[int]]:
-    """Indices of the images grouped by (H, W), so that each group runs as one batch."""
+def group_by_size(images: list[np.ndarray], batch_size: int | None = None) -> list[list[int]]:
+    """Indices of the images grouped by (H, W), so that each group runs as one batch; with
+    `batch_size`, groups are split into batches of at most that many."""
     groups: dict[tuple[int, int], list[int]] = defaultdict(list)
     for index, image in enumerate(images):
         groups[image.shape[:2]].append(index)
-    return list(groups.values())
+    if batch_size is None:
+        return list(groups.values())
+    return [group[i : i + batch_size] for group in groups.values() for i in range(0, len(group), batch_size)]
