@@ -94,7 +94,6 @@ class _Lists:
     all_images: Path
     db: Path
     queries: Path
-    cameras: Path
 
 
 def _image_lists(dataset, work: Path) -> _Lists:
@@ -103,8 +102,7 @@ def _image_lists(dataset, work: Path) -> _Lists:
     for path, names in [(work / "images-all.txt", db_names + query_names), (work / "images-db.txt", db_names),
                         (work / "images-query.txt", query_names)]:
         path.write_text("".join(n + "\n" for n in names))
-    cameras = write_cameras(work / "cameras-all.txt", {i.name: i.camera for i in dataset.database + dataset.queries})
-    return _Lists(work / "images-all.txt", work / "images-db.txt", work / "images-query.txt", cameras)
+    return _Lists(work / "images-all.txt", work / "images-db.txt", work / "images-query.txt")
 
 
 def extraction_size(method: Method) -> int:
@@ -149,7 +147,7 @@ def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, m
     result = MethodResult(method.name, work_dir=str(own))
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
-    model = _reference_map(dataset, town, local, features, method.matcher, lists, progress)
+    model = _reference_map(dataset, town, local, features, method.matcher, progress)
     loc_pairs = _first_per_query(pairs, top_k, own / "pairs-localize.txt")
     match_features(loc_pairs, features, matches, matcher=method.matcher, progress=progress)
     poses = localize(model_dir=model, queries_path=_query_cameras(dataset, own), features_path=features,
@@ -167,7 +165,7 @@ def _first_per_query(pairs_path: Path, count: int, out_path: Path) -> Path:
     return write_pairs(out_path, kept)
 
 
-def _reference_map(dataset, town, local_dir, features, matcher, lists, progress) -> Path:
+def _reference_map(dataset, town, local_dir, features, matcher, progress) -> Path:
     model_dir = local_dir / f"model-{matcher}"
     if (model_dir / "points3D.bin").exists():  # written last: a complete model
         return model_dir
