@@ -23,7 +23,15 @@ def test_shipped_config_with_overrides():
     assert TrainConfig.from_json(config.to_json()) == config
 
 
-@pytest.mark.parametrize("bad", [["nonsense=1"], ["no_equals_sign"]])
+def test_numbers_are_read_as_meant():
+    # YAML 1.1 reads 1e-5 as a string; AdamW would fail far from the cause.
+    config = load_config("tiny.yaml", ["lr=1e-5", "lr_min=0", "epochs=2.0"])
+    assert config.lr == 1e-5 and isinstance(config.lr, float)
+    assert config.lr_min == 0.0 and isinstance(config.lr_min, float)
+    assert config.epochs == 2 and isinstance(config.epochs, int)
+
+
+@pytest.mark.parametrize("bad", [["nonsense=1"], ["no_equals_sign"], ["lr=fast"], ["epochs=2.5"], ["ap_adaptive_range=maybe"]])
 def test_bad_overrides_are_clear(bad):
     with pytest.raises(ConfigError):
         load_config("tiny.yaml", bad)

@@ -50,6 +50,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         self.resolution = tuple(int(v) for v in self.resolution)
+        for f in dataclasses.fields(self):
+            if f.type in _SCALARS:
+                setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))
 
     @property
     def cache_path(self) -> Path:
@@ -61,6 +64,24 @@ class TrainConfig:
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
         return cls(**json.loads(text))
+
+
+def _coerce(key: str, value: Any, kind: type) -> Any:
+    """YAML reads `1e-5` as a string (1.1 needs `1.0e-5`) and `3` as an int: take what a user means."""
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}={value!r}: expected true or false")
+    try:
+        converted = kind(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}={value!r}: expected a number ({kind.__name__})") from None
+    if kind is int and converted != float(value):
+        raise ConfigError(f"{key}={value!r}: expected a whole number")
+    return converted
+
+
+_SCALARS = {"int": int, "float": float, "bool": bool}
 
 
 def shipped_configs() -> list[str]:

@@ -53,6 +53,7 @@ PRESETS = {
     for p in (
         Preset("town-tiny", blocks=(2, 2), size=(320, 240), db_count=30, db_routes=1, queries=(("day", 4), ("dusk", 3), ("night", 3))),
         Preset("town-small", blocks=(3, 3), size=(640, 480), db_count=150, db_routes=1, queries=(("dusk", 40), ("night", 40))),
+        Preset("town-val", blocks=(5, 5), size=(640, 480), db_count=600, db_routes=2, queries=(("dusk", 150), ("night", 150))),
         Preset(
             "town-train",
             blocks=(6, 6),
