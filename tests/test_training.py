@@ -56,7 +56,10 @@ def test_outputs_metrics_curves_and_a_loadable_model(uninterrupted):
     records = [json.loads(line) for line in result.metrics_path.read_text().splitlines()]
     assert [r["step"] for r in records if r["kind"] == "step"] == list(range(1, 13))
     validations = [r for r in records if r["kind"] == "val"]
-    assert [v["epoch"] for v in validations] == [1, 2, 3] and all(0 <= v["R@1"] <= 100 for v in validations)
+    # the starting point is validated too, so the log shows whether training helped
+    assert [(v["epoch"], v["step"]) for v in validations] == [(0, 0), (1, 4), (2, 8), (3, 12)]
+    assert all(0 <= v["R@1"] <= 100 for v in validations)
+    assert result.best_recall_at_1 == max(v["R@1"] for v in validations)
     assert all(np.isfinite(r["loss"]) for r in records if r["kind"] == "step")
     assert result.curves_path.stat().st_size > 1000 and result.skipped_steps == 0
     head = GlobalHead.from_pretrained(result.model_path)

@@ -84,6 +84,9 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     bar = tqdm(total=total, initial=state.step, desc=f"train {config.preset}", unit="step",
                disable=not progress or rank != 0)
     refreshed_at = state.step if descriptors is not None else -1
+    if state.step == 0:
+        descriptors, refreshed_at = describe_all(head, features, rank, world), 0
+        best = _validate(config, data, head, state, descriptors, best, metrics_path, rank)
     while state.step < total:
         if refreshed_at < 0 or (state.step % config.refresh_every == 0 and refreshed_at != state.step):
             descriptors, refreshed_at = describe_all(head, features, rank, world), state.step
@@ -205,6 +208,18 @@ def recall_at(data: TrainingData, descriptors: torch.Tensor, queries: np.ndarray
 
 def _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_path, rank) -> float:
     """Validate, export, checkpoint (rank 0 writes); returns the best R@1 so far."""
+    best = _validate(config, data, head, state, descriptors, best, metrics_path, rank)
+    if rank == 0:
+        # after the validation record: a kill in between redoes the epoch and its record
+        save_checkpoint(Path(config.out_dir) / CHECKPOINT, config=config, state=state, model=head,
+                        optimizer=optimizer, extra={"descriptors": descriptors, "best": torch.tensor([best])})
+    return best
+
+
+def _validate(config, data, head, state, descriptors, best, metrics_path, rank) -> float:
+    """Record R@1/5/10 of the held-out queries and export model.safetensors (and best.safetensors
+    when R@1 is the best so far). Step 0 is validated too, so best.safetensors is never worse than
+    the starting point (the fitted whitening alone), and the log shows whether training helped."""
     epoch = state.step // config.steps_per_epoch
     recall = recall_at(data, descriptors, data.val_queries)
     best = max(best, recall["R@1"])
@@ -213,13 +228,10 @@ def _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_
         head.save_pretrained(out_dir / "model.safetensors")
         if recall["R@1"] >= best:
             head.save_pretrained(out_dir / "best.safetensors")
-        # the record before the checkpoint: a kill in between redoes the epoch and its record
         _append(metrics_path, {"kind": "val", "epoch": epoch, "step": state.step, **recall,
                                "skipped_steps": state.skipped_steps})
         plot_curves(metrics_path, out_dir / "curves.png")
-        save_checkpoint(out_dir / CHECKPOINT, config=config, state=state, model=head, optimizer=optimizer,
-                        extra={"descriptors": descriptors, "best": torch.tensor([best])})
-        log.info("epoch %d: %s", epoch, recall)
+        log.info("epoch %d (step %d): %s", epoch, state.step, recall)
     return best
 
 
