@@ -350,6 +350,15 @@ def test_whitening_fit_centres_and_whitens_the_sample():
     assert before.mean() > 0.75 and after.mean().abs() < 0.05  # the common component is gone
 
 
+def test_whitening_centre_only_subtracts_the_mean():
+    from supergf.models.whitening import Whitening
+
+    pooled = torch.rand(64, 16) * 3 + 1
+    whitening = Whitening(16)
+    whitening.centre(pooled)
+    torch.testing.assert_close(whitening(pooled), pooled - pooled.mean(dim=0))
+
+
 def test_whitened_head_saves_and_loads(tmp_path):
     head = SuperGFDense(in_dim=8, dim=16, depth=1, heads=2, mlp_dim=32, out_dim=16, whiten=True).eval()
     head.whitening.fit(torch.rand(64, 16))

@@ -3,6 +3,7 @@ feature-cache invalidation. Uses SIFT's dense-SIFT map, so no pretrained weights
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -19,6 +20,7 @@ from supergf.data.synthetic import render_town
 from supergf.models.base import GlobalHead
 from supergf.training import trainer
 from supergf.training.config import load_config
+from supergf.training.data import open_training_data
 
 PRESET = "supergf-dense-sift"
 
@@ -75,6 +77,28 @@ def test_training_changes_the_weights(uninterrupted, town, cache_dir):
     # the whitening is fitted from data before the first step: only the other weights show training
     learned = [k for k in initial if not k.startswith("whitening.")]
     assert sum(not torch.equal(initial[k], trained["model." + k]) for k in learned) > len(learned) // 2
+
+
+def test_closed_form_whitening_trains_centred_and_exports_the_fit(town, cache_dir, tmp_path):
+    config = load_config("tiny.yaml", tiny_overrides(town, tmp_path, cache_dir, epochs=1,
+                                                      whitening="closed-form", in_batch_lists="true"))
+    result = trainer.train(config, progress=False)
+    trained = model_tensors(tmp_path)
+    dim = trained["model.whitening.linear.weight"].shape[0]
+    # the training state keeps the centring only, and it was never trained
+    assert torch.equal(trained["model.whitening.linear.weight"], torch.eye(dim))
+    exported = GlobalHead.from_pretrained(result.model_path).float()
+    data = open_training_data(config)
+    features = trainer._cached_features(config, data, 0, 1, False)
+    refitted = copy.deepcopy(exported)
+    trainer.fit_whitening(refitted, features, config.seed)
+    # the export carries the closed-form whitening of its own weights (compared as similarities:
+    # eigenvector signs are arbitrary)
+    images = features.batch(torch.arange(len(features)))
+    with torch.no_grad():
+        a, b = exported(images), refitted(images)
+    torch.testing.assert_close(a @ a.T, b @ b.T, atol=0.05, rtol=0)
+    assert not torch.allclose(exported.whitening.linear.weight, torch.eye(dim))
 
 
 def test_resume_under_another_config_is_refused(uninterrupted, town, cache_dir):

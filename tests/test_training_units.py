@@ -13,7 +13,7 @@ from supergf.training.checkpoint import TrainState, load_checkpoint, save_checkp
 from supergf.training.config import ConfigError, TrainConfig, load_config, shipped_configs
 from supergf.training.data import split_queries
 from supergf.training.sampler import sample_step
-from supergf.training.trainer import build_head, learning_rate
+from supergf.training.trainer import _ranked_lists, build_head, learning_rate
 
 
 def test_shipped_config_with_overrides():
@@ -83,6 +83,23 @@ def test_tuples_follow_the_paper(data):
         assert np.all(truth[cands[3:]] == 0) and np.all(labels[3:] == 0)
     again = sample_step(data, config, step=3, descriptors=None)
     np.testing.assert_array_equal(tuples.candidates, again.candidates)
+
+
+def test_in_batch_lists_rank_every_candidate_of_the_step(data):
+    config = TrainConfig(negatives=3, soft_negatives=2, queries_per_step=4, mining_pool=40, in_batch_lists=True)
+    tuples = sample_step(data, config, step=1, descriptors=None)
+    candidates, labels = _ranked_lists(config, data, tuples)
+    step_candidates = np.unique(tuples.candidates)
+    assert candidates.shape == labels.shape == (4, len(step_candidates))
+    for q_img, row, row_labels in zip(tuples.query_images, candidates, labels):
+        np.testing.assert_array_equal(row, step_candidates)
+        truth = data.labels.getrow(q_img - data.num_db).toarray().ravel()
+        np.testing.assert_allclose(row_labels, truth[row])
+
+
+def test_unknown_whitening_mode_is_refused():
+    with pytest.raises(ConfigError, match="closed-form"):
+        load_config("tiny.yaml", ["whitening=pca"])
 
 
 def test_hard_negatives_are_the_most_similar(data):

@@ -26,6 +26,12 @@ class Whitening(nn.Module):
         return self.linear(pooled)
 
     @torch.no_grad()
+    def centre(self, pooled: torch.Tensor) -> None:
+        """x -> x - mean(pooled): only the centring, the state a closed-form whitening trains in."""
+        self.linear.weight.copy_(torch.eye(self.linear.in_features))
+        self.linear.bias.copy_(-pooled.mean(dim=0))
+
+    @torch.no_grad()
     def fit(self, pooled: torch.Tensor, shrink: float = 0.1) -> None:
         """PCA whitening of samples pooled (N, dim): x -> diag(1/sqrt(lambda + s)) U^T (x - mean),
         s = shrink * mean(lambda), so directions the sample barely spans are not blown up."""

@@ -18,6 +18,9 @@ class ConfigError(SupergfError, ValueError):
     pass
 
 
+WHITENING_MODES = ("learned", "closed-form")
+
+
 @dataclass
 class TrainConfig:
     """Everything a training run depends on; stored in every checkpoint."""
@@ -42,6 +45,10 @@ class TrainConfig:
     lr_min: float = 1e-6
     weight_decay: float = 1e-4
     ap_bins: int = 25
+    # "learned": fitted once, then trained with the rest; "closed-form": only a centring while
+    # training, refitted in closed form for every validation and export (docs/training.md)
+    whitening: str = "learned"
+    in_batch_lists: bool = False  # rank each query against all of the step's candidates (exact labels)
     ap_adaptive_range: bool = False  # quantise over each list's own range (see losses.ap.quantised_ap)
     decorrelation_weight: float = 0.1  # sparse heads only (eq. 10)
     val_fraction: float = 0.1  # held-out queries for per-epoch validation
@@ -50,6 +57,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         self.resolution = tuple(int(v) for v in self.resolution)
+        if self.whitening not in WHITENING_MODES:
+            raise ConfigError(f"whitening={self.whitening!r}: choose one of {WHITENING_MODES}")
         for f in dataclasses.fields(self):
             if f.type in _SCALARS:
                 setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))

@@ -7,6 +7,7 @@ import json
 import logging
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,10 +67,14 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     data = open_training_data(config)
     features = _cached_features(config, data, rank, world, progress)
     head = build_head(config)
+    closed_form = _closed_form(config, head)
     if not (resume and (out_dir / CHECKPOINT).exists()):
-        fit_whitening(head, features, config.seed)
+        fit_whitening(head, features, config.seed, centre_only=closed_form)
+    if closed_form:
+        head.whitening.requires_grad_(False)
     model = DistributedDataParallel(TrainingView(head)) if world > 1 else TrainingView(head)
-    optimizer = torch.optim.AdamW(head.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    trainable = [p for p in head.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay)
     state, descriptors, best = TrainState(), None, -1.0
     metrics_path = out_dir / "metrics.jsonl"
     if resume and (out_dir / CHECKPOINT).exists():
@@ -86,7 +91,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     refreshed_at = state.step if descriptors is not None else -1
     if state.step == 0:
         descriptors, refreshed_at = describe_all(head, features, rank, world), 0
-        best = _validate(config, data, head, state, descriptors, best, metrics_path, rank)
+        best = _validate(config, data, head, features, state, descriptors, best, metrics_path, rank, world)
     while state.step < total:
         if refreshed_at < 0 or (state.step % config.refresh_every == 0 and refreshed_at != state.step):
             descriptors, refreshed_at = describe_all(head, features, rank, world), state.step
@@ -97,7 +102,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
             _append(metrics_path, record)
         if state.step % config.steps_per_epoch == 0:
             descriptors, refreshed_at = describe_all(head, features, rank, world), state.step
-            best = _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_path, rank)
+            best = _end_epoch(config, data, head, features, optimizer, state, descriptors, best, metrics_path, rank, world)
     bar.close()
     distributed.barrier(world)
     distributed.shutdown()
@@ -144,14 +149,15 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
     torch.manual_seed(config.seed * 1_000_003 + state.step)
     head.train()
     tuples = sample_step(data, config, state.step, descriptors).shard(rank, world)
-    images, inverse = np.unique(np.concatenate([tuples.query_images, tuples.candidates.ravel()]), return_inverse=True)
+    candidates, labels = _ranked_lists(config, data, tuples)
+    images, inverse = np.unique(np.concatenate([tuples.query_images, candidates.ravel()]), return_inverse=True)
     batch = features.batch(torch.from_numpy(images))
     desc, attention = model(batch)
     b = len(tuples.query_images)
     query_desc = desc[torch.from_numpy(inverse[:b])]
     candidate_desc = desc[torch.from_numpy(inverse[b:])].view(b, -1, desc.shape[1])
     similarities = torch.einsum("bd,bld->bl", query_desc, candidate_desc)
-    loss_ap = ap_loss(similarities, torch.from_numpy(tuples.labels), bins=config.ap_bins,
+    loss_ap = ap_loss(similarities, torch.from_numpy(labels), bins=config.ap_bins,
                       adaptive_range=config.ap_adaptive_range)
     loss = loss_ap
     loss_attn = torch.zeros(())
@@ -176,15 +182,44 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
             "seconds": round(time.monotonic() - started, 4)}
 
 
+def _ranked_lists(config, data, tuples) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's list (B, L) of database images and their labels: its own tuple, or with
+    in_batch_lists every candidate of the step, labelled from the overlap matrix."""
+    if not config.in_batch_lists:
+        return tuples.candidates, tuples.labels
+    step_candidates = np.unique(tuples.candidates)
+    labels = data.labels[tuples.query_images - data.num_db][:, step_candidates].toarray().astype(np.float32)
+    return np.broadcast_to(step_candidates, labels.shape), labels
+
+
+def _closed_form(config: TrainConfig, head: GlobalHead) -> bool:
+    return config.whitening == "closed-form" and getattr(head, "whitening", None) is not None
+
+
 @torch.no_grad()
-def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, samples: int = 1024, chunk: int = 64) -> None:
-    """Initialise a head's learned whitening from the pooled descriptors of a random image sample."""
+def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, samples: int = 1024, chunk: int = 64,
+                  centre_only: bool = False) -> None:
+    """Fit a head's whitening (or only its centring) to the pooled descriptors of a random image sample."""
     if getattr(head, "whitening", None) is None:
         return
     head.eval()
     picked = torch.from_numpy(np.random.default_rng([seed, 7]).permutation(len(features))[:samples])
     pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk])) for i in range(0, len(picked), chunk)])
-    head.whitening.fit(pooled)
+    if centre_only:
+        head.whitening.centre(pooled)
+    else:
+        head.whitening.fit(pooled)
+
+
+@contextmanager
+def _closed_form_whitening(head: GlobalHead, features: CachedFeatures, seed: int):
+    """The head with its whitening refitted in closed form; the training centring comes back after."""
+    saved = {k: v.clone() for k, v in head.whitening.state_dict().items()}
+    fit_whitening(head, features, seed)
+    try:
+        yield head
+    finally:
+        head.whitening.load_state_dict(saved)
 
 
 @torch.no_grad()
@@ -206,9 +241,9 @@ def recall_at(data: TrainingData, descriptors: torch.Tensor, queries: np.ndarray
     return {f"R@{k}": value for k, value in recall.items()}
 
 
-def _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_path, rank) -> float:
+def _end_epoch(config, data, head, features, optimizer, state, descriptors, best, metrics_path, rank, world) -> float:
     """Validate, export, checkpoint (rank 0 writes); returns the best R@1 so far."""
-    best = _validate(config, data, head, state, descriptors, best, metrics_path, rank)
+    best = _validate(config, data, head, features, state, descriptors, best, metrics_path, rank, world)
     if rank == 0:
         # after the validation record: a kill in between redoes the epoch and its record
         save_checkpoint(Path(config.out_dir) / CHECKPOINT, config=config, state=state, model=head,
@@ -216,10 +251,18 @@ def _end_epoch(config, data, head, optimizer, state, descriptors, best, metrics_
     return best
 
 
-def _validate(config, data, head, state, descriptors, best, metrics_path, rank) -> float:
+def _validate(config, data, head, features, state, descriptors, best, metrics_path, rank, world) -> float:
     """Record R@1/5/10 of the held-out queries and export model.safetensors (and best.safetensors
     when R@1 is the best so far). Step 0 is validated too, so best.safetensors is never worse than
-    the starting point (the fitted whitening alone), and the log shows whether training helped."""
+    the starting point (the fitted whitening alone), and the log shows whether training helped.
+    A closed-form whitening is refitted for this: what is validated is what is exported."""
+    if _closed_form(config, head):
+        with _closed_form_whitening(head, features, config.seed):
+            return _record(config, data, head, state, describe_all(head, features, rank, world), best, metrics_path, rank)
+    return _record(config, data, head, state, descriptors, best, metrics_path, rank)
+
+
+def _record(config, data, head, state, descriptors, best, metrics_path, rank) -> float:
     epoch = state.step // config.steps_per_epoch
     recall = recall_at(data, descriptors, data.val_queries)
     best = max(best, recall["R@1"])
