@@ -365,3 +365,22 @@ def test_whitened_head_saves_and_loads(tmp_path):
     x = torch.rand(2, 8, 6, 8)
     loaded = SuperGFDense.from_pretrained(head.save_pretrained(tmp_path / "w.safetensors"))
     torch.testing.assert_close(loaded(x), head(x), atol=2e-3, rtol=0)  # fp16 file
+
+
+def test_shipped_weights_match_the_registry_and_load_strictly():
+    from supergf.models.registry import TRAINED_SHA256
+    from supergf.weights import sha256_of
+
+    assert TRAINED_SHA256, "no preset ships weights"
+    total = 0
+    for name, sha in TRAINED_SHA256.items():
+        spec = get_preset(name)
+        assert sha256_of(spec.weight_file) == sha
+        total += spec.weight_file.stat().st_size
+        model = load_global_model(name)
+        assert model.head.whitening is not None and not torch.allclose(
+            model.head.whitening.linear.weight.float(), torch.eye(spec.out_dim))
+        with torch.no_grad():
+            desc = model.head(torch.rand(2, spec.in_dim, 30, 40))
+        assert desc.shape == (2, spec.out_dim) and torch.allclose(desc.norm(dim=1), torch.ones(2), atol=1e-3)
+    assert total <= 40e6  # the package budget for all shipped heads

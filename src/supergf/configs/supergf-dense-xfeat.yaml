@@ -1,22 +1,30 @@
-# The shipped supergf-dense-xfeat model: trained on the synthetic town-train (320x240, seed 1) on 2 CPU cores.
-# Deviations from the paper's recipe (Sec. 3.4), all for a run of well under 45 minutes on 2 cores:
-# 15 hard negatives instead of 100, 300 steps (the paper: 350 epochs of 10k queries).
+# The shipped supergf-dense-xfeat model (src/supergf/weights/): trained on the synthetic town-train
+# (supergf synth --preset town-train --seed 1 --size 320x240) on 2 CPU cores in 170 s; best.safetensors
+# (step 50 of 200, picked on the held-out 20 % of the training town's queries) is what ships.
+# Deviations from the paper's recipe (Sec. 3.4), all measured in docs/training.md:
+# - the whitening is only a centring while training and is refitted in closed form for every
+#   validation and export (a learned whitening collapses the head from the first AdamW step);
+# - each query is ranked against all 96 candidates of its step (in-batch lists), 16 queries a
+#   step, 3 random S = 0 negatives and 2 soft ones per query instead of 100 mined negatives;
+# - 200 steps (the paper: 350 epochs of 10k queries).
 preset: supergf-dense-xfeat
 dataset: runs/town-train
 out_dir: runs/train-supergf-dense-xfeat
 resolution: [320, 240]
 max_keypoints: 512
-epochs: 4
-steps_per_epoch: 75
-queries_per_step: 4
+epochs: 8
+steps_per_epoch: 25
+queries_per_step: 16
 soft_negatives: 2
-negatives: 15
-mining_pool: 500
-refresh_every: 75
+negatives: 3
+mining_pool: 5
+refresh_every: 25
 lr: 1.0e-4
 lr_min: 1.0e-6
 weight_decay: 1.0e-4
+whitening: closed-form
+in_batch_lists: true
 decorrelation_weight: 0.1
-val_fraction: 0.05
+val_fraction: 0.2
 seed: 0
-threads: 1
+threads: 2

@@ -16,7 +16,9 @@ from supergf.models.base import InputKind
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
-TRAINED_SHA256: dict[str, str] = {}
+TRAINED_SHA256: dict[str, str] = {
+    "supergf-dense-xfeat": "a44d69c003d8f5780ea8494dfe67e2bf2e7efb6adc15446d5afca2a0bc945af0",
+}
 
 PAPER_RESOLUTION = (640, 480)
 CPU_RESOLUTION = (320, 240)
