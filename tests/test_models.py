@@ -378,8 +378,8 @@ def test_shipped_weights_match_the_registry_and_load_strictly():
         assert sha256_of(spec.weight_file) == sha
         total += spec.weight_file.stat().st_size
         model = load_global_model(name)
-        assert model.head.whitening is not None and not torch.allclose(
-            model.head.whitening.linear.weight.float(), torch.eye(spec.out_dim))
+        if spec.head.startswith("SuperGF"):  # exported with the closed-form whitening, not the centring
+            assert not torch.allclose(model.head.whitening.linear.weight.float(), torch.eye(spec.out_dim))
         with torch.no_grad():
             desc = model.head(torch.rand(2, spec.in_dim, 30, 40))
         assert desc.shape == (2, spec.out_dim) and torch.allclose(desc.norm(dim=1), torch.ones(2), atol=1e-3)

@@ -132,3 +132,20 @@ def test_checkpoint_round_trip(tmp_path):
     first = next(iter(optimizer.state.values()))
     second = next(iter(optimizer2.state.values()))
     torch.testing.assert_close(first["exp_avg"], second["exp_avg"])
+
+
+def test_netvlad_starts_from_a_kmeans_vocabulary_of_the_cached_features():
+    from supergf.models.netvlad import NetVLAD
+    from supergf.training.cache import CachedFeatures
+    from supergf.training.trainer import initialise_vocabulary
+
+    torch.manual_seed(0)
+    centres = torch.nn.functional.normalize(torch.randn(4, 8), dim=1)
+    # 20 dense maps whose every position is one of 4 directions: k-means must find them
+    labels = torch.randint(0, 4, (20, 6, 5))
+    maps = (centres[labels] + 0.01 * torch.randn(20, 6, 5, 8)).permute(0, 3, 1, 2).half()
+    head = NetVLAD(in_dim=8, clusters=4)
+    initialise_vocabulary(head, CachedFeatures("dense", dense=maps), seed=0)
+    nearest = (head.centroids @ centres.T).max(dim=0).values
+    assert torch.all(nearest > 0.99)
+    torch.testing.assert_close(head.assign.weight, 200 * head.centroids)

@@ -18,6 +18,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
     "supergf-dense-xfeat": "a44d69c003d8f5780ea8494dfe67e2bf2e7efb6adc15446d5afca2a0bc945af0",
+    "netvlad-xfeat": "1545998816423f7e36d73b08e808c3a35690037aaeaf1866c4d556ccf1afcca4",
 }
 
 PAPER_RESOLUTION = (640, 480)

@@ -19,6 +19,7 @@ from tqdm import tqdm
 from supergf.eval.vpr import recall_at_k
 from supergf.losses import ap_loss, attention_decorrelation_loss
 from supergf.models.base import GlobalHead, head_class
+from supergf.models.netvlad import NetVLAD
 from supergf.models.registry import get_preset
 from supergf.training import distributed
 from supergf.training.cache import CachedFeatures, build_cache
@@ -70,6 +71,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     closed_form = _closed_form(config, head)
     if not (resume and (out_dir / CHECKPOINT).exists()):
         fit_whitening(head, features, config.seed, centre_only=closed_form)
+        if isinstance(head, NetVLAD):
+            initialise_vocabulary(head, features, config.seed)
     if closed_form:
         head.whitening.requires_grad_(False)
     model = DistributedDataParallel(TrainingView(head)) if world > 1 else TrainingView(head)
@@ -211,6 +214,22 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, samples
         head.whitening.fit(pooled)
 
 
+@torch.no_grad()
+def initialise_vocabulary(head: NetVLAD, features: CachedFeatures, seed: int, images: int = 256,
+                          per_image: int = 64) -> None:
+    """NetVLAD's k-means start (as its paper does) from local descriptors of a random image sample;
+    from a random start its assignment is near uniform and the head pools like an average."""
+    rng = np.random.default_rng([seed, 11])
+    picked = torch.from_numpy(rng.permutation(len(features))[:images])
+    batch = features.batch(picked)
+    if features.input_kind == "dense":
+        local = batch.flatten(2).transpose(1, 2).reshape(-1, batch.shape[1])
+    else:
+        local = batch.descriptors[batch.mask]
+    chosen = torch.from_numpy(rng.permutation(len(local))[: images * per_image])
+    head.initialise(local[chosen])
+
+
 @contextmanager
 def _closed_form_whitening(head: GlobalHead, features: CachedFeatures, seed: int):
     """The head with its whitening refitted in closed form; the training centring comes back after."""
@@ -265,11 +284,11 @@ def _validate(config, data, head, features, state, descriptors, best, metrics_pa
 def _record(config, data, head, state, descriptors, best, metrics_path, rank) -> float:
     epoch = state.step // config.steps_per_epoch
     recall = recall_at(data, descriptors, data.val_queries)
-    best = max(best, recall["R@1"])
+    previous_best, best = best, max(best, recall["R@1"])  # a tie keeps the earlier (shorter-trained) file
     if rank == 0:
         out_dir = Path(config.out_dir)
         head.save_pretrained(out_dir / "model.safetensors")
-        if recall["R@1"] >= best:
+        if recall["R@1"] > previous_best:
             head.save_pretrained(out_dir / "best.safetensors")
         _append(metrics_path, {"kind": "val", "epoch": epoch, "step": state.step, **recall,
                                "skipped_steps": state.skipped_steps})
