@@ -1,5 +1,5 @@
 # The shipped supergf-dense-xfeat model (src/supergf/weights/): trained on the synthetic town-train
-# (supergf synth --preset town-train --seed 1 --size 320x240) on 2 CPU cores in 170 s; best.safetensors
+# (supergf synth --preset town-train --seed 1 --size 320x240) on 2 CPU cores in 351 s; best.safetensors
 # (step 50 of 200, picked on the held-out 20 % of the training town's queries) is what ships.
 # Deviations from the paper's recipe (Sec. 3.4), all measured in docs/training.md:
 # - the whitening is only a centring while training and is refitted in closed form for every
