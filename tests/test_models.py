@@ -263,7 +263,7 @@ def test_global_model_sparse_with_explicit_weights(tmp_path):
     path = head.save_pretrained(tmp_path / "trained.safetensors")
     model = load_global_model(preset.name, weights=path)
     out = model.describe([random_features(n, dim=64, seed=n) for n in (0, 12, 300)])
-    assert out.shape == (3, 512)
+    assert out.shape == (3, preset.out_dim)
     assert_unit_rows(torch.from_numpy(out))
     with pytest.raises(ModelFileError, match="preset supergf-dense-xfeat is SuperGFDense"):
         load_global_model("supergf-dense-xfeat", weights=path)
@@ -380,7 +380,11 @@ def test_shipped_weights_match_the_registry_and_load_strictly():
         model = load_global_model(name)
         if spec.head.startswith("SuperGF"):  # exported with the closed-form whitening, not the centring
             assert not torch.allclose(model.head.whitening.linear.weight.float(), torch.eye(spec.out_dim))
+        if spec.input_kind == "dense":
+            inputs = torch.rand(2, spec.in_dim, 30, 40)
+        else:
+            inputs = SparseBatch.from_features([random_features(n, dim=spec.in_dim, seed=n) for n in (50, 7)])
         with torch.no_grad():
-            desc = model.head(torch.rand(2, spec.in_dim, 30, 40))
+            desc = model.head(inputs)
         assert desc.shape == (2, spec.out_dim) and torch.allclose(desc.norm(dim=1), torch.ones(2), atol=1e-3)
     assert total <= 40e6  # the package budget for all shipped heads

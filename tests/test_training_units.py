@@ -149,3 +149,48 @@ def test_netvlad_starts_from_a_kmeans_vocabulary_of_the_cached_features():
     nearest = (head.centroids @ centres.T).max(dim=0).values
     assert torch.all(nearest > 0.99)
     torch.testing.assert_close(head.assign.weight, 200 * head.centroids)
+
+
+def test_sparse_head_starts_with_one_cluster_template_per_descriptor_cluster():
+    from supergf.models.supergf_sparse import SuperGFSparse
+    from supergf.training.cache import CachedFeatures
+    from supergf.training.trainer import initialise_vocabulary
+
+    torch.manual_seed(0)
+    centres = torch.nn.functional.normalize(torch.randn(4, 16), dim=1)
+    labels = torch.randint(0, 4, (30, 12))
+    descriptors = centres[labels] + 0.01 * torch.randn(30, 12, 16)
+    features = CachedFeatures("sparse", keypoints=torch.rand(30, 12, 2), scores=torch.rand(30, 12),
+                              descriptors=descriptors, mask=torch.ones(30, 12, dtype=torch.bool))
+    head = SuperGFSparse(desc_dim=16, dim=32, slots=4, iterations=1, depth=1, heads=4, mlp_dim=32, out_dim=32)
+    initialise_vocabulary(head, features, seed=0)
+    clustering = head.clustering
+    with torch.no_grad():
+        keys = clustering.to_k(clustering.norm_input(descriptors))
+        queries = clustering.to_q(clustering.norm_slots(clustering.templates))
+        weights = (keys @ queries.T * clustering.scale).softmax(dim=-1)  # over slots, as in eq. 4
+    assert weights.max(dim=-1).values.min() > 0.9
+    taken_by = weights.argmax(dim=-1)
+    for cluster in range(4):
+        slots = taken_by[labels == cluster]
+        assert (slots == slots[0]).all(), f"cluster {cluster} split over slots {slots.unique().tolist()}"
+    assert len({int(taken_by[labels == c][0]) for c in range(4)}) == 4
+
+
+def test_dense_head_tokenizer_starts_as_one_detector_per_descriptor_cluster():
+    from supergf.models.supergf_dense import SuperGFDense
+    from supergf.training.cache import CachedFeatures
+    from supergf.training.trainer import initialise_vocabulary
+
+    torch.manual_seed(0)
+    centres = torch.nn.functional.normalize(torch.randn(4, 8), dim=1)
+    labels = torch.randint(0, 4, (20, 6, 5))
+    maps = (centres[labels] + 0.01 * torch.randn(20, 6, 5, 8)).permute(0, 3, 1, 2)
+    head = SuperGFDense(in_dim=8, dim=4, depth=1, heads=2, mlp_dim=8, out_dim=8, tokenizer_stride=2)
+    initialise_vocabulary(head, CachedFeatures("dense", dense=maps.half()), seed=0)
+    with torch.no_grad():
+        # a map made of one cluster everywhere: its interior token fires one channel, at about 1
+        responses = torch.stack([torch.relu(head.tokenizer(c.view(1, 8, 1, 1).expand(1, 8, 6, 6)))[0, :, 1, 1]
+                                 for c in centres])
+    assert len(set(responses.argmax(dim=1).tolist())) == 4
+    torch.testing.assert_close(responses.max(dim=1).values, torch.ones(4), atol=0.15, rtol=0)

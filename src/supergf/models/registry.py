@@ -17,8 +17,10 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
-    "supergf-dense-xfeat": "a44d69c003d8f5780ea8494dfe67e2bf2e7efb6adc15446d5afca2a0bc945af0",
+    "supergf-dense-xfeat": "f332104397f964c4f25217657965391634703630d566ed5168d761949518169f",
     "netvlad-xfeat": "1545998816423f7e36d73b08e808c3a35690037aaeaf1866c4d556ccf1afcca4",
+    "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
+    "supergf-sparse-xfeat": "256c01f8a81df141d5284720905d7b95d43ee3bd10f413fb70228402556d20fb",
 }
 
 PAPER_RESOLUTION = (640, 480)
@@ -87,16 +89,16 @@ FRONTEND_INPUTS = {
 }
 
 # Two configurations per frontend. The plain names are the models trained and shipped here: the
-# paper's architecture at half width and half resolution (320x240), a quarter of the dense tokens
-# (tokenizer stride 4) and 128 clusters refined 3 times, sized for CPUs and for a short training
-# on 2 cores, plus a learned whitening after GeM (supergf.models.whitening: without it the AP loss
+# paper's architecture at half width and half resolution (320x240), the paper's tokenizer stride and
+# output length, and 128 clusters refined 3 times, sized for CPUs and for a short training on 2
+# cores, plus a learned whitening after GeM (supergf.models.whitening: without it the AP loss
 # collapses a head trained from scratch). "-paper" is the paper's configuration (Sec. 3, 4.1) at
 # 640x480, untrained here.
 SUPERGF_CONFIGS = {
-    "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 512, "whiten": True},
+    "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 1024, "whiten": True},
     "-paper": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024},
 }
-DENSE_EXTRA = {"": {"tokenizer_stride": 4}, "-paper": {"tokenizer_stride": 2}}
+DENSE_EXTRA = {"": {"tokenizer_stride": 2}, "-paper": {"tokenizer_stride": 2}}
 SPARSE_EXTRA = {"": {"slots": 128, "iterations": 3}, "-paper": {"slots": 512, "iterations": 6}}
 CONFIG_RESOLUTION = {"": CPU_RESOLUTION, "-paper": PAPER_RESOLUTION}
 

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+from supergf.models.vlad import kmeans
 
 
 class SlotClustering(nn.Module):
@@ -29,6 +32,19 @@ class SlotClustering(nn.Module):
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, mlp_dim), nn.GELU(), nn.Linear(mlp_dim, dim))
         self.scale = dim**-0.5
+
+    @torch.no_grad()
+    def initialise(self, tokens: torch.Tensor, *, sharpness: float = 30.0) -> SlotClustering:
+        """Data-dependent start, like NetVLAD's k-means vocabulary: the templates become a spherical
+        k-means of the keys of tokens (M, in_dim) and W_q a scaled identity, so that the first
+        iteration assigns each keypoint to its nearest centre with logits ~ sharpness * cosine."""
+        keys = self.to_k(self.norm_input(tokens))
+        centres = kmeans(F.normalize(keys, dim=-1), clusters=self.templates.shape[0])
+        self.templates.copy_(centres)
+        scale = sharpness / (keys.norm(dim=-1).mean() * self.scale * self.templates.shape[1] ** 0.5)
+        self.to_q.weight.copy_(torch.eye(self.to_q.in_features) * scale)
+        self.to_q.bias.zero_()
+        return self
 
     def attention(self, queries: torch.Tensor, keys: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """alpha (B, slots, M): queries (B, slots, dim), keys (B, M, dim), mask (B, M) bool.

@@ -10,6 +10,7 @@ from torch import nn
 from supergf.models.base import GlobalHead, InputKind, config_of
 from supergf.models.gem import GeM
 from supergf.models.transformer import SkipEncoder
+from supergf.models.vlad import kmeans
 from supergf.models.whitening import Whitening
 
 
@@ -55,6 +56,29 @@ class SuperGFDense(GlobalHead):
     @property
     def out_dim(self) -> int:
         return int(self.config["out_dim"])
+
+    @torch.no_grad()
+    def initialise(self, cells: torch.Tensor, *, quantile: float = 0.5) -> SuperGFDense:
+        """Data-dependent start from dense-map cells (M, in_dim), like NetVLAD's k-means vocabulary.
+
+        Each tokenizer channel k becomes a detector of one k-means centre c_k: it averages
+        beta_k * c_k . x over the stride x stride cells its token covers (the taps that tile the
+        map) and subtracts beta_k * tau_k, where tau_k is the `quantile` of c_k . x over the sample
+        and beta_k = 1 / (max - tau_k), so the ReLU keeps the cells nearer c_k than usual, at most 1.
+        A random 7x7 start mixes 49 cells at random (docs/model.md has both measured)."""
+        norms = cells.norm(dim=1)
+        cells = cells[norms > 0.5 * norms.median()].float()  # dense SIFT's flat cells are ~0
+        centres = F.normalize(kmeans(cells, clusters=self.tokenizer.out_channels), dim=1)
+        similarity = cells @ centres.T
+        tau = similarity.quantile(quantile, dim=0)
+        beta = 1.0 / (similarity.max(dim=0).values - tau).clamp(min=1e-3)
+        stride = self.config["tokenizer_stride"]
+        centre = self.tokenizer.kernel_size[0] // 2
+        self.tokenizer.weight.zero_()
+        taps = slice(centre, centre + stride)
+        self.tokenizer.weight[:, :, taps, taps] = (beta[:, None] * centres / stride**2)[:, :, None, None]
+        self.tokenizer.bias.copy_(-beta * tau)
+        return self
 
     def tokens(self, dense: torch.Tensor) -> torch.Tensor:
         """T_raw of eq. 1: dense (B, in_dim, h, w) -> tokens (B, ceil(h/s) * ceil(w/s), dim)."""

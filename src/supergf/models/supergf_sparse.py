@@ -74,6 +74,11 @@ class SuperGFSparse(GlobalHead):
     def out_dim(self) -> int:
         return int(self.config["out_dim"])
 
+    def initialise(self, descriptors: torch.Tensor) -> SuperGFSparse:
+        """Start the cluster templates from a k-means of local descriptors (M, desc_dim) (SlotClustering.initialise)."""
+        self.clustering.initialise(descriptors)
+        return self
+
     def forward_with_attention(self, batch: SparseBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """batch of M (padded) keypoints -> descriptors (B, out_dim), attention alpha (B, slots, M).
 

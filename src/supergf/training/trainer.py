@@ -21,6 +21,8 @@ from supergf.losses import ap_loss, attention_decorrelation_loss
 from supergf.models.base import GlobalHead, head_class
 from supergf.models.netvlad import NetVLAD
 from supergf.models.registry import get_preset
+from supergf.models.supergf_dense import SuperGFDense
+from supergf.models.supergf_sparse import SuperGFSparse
 from supergf.training import distributed
 from supergf.training.cache import CachedFeatures, build_cache
 from supergf.training.checkpoint import TrainState, check_resumable, load_checkpoint, save_checkpoint
@@ -70,9 +72,9 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     head = build_head(config)
     closed_form = _closed_form(config, head)
     if not (resume and (out_dir / CHECKPOINT).exists()):
-        fit_whitening(head, features, config.seed, centre_only=closed_form)
-        if isinstance(head, NetVLAD):
+        if isinstance(head, (NetVLAD, SuperGFDense, SuperGFSparse)):
             initialise_vocabulary(head, features, config.seed)
+        fit_whitening(head, features, config.seed, centre_only=closed_form)
     if closed_form:
         head.whitening.requires_grad_(False)
     model = DistributedDataParallel(TrainingView(head)) if world > 1 else TrainingView(head)
@@ -215,10 +217,11 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, samples
 
 
 @torch.no_grad()
-def initialise_vocabulary(head: NetVLAD, features: CachedFeatures, seed: int, images: int = 256,
+def initialise_vocabulary(head: NetVLAD | SuperGFDense | SuperGFSparse, features: CachedFeatures, seed: int, images: int = 256,
                           per_image: int = 64) -> None:
-    """NetVLAD's k-means start (as its paper does) from local descriptors of a random image sample;
-    from a random start its assignment is near uniform and the head pools like an average."""
+    """The k-means start of NetVLAD (as its paper does), of SuperGF-dense's tokenizer and of
+    SuperGF-sparse's cluster templates, from local descriptors of a random image sample. From a
+    random start NetVLAD's assignment is near uniform; SuperGF's starts are measured in docs/model.md."""
     rng = np.random.default_rng([seed, 11])
     picked = torch.from_numpy(rng.permutation(len(features))[:images])
     batch = features.batch(picked)
