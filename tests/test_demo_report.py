@@ -51,3 +51,17 @@ def test_report_loads_in_headless_chromium_with_every_image(report, tmp_path):
     assert found, dom[-2000:]
     total, shown = map(int, found.groups())
     assert total == 3 and shown == total
+
+
+def test_demo_rows_are_the_trained_supergf_heads_and_gem():
+    from supergf.eval.demo import choose_methods
+    from supergf.models.registry import get_preset
+
+    for frontend in ("xfeat", "sift"):
+        methods, notes = choose_methods(frontend)
+        presets = [m.global_preset for m in methods]
+        assert presets[-1] == f"gem-{frontend}"
+        for kind in ("sparse", "dense"):
+            preset = get_preset(f"supergf-{kind}-{frontend}")
+            assert (preset.name in presets) == preset.trained
+            assert any(preset.name in note for note in notes) != preset.trained

@@ -118,7 +118,10 @@ def test_sigkill_at_any_moment_then_resume_equals_a_clean_run(tmp_path):
     names = [f"{i:02d}.png" for i in range(24)]
     for i, name in enumerate(names):
         cv2.imwrite(str(image_dir / name), scene_image(i, size=(480, 640)))
-    clean = extract_features(image_dir, tmp_path / "clean.h5", frontend="sift", progress=False)
+    # The clean run is a fresh process too: float results can depend on a process's thread
+    # settings, which other tests in this process may have changed.
+    clean = tmp_path / "clean.h5"
+    subprocess.run(_extract_command(image_dir, clean), check=True, capture_output=True)
 
     out = tmp_path / "killed.h5"
     parts = tmp_path / "killed.h5.parts"

@@ -1,7 +1,6 @@
-# The shipped netvlad-sift model (src/supergf/weights/), the NetVLAD baseline of the training issue:
-# the same data and recipe as supergf-dense-xfeat.yaml (in-batch lists, 16 queries a step, 200 steps),
-# starting from a k-means vocabulary of the cached XFeat descriptors. 296 s on 2 cores; best.safetensors
-# (step 150, picked on the held-out 20 % of the training town's queries) is what ships.
+# The shipped netvlad-sift model (src/supergf/weights/), the SIFT baseline of the training issue:
+# the recipe of supergf-dense-xfeat.yaml on the dense-SIFT map, 200 steps, starting from a k-means
+# vocabulary of the cached cells; best.safetensors (step 50) is what ships (docs/models.md).
 preset: netvlad-sift
 dataset: runs/town-train
 out_dir: runs/train-netvlad-sift

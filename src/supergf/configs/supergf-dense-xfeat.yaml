@@ -1,12 +1,13 @@
 # The shipped supergf-dense-xfeat model (src/supergf/weights/): trained on the synthetic town-train
-# (supergf synth --preset town-train --seed 1 --size 320x240) on 2 CPU cores in 351 s; best.safetensors
-# (step 50 of 200, picked on the held-out 20 % of the training town's queries) is what ships.
+# (supergf synth --preset town-train --seed 1 --size 320x240); best.safetensors (step 75 of 100,
+# picked on the held-out 20 % of the training town's queries) is what ships (docs/models.md).
 # Deviations from the paper's recipe (Sec. 3.4), all measured in docs/training.md:
+# - the tokenizer starts from a k-means of the training cells (docs/model.md);
 # - the whitening is only a centring while training and is refitted in closed form for every
 #   validation and export (a learned whitening collapses the head from the first AdamW step);
 # - each query is ranked against all 96 candidates of its step (in-batch lists), 16 queries a
 #   step, 3 random S = 0 negatives and 2 soft ones per query instead of 100 mined negatives;
-# - 200 steps (the paper: 350 epochs of 10k queries).
+# - 100 steps (the paper: 350 epochs of 10k queries).
 preset: supergf-dense-xfeat
 dataset: runs/town-train
 out_dir: runs/train-supergf-dense-xfeat

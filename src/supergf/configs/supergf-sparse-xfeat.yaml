@@ -1,6 +1,7 @@
 # The supergf-sparse-xfeat recipe: the supergf-dense-xfeat recipe (docs/training.md) on XFeat's
 # 512 best keypoints at 320x240, the cluster templates started from a k-means of the keys (the way
 # NetVLAD starts, docs/model.md), plus the attention decorrelation loss (eq. 10, weight 0.1).
+# The shipped file is best.safetensors (docs/models.md has the step and the run).
 preset: supergf-sparse-xfeat
 dataset: runs/town-train
 out_dir: runs/train-supergf-sparse-xfeat

@@ -25,16 +25,18 @@ log = logging.getLogger(__name__)
 
 
 def choose_methods(frontend: str) -> tuple[list[Method], list[str]]:
-    """The demo's rows for `frontend`: SuperGF-dense if trained (else said so), and the GeM baseline."""
+    """The demo's rows for `frontend`: each SuperGF head that is trained (the others are said so),
+    and the GeM baseline."""
     matcher = "lighterglue" if frontend == "xfeat" else "nn-ratio"
     notes = []
     methods = []
-    preset = get_preset(f"supergf-dense-{frontend}")
-    if preset.trained:
-        methods.append(Method(f"SuperGF-dense ({frontend})", frontend, preset.name, matcher))
-    else:
-        notes.append(f"{preset.name} has no trained weights in this installation, so its row is left out; "
-                     "see docs/training.md for the training status.")
+    for kind in ("sparse", "dense"):
+        preset = get_preset(f"supergf-{kind}-{frontend}")
+        if preset.trained:
+            methods.append(Method(f"SuperGF-{kind} ({frontend})", frontend, preset.name, matcher))
+        else:
+            notes.append(f"{preset.name} has no trained weights in this installation, so its row is left out; "
+                         "see docs/models.md for the training status.")
     methods.append(Method(f"GeM ({frontend} dense map)", frontend, f"gem-{frontend}", matcher))
     return methods, notes
 

@@ -17,9 +17,10 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
-    "supergf-dense-xfeat": "f332104397f964c4f25217657965391634703630d566ed5168d761949518169f",
+    "supergf-dense-xfeat": "9c857496e1f38e18204b9e153db852d2e9e7689aaed4ba4f96ece66eabb3b939",
     "netvlad-xfeat": "1545998816423f7e36d73b08e808c3a35690037aaeaf1866c4d556ccf1afcca4",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
+    "supergf-sparse-sift": "f48d2749ee340f58f0b4d26844f16de0aae6cf35b4c4610551bed4c3a179c70f",
     "supergf-sparse-xfeat": "256c01f8a81df141d5284720905d7b95d43ee3bd10f413fb70228402556d20fb",
 }
 
