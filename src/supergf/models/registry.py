@@ -99,7 +99,6 @@ SUPERGF_CONFIGS = {
     "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 1024, "whiten": True},
     "-paper": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024},
 }
-DENSE_EXTRA = {"": {"tokenizer_stride": 2}, "-paper": {"tokenizer_stride": 2}}
 SPARSE_EXTRA = {"": {"slots": 128, "iterations": 3}, "-paper": {"slots": 512, "iterations": 6}}
 CONFIG_RESOLUTION = {"": CPU_RESOLUTION, "-paper": PAPER_RESOLUTION}
 
@@ -110,7 +109,7 @@ def _supergf_presets() -> list[Preset]:
         for suffix, config in SUPERGF_CONFIGS.items():
             presets.append(Preset(
                 f"supergf-dense-{key}{suffix}", "SuperGFDense",
-                {"in_dim": source.dense_dim, **config, **DENSE_EXTRA[suffix]},
+                {"in_dim": source.dense_dim, **config},
                 source.dense_frontend, "dense", CONFIG_RESOLUTION[suffix], source.license,
             ))
             presets.append(Preset(
