@@ -144,7 +144,11 @@ def test_sigkill_at_any_moment_then_resume_equals_a_clean_run(tmp_path):
     for name in names:
         a, b = read_entry(clean, name), read_entry(out, name)
         for key in a:
-            np.testing.assert_array_equal(a[key], b[key])
+            if key == "descriptors":
+                # two fresh processes have differed by up to 7.4e-5 here (OpenCV's threaded SIFT)
+                np.testing.assert_allclose(a[key], b[key], rtol=0, atol=2e-4)
+            else:
+                np.testing.assert_array_equal(a[key], b[key])
 
 
 def test_one_pass_writes_local_and_global_features(image_dir, tmp_path, monkeypatch):
