@@ -19,10 +19,7 @@ from tqdm import tqdm
 from supergf.eval.vpr import recall_at_k
 from supergf.losses import ap_loss, attention_decorrelation_loss
 from supergf.models.base import GlobalHead, head_class
-from supergf.models.netvlad import NetVLAD
 from supergf.models.registry import get_preset
-from supergf.models.supergf_dense import SuperGFDense
-from supergf.models.supergf_sparse import SuperGFSparse
 from supergf.training import distributed
 from supergf.training.cache import CachedFeatures, build_cache
 from supergf.training.checkpoint import TrainState, check_resumable, load_checkpoint, save_checkpoint
@@ -72,7 +69,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     head = build_head(config)
     closed_form = _closed_form(config, head)
     if not (resume and (out_dir / CHECKPOINT).exists()):
-        if isinstance(head, (NetVLAD, SuperGFDense, SuperGFSparse)):
+        if hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md)
             initialise_vocabulary(head, features, config.seed)
         fit_whitening(head, features, config.seed, centre_only=closed_form)
     if closed_form:
@@ -217,7 +214,7 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, samples
 
 
 @torch.no_grad()
-def initialise_vocabulary(head: NetVLAD | SuperGFDense | SuperGFSparse, features: CachedFeatures, seed: int, images: int = 256,
+def initialise_vocabulary(head: GlobalHead, features: CachedFeatures, seed: int, images: int = 256,
                           per_image: int = 64) -> None:
     """The k-means start of NetVLAD (as its paper does), of SuperGF-dense's tokenizer and of
     SuperGF-sparse's cluster templates, from local descriptors of a random image sample. From a
