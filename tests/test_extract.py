@@ -12,10 +12,11 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from supergf.cli.main import main
 from supergf.features.extract import extract_features
-from supergf.io.h5 import list_entries, read_entry
+from supergf.io.h5 import ArtifactError, list_entries, read_entry
 
 
 def scene_image(seed: int, size=(240, 320)) -> np.ndarray:
@@ -184,3 +185,30 @@ def test_global_preset_for_another_frontend_is_refused(image_dir, tmp_path):
     with pytest.raises(SupergfError, match="--frontend sift"):
         extract_features(image_dir, tmp_path / "f.h5", frontend="dsift", global_preset="gem-sift",
                          global_out=tmp_path / "g.h5", progress=False)
+
+
+def test_rerun_with_other_global_weights_refuses_instead_of_keeping_stale_descriptors(image_dir, tmp_path):
+    from supergf.models.base import head_class
+    from supergf.models.registry import get_preset
+
+    spec = get_preset("supergf-sparse-sift")
+    weights = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        path = tmp_path / f"w{seed}.safetensors"
+        head_class(spec.head)(**spec.head_kwargs).save_pretrained(path)
+        weights.append(path)
+    kwargs = dict(frontend="sift", global_preset=spec.name, global_out=tmp_path / "g.h5", max_keypoints=64,
+                  progress=False)
+    extract_features(image_dir, tmp_path / "f.h5", global_weights=weights[0], **kwargs)
+    assert extract_features(image_dir, tmp_path / "f.h5", global_weights=weights[0], **kwargs).extracted == 0
+    before = read_entry(tmp_path / "g.h5", "00.jpg")["global_descriptor"]
+    with pytest.raises(ArtifactError, match=r"g\.h5 holds entries made by .*delete"):
+        extract_features(image_dir, tmp_path / "f.h5", global_weights=weights[1], **kwargs)
+    np.testing.assert_array_equal(read_entry(tmp_path / "g.h5", "00.jpg")["global_descriptor"], before)
+
+
+def test_rerun_with_another_keypoint_budget_refuses(image_dir, tmp_path):
+    extract_features(image_dir, tmp_path / "f.h5", frontend="sift", max_keypoints=100, progress=False)
+    with pytest.raises(ArtifactError, match="max_keypoints=100"):
+        extract_features(image_dir, tmp_path / "f.h5", frontend="sift", max_keypoints=50, progress=False)

@@ -105,3 +105,32 @@ def test_hloc_layout_is_plain_hdf5(tmp_path):
         writer.add("db/a.jpg", entry(0))
     with h5py.File(out, "r") as f:
         assert f["db"]["a.jpg"]["descriptors"].shape == (8, 5)
+
+
+def test_resume_by_another_producer_is_refused_and_loses_nothing(tmp_path):
+    out = tmp_path / "g.h5"
+    with H5Writer(out, producer="head weights=sha256:aaa") as writer:
+        writer.add("a.jpg", entry(0))
+    with H5Writer(out, producer="head weights=sha256:aaa") as writer:  # the same producer resumes
+        assert writer.done == {"a.jpg"}
+        writer.add("b.jpg", entry(1))
+    with pytest.raises(ArtifactError, match=r"g\.h5 holds entries made by head weights=sha256:aaa.*delete"):
+        H5Writer(out, producer="head weights=sha256:bbb")
+    assert sorted(list_entries(out)) == ["a.jpg", "b.jpg"]
+
+
+def test_finished_parts_of_another_producer_are_refused(tmp_path):
+    out = tmp_path / "g.h5"
+    writer = H5Writer(out, flush_every=1, producer="old")
+    writer.add("a.jpg", entry(0))  # flushed as a part, then the run dies before merging
+    with pytest.raises(ArtifactError, match="made by old, not by new"):
+        H5Writer(out, producer="new")
+
+
+def test_a_file_without_a_recorded_producer_is_refused(tmp_path):
+    out = tmp_path / "hloc.h5"
+    with h5py.File(out, "w") as f:
+        f.create_group("a.jpg").create_dataset("keypoints", data=np.zeros((1, 2)))
+    with pytest.raises(ArtifactError, match="an unrecorded producer"):
+        H5Writer(out, producer="new")
+    assert H5Writer(out).done == {"a.jpg"}  # no producer given: not checked

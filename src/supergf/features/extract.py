@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from contextlib import nullcontext
@@ -75,8 +76,11 @@ def extract_features(
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
     if global_model is not None and resize_max is None:
         resize_max = max(global_model.resolution)
-    local_writer = H5Writer(out_path, flush_every=checkpoint_every)
-    global_writer = H5Writer(global_out, flush_every=checkpoint_every) if global_model else None
+    local_producer = local_identity(frontend, max_keypoints=max_keypoints, resize_max=resize_max, fp16=fp16,
+                                    options=frontend_options)
+    local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
+    global_writer = (H5Writer(global_out, flush_every=checkpoint_every, producer=f"{local_producer}; {global_model.identity}")
+                     if global_model else None)
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
     failed: dict[str, str] = {}
     extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
@@ -103,6 +107,13 @@ def extract_features(
         skipped=len(names) - len(todo),
         failed=failed,
     )
+
+
+def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, fp16: bool,
+                   options: dict | None) -> str:
+    """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
+    return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max} fp16={fp16} "
+            f"options={json.dumps(options or {}, sort_keys=True)}")
 
 
 def _load_global(preset: str, frontend: str, weights, allow_untrained: bool):

@@ -5,7 +5,9 @@ An HDF5 file being written is not safe to kill: its metadata can be left half-up
 small "part" file `<out>.parts/NNNNNN.h5` (written under a temporary name, fsynced, renamed).
 `close()` merges the parts into a copy of the target and renames the copy over it. At any
 instant the target is either absent or a complete, closed file; parts are complete or ignored.
-A resumed run treats the names in the target and in finished parts as done.
+A resumed run treats the names in the target and in finished parts as done, and only when they
+were made by the same producer (the settings that determine an entry, e.g. the global model's
+weights): resuming with other settings would mix two kinds of entry in one file.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from supergf.errors import SupergfError
 
 # One of these datasets marks an HDF5 group as an image entry.
 ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0", "dense")
+PRODUCER_ATTR = "supergf_producer"
 
 
 class ArtifactError(SupergfError, RuntimeError):
@@ -124,19 +127,42 @@ def _write_groups(f: h5py.File, entries: Iterable[tuple[str, dict[str, np.ndarra
 class H5Writer:
     """Adds entries to an hloc HDF5 file; resumable and safe to kill (see the module docstring)."""
 
-    def __init__(self, path: str | os.PathLike, flush_every: int = 64, flush_seconds: float = 30.0):
+    def __init__(self, path: str | os.PathLike, flush_every: int = 64, flush_seconds: float = 30.0,
+                 producer: str = ""):
+        """producer: what made the entries (settings, weights); a file or part holding entries of
+        another producer is refused instead of resumed. Empty: not checked."""
         self.path = Path(path)
         self.parts_dir = self.path.with_name(self.path.name + ".parts")
+        self.producer = producer
         self.flush_every = flush_every
         self.flush_seconds = flush_seconds
         self._buffer: list[tuple[str, dict[str, np.ndarray]]] = []
         self._last_flush = time.monotonic()
         self._clean_leftovers()
+        self._check_producer()
         self.done = self._finished_names()
 
     def _clean_leftovers(self) -> None:
         for stale in [self.path.with_name(self.path.name + ".tmp"), *self.parts_dir.glob("*.tmp")]:
             stale.unlink(missing_ok=True)
+
+    def _check_producer(self) -> None:
+        if not self.producer:
+            return
+        for existing in [self.path] if self.path.exists() else []:
+            self._refuse_other_producer(existing)
+        for part in self._parts():
+            self._refuse_other_producer(part)
+
+    def _refuse_other_producer(self, path: Path) -> None:
+        with open_h5(path) as f:
+            found = f.attrs.get(PRODUCER_ATTR, "")
+            if found == self.producer or not _entries(f):
+                return
+        raise ArtifactError(
+            f"{path} holds entries made by {found or 'an unrecorded producer'}, not by {self.producer}; "
+            f"delete {self.path} (and {self.parts_dir}) or write to another file"
+        )
 
     def _parts(self) -> list[Path]:
         return sorted(self.parts_dir.glob("*.h5"))
@@ -165,6 +191,7 @@ class H5Writer:
         final = self.parts_dir / f"{index:06d}.h5"
         tmp = final.with_suffix(".tmp")
         with h5py.File(tmp, "w") as f:
+            self._stamp(f)
             _write_groups(f, self._buffer)
         _atomic_replace(tmp, final)
         self._buffer.clear()
@@ -180,6 +207,7 @@ class H5Writer:
         if self.path.exists():
             shutil.copyfile(self.path, tmp)
         with h5py.File(tmp, "a") as out:
+            self._stamp(out)
             for part in parts:
                 with h5py.File(part, "r") as src:
                     for name in _entries(src):
@@ -191,6 +219,10 @@ class H5Writer:
         _atomic_replace(tmp, self.path)
         shutil.rmtree(self.parts_dir, ignore_errors=True)
         return self.path
+
+    def _stamp(self, f: h5py.File) -> None:
+        if self.producer:
+            f.attrs[PRODUCER_ATTR] = self.producer
 
     def __enter__(self) -> H5Writer:
         return self

@@ -26,10 +26,18 @@ class GlobalModel:
     """A preset's head in eval mode. frontend, uses_dense, dim and resolution tell the caller
     which local features to extract; describe() turns them into global descriptors."""
 
-    def __init__(self, *, preset: Preset, head: GlobalHead, batch_size: int = 8) -> None:
+    def __init__(self, *, preset: Preset, head: GlobalHead, weights: str, batch_size: int = 8) -> None:
+        """weights: what the head's parameters are ("sha256:<hex>" of the file, "training-free" or
+        "random"); with the preset it names the producer of the descriptors (see `identity`)."""
         self.preset = preset
         self.head = head.eval()
+        self.weights = weights
         self.batch_size = batch_size
+
+    @property
+    def identity(self) -> str:
+        """Names the descriptors this model makes: artifacts record it so a resume never mixes two models."""
+        return f"{self.preset.name} weights={self.weights}"
 
     @property
     def frontend(self) -> str:
@@ -88,11 +96,13 @@ def load_global_model(
     """
     spec = get_preset(preset)
     if weights is not None:
-        return GlobalModel(preset=spec, head=_load_checked(spec, Path(weights)))
+        path = Path(weights)
+        return GlobalModel(preset=spec, head=_load_checked(spec, path), weights=f"sha256:{sha256_of(path)}")
     if spec.trained:
-        return GlobalModel(preset=spec, head=_load_checked(spec, _verified_package_file(spec)))
+        return GlobalModel(preset=spec, head=_load_checked(spec, _verified_package_file(spec)),
+                           weights=f"sha256:{spec.sha256}")
     if spec.training_free:
-        return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs))
+        return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="training-free")
     if not allow_untrained:
         raise UntrainedModelError(
             f"preset {preset!r} has no trained weights yet; pass weights=<file.safetensors> from "
@@ -100,7 +110,7 @@ def load_global_model(
             "or pass allow_untrained=True to use random weights for tests or timing"
         )
     warnings.warn(f"preset {preset!r} runs with RANDOM weights: its global descriptors are meaningless", stacklevel=2)
-    return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs))
+    return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="random")
 
 
 def _verified_package_file(spec: Preset) -> Path:
