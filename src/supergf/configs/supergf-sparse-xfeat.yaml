@@ -7,7 +7,7 @@ dataset: runs/town-train
 out_dir: runs/train-supergf-sparse-xfeat
 resolution: [320, 240]
 max_keypoints: 512
-epochs: 8
+epochs: 16
 steps_per_epoch: 25
 queries_per_step: 16
 soft_negatives: 2

@@ -14,6 +14,7 @@ import json
 import logging
 import os
 import re
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from supergf.data.readers import open_dataset
 from supergf.eval.localization import evaluate_poses
 from supergf.eval.vpr import KS, ranked_indices, recall_at_k
 from supergf.features.extract import extract_features
+from supergf.io.h5 import ProducerMismatchError
 from supergf.io.text import read_pairs, read_poses, write_cameras, write_pairs
 from supergf.localization.localize import localize
 from supergf.localization.mapping import build_map
@@ -130,11 +132,11 @@ def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, m
     own = method_dir(work, method)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"
-    extraction = extract_features(
+    extraction = replacing_stale_artifacts(lambda: extract_features(
         town / "images", features, frontend=method.frontend, image_list=lists.all_images, max_keypoints=max_keypoints,
         resize_max=extraction_size(method), global_preset=method.global_preset, global_out=own / "global.h5",
         global_weights=method.global_weights, allow_untrained=allow_untrained, progress=progress,
-    )
+    ), {features: local, own / "global.h5": own})
     if extraction.failed:
         raise RuntimeError(f"{town / 'images'}: could not read {sorted(extraction.failed)[:3]}")
     depth = max(top_k, rerank_top)
@@ -154,6 +156,22 @@ def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, m
                      pairs_path=loc_pairs, matches_path=matches, out_path=own / "poses.txt")
     result.localization = _pose_recall_by_condition(dataset, poses)
     return result
+
+
+def replacing_stale_artifacts(extract, folders: dict[Path, Path]):
+    """extract(), after removing any artifact it refuses as made another way (other weights, an older
+    supergf) together with its folder (folders: artifact -> the folder of everything derived from it,
+    e.g. matches and the map). The work folder is the evaluator's own cache, so it is rebuilt
+    instead of stopping the run the way a user's `extract` stops."""
+    for _ in range(len(folders)):
+        try:
+            return extract()
+        except ProducerMismatchError as err:
+            folder = folders[err.path]
+            log.warning("%s was made another way; recomputing %s", err.path, folder)
+            shutil.rmtree(folder)
+            folder.mkdir(parents=True)
+    return extract()
 
 
 def _first_per_query(pairs_path: Path, count: int, out_path: Path) -> Path:

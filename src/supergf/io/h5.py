@@ -32,6 +32,14 @@ class ArtifactError(SupergfError, RuntimeError):
     pass
 
 
+class ProducerMismatchError(ArtifactError):
+    """An artifact holds entries made another way (settings, weights) than the run resuming it."""
+
+    def __init__(self, message: str, path: Path):
+        super().__init__(message)
+        self.path = path
+
+
 def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
     """Open an artifact, with an error that names the file and the fix."""
     try:
@@ -159,9 +167,10 @@ class H5Writer:
             found = f.attrs.get(PRODUCER_ATTR, "")
             if found == self.producer or not _entries(f):
                 return
-        raise ArtifactError(
+        raise ProducerMismatchError(
             f"{path} holds entries made by {found or 'an unrecorded producer'}, not by {self.producer}; "
-            f"delete {self.path} (and {self.parts_dir}) or write to another file"
+            f"delete {self.path} (and {self.parts_dir}) or write to another file",
+            self.path,
         )
 
     def _parts(self) -> list[Path]:

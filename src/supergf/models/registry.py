@@ -21,7 +21,8 @@ TRAINED_SHA256: dict[str, str] = {
     "netvlad-xfeat": "1545998816423f7e36d73b08e808c3a35690037aaeaf1866c4d556ccf1afcca4",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "f48d2749ee340f58f0b4d26844f16de0aae6cf35b4c4610551bed4c3a179c70f",
-    "supergf-sparse-xfeat": "256c01f8a81df141d5284720905d7b95d43ee3bd10f413fb70228402556d20fb",
+    "supergf-sparse-xfeat": "cbcc5b3ca45c624cf04f3cbed443a8e4bca3394e5272504fc0b8b6b6b34e942b",
+    "supergf-dense-sift": "1e6742fc3a2630385e693beefc26c08d5c12fdecff8ed3cd10c1b35e0ea78614",
 }
 
 PAPER_RESOLUTION = (640, 480)

@@ -1,0 +1,40 @@
+"""The town evaluator's work folder is its own cache: artifacts made another way are rebuilt."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from supergf.eval.town import replacing_stale_artifacts
+from supergf.io.h5 import H5Writer, list_entries, read_entry
+
+
+def write(path, producer: str, value: float) -> None:
+    with H5Writer(path, producer=producer) as writer:
+        writer.add("a.jpg", {"global_descriptor": np.full(4, value, dtype=np.float32)})
+
+
+def test_stale_features_and_descriptors_are_rebuilt_with_what_derives_from_them(tmp_path):
+    local, own, other = tmp_path / "local", tmp_path / "own", tmp_path / "other-method"
+    for folder in (local, own, other):
+        folder.mkdir()
+    write(local / "features.h5", "", 0.0)  # an older supergf: no recorded producer
+    write(own / "global.h5", "head weights=sha256:old", 0.0)  # the head's weights changed since
+    (local / "matches.h5").write_bytes(b"derived from the old features")
+    (other / "global.h5").write_bytes(b"another method's artifact")
+    calls = []
+
+    def extract():
+        calls.append(1)
+        write(local / "features.h5", "xfeat", 1.0)
+        write(own / "global.h5", "head weights=sha256:new", 1.0)
+        return "extracted"
+
+    folders = {local / "features.h5": local, own / "global.h5": own}
+    assert replacing_stale_artifacts(extract, folders) == "extracted"
+    assert len(calls) == 3  # refused at the features, then at the descriptors, then done
+    assert not (local / "matches.h5").exists()
+    assert (other / "global.h5").exists()
+    assert read_entry(own / "global.h5", "a.jpg")["global_descriptor"][0] == 1.0
+    assert list_entries(local / "features.h5") == ["a.jpg"]
+    # a second run finds everything current and redoes nothing
+    assert replacing_stale_artifacts(extract, folders) == "extracted" and len(calls) == 4
