@@ -118,8 +118,8 @@ def local_dir(work: Path, method: Method, max_keypoints: int) -> Path:
 
 
 def method_dir(work: Path, method: Method) -> Path:
-    """A method's own artifacts, named by everything its global descriptors depend on, so a rerun
-    with other weights never reuses stale descriptors."""
+    """A method's own artifacts, named by its preset and weights file. Descriptors made another way
+    (the package's weights changed since) are caught by the file's producer and rebuilt."""
     weights = Path(method.global_weights) if method.global_weights else None
     stamp = [method.global_preset, str(weights.resolve()), weights.stat().st_mtime_ns] if weights else [method.global_preset]
     key = hashlib.sha1(json.dumps(stamp).encode()).hexdigest()[:8]

@@ -79,8 +79,10 @@ def extract_features(
     local_producer = local_identity(frontend, max_keypoints=max_keypoints, resize_max=resize_max, fp16=fp16,
                                     options=frontend_options)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
-    global_writer = (H5Writer(global_out, flush_every=checkpoint_every, producer=f"{local_producer}; {global_model.identity}")
-                     if global_model else None)
+    global_writer = None
+    if global_model is not None:
+        global_producer = f"{local_producer}; {global_model.identity}"
+        global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
     failed: dict[str, str] = {}
     extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None

@@ -157,10 +157,8 @@ class H5Writer:
     def _check_producer(self) -> None:
         if not self.producer:
             return
-        for existing in [self.path] if self.path.exists() else []:
+        for existing in ([self.path] if self.path.exists() else []) + self._parts():
             self._refuse_other_producer(existing)
-        for part in self._parts():
-            self._refuse_other_producer(part)
 
     def _refuse_other_producer(self, path: Path) -> None:
         with open_h5(path) as f:
