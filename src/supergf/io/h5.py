@@ -147,24 +147,15 @@ class H5Writer:
         self._buffer: list[tuple[str, dict[str, np.ndarray]]] = []
         self._last_flush = time.monotonic()
         self._clean_leftovers()
-        self._check_producer()
         self.done = self._finished_names()
 
     def _clean_leftovers(self) -> None:
         for stale in [self.path.with_name(self.path.name + ".tmp"), *self.parts_dir.glob("*.tmp")]:
             stale.unlink(missing_ok=True)
 
-    def _check_producer(self) -> None:
-        if not self.producer:
+    def _refuse_other_producer(self, path: Path, found: str) -> None:
+        if not self.producer or found == self.producer:
             return
-        for existing in ([self.path] if self.path.exists() else []) + self._parts():
-            self._refuse_other_producer(existing)
-
-    def _refuse_other_producer(self, path: Path) -> None:
-        with open_h5(path) as f:
-            found = f.attrs.get(PRODUCER_ATTR, "")
-            if found == self.producer or not _entries(f):
-                return
         raise ProducerMismatchError(
             f"{path} holds entries made by {found or 'an unrecorded producer'}, not by {self.producer}; "
             f"delete {self.path} (and {self.parts_dir}) or write to another file",
@@ -175,9 +166,14 @@ class H5Writer:
         return sorted(self.parts_dir.glob("*.h5"))
 
     def _finished_names(self) -> set[str]:
-        names = set(list_entries(self.path)) if self.path.exists() else set()
-        for part in self._parts():
-            names.update(list_entries(part))
+        """Names in the target and the finished parts, each file opened once; refuses another producer's."""
+        names: set[str] = set()
+        for path in ([self.path] if self.path.exists() else []) + self._parts():
+            with open_h5(path) as f:
+                entries = _entries(f)
+                if entries:
+                    self._refuse_other_producer(path, f.attrs.get(PRODUCER_ATTR, ""))
+            names.update(entries)
         return names
 
     def add(self, name: str, datasets: dict[str, np.ndarray]) -> None:
