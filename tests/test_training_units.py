@@ -11,7 +11,8 @@ from scipy import sparse
 
 from supergf.training.checkpoint import TrainState, load_checkpoint, save_checkpoint
 from supergf.training.config import ConfigError, TrainConfig, load_config, shipped_configs
-from supergf.training.data import split_queries
+from supergf.errors import SupergfError
+from supergf.training.data import query_probabilities, split_queries
 from supergf.training.sampler import sample_step
 from supergf.training.trainer import _ranked_lists, build_head, learning_rate
 
@@ -194,3 +195,31 @@ def test_dense_head_tokenizer_starts_as_one_detector_per_descriptor_cluster():
                                  for c in centres])
     assert len(set(responses.argmax(dim=1).tolist())) == 4
     torch.testing.assert_close(responses.max(dim=1).values, torch.ones(4), atol=0.15, rtol=0)
+
+
+def night_and_day_queries():
+    """The `data` fixture's labels, with every third query in a query_night folder, the rest in query_day."""
+    paths = [Path(f"db/{i}.jpg") for i in range(40)]
+    paths += [Path(f"query_{'night' if i % 3 == 0 else 'day'}/{i}.jpg") for i in range(30)]
+    return split_queries(paths=paths, num_db=40, labels=banded_labels(30, 40), val_fraction=0.2,
+                         positive_threshold=0.5, seed=0)
+
+
+def test_query_weights_draw_the_named_folders_more_often():
+    data = night_and_day_queries()
+    paths = data.paths
+    data.train_probabilities = query_probabilities(data, {"query_night": 4.0}, source="town")
+    config = TrainConfig(negatives=3, soft_negatives=2, queries_per_step=4, mining_pool=40)
+    drawn = np.concatenate([sample_step(data, config, step=s, descriptors=None).query_images for s in range(200)])
+    night = np.mean([paths[i].parent.name == "query_night" for i in drawn])
+    share = np.mean([paths[i].parent.name == "query_night" for i in data.query_image(data.train_queries)])
+    expected = 4 * share / (4 * share + (1 - share))
+    assert abs(night - expected) < 0.05 and night > share + 0.2
+
+
+@pytest.mark.parametrize("weights, message", [({"query_dusk": 2.0}, "query_dusk"), ({"query_night": -1}, ">= 0"),
+                                              ({"query_night": 0, "query_day": 0}, "weight 0")])
+def test_bad_query_weights_are_clear(weights, message):
+    data = night_and_day_queries()
+    with pytest.raises(SupergfError, match=message):
+        query_probabilities(data, weights, source="town")

@@ -36,6 +36,9 @@ class TrainConfig:
     epochs: int = 10
     steps_per_epoch: int = 100
     queries_per_step: int = 4  # paper: 4
+    # training queries are drawn with these weights, keyed by the folder of the query image
+    # (e.g. {query_night: 3} in our towns); folders not named weigh 1
+    query_weights: dict[str, float] = field(default_factory=dict)
     soft_negatives: int = 2  # paper: alpha = 2, 0 < S < 0.5
     negatives: int = 100  # paper: beta = 100, S = 0
     positive_threshold: float = 0.5

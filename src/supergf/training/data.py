@@ -26,6 +26,7 @@ class TrainingData:
     train_queries: np.ndarray
     val_queries: np.ndarray
     positive_threshold: float
+    train_probabilities: np.ndarray | None = None  # of drawing each train query; None: uniform
 
     @property
     def num_queries(self) -> int:
@@ -52,7 +53,7 @@ def open_training_data(config: TrainConfig) -> TrainingData:
             f"{config.dataset}: soft labels are {labels.shape}, expected (queries, database) = "
             f"({len(dataset.queries)}, {len(dataset.database)})"
         )
-    return split_queries(
+    data = split_queries(
         paths=[item.path for item in dataset.database + dataset.queries],
         num_db=len(dataset.database),
         labels=labels,
@@ -60,6 +61,27 @@ def open_training_data(config: TrainConfig) -> TrainingData:
         positive_threshold=config.positive_threshold,
         seed=config.seed,
     )
+    data.train_probabilities = query_probabilities(data, config.query_weights, source=config.dataset)
+    return data
+
+
+def query_probabilities(data: TrainingData, weights: dict[str, float], *, source: str) -> np.ndarray | None:
+    """Probability of drawing each train query: its folder's weight (1 if not named), normalised."""
+    if not weights:
+        return None
+    folders = [data.paths[image].parent.name for image in data.query_image(data.train_queries)]
+    unknown = sorted(set(weights) - set(folders))
+    if unknown:
+        raise SupergfError(
+            f"{source}: query_weights names {unknown}, which hold no training query; "
+            f"the query folders are {sorted(set(folders))}"
+        )
+    if not all(isinstance(w, (int, float)) and w >= 0 for w in weights.values()):
+        raise SupergfError(f"query_weights={weights}: weights must be numbers >= 0")
+    probabilities = np.array([float(weights.get(folder, 1)) for folder in folders])
+    if probabilities.sum() <= 0:
+        raise SupergfError(f"query_weights={weights}: every training query has weight 0")
+    return probabilities / probabilities.sum()
 
 
 def split_queries(

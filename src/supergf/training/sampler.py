@@ -35,7 +35,7 @@ def sample_step(data: TrainingData, config: TrainConfig, step: int, descriptors:
     """The tuples of training step `step`. descriptors: (N images, D) from the last refresh, or None."""
     rng = np.random.default_rng([config.seed, step])
     queries = rng.choice(data.train_queries, size=config.queries_per_step,
-                         replace=len(data.train_queries) < config.queries_per_step)
+                         replace=len(data.train_queries) < config.queries_per_step, p=data.train_probabilities)
     rows = [_one_query(data, config, int(q), rng, descriptors) for q in queries]
     return StepTuples(
         query_images=data.query_image(queries),
