@@ -38,3 +38,17 @@ def test_stale_features_and_descriptors_are_rebuilt_with_what_derives_from_them(
     assert list_entries(local / "features.h5") == ["a.jpg"]
     # a second run finds everything current and redoes nothing
     assert replacing_stale_artifacts(extract, folders) == "extracted" and len(calls) == 4
+
+
+def test_stale_matches_file_alone_is_rebuilt(tmp_path):
+    matches, features = tmp_path / "matches.h5", tmp_path / "features.h5"
+    write(matches, "nn-mutual on [sift max_keypoints=1024]", 0.0)
+    write(features, "sift max_keypoints=512", 0.0)
+
+    def match():
+        write(matches, "nn-mutual on [sift max_keypoints=512]", 1.0)
+        return "matched"
+
+    assert replacing_stale_artifacts(match, {matches: matches}) == "matched"
+    assert read_entry(matches, "a.jpg")["global_descriptor"][0] == 1.0
+    assert features.exists()

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from supergf.io.h5 import H5Reader, H5Writer
+from supergf.io.h5 import H5Reader, H5Writer, ProducerMismatchError
 from supergf.io.images import read_image, resize_max
 from supergf.io.text import write_pairs
 from supergf.matching.match import MatchError, match_features, names_to_pair
@@ -191,3 +191,21 @@ def test_separate_database_features_and_errors(tmp_path, rng):
     write_pairs(tmp_path / "missing.txt", [("q.jpg", "nope.jpg")])
     with pytest.raises(MatchError, match="nope.jpg"):
         match_features(tmp_path / "missing.txt", tmp_path / "q.h5", tmp_path / "m3.h5", features_db_path=tmp_path / "db.h5")
+
+
+def test_matches_of_features_extracted_another_way_are_refused(tmp_path, rng):
+    names = ["a.jpg", "b.jpg"]
+    with H5Writer(tmp_path / "f.h5", producer="sift max_keypoints=30") as writer:
+        for name in names:
+            writer.add(name, random_features(rng, 30))
+    write_pairs(tmp_path / "pairs.txt", [tuple(names)])
+    match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
+    match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")  # same features: resumes
+    with pytest.raises(ProducerMismatchError, match="m.h5"):
+        match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5", matcher="nn-ratio")
+    (tmp_path / "f.h5").unlink()
+    with H5Writer(tmp_path / "f.h5", producer="sift max_keypoints=10") as writer:
+        for name in names:
+            writer.add(name, random_features(rng, 10))
+    with pytest.raises(ProducerMismatchError, match="m.h5"):  # its indices point into the old keypoints
+        match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")

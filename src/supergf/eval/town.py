@@ -144,34 +144,44 @@ def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, m
                      top_k=depth, query_list=lists.queries, db_list=lists.db)
     matches = local / f"matches-{method.matcher}.h5"
     head = _first_per_query(pairs, rerank_top, own / "pairs-rerank-input.txt")
-    match_features(head, features, matches, matcher=method.matcher, progress=progress)
+    _match_replacing_stale(head, features, matches, method.matcher, progress)
     reranked = rerank(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top, progress=progress)
     result = MethodResult(method.name, work_dir=str(own))
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
     model = _reference_map(dataset, town, local, features, method.matcher, progress)
     loc_pairs = _first_per_query(pairs, top_k, own / "pairs-localize.txt")
-    match_features(loc_pairs, features, matches, matcher=method.matcher, progress=progress)
+    _match_replacing_stale(loc_pairs, features, matches, method.matcher, progress)
     poses = localize(model_dir=model, queries_path=_query_cameras(dataset, own), features_path=features,
                      pairs_path=loc_pairs, matches_path=matches, out_path=own / "poses.txt")
     result.localization = _pose_recall_by_condition(dataset, poses)
     return result
 
 
-def replacing_stale_artifacts(extract, folders: dict[Path, Path]):
-    """extract(), after removing any artifact it refuses as made another way (other weights, an older
-    supergf) together with its folder (folders: artifact -> the folder of everything derived from it,
-    e.g. matches and the map). The work folder is the evaluator's own cache, so it is rebuilt
-    instead of stopping the run the way a user's `extract` stops."""
-    for _ in range(len(folders)):
+def replacing_stale_artifacts(make, derived: dict[Path, Path]):
+    """make(), after removing any artifact it refuses as made another way (other weights, other
+    features, an older supergf) together with what derives from it (derived: artifact -> the file
+    itself or the folder of everything derived from it, e.g. matches and the map). The work folder
+    is the evaluator's own cache, so it is rebuilt instead of stopping the run the way a user's
+    `extract` or `match` stops."""
+    for _ in range(len(derived)):
         try:
-            return extract()
+            return make()
         except ProducerMismatchError as err:
-            folder = folders[err.path]
-            log.warning("%s was made another way; recomputing %s", err.path, folder)
-            shutil.rmtree(folder)
-            folder.mkdir(parents=True)
-    return extract()
+            stale = derived[err.path]
+            log.warning("%s was made another way; recomputing %s", err.path, stale)
+            if stale.is_dir():
+                shutil.rmtree(stale)
+                stale.mkdir(parents=True)
+            else:
+                stale.unlink()
+    return make()
+
+
+def _match_replacing_stale(pairs: Path, features: Path, matches: Path, matcher: str, progress: bool) -> Path:
+    return replacing_stale_artifacts(
+        lambda: match_features(pairs, features, matches, matcher=matcher, progress=progress), {matches: matches}
+    )
 
 
 def _first_per_query(pairs_path: Path, count: int, out_path: Path) -> Path:
@@ -190,7 +200,7 @@ def _reference_map(dataset, town, local_dir, features, matcher, progress) -> Pat
     db_poses = {d.name: d.pose for d in dataset.database}
     db_pairs = write_pairs(local_dir / "pairs-db.txt", covisible_pairs(db_poses))
     db_matches = local_dir / f"matches-db-{matcher}.h5"
-    match_features(db_pairs, features, db_matches, matcher=matcher, progress=progress)
+    _match_replacing_stale(db_pairs, features, db_matches, matcher, progress)
     return build_map(features_path=features, pairs_path=db_pairs, matches_path=db_matches,
                      cameras_path=town / "db_with_intrinsics.txt", db_poses_path=town / "db_poses.txt",
                      out_dir=model_dir)

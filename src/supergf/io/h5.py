@@ -86,6 +86,11 @@ class H5Reader:
     def names(self) -> list[str]:
         return _entries(self.file)
 
+    @property
+    def producer(self) -> str:
+        """What made the entries (H5Writer's producer); empty for files that do not record it."""
+        return str(self.file.attrs.get(PRODUCER_ATTR, ""))
+
     def __contains__(self, name: str) -> bool:
         return name in self.file
 

@@ -3,7 +3,9 @@
 Each pair (n0, n1) becomes the group `names_to_pair(n0, n1)` with `matches0` (N0,) int32, the index
 of each keypoint's match in n1 or -1, and `matching_scores0` (N0,) float32. The output is written
 with H5Writer, so an interrupted run resumes where it stopped; a pair listed both ways, or already
-in the output either way, is matched once.
+in the output either way, is matched once. The output records its producer (the matcher, its
+settings and the features' own producers): matches index keypoints, so resuming them after the
+features were extracted another way is refused instead of mixing indices of two extractions.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader, H5Writer
 from supergf.io.text import read_pairs
 from supergf.matching.nn import nn_match
+from supergf.weights import sha256_of
 
 MATCHERS = ("nn-mutual", "nn-ratio", "lightglue", "lighterglue")
 
@@ -59,7 +62,7 @@ def match_features(
     pairs = read_pairs(pairs_path)
     with H5Reader(features_path) as features0, _db_reader(features_path, features_db_path) as features1:
         load0, load1 = _cached_loader(features0), _cached_loader(features1)
-        writer = H5Writer(out_path)
+        writer = H5Writer(out_path, producer=matches_producer(matcher, ratio, weights, features0, features1))
         with writer:
             for name0, name1 in tqdm(_todo(pairs, writer.done), desc=f"match {matcher}", disable=not progress):
                 feats0, feats1 = load0(name0), load1(name1)
@@ -70,6 +73,17 @@ def match_features(
                     {"matches0": matches0.astype(np.int32), "matching_scores0": scores0.astype(np.float32)},
                 )
     return Path(out_path)
+
+
+def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -> str:
+    """What determines a matches file: the matcher, its settings and the features it indexes."""
+    settings = [matcher]
+    if matcher == "nn-ratio":
+        settings.append(f"ratio={ratio}")
+    if weights is not None:
+        settings.append(f"weights=sha256:{sha256_of(Path(weights))}")
+    sources = dict.fromkeys(f.producer or f"unrecorded features {f.path.name}" for f in features)
+    return f"{' '.join(settings)} on [{' | '.join(sources)}]"
 
 
 def make_matcher(name: str, *, ratio: float = 0.8, weights=None, device: str = "cpu") -> PairMatcher:
