@@ -21,7 +21,7 @@ TRAINED_SHA256: dict[str, str] = {
     "netvlad-xfeat": "1545998816423f7e36d73b08e808c3a35690037aaeaf1866c4d556ccf1afcca4",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
-    "supergf-sparse-xfeat": "cbcc5b3ca45c624cf04f3cbed443a8e4bca3394e5272504fc0b8b6b6b34e942b",
+    "supergf-sparse-xfeat": "2097d2bbeb6ae76a59386e218f11447962d52aa482373fd6bb276e47ff0fd0ed",
     "supergf-dense-sift": "1e6742fc3a2630385e693beefc26c08d5c12fdecff8ed3cd10c1b35e0ea78614",
 }
 
