@@ -17,7 +17,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
-    "supergf-dense-xfeat": "9c857496e1f38e18204b9e153db852d2e9e7689aaed4ba4f96ece66eabb3b939",
+    "supergf-dense-xfeat": "859f94b3d72a4ff6334957676817030c9a1e3c793ff189d11ddeeb306a7d6192",
     "netvlad-xfeat": "03a33330aa058c4870d373289200d3b77d3c59e5e8d00807d77a6cc54cac2049",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
