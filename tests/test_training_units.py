@@ -217,6 +217,16 @@ def test_query_weights_draw_the_named_folders_more_often():
     assert abs(night - expected) < 0.05 and night > share + 0.2
 
 
+def test_query_weights_of_zero_leave_fewer_queries_than_a_step_draws_from():
+    data = night_and_day_queries()
+    data.train_probabilities = query_probabilities(data, {"query_day": 0}, source="town")
+    night = np.count_nonzero(data.train_probabilities)
+    config = TrainConfig(negatives=3, soft_negatives=2, queries_per_step=night + 4, mining_pool=40)
+    drawn = sample_step(data, config, step=0, descriptors=None).query_images
+    assert len(drawn) == night + 4
+    assert all(data.paths[i].parent.name == "query_night" for i in drawn)
+
+
 @pytest.mark.parametrize("weights, message", [({"query_dusk": 2.0}, "query_dusk"), ({"query_night": -1}, ">= 0"),
                                               ({"query_night": 0, "query_day": 0}, "weight 0")])
 def test_bad_query_weights_are_clear(weights, message):

@@ -34,8 +34,10 @@ class StepTuples:
 def sample_step(data: TrainingData, config: TrainConfig, step: int, descriptors: torch.Tensor | None) -> StepTuples:
     """The tuples of training step `step`. descriptors: (N images, D) from the last refresh, or None."""
     rng = np.random.default_rng([config.seed, step])
+    p = data.train_probabilities
+    drawable = len(data.train_queries) if p is None else np.count_nonzero(p)
     queries = rng.choice(data.train_queries, size=config.queries_per_step,
-                         replace=len(data.train_queries) < config.queries_per_step, p=data.train_probabilities)
+                         replace=drawable < config.queries_per_step, p=p)
     rows = [_one_query(data, config, int(q), rng, descriptors) for q in queries]
     return StepTuples(
         query_images=data.query_image(queries),
