@@ -133,6 +133,28 @@ def test_sparse_batch_rejects_mixed_descriptor_dims():
         SparseBatch.from_features([random_features(3, dim=16), random_features(3, dim=8)])
 
 
+def test_bf16_autocast_keeps_the_descriptors_of_kmeans_started_heads():
+    """The k-means starts threshold and centre near-equal numbers; the tokenizer, GeM and whitening
+    run in fp32 under autocast so that bf16 training sees the descriptors fp32 inference gives."""
+    from supergf.training.cache import CachedFeatures
+    from supergf.training.trainer import fit_whitening, initialise_vocabulary
+
+    torch.manual_seed(0)
+    centres = F.normalize(torch.randn(16, 64), dim=1)
+    maps = (centres[torch.randint(0, 16, (32, 12, 16))] + 0.2 * torch.randn(32, 12, 16, 64)).permute(0, 3, 1, 2)
+    maps = F.normalize(maps, dim=1)
+    features = CachedFeatures("dense", dense=maps.half())
+    head = SuperGFDense(in_dim=64, dim=64, depth=1, heads=2, mlp_dim=128, out_dim=64, whiten=True)
+    initialise_vocabulary(head, features, seed=0)
+    fit_whitening(head, features, seed=0, centre_only=True)
+    with torch.no_grad():
+        fp32 = head(maps)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            bf16 = head(maps).float()
+    # 0.9999 here; with these three in bf16 too it was 0.996 (and 0.91 on the tiny town's dense SIFT)
+    assert (fp32 * bf16).sum(dim=1).min() > 0.999
+
+
 def test_baselines_on_dense_and_sparse_inputs():
     descriptors = torch.cat([random_features(200, seed=s).descriptors for s in range(3)])
     sparse = SparseBatch.from_features([random_features(30), random_features(0)])

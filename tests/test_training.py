@@ -152,6 +152,22 @@ def test_non_finite_loss_is_skipped_and_counted(town, cache_dir, tmp_path, monke
     assert [r["step"] for r in skipped] == [3]
 
 
+def test_bf16_steps_follow_the_fp32_losses(uninterrupted, town, cache_dir, tmp_path):
+    _, fp32_dir = uninterrupted
+    config = load_config("tiny.yaml", tiny_overrides(town, tmp_path, cache_dir, epochs=3, precision="bf16"))
+    result = trainer.train(config, progress=False)
+
+    def step_losses(metrics_path):
+        return [json.loads(line)["loss"] for line in metrics_path.read_text().splitlines() if '"kind": "step"' in line]
+
+    fp32, bf16 = step_losses(fp32_dir / "metrics.jsonl"), step_losses(result.metrics_path)
+    assert result.skipped_steps == 0 and len(bf16) == len(fp32) == 12
+    # the same draws and weights at step 1; after that, bf16 rounding moves the weights a little
+    assert abs(bf16[0] - fp32[0]) < 0.02
+    np.testing.assert_allclose(bf16, fp32, atol=0.1)
+    assert all(torch.isfinite(v).all() for v in model_tensors(tmp_path).values())
+
+
 def test_feature_cache_is_reused_and_invalidated_by_resolution(town, cache_dir, tmp_path, monkeypatch):
     from supergf.features.sift import SIFT
 

@@ -103,6 +103,11 @@ def test_unknown_whitening_mode_is_refused():
         load_config("tiny.yaml", ["whitening=pca"])
 
 
+def test_unknown_precision_is_refused():
+    with pytest.raises(ConfigError, match="bf16"):
+        load_config("tiny.yaml", ["precision=fp16"])
+
+
 def test_hard_negatives_are_the_most_similar(data):
     config = TrainConfig(negatives=3, soft_negatives=2, queries_per_step=1, mining_pool=40)
     descriptors = torch.nn.functional.normalize(torch.randn(70, 8), dim=1)

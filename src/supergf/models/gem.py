@@ -21,13 +21,16 @@ class GeM(nn.Module):
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """tokens (B, T, C), mask (B, T) bool (True = real token) -> pooled (B, C).
 
-        A set with no real token pools to eps in every channel, so it stays finite.
+        A set with no real token pools to eps in every channel, so it stays finite. Under bf16
+        autocast the pooling still runs in fp32: pooled vectors share a large common component, and
+        bf16 rounding of it would swamp what is left once a whitening centres it away.
         """
-        powered = tokens.clamp(min=self.eps).pow(self.p)
-        if mask is None:
-            mean = powered.mean(dim=1)
-        else:
-            weights = mask.to(powered.dtype).unsqueeze(-1)
-            count = weights.sum(dim=1).clamp(min=1.0)
-            mean = (powered * weights).sum(dim=1) / count
-        return mean.clamp(min=self.eps**self.p.detach()).pow(1.0 / self.p)
+        with torch.autocast(tokens.device.type, enabled=False):
+            powered = tokens.float().clamp(min=self.eps).pow(self.p)
+            if mask is None:
+                mean = powered.mean(dim=1)
+            else:
+                weights = mask.to(powered.dtype).unsqueeze(-1)
+                count = weights.sum(dim=1).clamp(min=1.0)
+                mean = (powered * weights).sum(dim=1) / count
+            return mean.clamp(min=self.eps**self.p.detach()).pow(1.0 / self.p)

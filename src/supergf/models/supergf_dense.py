@@ -81,8 +81,14 @@ class SuperGFDense(GlobalHead):
         return self
 
     def tokens(self, dense: torch.Tensor) -> torch.Tensor:
-        """T_raw of eq. 1: dense (B, in_dim, h, w) -> tokens (B, ceil(h/s) * ceil(w/s), dim)."""
-        raw = F.relu(self.tokenizer(dense))
+        """T_raw of eq. 1: dense (B, in_dim, h, w) -> tokens (B, ceil(h/s) * ceil(w/s), dim).
+
+        The tokenizer runs in fp32 under bf16 autocast too: its detectors threshold a cosine
+        (bias ~ -weight . centre), and bf16 rounding of that difference flips which cells pass the
+        ReLU (descriptor cosine to fp32 fell to 0.91 on the tiny town; 0.998 with this guard).
+        """
+        with torch.autocast(dense.device.type, enabled=False):
+            raw = F.relu(self.tokenizer(dense.float()))
         position = self.position
         if position.shape[-2:] != raw.shape[-2:]:
             position = F.interpolate(position, size=raw.shape[-2:], mode="bilinear", align_corners=False)

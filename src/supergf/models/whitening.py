@@ -22,8 +22,9 @@ class Whitening(nn.Module):
         nn.init.zeros_(self.linear.bias)
 
     def forward(self, pooled: torch.Tensor) -> torch.Tensor:
-        """pooled (B, dim) -> (B, dim), before the L2 normalisation."""
-        return self.linear(pooled)
+        """pooled (B, dim) -> (B, dim), before the L2 normalisation; fp32 under autocast too (see GeM)."""
+        with torch.autocast(pooled.device.type, enabled=False):
+            return self.linear(pooled.float())
 
     @torch.no_grad()
     def centre(self, pooled: torch.Tensor) -> None:

@@ -19,6 +19,7 @@ class ConfigError(SupergfError, ValueError):
 
 
 WHITENING_MODES = ("learned", "closed-form")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass
@@ -57,11 +58,17 @@ class TrainConfig:
     val_fraction: float = 0.1  # held-out queries for per-epoch validation
     seed: int = 0
     threads: int = 0  # torch threads per process; 0 keeps torch's default
+    # "bf16": the head's forward in training steps runs under bf16 autocast (weights, loss, optimizer,
+    # mining and validation stay fp32). Several times faster on CPUs with AMX (Intel Sapphire Rapids
+    # and later) and on GPUs; slower than fp32 on CPUs without bf16 units (docs/training.md)
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         self.resolution = tuple(int(v) for v in self.resolution)
         if self.whitening not in WHITENING_MODES:
             raise ConfigError(f"whitening={self.whitening!r}: choose one of {WHITENING_MODES}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision={self.precision!r}: choose one of {PRECISIONS}")
         for f in dataclasses.fields(self):
             if f.type in _SCALARS:
                 setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
@@ -92,8 +93,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
                disable=not progress or rank != 0)
     refreshed_at = state.step if descriptors is not None else -1
     if state.step == 0:
-        descriptors, refreshed_at = describe_all(head, features, rank, world), 0
-        best = _validate(config, data, head, features, state, descriptors, best, metrics_path, rank, world)
+        descriptors, best = _refresh_and_validate(config, data, head, features, state, best, metrics_path, rank, world)
+        refreshed_at = 0
     while state.step < total:
         if refreshed_at < 0 or (state.step % config.refresh_every == 0 and refreshed_at != state.step):
             descriptors, refreshed_at = describe_all(head, features, rank, world), state.step
@@ -103,8 +104,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
         if rank == 0:
             _append(metrics_path, record)
         if state.step % config.steps_per_epoch == 0:
-            descriptors, refreshed_at = describe_all(head, features, rank, world), state.step
-            best = _end_epoch(config, data, head, features, optimizer, state, descriptors, best, metrics_path, rank, world)
+            descriptors, best = _end_epoch(config, data, head, features, optimizer, state, best, metrics_path, rank, world)
+            refreshed_at = state.step
     bar.close()
     distributed.barrier(world)
     distributed.shutdown()
@@ -154,7 +155,9 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
     candidates, labels = _ranked_lists(config, data, tuples)
     images, inverse = np.unique(np.concatenate([tuples.query_images, candidates.ravel()]), return_inverse=True)
     batch = features.batch(torch.from_numpy(images))
-    desc, attention = model(batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+        desc, attention = model(batch)
+    desc, attention = desc.float(), None if attention is None else attention.float()
     b = len(tuples.query_images)
     query_desc = desc[torch.from_numpy(inverse[:b])]
     candidate_desc = desc[torch.from_numpy(inverse[b:])].view(b, -1, desc.shape[1])
@@ -198,14 +201,19 @@ def _closed_form(config: TrainConfig, head: GlobalHead) -> bool:
     return config.whitening == "closed-form" and getattr(head, "whitening", None) is not None
 
 
+def whitening_sample(images: int, seed: int, samples: int = 1024) -> torch.Tensor:
+    """The indices of the images a whitening is fitted to: a seeded random sample of `samples`."""
+    return torch.from_numpy(np.random.default_rng([seed, 7]).permutation(images)[:samples])
+
+
 @torch.no_grad()
-def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, samples: int = 1024, chunk: int = 64,
+def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64,
                   centre_only: bool = False) -> None:
     """Fit a head's whitening (or only its centring) to the pooled descriptors of a random image sample."""
     if getattr(head, "whitening", None) is None:
         return
     head.eval()
-    picked = torch.from_numpy(np.random.default_rng([seed, 7]).permutation(len(features))[:samples])
+    picked = whitening_sample(len(features), seed)
     pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk])) for i in range(0, len(picked), chunk)])
     if centre_only:
         head.whitening.centre(pooled)
@@ -231,10 +239,11 @@ def initialise_vocabulary(head: GlobalHead, features: CachedFeatures, seed: int,
 
 
 @contextmanager
-def _closed_form_whitening(head: GlobalHead, features: CachedFeatures, seed: int):
-    """The head with its whitening refitted in closed form; the training centring comes back after."""
+def _closed_form_whitening(head: GlobalHead, pooled_sample: torch.Tensor):
+    """The head with its whitening refitted in closed form to `pooled_sample` (N, D); the training
+    centring comes back after."""
     saved = {k: v.clone() for k, v in head.whitening.state_dict().items()}
-    fit_whitening(head, features, seed)
+    head.whitening.fit(pooled_sample)
     try:
         yield head
     finally:
@@ -242,11 +251,22 @@ def _closed_form_whitening(head: GlobalHead, features: CachedFeatures, seed: int
 
 
 @torch.no_grad()
-def describe_all(head: GlobalHead, features: CachedFeatures, rank: int, world: int, chunk: int = 64) -> torch.Tensor:
+def describe_all(head: GlobalHead, features: CachedFeatures, rank: int, world: int) -> torch.Tensor:
     """Descriptors (N images, D) under the current weights; each rank computes its share."""
+    return _each_image(head, features, rank, world, head)
+
+
+@torch.no_grad()
+def pool_all(head: GlobalHead, features: CachedFeatures, rank: int, world: int) -> torch.Tensor:
+    """The pooled vectors (N images, D) before whitening and normalisation, under the current weights."""
+    return _each_image(head, features, rank, world, head.pooled)
+
+
+def _each_image(head, features, rank, world, function, chunk: int = 64) -> torch.Tensor:
+    """function(batch) (B, out_dim) for every image in `features`; each rank computes its share."""
     head.eval()
     mine = torch.arange(rank, len(features), world)
-    parts = [head(features.batch(mine[i : i + chunk])) for i in range(0, len(mine), chunk)]
+    parts = [function(features.batch(mine[i : i + chunk])) for i in range(0, len(mine), chunk)]
     local = torch.cat(parts) if parts else torch.zeros(0, head.out_dim)
     return distributed.gather_rows(local.float(), mine, len(features), world)
 
@@ -260,25 +280,34 @@ def recall_at(data: TrainingData, descriptors: torch.Tensor, queries: np.ndarray
     return {f"R@{k}": value for k, value in recall.items()}
 
 
-def _end_epoch(config, data, head, features, optimizer, state, descriptors, best, metrics_path, rank, world) -> float:
-    """Validate, export, checkpoint (rank 0 writes); returns the best R@1 so far."""
-    best = _validate(config, data, head, features, state, descriptors, best, metrics_path, rank, world)
+def _end_epoch(config, data, head, features, optimizer, state, best, metrics_path, rank, world):
+    """Refresh the mining descriptors, validate, export, checkpoint (rank 0 writes); returns the
+    descriptors and the best R@1 so far."""
+    descriptors, best = _refresh_and_validate(config, data, head, features, state, best, metrics_path, rank, world)
     if rank == 0:
         # after the validation record: a kill in between redoes the epoch and its record
         save_checkpoint(Path(config.out_dir) / CHECKPOINT, config=config, state=state, model=head,
                         optimizer=optimizer, extra={"descriptors": descriptors, "best": torch.tensor([best])})
-    return best
+    return descriptors, best
 
 
-def _validate(config, data, head, features, state, descriptors, best, metrics_path, rank, world) -> float:
-    """Record R@1/5/10 of the held-out queries and export model.safetensors (and best.safetensors
-    when R@1 is the best so far). Step 0 is validated too, so best.safetensors is never worse than
-    the starting point (the fitted whitening alone), and the log shows whether training helped.
-    A closed-form whitening is refitted for this: what is validated is what is exported."""
-    if _closed_form(config, head):
-        with _closed_form_whitening(head, features, config.seed):
-            return _record(config, data, head, state, describe_all(head, features, rank, world), best, metrics_path, rank)
-    return _record(config, data, head, state, descriptors, best, metrics_path, rank)
+@torch.no_grad()
+def _refresh_and_validate(config, data, head, features, state, best, metrics_path, rank, world):
+    """The mining descriptors of every image under the current weights, and the record of R@1/5/10
+    of the held-out queries with model.safetensors exported (and best.safetensors when R@1 is the
+    best so far). Step 0 is validated too, so best.safetensors is never worse than the starting
+    point (the fitted whitening alone), and the log shows whether training helped.
+    A closed-form whitening is refitted for validation (what is validated is what is exported),
+    from the same pooled vectors as the mining descriptors: each image goes through the head once."""
+    if not _closed_form(config, head):
+        descriptors = describe_all(head, features, rank, world)
+        return descriptors, _record(config, data, head, state, descriptors, best, metrics_path, rank)
+    pooled = pool_all(head, features, rank, world)
+    descriptors = F.normalize(head.whitened(pooled), dim=-1)
+    with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed)]):
+        validated = F.normalize(head.whitened(pooled), dim=-1)
+        best = _record(config, data, head, state, validated, best, metrics_path, rank)
+    return descriptors, best
 
 
 def _record(config, data, head, state, descriptors, best, metrics_path, rank) -> float:
