@@ -27,9 +27,9 @@ def small_dense() -> SuperGFDense:
     return SuperGFDense(in_dim=16, **SMALL).eval()
 
 
-def small_sparse() -> SuperGFSparse:
+def small_sparse(attention_norm: str = "slot") -> SuperGFSparse:
     torch.manual_seed(0)
-    model = SuperGFSparse(desc_dim=16, slots=8, iterations=3, **SMALL).eval()
+    model = SuperGFSparse(desc_dim=16, slots=8, iterations=3, attention_norm=attention_norm, **SMALL).eval()
     # Give the positional encoding weight, so padding and ordering bugs could show.
     torch.nn.init.normal_(model.positional.mlp[-1].weight, std=0.5)
     return model
@@ -81,8 +81,9 @@ def test_dense_rejects_wrong_channels():
         small_dense()(torch.randn(1, 8, 10, 10))
 
 
-def test_sparse_batch_with_padding_equals_one_by_one():
-    model = small_sparse()
+@pytest.mark.parametrize("attention_norm", ["slot", "image"])
+def test_sparse_batch_with_padding_equals_one_by_one(attention_norm):
+    model = small_sparse(attention_norm)
     sizes = [(640, 480), (480, 640), (101, 37), (1, 1)]
     features = [random_features(n, size=size, seed=n) for n, size in zip((5, 40, 0, 1), sizes)]
     with torch.no_grad():
@@ -114,8 +115,40 @@ def test_sparse_attention_maps_are_normalised_and_zero_on_padding():
     torch.testing.assert_close(alpha.sum(-1), torch.ones(2, 8), atol=1e-5, rtol=0)
 
 
-def test_sparse_zero_and_one_keypoint_give_finite_descriptors():
-    model = small_sparse()
+def test_image_attention_norm_spreads_the_slot_count_over_the_image():
+    model = small_sparse("image")
+    batch = SparseBatch.from_features([random_features(10), random_features(3, seed=2)])
+    _, alpha = model.forward_with_attention(batch)
+    assert (alpha[1, :, 3:] == 0).all()
+    torch.testing.assert_close(alpha.sum(dim=(1, 2)), torch.full((2,), 8.0), atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("attention_norm, sees_counts", [("slot", False), ("image", True)])
+def test_only_image_attention_norm_sees_how_often_a_descriptor_repeats(attention_norm, sees_counts):
+    from supergf.models.slot_attention import SlotClustering
+
+    torch.manual_seed(0)
+    clustering = SlotClustering(in_dim=16, dim=32, slots=2, iterations=1, mlp_dim=64, attention_norm=attention_norm)
+    a, b = F.normalize(torch.randn(2, 16), dim=1)
+    group_a, group_b = a + 0.05 * torch.randn(10, 16), b + 0.05 * torch.randn(10, 16)
+    clustering.initialise(torch.cat([group_a, group_b]))
+    once = torch.cat([group_a, group_b])[None]
+    thrice = torch.cat([group_a, group_b, group_b, group_b])[None]  # the same descriptors, b's repeated
+    with torch.no_grad():
+        clusters_once, _ = clustering(once, torch.ones(1, 20, dtype=torch.bool))
+        clusters_thrice, _ = clustering(thrice, torch.ones(1, 40, dtype=torch.bool))
+    # slot: equal up to rounding (7e-4 measured); image: the repeated cluster weighs 3x (0.7 apart)
+    assert torch.allclose(clusters_once, clusters_thrice, atol=1e-2) is not sees_counts
+
+
+def test_unknown_attention_norm_is_refused():
+    with pytest.raises(ValueError, match="slot"):
+        SuperGFSparse(desc_dim=16, slots=8, iterations=1, attention_norm="keypoint", **SMALL)
+
+
+@pytest.mark.parametrize("attention_norm", ["slot", "image"])
+def test_sparse_zero_and_one_keypoint_give_finite_descriptors(attention_norm):
+    model = small_sparse(attention_norm)
     with torch.no_grad():
         for n in (0, 1):
             assert_unit_rows(model(SparseBatch.from_features([random_features(n)])))

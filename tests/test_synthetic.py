@@ -355,3 +355,9 @@ def test_correct_matches_of_no_matches_is_empty():
     assert correct_matches(np.zeros((0, 2)), np.zeros((0, 2)), wall, K, pose, wall, K, pose).shape == (0,)
     same = np.array([[10.0, 20.0], [30.0, 7.0]])
     assert correct_matches(same, same, wall, K, pose, wall, K, pose).all()
+
+
+def test_the_cli_offers_every_town_preset():
+    from supergf.cli.synth import PRESET_NAMES
+
+    assert PRESET_NAMES == tuple(PRESETS)

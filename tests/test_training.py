@@ -79,8 +79,9 @@ def test_training_changes_the_weights(uninterrupted, town, cache_dir):
     assert sum(not torch.equal(initial[k], trained["model." + k]) for k in learned) > len(learned) // 2
 
 
-def test_closed_form_whitening_trains_centred_and_exports_the_fit(town, cache_dir, tmp_path):
-    config = load_config("tiny.yaml", tiny_overrides(town, tmp_path, cache_dir, epochs=1,
+@pytest.mark.parametrize("shrink", [0.1, 3.0])
+def test_closed_form_whitening_trains_centred_and_exports_the_fit(town, cache_dir, tmp_path, shrink):
+    config = load_config("tiny.yaml", tiny_overrides(town, tmp_path, cache_dir, epochs=1, whitening_shrink=shrink,
                                                       whitening="closed-form", in_batch_lists="true"))
     result = trainer.train(config, progress=False)
     trained = model_tensors(tmp_path)
@@ -91,7 +92,7 @@ def test_closed_form_whitening_trains_centred_and_exports_the_fit(town, cache_di
     data = open_training_data(config)
     features = trainer._cached_features(config, data, 0, 1, False)
     refitted = copy.deepcopy(exported)
-    trainer.fit_whitening(refitted, features, config.seed)
+    trainer.fit_whitening(refitted, features, config.seed, shrink=shrink)
     # the export carries the closed-form whitening of its own weights (compared as similarities:
     # eigenvector signs are arbitrary)
     images = features.batch(torch.arange(len(features)))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-PRESET_NAMES = ("town-tiny", "town-small", "town-val", "town-train")  # supergf.data.synthetic.PRESETS, without importing OpenGL
+PRESET_NAMES = ("town-tiny", "town-small", "town-val", "town-train", "town-train-large")  # supergf.data.synthetic.PRESETS, without importing OpenGL
 
 
 def parse_size(text: str) -> tuple[int, int]:

@@ -126,6 +126,8 @@ def _verified_package_file(spec: Preset) -> Path:
 def _load_checked(spec: Preset, path: Path) -> GlobalHead:
     class_name, config = read_header(path)
     expected = config_of(_full_config(spec))
+    # a file written before an argument existed was made with its default
+    config = config_of({**_constructor_defaults(spec.head), **config})
     if class_name != spec.head or config != expected:
         raise ModelFileError(
             f"{path} holds {class_name}({config}), but preset {spec.name} is {spec.head}({expected}); "
@@ -136,6 +138,9 @@ def _load_checked(spec: Preset, path: Path) -> GlobalHead:
 
 def _full_config(spec: Preset) -> dict:
     """The preset's head config with the constructor's defaults filled in, as save_pretrained writes it."""
-    parameters = inspect.signature(head_class(spec.head).__init__).parameters
-    defaults = {k: p.default for k, p in parameters.items() if p.default is not inspect.Parameter.empty}
-    return {**defaults, **spec.head_kwargs}
+    return {**_constructor_defaults(spec.head), **spec.head_kwargs}
+
+
+def _constructor_defaults(class_name: str) -> dict:
+    parameters = inspect.signature(head_class(class_name).__init__).parameters
+    return {k: p.default for k, p in parameters.items() if p.default is not inspect.Parameter.empty}

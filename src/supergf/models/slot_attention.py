@@ -8,6 +8,8 @@ from torch import nn
 
 from supergf.models.vlad import kmeans
 
+ATTENTION_NORMS = ("slot", "image")
+
 
 class SlotClustering(nn.Module):
     """zeta^0 = learned templates; zeta^l = phi(t; zeta^{l-1}) applied `iterations` times.
@@ -18,10 +20,21 @@ class SlotClustering(nn.Module):
     slots compete for each keypoint; the L1 step then makes each slot's map a weighted mean over
     keypoints (a softmax over keypoints would already sum to one, leaving the L1 step void).
     One phi is shared by all iterations.
+
+    The paper does not say over what eq. 5's L1 normalisation runs; attention_norm picks:
+    "slot": over each slot's map, as in slot attention: a slot's update is the weighted mean of
+            its keypoints' values, whatever their number.
+    "image": over the whole map, times the number of slots: a slot's mean is also weighted by its
+            share of the image's keypoints (N n_s / M), the counts that VLAD's residual sums and a
+            bag of words keep (docs/model.md).
     """
 
-    def __init__(self, *, in_dim: int, dim: int, slots: int, iterations: int, mlp_dim: int) -> None:
+    def __init__(self, *, in_dim: int, dim: int, slots: int, iterations: int, mlp_dim: int,
+                 attention_norm: str = "slot") -> None:
         super().__init__()
+        if attention_norm not in ATTENTION_NORMS:
+            raise ValueError(f"attention_norm={attention_norm!r}: choose one of {ATTENTION_NORMS}")
+        self.attention_norm = attention_norm
         self.iterations = iterations
         self.templates = nn.Parameter(torch.randn(slots, dim) * dim**-0.5)
         self.norm_input = nn.LayerNorm(in_dim)
@@ -53,7 +66,9 @@ class SlotClustering(nn.Module):
         """
         logits = torch.einsum("bsd,bmd->bsm", queries, keys) * self.scale
         weights = logits.softmax(dim=1) * mask.unsqueeze(1).to(logits.dtype)
-        return weights / weights.sum(dim=-1, keepdim=True).clamp(min=1e-8)
+        if self.attention_norm == "slot":
+            return weights / weights.sum(dim=-1, keepdim=True).clamp(min=1e-8)
+        return weights * weights.shape[1] / weights.sum(dim=(1, 2), keepdim=True).clamp(min=1e-8)
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """tokens (B, M, in_dim), mask (B, M) -> clusters zeta^L (B, slots, dim), alpha (B, slots, M)."""

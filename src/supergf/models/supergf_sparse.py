@@ -39,6 +39,7 @@ class SuperGFSparse(GlobalHead):
     slots, iterations: number of cluster templates N and refinement steps L (paper 512, 6).
     depth, heads, mlp_dim, out_dim: as in SuperGFDense.
     enc_hidden: hidden width of the positional-encoding MLP.
+    attention_norm: the axis of eq. 5's L1 normalisation, "slot" or "image" (SlotClustering).
     """
 
     input_kind: InputKind = "sparse"
@@ -57,11 +58,13 @@ class SuperGFSparse(GlobalHead):
         enc_hidden: int = 128,
         gem_p: float = 3.0,
         whiten: bool = False,
+        attention_norm: str = "slot",
     ) -> None:
         super().__init__()
         self.config = config_of(locals())
         self.positional = PositionalEncoding(in_dim=desc_dim, hidden=enc_hidden)
-        self.clustering = SlotClustering(in_dim=desc_dim, dim=dim, slots=slots, iterations=iterations, mlp_dim=mlp_dim)
+        self.clustering = SlotClustering(in_dim=desc_dim, dim=dim, slots=slots, iterations=iterations, mlp_dim=mlp_dim,
+                                         attention_norm=attention_norm)
         self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
         self.gem = GeM(p=gem_p)
         self.whitening = Whitening(out_dim) if whiten else None

@@ -52,6 +52,8 @@ class TrainConfig:
     # "learned": fitted once, then trained with the rest; "closed-form": only a centring while
     # training, refitted in closed form for every validation and export (docs/training.md)
     whitening: str = "learned"
+    # PCA-whitening regulariser: directions are scaled by 1/sqrt(lambda + shrink * mean(lambda))
+    whitening_shrink: float = 0.1
     in_batch_lists: bool = False  # rank each query against all of the step's candidates (exact labels)
     ap_adaptive_range: bool = False  # quantise over each list's own range (see losses.ap.quantised_ap)
     decorrelation_weight: float = 0.1  # sparse heads only (eq. 10)
@@ -59,8 +61,8 @@ class TrainConfig:
     seed: int = 0
     threads: int = 0  # torch threads per process; 0 keeps torch's default
     # "bf16": the head's forward in training steps runs under bf16 autocast (weights, loss, optimizer,
-    # mining and validation stay fp32). Several times faster on CPUs with AMX (Intel Sapphire Rapids
-    # and later) and on GPUs; slower than fp32 on CPUs without bf16 units (docs/training.md)
+    # mining and validation stay fp32). About twice as fast on CPUs with AMX (Intel Sapphire Rapids
+    # and later); slower than fp32 on CPUs without bf16 units (docs/training.md)
     precision: str = "fp32"
 
     def __post_init__(self) -> None:

@@ -1,4 +1,7 @@
-"""torchrun support: one process per rank, gloo on CPU, nccl on GPU; a no-op when run alone."""
+"""torchrun support: one process per rank over gloo; a no-op when run alone.
+
+The trainer keeps its tensors on the CPU (it has no GPU path yet, docs/training.md), so the
+backend is gloo on every host: nccl would refuse CPU tensors on a machine that has CUDA."""
 
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ def init_from_env() -> tuple[int, int]:
     if world == 1:
         return 0, 1
     if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+        dist.init_process_group(backend="gloo")
     return dist.get_rank(), world
 
 

@@ -72,7 +72,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     if not (resume and (out_dir / CHECKPOINT).exists()):
         if hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md)
             initialise_vocabulary(head, features, config.seed)
-        fit_whitening(head, features, config.seed, centre_only=closed_form)
+        fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, centre_only=closed_form)
     if closed_form:
         head.whitening.requires_grad_(False)
     model = DistributedDataParallel(TrainingView(head)) if world > 1 else TrainingView(head)
@@ -207,7 +207,7 @@ def whitening_sample(images: int, seed: int, samples: int = 1024) -> torch.Tenso
 
 
 @torch.no_grad()
-def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64,
+def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1,
                   centre_only: bool = False) -> None:
     """Fit a head's whitening (or only its centring) to the pooled descriptors of a random image sample."""
     if getattr(head, "whitening", None) is None:
@@ -218,7 +218,7 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: 
     if centre_only:
         head.whitening.centre(pooled)
     else:
-        head.whitening.fit(pooled)
+        head.whitening.fit(pooled, shrink=shrink)
 
 
 @torch.no_grad()
@@ -239,11 +239,11 @@ def initialise_vocabulary(head: GlobalHead, features: CachedFeatures, seed: int,
 
 
 @contextmanager
-def _closed_form_whitening(head: GlobalHead, pooled_sample: torch.Tensor):
+def _closed_form_whitening(head: GlobalHead, pooled_sample: torch.Tensor, shrink: float):
     """The head with its whitening refitted in closed form to `pooled_sample` (N, D); the training
     centring comes back after."""
     saved = {k: v.clone() for k, v in head.whitening.state_dict().items()}
-    head.whitening.fit(pooled_sample)
+    head.whitening.fit(pooled_sample, shrink=shrink)
     try:
         yield head
     finally:
@@ -304,7 +304,7 @@ def _refresh_and_validate(config, data, head, features, state, best, metrics_pat
         return descriptors, _record(config, data, head, state, descriptors, best, metrics_path, rank)
     pooled = pool_all(head, features, rank, world)
     descriptors = F.normalize(head.whitened(pooled), dim=-1)
-    with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed)]):
+    with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed)], config.whitening_shrink):
         validated = F.normalize(head.whitened(pooled), dim=-1)
         best = _record(config, data, head, state, validated, best, metrics_path, rank)
     return descriptors, best

@@ -62,6 +62,14 @@ PRESETS = {
             db_routes=4,
             queries=(("day", 300), ("overcast", 300), ("dusk", 300), ("night", 300), ("autumn", 300), ("winter", 300)),
         ),
+        Preset(
+            "town-train-large",
+            blocks=(8, 8),
+            size=(640, 480),
+            db_count=4000,
+            db_routes=8,
+            queries=(("day", 600), ("overcast", 600), ("dusk", 600), ("night", 600), ("autumn", 600), ("winter", 600)),
+        ),
     )
 }
 
