@@ -111,6 +111,14 @@ def test_resume_under_another_config_is_refused(uninterrupted, town, cache_dir):
         trainer.train(changed, resume=True, progress=False)
 
 
+def test_resume_on_another_device_setting_is_allowed(uninterrupted, town, cache_dir, tmp_path):
+    from supergf.training.checkpoint import check_resumable
+
+    _, out_dir = uninterrupted
+    moved = load_config("tiny.yaml", tiny_overrides(town, out_dir, cache_dir, epochs=3, device="cpu"))
+    check_resumable(out_dir / trainer.CHECKPOINT, moved)
+
+
 def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, town, cache_dir, tmp_path):
     _, reference = uninterrupted
     out_dir = tmp_path / "killed"

@@ -108,6 +108,24 @@ def test_unknown_precision_is_refused():
         load_config("tiny.yaml", ["precision=fp16"])
 
 
+def test_unknown_device_is_refused():
+    with pytest.raises(ConfigError, match="auto"):
+        load_config("tiny.yaml", ["device=tpu"])
+
+
+def test_auto_device_is_cuda_only_where_torch_sees_it(monkeypatch):
+    from supergf.training.distributed import resolve_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert resolve_device("auto") == torch.device("cpu")
+    with pytest.raises(ConfigError, match="device=cpu"):
+        resolve_device("cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert resolve_device("auto") == torch.device("cuda", 1)
+    assert resolve_device("cpu") == torch.device("cpu")
+
+
 def test_hard_negatives_are_the_most_similar(data):
     config = TrainConfig(negatives=3, soft_negatives=2, queries_per_step=1, mining_pool=40)
     descriptors = torch.nn.functional.normalize(torch.randn(70, 8), dim=1)

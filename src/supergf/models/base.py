@@ -85,7 +85,7 @@ class GlobalHead(nn.Module):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {
-            name: (t.half() if t.is_floating_point() else t).contiguous()
+            name: (t.half() if t.is_floating_point() else t).cpu().contiguous()
             for name, t in self.state_dict().items()
         }
         metadata = {"format": "pt", CLASS_KEY: type(self).__name__, CONFIG_KEY: json.dumps(self.config)}

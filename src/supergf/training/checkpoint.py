@@ -42,12 +42,12 @@ def save_checkpoint(
     extra: dict[str, torch.Tensor],
 ) -> Path:
     """Write atomically (temporary file, then rename)."""
-    tensors = {MODEL + k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    tensors = {MODEL + k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     optim_state = optimizer.state_dict()
     for index, values in optim_state["state"].items():
         for key, value in values.items():
-            tensors[f"{OPTIM}{index}.{key}"] = torch.as_tensor(value).contiguous()
-    tensors.update({EXTRA + k: v.contiguous() for k, v in extra.items()})
+            tensors[f"{OPTIM}{index}.{key}"] = torch.as_tensor(value).cpu().contiguous()
+    tensors.update({EXTRA + k: v.cpu().contiguous() for k, v in extra.items()})
     metadata = {
         "config": config.to_json(),
         "state": json.dumps(state.__dict__),
@@ -84,7 +84,7 @@ def load_checkpoint(path: Path, *, model: torch.nn.Module, optimizer: torch.opti
 
 
 # Keys a resumed run may change without changing what it computes.
-RESUMABLE_CHANGES = {"out_dir", "cache_dir", "threads"}
+RESUMABLE_CHANGES = {"out_dir", "cache_dir", "threads", "device"}
 
 
 def check_resumable(path: Path, config: TrainConfig) -> None:

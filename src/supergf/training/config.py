@@ -20,6 +20,7 @@ class ConfigError(SupergfError, ValueError):
 
 WHITENING_MODES = ("learned", "closed-form")
 PRECISIONS = ("fp32", "bf16")
+DEVICES = ("auto", "cpu", "cuda")
 
 
 @dataclass
@@ -64,6 +65,9 @@ class TrainConfig:
     # mining and validation stay fp32). About twice as fast on CPUs with AMX (Intel Sapphire Rapids
     # and later); slower than fp32 on CPUs without bf16 units (docs/training.md)
     precision: str = "fp32"
+    # "auto": each rank's CUDA device when torch sees one (nccl between ranks), else the CPU (gloo).
+    # The feature cache stays in host memory; each step's batch is copied to the device
+    device: str = "auto"
 
     def __post_init__(self) -> None:
         self.resolution = tuple(int(v) for v in self.resolution)
@@ -71,6 +75,8 @@ class TrainConfig:
             raise ConfigError(f"whitening={self.whitening!r}: choose one of {WHITENING_MODES}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision={self.precision!r}: choose one of {PRECISIONS}")
+        if self.device not in DEVICES:
+            raise ConfigError(f"device={self.device!r}: choose one of {DEVICES}")
         for f in dataclasses.fields(self):
             if f.type in _SCALARS:
                 setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))

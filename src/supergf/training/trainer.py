@@ -58,7 +58,8 @@ def learning_rate(config: TrainConfig, step: int) -> float:
 def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train `config.preset`'s head on `config.dataset`; writes everything to config.out_dir."""
     started = time.monotonic()
-    rank, world = distributed.init_from_env()
+    device = distributed.resolve_device(config.device)
+    rank, world = distributed.init_from_env(device)
     if config.threads:
         torch.set_num_threads(config.threads)
     if config.queries_per_step % world:
@@ -69,13 +70,17 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     features = _cached_features(config, data, rank, world, progress)
     head = build_head(config)
     closed_form = _closed_form(config, head)
-    if not (resume and (out_dir / CHECKPOINT).exists()):
-        if hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md)
-            initialise_vocabulary(head, features, config.seed)
+    fresh = not (resume and (out_dir / CHECKPOINT).exists())
+    if fresh and hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md), on the CPU
+        initialise_vocabulary(head, features, config.seed)
+    head.to(device)
+    if fresh:
         fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, centre_only=closed_form)
     if closed_form:
         head.whitening.requires_grad_(False)
-    model = DistributedDataParallel(TrainingView(head)) if world > 1 else TrainingView(head)
+    model = TrainingView(head)
+    if world > 1:
+        model = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     trainable = [p for p in head.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay)
     state, descriptors, best = TrainState(), None, -1.0
@@ -154,15 +159,17 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
     tuples = sample_step(data, config, state.step, descriptors).shard(rank, world)
     candidates, labels = _ranked_lists(config, data, tuples)
     images, inverse = np.unique(np.concatenate([tuples.query_images, candidates.ravel()]), return_inverse=True)
-    batch = features.batch(torch.from_numpy(images))
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+    device = device_of(head)
+    batch = features.batch(torch.from_numpy(images)).to(device)
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
         desc, attention = model(batch)
     desc, attention = desc.float(), None if attention is None else attention.float()
     b = len(tuples.query_images)
-    query_desc = desc[torch.from_numpy(inverse[:b])]
-    candidate_desc = desc[torch.from_numpy(inverse[b:])].view(b, -1, desc.shape[1])
+    inverse = torch.from_numpy(inverse).to(device)
+    query_desc = desc[inverse[:b]]
+    candidate_desc = desc[inverse[b:]].view(b, -1, desc.shape[1])
     similarities = torch.einsum("bd,bld->bl", query_desc, candidate_desc)
-    loss_ap = ap_loss(similarities, torch.from_numpy(labels), bins=config.ap_bins,
+    loss_ap = ap_loss(similarities, torch.from_numpy(labels).to(device), bins=config.ap_bins,
                       adaptive_range=config.ap_adaptive_range)
     loss = loss_ap
     loss_attn = torch.zeros(())
@@ -170,11 +177,11 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
         loss_attn = attention_decorrelation_loss(attention, batch.mask)
         loss = loss + config.decorrelation_weight * loss_attn
     optimizer.zero_grad(set_to_none=True)
-    skip = distributed.any_true(not torch.isfinite(loss).item(), world)
+    skip = distributed.any_true(not torch.isfinite(loss).item(), world, device)
     if not skip:
         loss.backward()
         grads_finite = all(torch.isfinite(p.grad).all() for p in head.parameters() if p.grad is not None)
-        skip = distributed.any_true(not grads_finite, world)
+        skip = distributed.any_true(not grads_finite, world, device)
     if skip:
         state.skipped_steps += 1
         optimizer.zero_grad(set_to_none=True)
@@ -197,6 +204,10 @@ def _ranked_lists(config, data, tuples) -> tuple[np.ndarray, np.ndarray]:
     return np.broadcast_to(step_candidates, labels.shape), labels
 
 
+def device_of(head: GlobalHead) -> torch.device:
+    return next(head.parameters()).device
+
+
 def _closed_form(config: TrainConfig, head: GlobalHead) -> bool:
     return config.whitening == "closed-form" and getattr(head, "whitening", None) is not None
 
@@ -214,7 +225,9 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: 
         return
     head.eval()
     picked = whitening_sample(len(features), seed)
-    pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk])) for i in range(0, len(picked), chunk)])
+    device = device_of(head)
+    pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk]).to(device))
+                        for i in range(0, len(picked), chunk)])
     if centre_only:
         head.whitening.centre(pooled)
     else:
@@ -263,11 +276,12 @@ def pool_all(head: GlobalHead, features: CachedFeatures, rank: int, world: int) 
 
 
 def _each_image(head, features, rank, world, function, chunk: int = 64) -> torch.Tensor:
-    """function(batch) (B, out_dim) for every image in `features`; each rank computes its share."""
+    """function(batch) (B, out_dim) for every image in `features`, on the CPU; each rank computes its share."""
     head.eval()
+    device = device_of(head)
     mine = torch.arange(rank, len(features), world)
-    parts = [function(features.batch(mine[i : i + chunk])) for i in range(0, len(mine), chunk)]
-    local = torch.cat(parts) if parts else torch.zeros(0, head.out_dim)
+    parts = [function(features.batch(mine[i : i + chunk]).to(device)) for i in range(0, len(mine), chunk)]
+    local = torch.cat(parts) if parts else torch.zeros(0, head.out_dim, device=device)
     return distributed.gather_rows(local.float(), mine, len(features), world)
 
 
@@ -302,10 +316,10 @@ def _refresh_and_validate(config, data, head, features, state, best, metrics_pat
     if not _closed_form(config, head):
         descriptors = describe_all(head, features, rank, world)
         return descriptors, _record(config, data, head, state, descriptors, best, metrics_path, rank)
-    pooled = pool_all(head, features, rank, world)
-    descriptors = F.normalize(head.whitened(pooled), dim=-1)
+    pooled = pool_all(head, features, rank, world).to(device_of(head))
+    descriptors = F.normalize(head.whitened(pooled), dim=-1).cpu()
     with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed)], config.whitening_shrink):
-        validated = F.normalize(head.whitened(pooled), dim=-1)
+        validated = F.normalize(head.whitened(pooled), dim=-1).cpu()
         best = _record(config, data, head, state, validated, best, metrics_path, rank)
     return descriptors, best
 
