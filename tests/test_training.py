@@ -111,7 +111,7 @@ def test_resume_under_another_config_is_refused(uninterrupted, town, cache_dir):
         trainer.train(changed, resume=True, progress=False)
 
 
-def test_resume_on_another_device_setting_is_allowed(uninterrupted, town, cache_dir, tmp_path):
+def test_resume_on_another_device_setting_is_allowed(uninterrupted, town, cache_dir):
     from supergf.training.checkpoint import check_resumable
 
     _, out_dir = uninterrupted
