@@ -60,11 +60,6 @@ class SparseBatch:
             mask=torch.ones(keypoints.shape[:2], dtype=torch.bool, device=keypoints.device),
         )
 
-    def to(self, device: torch.device | str) -> SparseBatch:
-        """The same batch on `device`."""
-        return SparseBatch(self.keypoints.to(device), self.scores.to(device), self.descriptors.to(device),
-                           self.mask.to(device))
-
     @property
     def descriptor_dim(self) -> int:
         return int(self.descriptors.shape[-1])

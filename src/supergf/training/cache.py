@@ -39,15 +39,15 @@ class CachedFeatures:
     def __len__(self) -> int:
         return len(self.dense if self.input_kind == "dense" else self.mask)
 
-    def batch(self, indices: torch.Tensor):
-        """The head input of images `indices`: a (B, D, h, w) map or a SparseBatch."""
+    def batch(self, indices: torch.Tensor, device: torch.device | str = "cpu"):
+        """The head input of images `indices` on `device`: a (B, D, h, w) map or a SparseBatch."""
         if self.input_kind == "dense":
-            return self.dense[indices].float()
+            return self.dense[indices].to(device).float()
         return SparseBatch(
-            keypoints=self.keypoints[indices].float(),
-            scores=self.scores[indices].float(),
-            descriptors=self.descriptors[indices].float(),
-            mask=self.mask[indices],
+            keypoints=self.keypoints[indices].to(device).float(),
+            scores=self.scores[indices].to(device).float(),
+            descriptors=self.descriptors[indices].to(device).float(),
+            mask=self.mask[indices].to(device),
         )
 
 

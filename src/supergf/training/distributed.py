@@ -52,12 +52,12 @@ def any_true(flag: bool, world: int, device: torch.device) -> bool:
 
 
 def gather_rows(local: torch.Tensor, indices: torch.Tensor, total: int, world: int) -> torch.Tensor:
-    """Assemble a (total, D) tensor from each rank's rows `local` at `indices`, on the CPU."""
+    """Assemble a (total, D) tensor, on local's device, from each rank's rows `local` at `indices`."""
     out = torch.zeros(total, local.shape[1], dtype=local.dtype, device=local.device)
     out[indices.to(local.device)] = local
     if world > 1:
         dist.all_reduce(out, op=dist.ReduceOp.SUM)
-    return out.cpu()
+    return out
 
 
 def barrier(world: int) -> None:

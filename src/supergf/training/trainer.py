@@ -160,7 +160,7 @@ def _train_step(config, data, features, model, head, optimizer, state, descripto
     candidates, labels = _ranked_lists(config, data, tuples)
     images, inverse = np.unique(np.concatenate([tuples.query_images, candidates.ravel()]), return_inverse=True)
     device = device_of(head)
-    batch = features.batch(torch.from_numpy(images)).to(device)
+    batch = features.batch(torch.from_numpy(images), device)
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
         desc, attention = model(batch)
     desc, attention = desc.float(), None if attention is None else attention.float()
@@ -226,7 +226,7 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: 
     head.eval()
     picked = whitening_sample(len(features), seed)
     device = device_of(head)
-    pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk]).to(device))
+    pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk], device))
                         for i in range(0, len(picked), chunk)])
     if centre_only:
         head.whitening.centre(pooled)
@@ -265,22 +265,23 @@ def _closed_form_whitening(head: GlobalHead, pooled_sample: torch.Tensor, shrink
 
 @torch.no_grad()
 def describe_all(head: GlobalHead, features: CachedFeatures, rank: int, world: int) -> torch.Tensor:
-    """Descriptors (N images, D) under the current weights; each rank computes its share."""
-    return _each_image(head, features, rank, world, head)
+    """Descriptors (N images, D) under the current weights, on the CPU; each rank computes its share."""
+    return _each_image(head, features, rank, world, head).cpu()
 
 
 @torch.no_grad()
 def pool_all(head: GlobalHead, features: CachedFeatures, rank: int, world: int) -> torch.Tensor:
-    """The pooled vectors (N images, D) before whitening and normalisation, under the current weights."""
+    """The pooled vectors (N images, D) before whitening and normalisation, under the current weights,
+    on the head's device."""
     return _each_image(head, features, rank, world, head.pooled)
 
 
 def _each_image(head, features, rank, world, function, chunk: int = 64) -> torch.Tensor:
-    """function(batch) (B, out_dim) for every image in `features`, on the CPU; each rank computes its share."""
+    """function(batch) (B, out_dim) for every image in `features`; each rank computes its share."""
     head.eval()
     device = device_of(head)
     mine = torch.arange(rank, len(features), world)
-    parts = [function(features.batch(mine[i : i + chunk]).to(device)) for i in range(0, len(mine), chunk)]
+    parts = [function(features.batch(mine[i : i + chunk], device)) for i in range(0, len(mine), chunk)]
     local = torch.cat(parts) if parts else torch.zeros(0, head.out_dim, device=device)
     return distributed.gather_rows(local.float(), mine, len(features), world)
 
@@ -316,7 +317,7 @@ def _refresh_and_validate(config, data, head, features, state, best, metrics_pat
     if not _closed_form(config, head):
         descriptors = describe_all(head, features, rank, world)
         return descriptors, _record(config, data, head, state, descriptors, best, metrics_path, rank)
-    pooled = pool_all(head, features, rank, world).to(device_of(head))
+    pooled = pool_all(head, features, rank, world)
     descriptors = F.normalize(head.whitened(pooled), dim=-1).cpu()
     with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed)], config.whitening_shrink):
         validated = F.normalize(head.whitened(pooled), dim=-1).cpu()
