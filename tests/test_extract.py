@@ -212,3 +212,28 @@ def test_rerun_with_another_keypoint_budget_refuses(image_dir, tmp_path):
     extract_features(image_dir, tmp_path / "f.h5", frontend="sift", max_keypoints=100, progress=False)
     with pytest.raises(ArtifactError, match="max_keypoints=100"):
         extract_features(image_dir, tmp_path / "f.h5", frontend="sift", max_keypoints=50, progress=False)
+
+
+def test_global_keypoints_flag_sets_what_a_sparse_head_reads(image_dir, tmp_path, capsys):
+    from supergf.features.base import LocalFeatures
+    from supergf.models.base import head_class
+    from supergf.models.global_model import load_global_model
+    from supergf.models.registry import get_preset
+
+    spec = get_preset("supergf-sparse-sift")
+    torch.manual_seed(0)
+    weights = head_class(spec.head)(**spec.head_kwargs).save_pretrained(tmp_path / "w.safetensors")
+    args = ["extract", "--images", str(image_dir), "--frontend", "sift", "--max-keypoints", "64",
+            "--out", str(tmp_path / "f.h5"), "--global", spec.name, "--global-out", str(tmp_path / "g.h5"),
+            "--global-weights", str(weights)]
+    assert main([*args, "--global-keypoints", "16"]) == 0
+    local = read_entry(tmp_path / "f.h5", "00.jpg")
+    assert local["keypoints"].shape[0] > 16  # matching keeps the whole extraction budget
+    features = LocalFeatures(keypoints=torch.from_numpy(local["keypoints"]), scores=torch.from_numpy(local["scores"]),
+                             descriptors=torch.from_numpy(local["descriptors"]).T,
+                             image_size=tuple(int(v) for v in local["image_size"]))
+    model = load_global_model(spec.name, weights=weights, keypoints=16)
+    np.testing.assert_allclose(read_entry(tmp_path / "g.h5", "00.jpg")["global_descriptor"],
+                               model.describe([features.strongest(16)])[0], atol=1e-5)
+    assert main([*args, "--global-keypoints", "32"]) != 0
+    assert "keypoints=16, not by" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -322,6 +323,39 @@ def test_global_model_sparse_with_explicit_weights(tmp_path):
     assert_unit_rows(torch.from_numpy(out))
     with pytest.raises(ModelFileError, match="preset supergf-dense-xfeat is SuperGFDense"):
         load_global_model("supergf-dense-xfeat", weights=path)
+
+
+def test_strongest_keeps_the_highest_scores_best_first():
+    features = random_features(50, seed=3)
+    best = features.strongest(10)
+    order = features.scores.argsort(descending=True)[:10]
+    torch.testing.assert_close(best.scores, features.scores[order])
+    torch.testing.assert_close(best.descriptors, features.descriptors[order])
+    for count in (None, 0, 50, 80):
+        assert features.strongest(count) is features
+    assert random_features(0).strongest(10).num_keypoints == 0
+
+
+def test_sparse_presets_carry_a_keypoint_budget_and_dense_ones_none():
+    assert get_preset("supergf-sparse-xfeat").keypoints == 1024  # measured best (docs/models.md)
+    assert get_preset("supergf-sparse-sift").keypoints == 512  # the training budget
+    assert get_preset("supergf-sparse-xfeat-paper").keypoints is None
+    assert load_global_model("supergf-dense-xfeat").keypoints is None
+
+
+def test_sparse_global_model_reads_only_its_keypoint_budget(tmp_path):
+    preset = get_preset("supergf-sparse-xfeat")
+    torch.manual_seed(0)
+    path = SuperGFSparse(**preset.head_kwargs).save_pretrained(tmp_path / "trained.safetensors")
+    many = [random_features(n, dim=64, seed=n) for n in (2048, 700, 3)]
+    model = load_global_model(preset.name, weights=path)
+    assert model.keypoints == 1024 and "keypoints=1024" in model.identity
+    expected = model.describe([f.strongest(1024) for f in many])
+    np.testing.assert_allclose(model.describe(many), expected, atol=1e-6)
+    everything = load_global_model(preset.name, weights=path, keypoints=0)
+    assert everything.keypoints is None and "keypoints" not in everything.identity
+    assert not np.allclose(everything.describe(many[:1]), expected[:1], atol=1e-3)
+    assert load_global_model(preset.name, weights=path, keypoints=64).identity.endswith("keypoints=64")
 
 
 def test_models_command_lists_presets(capsys):

@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--global", dest="global_preset", help="also write global descriptors of this preset")
     parser.add_argument("--global-out", help="hloc global-descriptor HDF5 (with --global)")
     parser.add_argument("--global-weights", help="a .safetensors file of --global's architecture (e.g. your own training)")
+    parser.add_argument("--global-keypoints", type=int,
+                        help="a sparse --global head reads each image's best N keypoints (default: the preset's, "
+                             "`supergf models`; 0: all)")
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained --global preset run")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--checkpoint-every", type=int, default=64, help="images between crash-safe checkpoints")
@@ -43,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         global_preset=args.global_preset,
         global_out=args.global_out,
         global_weights=args.global_weights,
+        global_keypoints=args.global_keypoints,
         allow_untrained=args.allow_untrained,
         batch_size=args.batch_size,
         checkpoint_every=args.checkpoint_every,

@@ -6,7 +6,7 @@ import argparse
 
 from supergf.models.registry import PRESETS, Preset
 
-COLUMNS = ("preset", "head", "frontend", "input", "in_dim", "dim", "resolution", "trained", "license")
+COLUMNS = ("preset", "head", "frontend", "input", "in_dim", "dim", "resolution", "keypoints", "trained", "license")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -16,7 +16,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def preset_row(preset: Preset) -> tuple[str, ...]:
     w, h = preset.resolution
     return (preset.name, preset.head, preset.frontend, preset.input_kind, str(preset.in_dim), str(preset.out_dim),
-            f"{w}x{h}", "yes" if preset.trained else ("not needed" if preset.training_free else "no"), preset.license)
+            f"{w}x{h}", _keypoints(preset), "yes" if preset.trained else ("not needed" if preset.training_free else "no"), preset.license)
+
+
+def _keypoints(preset: Preset) -> str:
+    """What the head reads of an image's keypoints: its budget, all of them, or none (dense)."""
+    if preset.input_kind == "dense":
+        return "-"
+    return str(preset.keypoints) if preset.keypoints else "all"
 
 
 def format_table(presets: list[Preset]) -> str:

@@ -41,6 +41,14 @@ class LocalFeatures:
     def num_keypoints(self) -> int:
         return int(self.keypoints.shape[0])
 
+    def strongest(self, count: int | None) -> LocalFeatures:
+        """The `count` keypoints of highest score, best first (all of them when count is None, <= 0
+        or at least N). The dense map is kept."""
+        if count is None or count <= 0 or count >= self.num_keypoints:
+            return self
+        keep = self.scores.argsort(descending=True, stable=True)[:count]
+        return replace(self, keypoints=self.keypoints[keep], scores=self.scores[keep], descriptors=self.descriptors[keep])
+
     def rescaled_to(self, original_size: tuple[int, int]) -> LocalFeatures:
         """Keypoints mapped from this image's pixels to an image of `original_size` (W, H).
 

@@ -55,6 +55,7 @@ def extract_features(
     global_preset: str | None = None,
     global_out: str | os.PathLike | None = None,
     global_weights: str | os.PathLike | None = None,
+    global_keypoints: int | None = None,
     allow_untrained: bool = False,
     batch_size: int = 4,
     checkpoint_every: int = 64,
@@ -68,10 +69,13 @@ def extract_features(
     the frontend runs once per image and feeds the global model too, written to `global_out`;
     `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
     640x480; training resizes to exactly that resolution, the same for 4:3 images). `global_weights` replaces the preset's own file.
+    A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
+    (default: the preset's budget, `supergf models`; <= 0: all of them).
     """
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
-    global_model = _load_global(global_preset, frontend, global_weights, allow_untrained) if global_preset else None
+    global_model = (_load_global(global_preset, frontend, global_weights, global_keypoints, allow_untrained)
+                    if global_preset else None)
     if global_model is not None and global_out is None:
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
     if global_model is not None and resize_max is None:
@@ -118,10 +122,10 @@ def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None,
             f"options={json.dumps(options or {}, sort_keys=True)}")
 
 
-def _load_global(preset: str, frontend: str, weights, allow_untrained: bool):
+def _load_global(preset: str, frontend: str, weights, keypoints: int | None, allow_untrained: bool):
     from supergf.models.global_model import load_global_model
 
-    model = load_global_model(preset, weights=weights, allow_untrained=allow_untrained)
+    model = load_global_model(preset, weights=weights, keypoints=keypoints, allow_untrained=allow_untrained)
     if model.frontend != frontend:
         raise SupergfError(
             f"global preset {preset!r} aggregates {model.frontend!r} features, but the frontend is {frontend!r}; "

@@ -26,18 +26,26 @@ class GlobalModel:
     """A preset's head in eval mode. frontend, uses_dense, dim and resolution tell the caller
     which local features to extract; describe() turns them into global descriptors."""
 
-    def __init__(self, *, preset: Preset, head: GlobalHead, weights: str, batch_size: int = 8) -> None:
+    def __init__(self, *, preset: Preset, head: GlobalHead, weights: str, batch_size: int = 8,
+                 keypoints: int | None = None) -> None:
         """weights: what the head's parameters are ("sha256:<hex>" of the file, "training-free" or
-        "random"); with the preset it names the producer of the descriptors (see `identity`)."""
+        "random"); with the preset it names the producer of the descriptors (see `identity`).
+        keypoints: a sparse head reads each image's `keypoints` best (default: the preset's
+        budget; <= 0: all of them). Dense heads ignore it."""
         self.preset = preset
         self.head = head.eval()
         self.weights = weights
         self.batch_size = batch_size
+        self.keypoints = None
+        if not self.uses_dense:
+            chosen = preset.keypoints if keypoints is None else keypoints
+            self.keypoints = chosen if chosen and chosen > 0 else None
 
     @property
     def identity(self) -> str:
         """Names the descriptors this model makes: artifacts record it so a resume never mixes two models."""
-        return f"{self.preset.name} weights={self.weights}"
+        budget = f" keypoints={self.keypoints}" if self.keypoints else ""
+        return f"{self.preset.name} weights={self.weights}{budget}"
 
     @property
     def frontend(self) -> str:
@@ -69,7 +77,7 @@ class GlobalModel:
         """(indices, head input) per batch: dense maps grouped by shape, sparse sets padded."""
         if not self.uses_dense:
             for start in range(0, len(features), self.batch_size):
-                part = features[start : start + self.batch_size]
+                part = [f.strongest(self.keypoints) for f in features[start : start + self.batch_size]]
                 yield list(range(start, start + len(part))), SparseBatch.from_features(part)
             return
         groups: dict[tuple[int, ...], list[int]] = {}
@@ -86,23 +94,27 @@ class GlobalModel:
 
 
 def load_global_model(
-    preset: str, *, allow_untrained: bool = False, weights: str | os.PathLike | None = None
+    preset: str, *, allow_untrained: bool = False, weights: str | os.PathLike | None = None,
+    keypoints: int | None = None,
 ) -> GlobalModel:
     """The GlobalModel of `preset` (see `supergf models`).
 
     weights: a .safetensors file from save_pretrained to use instead of the preset's own; its
     architecture must be the preset's. allow_untrained: accept a preset with no trained weights
-    and use random ones (for tests and timing only: its descriptors mean nothing).
+    and use random ones (for tests and timing only: its descriptors mean nothing). keypoints:
+    replaces a sparse preset's keypoint budget (<= 0: every extracted keypoint).
     """
     spec = get_preset(preset)
     if weights is not None:
         path = Path(weights)
-        return GlobalModel(preset=spec, head=_load_checked(spec, path), weights=f"sha256:{sha256_of(path)}")
+        return GlobalModel(preset=spec, head=_load_checked(spec, path), weights=f"sha256:{sha256_of(path)}",
+                           keypoints=keypoints)
     if spec.trained:
         return GlobalModel(preset=spec, head=_load_checked(spec, _verified_package_file(spec)),
-                           weights=f"sha256:{spec.sha256}")
+                           weights=f"sha256:{spec.sha256}", keypoints=keypoints)
     if spec.training_free:
-        return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="training-free")
+        return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="training-free",
+                           keypoints=keypoints)
     if not allow_untrained:
         raise UntrainedModelError(
             f"preset {preset!r} has no trained weights yet; pass weights=<file.safetensors> from "
@@ -110,7 +122,8 @@ def load_global_model(
             "or pass allow_untrained=True to use random weights for tests or timing"
         )
     warnings.warn(f"preset {preset!r} runs with RANDOM weights: its global descriptors are meaningless", stacklevel=2)
-    return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="random")
+    return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="random",
+                       keypoints=keypoints)
 
 
 def _verified_package_file(spec: Preset) -> Path:

@@ -44,6 +44,9 @@ class Preset:
     license: str
     # True when the head's initial state is the method itself (GeM with p=3): nothing random to refuse.
     training_free: bool = False
+    # Sparse SuperGF heads read only an image's `keypoints` best keypoints, whatever the extraction
+    # budget (which matching wants large); None: every extracted keypoint.
+    keypoints: int | None = None
 
     @property
     def in_dim(self) -> int:
@@ -102,6 +105,10 @@ SUPERGF_CONFIGS = {
 }
 SPARSE_EXTRA = {"": {"slots": 128, "iterations": 3}, "-paper": {"slots": 512, "iterations": 6}}
 CONFIG_RESOLUTION = {"": CPU_RESOLUTION, "-paper": PAPER_RESOLUTION}
+# The keypoint budget of the sparse heads: the training budget (512), or the one measured best on the
+# selection town (docs/models.md); the paper gives none, so "-paper" reads every extracted keypoint.
+SPARSE_KEYPOINTS = {"": 512, "-paper": None}
+MEASURED_KEYPOINTS = {"supergf-sparse-xfeat": 1024}
 
 
 def _supergf_presets() -> list[Preset]:
@@ -113,10 +120,12 @@ def _supergf_presets() -> list[Preset]:
                 {"in_dim": source.dense_dim, **config},
                 source.dense_frontend, "dense", CONFIG_RESOLUTION[suffix], source.license,
             ))
+            name = f"supergf-sparse-{key}{suffix}"
             presets.append(Preset(
-                f"supergf-sparse-{key}{suffix}", "SuperGFSparse",
+                name, "SuperGFSparse",
                 {"desc_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
                 source.sparse_frontend, "sparse", CONFIG_RESOLUTION[suffix], source.license,
+                keypoints=MEASURED_KEYPOINTS.get(name, SPARSE_KEYPOINTS[suffix]),
             ))
     return presets
 
