@@ -256,3 +256,51 @@ def test_bad_query_weights_are_clear(weights, message):
     data = night_and_day_queries()
     with pytest.raises(SupergfError, match=message):
         query_probabilities(data, weights, source="town")
+
+
+def _textured_image(width: int, height: int, seed: int) -> np.ndarray:
+    import cv2
+
+    noise = np.random.default_rng(seed).random((height // 8, width // 8)).astype(np.float32)
+    gray = cv2.resize(noise, (width, height), interpolation=cv2.INTER_CUBIC)
+    return np.repeat((np.clip(gray, 0, 1) * 255).astype(np.uint8)[..., None], 3, axis=-1)
+
+
+@pytest.fixture
+def mixed_aspect_images(tmp_path) -> list[Path]:
+    from PIL import Image
+
+    paths = []
+    for i, (w, h) in enumerate([(640, 360), (640, 480), (640, 480), (120, 90)]):
+        paths.append(tmp_path / f"{i}.png")
+        Image.fromarray(_textured_image(w, h, seed=i)).save(paths[-1])
+    return paths
+
+
+def test_sparse_cache_holds_what_extract_gives_a_global_head(mixed_aspect_images, tmp_path):
+    from supergf.features import get_frontend
+    from supergf.io.images import read_image, resize_max
+    from supergf.models.inputs import SparseBatch
+    from supergf.training.cache import build_cache
+
+    cache = build_cache(mixed_aspect_images, tmp_path / "cache", frontend="sift", resolution=(320, 240),
+                        max_keypoints=64, input_kind="sparse", progress=False)
+    sift = get_frontend("sift")
+    for i, path in enumerate(mixed_aspect_images):
+        features = sift.extract([resize_max(read_image(path), 320)], max_keypoints=64)[0]
+        expected = SparseBatch.from_features([features])
+        n = features.num_keypoints
+        assert n > 0 and int(cache.mask[i].sum()) == n
+        # the 16:9 image keeps its aspect, and the small one is not upscaled
+        torch.testing.assert_close(cache.keypoints[i, :n].float(), expected.keypoints[0], atol=2e-3, rtol=0)
+        torch.testing.assert_close(cache.descriptors[i, :n].float(), expected.descriptors[0], atol=2e-3, rtol=0)
+
+
+def test_dense_cache_of_mixed_aspects_stacks_the_most_common_size(mixed_aspect_images, tmp_path, caplog):
+    from supergf.training.cache import build_cache
+
+    with caplog.at_level("WARNING"):
+        cache = build_cache(mixed_aspect_images, tmp_path / "cache", frontend="sift", resolution=(320, 240),
+                            max_keypoints=64, input_kind="dense", progress=False)
+    assert cache.dense.shape[0] == 4 and cache.dense.shape[2:] == (30, 40)  # 320x240 at stride 8
+    assert "2 of 4 images are not 320x240" in caplog.text

@@ -60,11 +60,26 @@ def _to_rgb8(im: Image.Image) -> np.ndarray:
 def resize_max(image: np.ndarray, max_side: int | None) -> np.ndarray:
     """Downscale so that the longer side is at most `max_side` (never upscales)."""
     h, w = image.shape[:2]
+    size = resized_size((w, h), max_side)
+    return image if size == (w, h) else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+def resized_size(size: tuple[int, int], max_side: int | None) -> tuple[int, int]:
+    """(W, H) of an image of `size` (W, H) after resize_max."""
+    w, h = size
     if not max_side or max(h, w) <= max_side:
-        return image
+        return (w, h)
     scale = max_side / max(h, w)
-    size = (max(1, round(w * scale)), max(1, round(h * scale)))
-    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return (max(1, round(w * scale)), max(1, round(h * scale)))
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(W, H) of the image at `path`, from its header alone (ImageReadError if it is not an image)."""
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, SyntaxError, ValueError) as err:
+        raise ImageReadError(path, f"not a readable image ({err})") from None
 
 
 def list_images(root: str | os.PathLike, image_list: str | os.PathLike | None = None) -> list[str]:

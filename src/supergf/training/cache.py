@@ -4,12 +4,19 @@ Entries live in an hloc-style HDF5 file (crash-safe and resumable through H5Writ
 key over everything that changes them: frontend, resolution, keypoint budget, input kind and the
 image files (names, sizes, modification times). A change of any of these makes a new cache.
 In memory the cache is one padded fp16 tensor set, indexed by image number.
+
+Images are resized as `extract` resizes them for a global head (longer side at most
+max(resolution), aspect kept, never upscaled), so a head trains on the maps it will read. Dense
+maps are stacked, so a dense cache of images of several aspects gives every image the most common
+size, and says how many it stretched.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,8 +27,11 @@ from tqdm import tqdm
 
 from supergf.features import get_frontend
 from supergf.io.h5 import H5Reader, H5Writer
-from supergf.io.images import read_image
+from supergf.io.images import image_size, read_image, resize_max, resized_size
 from supergf.models.inputs import SparseBatch, normalise_keypoints
+
+log = logging.getLogger(__name__)
+RESIZE = "longer side, aspect kept"  # in the cache key: caches of the earlier exact resize are not reused
 
 
 @dataclass
@@ -53,7 +63,7 @@ class CachedFeatures:
 
 def cache_key(*, frontend: str, resolution: tuple[int, int], max_keypoints: int, input_kind: str, paths: list[Path]) -> str:
     files = [(str(p.resolve()), p.stat().st_size, int(p.stat().st_mtime)) for p in paths]
-    blob = json.dumps([frontend, list(resolution), max_keypoints, input_kind, files])
+    blob = json.dumps([frontend, list(resolution), max_keypoints, input_kind, RESIZE, files])
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
@@ -76,17 +86,36 @@ def build_cache(
     with H5Writer(cache_file) as writer:
         todo = [i for i, name in enumerate(names) if name not in writer.done]
         extractor = get_frontend(frontend) if todo else None
+        dense_size = _common_size(paths, max(resolution)) if todo and input_kind == "dense" else None
         for i in tqdm(todo, desc=f"cache {frontend} features", unit="img", disable=not progress):
-            image = cv2.resize(read_image(paths[i]), resolution, interpolation=cv2.INTER_AREA)
+            image = _frontend_input(read_image(paths[i]), max(resolution), dense_size)
             feats = extractor.extract([image], max_keypoints=max_keypoints, dense=input_kind == "dense")[0]
             if input_kind == "dense":
                 writer.add(names[i], {"dense": feats.dense.numpy().astype(np.float16)})
             else:
                 writer.add(names[i], feats.to_hloc(fp16=True))
-    return _load(cache_file, len(paths), input_kind, resolution)
+    return _load(cache_file, len(paths), input_kind)
 
 
-def _load(cache_file: Path, count: int, input_kind: str, resolution: tuple[int, int]) -> CachedFeatures:
+def _frontend_input(image: np.ndarray, max_side: int, size: tuple[int, int] | None) -> np.ndarray:
+    """The image as extract gives it to the frontend, then (dense caches) at exactly `size` (W, H)."""
+    image = resize_max(image, max_side)
+    if size is not None and (image.shape[1], image.shape[0]) != size:
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return image
+
+
+def _common_size(paths: list[Path], max_side: int) -> tuple[int, int]:
+    """The most common (W, H) of the images after resize_max; logs how many differ from it."""
+    sizes = Counter(resized_size(image_size(p), max_side) for p in paths)
+    size, count = sizes.most_common(1)[0]
+    if count < len(paths):
+        log.warning("%d of %d images are not %dx%d after resizing: the dense cache stretches them to it "
+                    "(dense maps are stacked; a sparse head keeps every aspect)", len(paths) - count, len(paths), *size)
+    return size
+
+
+def _load(cache_file: Path, count: int, input_kind: str) -> CachedFeatures:
     with H5Reader(cache_file) as reader:
         entries = [reader.get(str(i)) for i in range(count)]
     if input_kind == "dense":
@@ -99,7 +128,8 @@ def _load(cache_file: Path, count: int, input_kind: str, resolution: tuple[int, 
     mask = torch.zeros(count, k, dtype=torch.bool)
     for i, e in enumerate(entries):
         n = len(e["keypoints"])
-        keypoints[i, :n] = normalise_keypoints(torch.from_numpy(e["keypoints"]).float(), resolution).half()
+        size = (int(e["image_size"][0]), int(e["image_size"][1]))
+        keypoints[i, :n] = normalise_keypoints(torch.from_numpy(e["keypoints"]).float(), size).half()
         scores[i, :n] = torch.from_numpy(e["scores"].astype(np.float16))
         descriptors[i, :n] = torch.from_numpy(e["descriptors"].T.astype(np.float16))
         mask[i, :n] = True
