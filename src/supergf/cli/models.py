@@ -16,7 +16,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def preset_row(preset: Preset) -> tuple[str, ...]:
     w, h = preset.resolution
     return (preset.name, preset.head, preset.frontend, preset.input_kind, str(preset.in_dim), str(preset.out_dim),
-            f"{w}x{h}", _keypoints(preset), "yes" if preset.trained else ("not needed" if preset.training_free else "no"), preset.license)
+            f"{w}x{h}", _keypoints(preset), "yes" if preset.trained else ("not needed" if preset.training_free else "no"),
+            preset.license)
 
 
 def _keypoints(preset: Preset) -> str:

@@ -68,7 +68,7 @@ def extract_features(
     line each and returned in `ExtractResult.failed`; the others are processed. With `global_preset`
     the frontend runs once per image and feeds the global model too, written to `global_out`;
     `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
-    640x480; training resizes to exactly that resolution, the same for 4:3 images). `global_weights` replaces the preset's own file.
+    640x480; the training cache resizes the same way). `global_weights` replaces the preset's own file.
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them).
     """

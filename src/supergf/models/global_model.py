@@ -105,25 +105,27 @@ def load_global_model(
     replaces a sparse preset's keypoint budget (<= 0: every extracted keypoint).
     """
     spec = get_preset(preset)
+    head, source = _head_and_weights(spec, weights, allow_untrained)
+    return GlobalModel(preset=spec, head=head, weights=source, keypoints=keypoints)
+
+
+def _head_and_weights(spec: Preset, weights: str | os.PathLike | None, allow_untrained: bool) -> tuple[GlobalHead, str]:
+    """The head of `spec` and what its parameters are (see GlobalModel)."""
     if weights is not None:
         path = Path(weights)
-        return GlobalModel(preset=spec, head=_load_checked(spec, path), weights=f"sha256:{sha256_of(path)}",
-                           keypoints=keypoints)
+        return _load_checked(spec, path), f"sha256:{sha256_of(path)}"
     if spec.trained:
-        return GlobalModel(preset=spec, head=_load_checked(spec, _verified_package_file(spec)),
-                           weights=f"sha256:{spec.sha256}", keypoints=keypoints)
+        return _load_checked(spec, _verified_package_file(spec)), f"sha256:{spec.sha256}"
     if spec.training_free:
-        return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="training-free",
-                           keypoints=keypoints)
+        return head_class(spec.head)(**spec.head_kwargs), "training-free"
     if not allow_untrained:
         raise UntrainedModelError(
-            f"preset {preset!r} has no trained weights yet; pass weights=<file.safetensors> from "
+            f"preset {spec.name!r} has no trained weights yet; pass weights=<file.safetensors> from "
             "save_pretrained, pick a trained preset from `supergf models`, "
             "or pass allow_untrained=True to use random weights for tests or timing"
         )
-    warnings.warn(f"preset {preset!r} runs with RANDOM weights: its global descriptors are meaningless", stacklevel=2)
-    return GlobalModel(preset=spec, head=head_class(spec.head)(**spec.head_kwargs), weights="random",
-                       keypoints=keypoints)
+    warnings.warn(f"preset {spec.name!r} runs with RANDOM weights: its global descriptors are meaningless", stacklevel=3)
+    return head_class(spec.head)(**spec.head_kwargs), "random"
 
 
 def _verified_package_file(spec: Preset) -> Path:
