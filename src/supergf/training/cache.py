@@ -98,11 +98,13 @@ def build_cache(
 
 
 def _frontend_input(image: np.ndarray, max_side: int, size: tuple[int, int] | None) -> np.ndarray:
-    """The image as extract gives it to the frontend, then (dense caches) at exactly `size` (W, H)."""
-    image = resize_max(image, max_side)
-    if size is not None and (image.shape[1], image.shape[0]) != size:
-        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    return image
+    """The image as extract gives it to the frontend or, for a dense cache, resized once to exactly
+    `size` (W, H): the same pixels for images of the common size, one resampling for the others."""
+    if size is None:
+        return resize_max(image, max_side)
+    if (image.shape[1], image.shape[0]) == size:
+        return image
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
 def _common_size(paths: list[Path], max_side: int) -> tuple[int, int]:
