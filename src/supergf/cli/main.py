@@ -1,10 +1,16 @@
 """`supergf <command>`: each command lives in supergf.cli.<module> with add_arguments(parser) and
-run(args) -> exit status. Modules are imported only when their command runs."""
+run(args) -> exit status. Modules are imported only when their command runs.
+
+Exit status: 0 success, 1 partial success (some items failed, each reported), 2 the run could not
+be done (one line on stderr: the file, the problem, the fix). Errors of the input (SupergfError) and
+of the file system (OSError naming a file) are that one line; anything else is a bug and prints its
+traceback. `-v` prints the traceback of every error."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import traceback
 from importlib import import_module
 
 from supergf.errors import SupergfError
@@ -38,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if len(argv) > 1 and argv[0] in ("-v", "--verbose"):  # `supergf -v CMD` means `supergf CMD -v`
+        argv = [argv[1], argv[0], *argv[2:]]
     if not argv or argv[0] not in COMMANDS:
         parser = build_parser()
         if argv and not argv[0].startswith("-"):
@@ -49,13 +57,36 @@ def main(argv: list[str] | None = None) -> int:
     module_name, help_text = COMMANDS[name]
     module = import_module(f"supergf.cli.{module_name}")
     parser = argparse.ArgumentParser(prog=f"supergf {name}", description=help_text)
+    parser.add_argument("-v", "--verbose", action="store_true", help="print the traceback of any error")
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     try:
         return int(module.run(args) or 0)
-    except SupergfError as err:
-        print(f"supergf {name}: error: {err}", file=sys.stderr)
+    except (SupergfError, OSError) as err:
+        if not _is_user_error(err):
+            raise
+        if args.verbose:
+            traceback.print_exc()
+        print(f"supergf {name}: error: {_one_line(err)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        if args.verbose:
+            traceback.print_exc()
+        print(f"supergf {name}: interrupted; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+def _is_user_error(err: BaseException) -> bool:
+    """The project's own errors, and file-system errors about a named file (a bad path, no permission,
+    a full disk); an OSError without a file name is not the user's to fix."""
+    return isinstance(err, SupergfError) or getattr(err, "filename", None) is not None
+
+
+def _one_line(err: BaseException) -> str:
+    if isinstance(err, SupergfError):
+        return " ".join(str(err).split())
+    where = err.filename if err.filename2 is None else f"{err.filename} -> {err.filename2}"
+    return f"{where}: {err.strerror or err}; check that the path exists and is writable"
 
 
 if __name__ == "__main__":

@@ -8,15 +8,26 @@ instant the target is either absent or a complete, closed file; parts are comple
 A resumed run treats the names in the target and in finished parts as done, and only when they
 were made by the same producer (the settings that determine an entry, e.g. the global model's
 weights): resuming with other settings would mix two kinds of entry in one file.
+
+Integrity: every numeric dataset carries the crc32 of its bytes (attribute `crc32`), and readers
+check it, and that floating-point data is finite, on every read; a NaN or inf is never written.
+Files without checksums (from hloc) get the finite check only.
+
+Concurrency: a writer holds an exclusive lock on `<out>.lock` (which records its pid) from its
+creation to `close()`; a second writer of the same output is refused with the owner's pid. The
+kernel releases the lock when its owner dies, so the lock file a killed run leaves is taken over.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import time
+import zlib
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 import h5py
 import numpy as np
@@ -26,6 +37,7 @@ from supergf.errors import SupergfError
 # One of these datasets marks an HDF5 group as an image entry.
 ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0", "dense")
 PRODUCER_ATTR = "supergf_producer"
+CHECKSUM_ATTR = "crc32"
 
 
 class ArtifactError(SupergfError, RuntimeError):
@@ -70,10 +82,43 @@ def _entries(f: h5py.File) -> list[str]:
 
 
 def read_entry(path: str | os.PathLike, name: str) -> dict[str, np.ndarray]:
-    with open_h5(path) as f:
-        if name not in f:
-            raise ArtifactError(f"{path}: no entry {name!r}")
-        return {k: v[()] for k, v in f[name].items()}
+    with H5Reader(path) as reader:
+        return reader.get(name)
+
+
+def _checksum(value: np.ndarray) -> int | None:
+    """crc32 of a numeric array's bytes; None for other data (strings, objects)."""
+    value = np.asarray(value)
+    return zlib.crc32(np.ascontiguousarray(value).tobytes()) if value.dtype.kind in "biuf" else None
+
+
+def _nonfinite(value: np.ndarray) -> bool:
+    value = np.asarray(value)
+    return value.dtype.kind == "f" and not np.isfinite(value).all()
+
+
+def _checked(path: Path, name: str, key: str, dataset: h5py.Dataset) -> np.ndarray:
+    """A dataset's value, verified against its checksum (when it has one) and for finite floats."""
+    value = dataset[()]
+    expected = dataset.attrs.get(CHECKSUM_ATTR)
+    if expected is not None and _checksum(value) != int(expected):
+        raise ArtifactError(f"{path}: {name}/{key} fails its checksum, the file is corrupt; "
+                            "delete it and rerun the stage that writes it")
+    if _nonfinite(value):
+        raise ArtifactError(f"{path}: {name}/{key} holds NaN or inf, the file is corrupt; "
+                            "delete it and rerun the stage that writes it")
+    return value
+
+
+@contextmanager
+def _reading(path: Path) -> Iterator[None]:
+    """HDF5 library errors of a damaged file (broken metadata) as one ArtifactError naming it."""
+    try:
+        yield
+    except ArtifactError:
+        raise
+    except (OSError, RuntimeError, KeyError, ValueError) as err:
+        raise ArtifactError(f"{path}: damaged HDF5 file ({err}); delete it and rerun the stage that writes it") from err
 
 
 class H5Reader:
@@ -84,7 +129,8 @@ class H5Reader:
         self.file = open_h5(path)
 
     def names(self) -> list[str]:
-        return _entries(self.file)
+        with _reading(self.path):
+            return _entries(self.file)
 
     @property
     def producer(self) -> str:
@@ -92,15 +138,25 @@ class H5Reader:
         return str(self.file.attrs.get(PRODUCER_ATTR, ""))
 
     def __contains__(self, name: str) -> bool:
-        return name in self.file
+        with _reading(self.path):
+            return name in self.file
+
+    def keys(self, name: str) -> list[str]:
+        """The dataset names of entry `name` (empty when there is no such entry)."""
+        with _reading(self.path):
+            return list(self.file[name]) if name in self.file else []
 
     def get(self, name: str, key: str | None = None):
-        if name not in self.file:
-            raise ArtifactError(f"{self.path}: no entry {name!r}; was it extracted?")
-        group = self.file[name]
-        if key is not None:
-            return group[key][()]
-        return {k: v[()] for k, v in group.items()}
+        """One dataset of entry `name` (or all of them as a dict), verified (see the module docstring)."""
+        with _reading(self.path):
+            if name not in self.file:
+                raise ArtifactError(f"{self.path}: no entry {name!r}; was it extracted?")
+            group = self.file[name]
+            if key is not None:
+                if key not in group:
+                    raise ArtifactError(f"{self.path}: entry {name!r} has no {key!r}; rerun the stage that writes it")
+                return _checked(self.path, name, key, group[key])
+            return {k: _checked(self.path, name, k, v) for k, v in group.items()}
 
     def close(self) -> None:
         self.file.close()
@@ -134,7 +190,59 @@ def _write_groups(f: h5py.File, entries: Iterable[tuple[str, dict[str, np.ndarra
     for name, datasets in entries:
         group = f.require_group(name)
         for key, value in datasets.items():
-            group.create_dataset(key, data=value)
+            value = np.asarray(value)
+            dataset = group.create_dataset(key, data=value)
+            checksum = _checksum(value)
+            if checksum is not None:
+                dataset.attrs[CHECKSUM_ATTR] = np.uint32(checksum)
+
+
+class _Lock:
+    """An exclusive flock on `<target>.lock`, the file holding the owner's pid."""
+
+    def __init__(self, target: Path):
+        self.target = target
+        self.path = target.with_name(target.name + ".lock")
+        self.file = None
+
+    def acquire(self) -> None:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            while self.file is None:
+                self.file = self._try_once()
+        except OSError as err:
+            raise ArtifactError(f"{self.target}: cannot write here ({err.strerror}: {err.filename}); give a writable output path") from err
+
+    def _try_once(self):
+        handle = open(self.path, "a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            owner = handle.read().strip() or "unknown"
+            handle.close()
+            raise ArtifactError(
+                f"{self.target} is being written by another run (pid {owner}, lock {self.path}); "
+                "wait for it to finish, or write to another file"
+            ) from None
+        try:
+            same = os.fstat(handle.fileno()).st_ino == os.stat(self.path).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:  # the previous owner removed the file between our open and our lock: start over
+            handle.close()
+            return None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        return handle
+
+    def release(self) -> None:
+        if self.file is not None:
+            self.path.unlink(missing_ok=True)  # while still locked, so it is never another owner's file
+            self.file.close()
+            self.file = None
 
 
 class H5Writer:
@@ -151,8 +259,14 @@ class H5Writer:
         self.flush_seconds = flush_seconds
         self._buffer: list[tuple[str, dict[str, np.ndarray]]] = []
         self._last_flush = time.monotonic()
-        self._clean_leftovers()
-        self.done = self._finished_names()
+        self._lock = _Lock(self.path)
+        self._lock.acquire()
+        try:
+            self._clean_leftovers()
+            self.done = self._finished_names()
+        except BaseException:
+            self._lock.release()
+            raise
 
     def _clean_leftovers(self) -> None:
         for stale in [self.path.with_name(self.path.name + ".tmp"), *self.parts_dir.glob("*.tmp")]:
@@ -184,6 +298,9 @@ class H5Writer:
     def add(self, name: str, datasets: dict[str, np.ndarray]) -> None:
         if name in self.done:
             return
+        bad = [key for key, value in datasets.items() if _nonfinite(value)]
+        if bad:
+            raise ArtifactError(f"{self.path}: {name}/{bad[0]} holds NaN or inf; not written")
         self._buffer.append((name, datasets))
         self.done.add(name)
         due = time.monotonic() - self._last_flush > self.flush_seconds
@@ -206,7 +323,13 @@ class H5Writer:
         self._last_flush = time.monotonic()
 
     def close(self) -> Path:
-        """Flush, then merge every part into the target atomically."""
+        """Flush, merge every part into the target atomically, and release the lock."""
+        try:
+            return self._merge()
+        finally:
+            self._lock.release()
+
+    def _merge(self) -> Path:
         self.flush()
         parts = self._parts()
         if not parts and self.path.exists():
@@ -240,5 +363,8 @@ class H5Writer:
         # of the caller's loop or on KeyboardInterrupt, where keeping the work done is what users want.
         if exc_type is None or issubclass(exc_type, KeyboardInterrupt):
             self.close()
-        else:
+            return
+        try:
             self.flush()
+        finally:
+            self._lock.release()
