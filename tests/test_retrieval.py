@@ -94,8 +94,9 @@ def test_one_image_database(tmp_path, rng):
     write_globals(tmp_path / "q.h5", rng.normal(size=(3, 16)), "q")
     pairs = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "one.h5", tmp_path / "p.txt", top_k=5))
     assert pairs == [(f"q/{i:05d}.jpg", "db/00000.jpg") for i in range(3)]
-    alone = read_pairs(retrieve(tmp_path / "one.h5", tmp_path / "one.h5", tmp_path / "self.txt", top_k=5))
-    assert alone == []
+    with pytest.raises(RetrievalError, match=r"one\.h5: holds no image but the queries themselves"):
+        retrieve(tmp_path / "one.h5", tmp_path / "one.h5", tmp_path / "self.txt", top_k=5)
+    assert not (tmp_path / "self.txt").exists()  # no empty pairs file presented as a result
 
 
 def test_top_k_larger_than_database(tmp_path, rng):

@@ -56,5 +56,8 @@ def run(args: argparse.Namespace) -> int:
         print("failed images:", file=sys.stderr)
         for name, reason in result.failed.items():
             print(f"  {name}: {reason}", file=sys.stderr)
+        if not (result.extracted or result.skipped):
+            print(f"supergf extract: error: no image could be read; {args.out} is not written", file=sys.stderr)
+            return 2
         return 1
     return 0

@@ -17,9 +17,13 @@ from tqdm import tqdm
 from supergf.errors import SupergfError
 from supergf.features import get_frontend
 from supergf.io.h5 import H5Writer
-from supergf.io.images import ImageReadError, list_images, read_image, resize_max
+from supergf.io.images import IMAGE_SUFFIXES, ImageReadError, list_images, read_image, resize_max
+from supergf.io.text import SPACE_IN_NAME, has_space
 
 log = logging.getLogger(__name__)
+
+# Smaller images give no keypoints and a global descriptor that says nothing about them.
+MIN_IMAGE_SIDE = 32
 
 
 @dataclass(frozen=True)
@@ -72,8 +76,13 @@ def extract_features(
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them).
     """
+    _check_settings(max_keypoints=max_keypoints, resize_max=resize_max, batch_size=batch_size,
+                    checkpoint_every=checkpoint_every)
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
+    if not names:
+        where = image_list or f"{images_dir} (and its subfolders)"
+        raise SupergfError(f"{where}: no images (suffixes {' '.join(sorted(IMAGE_SUFFIXES))}); check the path")
     global_model = (_load_global(global_preset, frontend, global_weights, global_keypoints, allow_untrained)
                     if global_preset else None)
     if global_model is not None and global_out is None:
@@ -86,7 +95,11 @@ def extract_features(
     global_writer = None
     if global_model is not None:
         global_producer = f"{local_producer}; {global_model.identity}"
-        global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
+        try:
+            global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
+        except BaseException:
+            local_writer.release()
+            raise
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
     failed: dict[str, str] = {}
     extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
@@ -115,6 +128,14 @@ def extract_features(
     )
 
 
+def _check_settings(**values: int | None) -> None:
+    """Every count must be at least 1 (resize_max: at least MIN_IMAGE_SIDE, or None for no resizing)."""
+    for key, value in values.items():
+        low = MIN_IMAGE_SIDE if key == "resize_max" else 1
+        if value is not None and value < low:
+            raise SupergfError(f"{key} must be at least {low}, got {value}; fix --{key.replace('_', '-')}")
+
+
 def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, fp16: bool,
                    options: dict | None) -> str:
     """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
@@ -138,13 +159,21 @@ def _load_all(root: Path, names: list[str], max_side: int | None, failed: dict[s
     """Decode images in a background thread, a few ahead of the network."""
 
     def load(name: str) -> _Loaded | None:
+        if has_space(name):
+            failed[name] = SPACE_IN_NAME
+            return None
         try:
             image = read_image(root / name)
         except ImageReadError as err:
             failed[name] = err.reason
             return None
         original = (image.shape[1], image.shape[0])
-        return _Loaded(name, resize_max(image, max_side), original)
+        image = resize_max(image, max_side)
+        if min(image.shape[:2]) < MIN_IMAGE_SIDE:
+            failed[name] = (f"too small ({image.shape[1]}x{image.shape[0]} px as given to the frontend); "
+                            f"features need at least {MIN_IMAGE_SIDE} px a side")
+            return None
+        return _Loaded(name, image, original)
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         window = 8

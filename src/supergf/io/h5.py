@@ -265,7 +265,7 @@ class H5Writer:
             self._clean_leftovers()
             self.done = self._finished_names()
         except BaseException:
-            self._lock.release()
+            self.release()
             raise
 
     def _clean_leftovers(self) -> None:
@@ -327,12 +327,12 @@ class H5Writer:
         try:
             return self._merge()
         finally:
-            self._lock.release()
+            self.release()
 
     def _merge(self) -> Path:
         self.flush()
         parts = self._parts()
-        if not parts and self.path.exists():
+        if not parts:  # nothing new: an existing file stays as it is, and no empty file is made
             return self.path
         tmp = self.path.with_name(self.path.name + ".tmp")
         if self.path.exists():
@@ -367,4 +367,8 @@ class H5Writer:
         try:
             self.flush()
         finally:
-            self._lock.release()
+            self.release()
+
+    def release(self) -> None:
+        """Give up the output without merging: the finished parts stay for a resume."""
+        self._lock.release()

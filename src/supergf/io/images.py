@@ -7,10 +7,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from PIL import Image, ImageFile
+from PIL import Image, ImageFile, ImageOps
 
 from supergf.errors import SupergfError
 
+EXIF_ORIENTATION = 0x0112  # values 5-8 turn the image by 90 degrees
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 
 
@@ -22,10 +23,12 @@ class ImageReadError(SupergfError, RuntimeError):
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
-    """The image at `path` as RGB uint8 (H, W, 3).
+    """The image at `path` as RGB uint8 (H, W, 3), upright: an EXIF orientation is applied, as
+    photo viewers (and OpenCV, which hloc reads with) do.
 
     Grayscale, RGBA (alpha dropped), palette, 16-bit and CMYK images are converted. Missing,
-    empty, truncated and non-image files raise ImageReadError with the reason.
+    empty, truncated, non-image and too large files (PIL's decompression-bomb limit) raise
+    ImageReadError with the reason; so does any other failure of the decoder on a broken file.
     """
     path = Path(path)
     if not path.is_file():
@@ -36,11 +39,15 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     try:
         with Image.open(path) as im:
             im.load()
-            return _to_rgb8(im)
+            return _to_rgb8(ImageOps.exif_transpose(im))
     except Image.UnidentifiedImageError:
         raise ImageReadError(path, "not an image (unknown format)") from None
+    except Image.DecompressionBombError as err:
+        raise ImageReadError(path, f"too large to decode safely ({err}); downscale the file") from None
     except (OSError, SyntaxError, ValueError) as err:
         raise ImageReadError(path, f"corrupt or truncated image ({err})") from None
+    except Exception as err:  # a decoder crashing on a hostile file is that file's failure, not the run's
+        raise ImageReadError(path, f"cannot decode ({type(err).__name__}: {err})") from None
 
 
 def _to_rgb8(im: Image.Image) -> np.ndarray:
@@ -74,18 +81,24 @@ def resized_size(size: tuple[int, int], max_side: int | None) -> tuple[int, int]
 
 
 def image_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(W, H) of the image at `path`, from its header alone (ImageReadError if it is not an image)."""
+    """(W, H) of the image at `path` as read_image returns it (EXIF orientation applied), from its
+    header alone (ImageReadError if it is not an image)."""
     try:
         with Image.open(path) as im:
-            return im.size
-    except (OSError, SyntaxError, ValueError) as err:
+            w, h = im.size
+            return (h, w) if im.getexif().get(EXIF_ORIENTATION) in (5, 6, 7, 8) else (w, h)
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
         raise ImageReadError(path, f"not a readable image ({err})") from None
 
 
 def list_images(root: str | os.PathLike, image_list: str | os.PathLike | None = None) -> list[str]:
     """Image paths relative to `root`: those named in `image_list` (one per line), else all under root."""
     root = Path(root)
+    if not root.is_dir():
+        raise SupergfError(f"{root}: no such folder of images; check the path")
     if image_list is not None:
+        if not Path(image_list).is_file():
+            raise SupergfError(f"{image_list}: no such image list; give a text file naming one image per line")
         lines = Path(image_list).read_text().splitlines()
         return [line.split()[0] for line in lines if line.strip() and not line.startswith("#")]
     return sorted(

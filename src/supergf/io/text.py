@@ -4,6 +4,10 @@ poses:    `name qw qx qy qz tx ty tz` (world-to-camera), one image per line.
 cameras:  `name MODEL W H params...` (COLMAP camera models), one image per line; hloc's query
           list with intrinsics is the same format.
 pairs:    `name0 name1`, one pair per line, best first for each query.
+
+Fields are separated by white space, as in hloc, so an image name cannot hold any: writers refuse
+such names, and extract reports such images failed. Readers check every value (finite numbers, a
+non-zero quaternion, positive integer sizes and focal lengths, each name once) and name the line.
 """
 
 from __future__ import annotations
@@ -32,8 +36,17 @@ CAMERA_MODELS = {
 }
 
 
+# Models whose first parameter is the one focal length; the others start with fx, fy.
+SINGLE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE")
+SPACE_IN_NAME = "the name holds white space, which hloc's text files (pairs, poses, lists) cannot; rename the file"
+
+
 class FormatError(SupergfError, ValueError):
     pass
+
+
+def has_space(name: str) -> bool:
+    return any(c.isspace() for c in name)
 
 
 @dataclass
@@ -46,7 +59,7 @@ class Camera:
     def K(self) -> np.ndarray:
         """Pinhole intrinsics (distortion, if any, ignored)."""
         p = self.params
-        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE"):
+        if self.model in SINGLE_FOCAL:
             f, cx, cy = p[0], p[1], p[2]
             return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
         return np.array([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1.0]])
@@ -62,21 +75,38 @@ def _lines(path: str | os.PathLike):
             yield number, line.split()
 
 
+def _numbers(path, number: int, fields: list[str], what: str) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in fields])
+    except ValueError:
+        raise FormatError(f"{path}:{number}: {what} must be numbers, got {' '.join(fields)}") from None
+    if not np.isfinite(values).all():
+        raise FormatError(f"{path}:{number}: {what} must be finite, got {' '.join(fields)}")
+    return values
+
+
+def _once(path, number: int, name: str, seen: dict[str, int]) -> None:
+    if name in seen:
+        raise FormatError(f"{path}:{number}: {name} is already on line {seen[name]}; keep one line per image")
+    seen[name] = number
+
+
 def read_poses(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{name: (R (3x3), t (3,))} from a poses file."""
-    poses = {}
+    poses, lines = {}, {}
     for number, fields in _lines(path):
         if len(fields) != 8:
             raise FormatError(f"{path}:{number}: expected `name qw qx qy qz tx ty tz`, got {len(fields)} fields")
-        try:
-            values = np.array([float(v) for v in fields[1:]])
-        except ValueError:
-            raise FormatError(f"{path}:{number}: pose values must be numbers") from None
+        values = _numbers(path, number, fields[1:], "pose values")
+        if np.linalg.norm(values[:4]) < 1e-12:
+            raise FormatError(f"{path}:{number}: the quaternion qw qx qy qz is zero; give a rotation")
+        _once(path, number, fields[0], lines)
         poses[fields[0]] = (qvec_to_rotmat(values[:4]), values[4:])
     return poses
 
 
 def write_poses(path: str | os.PathLike, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> Path:
+    _check_names(path, poses)
     lines = []
     for name, (R, t) in poses.items():
         q = rotmat_to_qvec(R)
@@ -85,21 +115,33 @@ def write_poses(path: str | os.PathLike, poses: dict[str, tuple[np.ndarray, np.n
 
 
 def read_cameras(path: str | os.PathLike) -> dict[str, Camera]:
-    cameras = {}
+    cameras, lines = {}, {}
     for number, fields in _lines(path):
         if len(fields) < 4 or fields[1] not in CAMERA_MODELS:
             raise FormatError(
                 f"{path}:{number}: expected `name MODEL W H params...` with MODEL one of {sorted(CAMERA_MODELS)}"
             )
         model = fields[1]
-        params = np.array([float(v) for v in fields[4:]])
+        width, height = (_size(path, number, v) for v in fields[2:4])
+        params = _numbers(path, number, fields[4:], "camera parameters")
         if len(params) != CAMERA_MODELS[model]:
             raise FormatError(f"{path}:{number}: {model} takes {CAMERA_MODELS[model]} parameters, got {len(params)}")
-        cameras[fields[0]] = Camera(model, int(fields[2]), int(fields[3]), params)
+        focals = params[:1] if model in SINGLE_FOCAL else params[:2]
+        if (focals <= 0).any():
+            raise FormatError(f"{path}:{number}: focal length must be positive, got {' '.join(fields[4:6])}")
+        _once(path, number, fields[0], lines)
+        cameras[fields[0]] = Camera(model, width, height, params)
     return cameras
 
 
+def _size(path, number: int, field: str) -> int:
+    if not field.isdigit() or int(field) == 0:
+        raise FormatError(f"{path}:{number}: width and height must be positive whole pixels, got {field}")
+    return int(field)
+
+
 def write_cameras(path: str | os.PathLike, cameras: dict[str, Camera]) -> Path:
+    _check_names(path, cameras)
     lines = [
         " ".join([name, c.model, str(c.width), str(c.height), *(f"{v:.10g}" for v in c.params)])
         for name, c in cameras.items()
@@ -117,7 +159,14 @@ def read_pairs(path: str | os.PathLike) -> list[tuple[str, str]]:
 
 
 def write_pairs(path: str | os.PathLike, pairs: list[tuple[str, str]]) -> Path:
+    _check_names(path, (name for pair in pairs for name in pair))
     return _write(path, [f"{a} {b}" for a, b in pairs])
+
+
+def _check_names(path, names) -> None:
+    spaced = next((name for name in names if has_space(name)), None)
+    if spaced is not None:
+        raise FormatError(f"{path}: cannot write image {spaced!r}: {SPACE_IN_NAME}")
 
 
 def _write(path: str | os.PathLike, lines: list[str]) -> Path:

@@ -49,8 +49,6 @@ def retrieve(
     with H5Reader(query_path) as queries, H5Reader(db_path) as database:
         query_names = _names(queries, query_list)
         db_names = _names(database, db_list)
-        if not db_names:
-            raise RetrievalError(f"{db_path}: no global descriptors to search; run `supergf extract --global ...` first")
         _check_dims(queries, query_names, database, db_names)
         db_index = build_index(database, db_names, kind=index, chunk_size=chunk_size)
         same_file = Path(query_path).resolve() == Path(db_path).resolve()
@@ -61,6 +59,8 @@ def retrieve(
             self_ids = np.array([db_position.get(name, -1) for name in chunk], dtype=np.int64)
             ranked = search_excluding(db_index, _read(queries, chunk), top_k, self_ids)
             pairs.extend((q, db_names[i]) for q, row in zip(chunk, ranked) for i in row if i >= 0)
+    if not pairs:
+        raise RetrievalError(f"{db_path}: holds no image but the queries themselves; give a database of other images")
     return write_pairs(out_path, pairs)
 
 
@@ -96,10 +96,19 @@ def build_index(
 
 
 def _names(reader: H5Reader, image_list: str | os.PathLike | None) -> list[str]:
+    """The images to use, each with a global descriptor; refuses a file or list that gives none."""
     if image_list is None:
-        return [name for name in reader.names() if DESCRIPTOR_KEY in reader.file[name]]
+        names = [name for name in reader.names() if DESCRIPTOR_KEY in reader.keys(name)]
+        if not names:
+            raise RetrievalError(
+                f"{reader.path}: no global descriptors (a local-features or empty file?); give the --global-out "
+                "file of `supergf extract --global ...`"
+            )
+        return names
     names = list_images(".", image_list)
-    missing = [name for name in names if name not in reader or DESCRIPTOR_KEY not in reader.file[name]]
+    if not names:
+        raise RetrievalError(f"{image_list}: names no images; list one image name per line")
+    missing = [name for name in names if DESCRIPTOR_KEY not in reader.keys(name)]
     if missing:
         raise RetrievalError(
             f"{reader.path}: no global descriptor for {len(missing)} image(s) of {image_list}, e.g. {missing[0]!r}; "
@@ -113,8 +122,6 @@ def _dim(reader: H5Reader, name: str) -> int:
 
 
 def _check_dims(queries: H5Reader, query_names: list[str], database: H5Reader, db_names: list[str]) -> None:
-    if not query_names:
-        return
     dq, dd = _dim(queries, query_names[0]), _dim(database, db_names[0])
     if dq != dd:
         raise RetrievalError(
@@ -125,7 +132,7 @@ def _check_dims(queries: H5Reader, query_names: list[str], database: H5Reader, d
 
 def _read(reader: H5Reader, names: list[str]) -> np.ndarray:
     """(len(names), D) float32 descriptors."""
-    rows = [reader.file[name][DESCRIPTOR_KEY][()].reshape(-1) for name in names]
+    rows = [reader.get(name, DESCRIPTOR_KEY).reshape(-1) for name in names]
     if len({row.shape for row in rows}) > 1:
         raise RetrievalError(f"{reader.path}: global descriptors of different sizes; re-extract the file")
     return np.stack(rows).astype(np.float32)
