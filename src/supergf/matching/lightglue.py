@@ -16,7 +16,12 @@ import numpy as np
 import torch
 from kornia.feature import LightGlue as KorniaLightGlue
 
+from supergf.errors import SupergfError
 from supergf.weights import WeightsError, find_weights, load_state_dict
+
+
+class DescriptorSizeError(SupergfError, ValueError):
+    """Features of another frontend than the one the network matches."""
 
 
 @dataclass(frozen=True)
@@ -70,7 +75,8 @@ class LightGlueMatcher:
         try:
             model.load_state_dict(state, strict=True)
         except RuntimeError as err:
-            raise WeightsError(f"{path} does not fit the {name} network ({preset.kornia_features}): {err}") from err
+            raise WeightsError(f"{path} does not fit the {name} network ({preset.kornia_features}): "
+                               f"{_mismatch(model.state_dict(), state)}; give a {name} checkpoint") from err
         return cls(model, preset, device)
 
     @torch.inference_mode()
@@ -100,7 +106,7 @@ class LightGlueMatcher:
 
     def _image(self, keypoints: np.ndarray, descriptors: np.ndarray, size: tuple[int, int]) -> dict:
         if descriptors.shape[-1] != self.descriptor_dim:
-            raise ValueError(
+            raise DescriptorSizeError(
                 f"{self.preset.kornia_features} LightGlue takes {self.descriptor_dim}-d descriptors "
                 f"({self.preset.frontend} features), got {descriptors.shape[-1]}-d; use the matcher of your frontend: "
                 + ", ".join(f"{name} for {p.frontend}" for name, p in PRESETS.items())
@@ -113,6 +119,16 @@ class LightGlueMatcher:
             "descriptors": torch.as_tensor(descriptors, dtype=torch.float32, device=self.device)[None],
             "image_size": torch.tensor([[w, h]], dtype=torch.float32, device=self.device),
         }
+
+
+def _mismatch(expected: dict[str, torch.Tensor], given: dict[str, torch.Tensor]) -> str:
+    """A short account of how two state dicts differ (torch's own lists every key)."""
+    groups = {
+        "missing": sorted(set(expected) - set(given)),
+        "unexpected": sorted(set(given) - set(expected)),
+        "of another shape": sorted(k for k in set(expected) & set(given) if expected[k].shape != given[k].shape),
+    }
+    return ", ".join(f"{len(keys)} {what} (e.g. {keys[0]})" for what, keys in groups.items() if keys) + " tensors"
 
 
 def _matcher_state(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:

@@ -25,6 +25,8 @@ from supergf.io.text import read_pairs
 from supergf.matching.nn import nn_match
 from supergf.weights import sha256_of
 
+# A kill loses at most this many seconds of matching (or 64 pairs, whichever is less).
+CHECKPOINT_SECONDS = 2.0
 MATCHERS = ("nn-mutual", "nn-ratio", "lightglue", "lighterglue")
 
 # (features0, features1) -> (matches0 (N0,), scores0 (N0,)); features are hloc groups as read from HDF5
@@ -58,16 +60,23 @@ def match_features(
     features_db_path holds those). ratio: Lowe's ratio for "nn-ratio". weights: an explicit
     LightGlue checkpoint. Returns the output path.
     """
+    if not 0 < ratio <= 1:
+        raise MatchError(f"ratio must be in (0, 1], got {ratio}; fix --ratio (Lowe's ratio, e.g. 0.8)")
     pair_matcher = make_matcher(matcher, ratio=ratio, weights=weights, device=device)
     pairs = read_pairs(pairs_path)
+    if not pairs:
+        raise MatchError(f"{pairs_path}: no pairs; write one `name0 name1` per line (e.g. with `supergf retrieve`)")
     with H5Reader(features_path) as features0, _db_reader(features_path, features_db_path) as features1:
         load0, load1 = _cached_loader(features0), _cached_loader(features1)
-        writer = H5Writer(out_path, producer=matches_producer(matcher, ratio, weights, features0, features1))
-        with writer:
+        producer = matches_producer(matcher, ratio, weights, features0, features1)
+        with H5Writer(out_path, producer=producer, flush_seconds=CHECKPOINT_SECONDS) as writer:
             for name0, name1 in tqdm(_todo(pairs, writer.done), desc=f"match {matcher}", disable=not progress):
                 feats0, feats1 = load0(name0), load1(name1)
                 _check_dims(feats0, feats1, name0, name1, features0.path, features1.path)
-                matches0, scores0 = pair_matcher(feats0, feats1)
+                try:
+                    matches0, scores0 = pair_matcher(feats0, feats1)
+                except SupergfError as err:
+                    raise MatchError(f"{features0.path}, pair ({name0}, {name1}): {err}") from err
                 writer.add(
                     names_to_pair(name0, name1),
                     {"matches0": matches0.astype(np.int32), "matching_scores0": scores0.astype(np.float32)},
