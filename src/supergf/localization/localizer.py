@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +62,8 @@ class Localizer:
             self.db_features = {n: features.get(n) for n in self.db_names}
         self.frontend = get_frontend(frontend)
         self.pair_matcher = make_matcher(matcher)
+        # each database image's matcher input, kept for the next queries that retrieve it
+        self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
         self.global_model, self.index = None, None
         if global_preset is not None:
             self._load_retrieval(global_preset, Path(global_descriptors_path), allow_untrained)
@@ -90,9 +93,14 @@ class Localizer:
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         features = self.frontend.extract([small], max_keypoints=self.max_keypoints, dense=dense)
         query = features[0].rescaled_to((width, height)).to_hloc()
+        from supergf.matching.workers import pair_workers
+
+        query_input = self.pair_matcher.prepare(query)
+        db_names = self.retrieve(small, features)
+        with pair_workers() as map_:
+            matched = list(map_(lambda name: self.pair_matcher.pair(query_input, self._db_input(name))[0], db_names))
         db_matches = {}
-        for db_name in self.retrieve(small, features):
-            matches0, _ = self.pair_matcher(query, self.db_features[db_name])
+        for db_name, matches0 in zip(db_names, matched):
             kept = np.flatnonzero(matches0 >= 0)
             db_matches[db_name] = np.stack([kept, matches0[kept]], axis=1).astype(np.int64)
         result = localize_query(

@@ -17,6 +17,7 @@ import torch
 from kornia.feature import LightGlue as KorniaLightGlue
 
 from supergf.errors import SupergfError
+from supergf.matching.glue import GlueImage, GlueNet
 from supergf.weights import WeightsError, find_weights, load_state_dict
 
 
@@ -43,12 +44,14 @@ DERIVED_BUFFERS = ("confidence_thresholds",)
 
 
 class LightGlueMatcher:
-    """A pretrained LightGlue network matching the keypoints of one image pair at a time."""
+    """A pretrained LightGlue network matching the keypoints of image pairs. `model` is kornia's
+    module; the pairs run through `supergf.matching.glue.GlueNet` over its weights (same matches)."""
 
     def __init__(self, model: KorniaLightGlue, preset: GluePreset, device: str = "cpu"):
         self.model = model.eval().to(device)
         self.preset = preset
         self.device = torch.device(device)
+        self.net = GlueNet(self.model)
 
     @property
     def descriptor_dim(self) -> int:
@@ -79,7 +82,19 @@ class LightGlueMatcher:
                                f"{_mismatch(model.state_dict(), state)}; give a {name} checkpoint") from err
         return cls(model, preset, device)
 
-    @torch.inference_mode()
+    def prepare(self, keypoints: np.ndarray, descriptors: np.ndarray, size: tuple[int, int]) -> GlueImage:
+        """One image's input to `match_prepared`: computed once, reused in every pair of the image.
+
+        keypoints: (N, 2) pixels of the image of size (W, H); descriptors: (N, D) with D = descriptor_dim.
+        """
+        image = self._image(keypoints, descriptors, size)
+        return self.net.prepare(image["keypoints"][0], image["descriptors"][0], size)
+
+    def match_prepared(self, image0: GlueImage, image1: GlueImage) -> tuple[np.ndarray, np.ndarray]:
+        """matches0 (N0,) int64 (-1 = unmatched) and matching_scores0 (N0,) float32 of image 0 in image 1."""
+        matches0, scores0 = self.net.match(image0, image1)
+        return matches0.cpu().numpy(), scores0.cpu().numpy()
+
     def match(
         self,
         keypoints0: np.ndarray,
@@ -89,22 +104,12 @@ class LightGlueMatcher:
         descriptors1: np.ndarray,
         size1: tuple[int, int],
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Match image 0 to image 1.
-
-        keypoints: (N, 2) pixels of the image of size (W, H); descriptors: (N, D) with D = descriptor_dim.
-        Returns matches0 (N0,) int64 (-1 = unmatched) and matching_scores0 (N0,) float32.
-        """
-        n0 = len(keypoints0)
-        if n0 == 0 or len(keypoints1) == 0:
-            return np.full(n0, -1, dtype=np.int64), np.zeros(n0, dtype=np.float32)
-        data = {
-            "image0": self._image(keypoints0, descriptors0, size0),
-            "image1": self._image(keypoints1, descriptors1, size1),
-        }
-        out = self.model(data)
-        return out["matches0"][0].cpu().numpy(), out["matching_scores0"][0].float().cpu().numpy()
+        """Match image 0 to image 1 (`prepare` both, then `match_prepared`)."""
+        return self.match_prepared(self.prepare(keypoints0, descriptors0, size0),
+                                   self.prepare(keypoints1, descriptors1, size1))
 
     def _image(self, keypoints: np.ndarray, descriptors: np.ndarray, size: tuple[int, int]) -> dict:
+        """One image as kornia's LightGlue takes it (a batch of one)."""
         if descriptors.shape[-1] != self.descriptor_dim:
             raise DescriptorSizeError(
                 f"{self.preset.kornia_features} LightGlue takes {self.descriptor_dim}-d descriptors "

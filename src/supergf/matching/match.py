@@ -11,9 +11,10 @@ features were extracted another way is refused instead of mixing indices of two 
 from __future__ import annotations
 
 import os
-from functools import lru_cache
+from dataclasses import dataclass
+from functools import lru_cache, partial
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -23,14 +24,25 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader, H5Writer
 from supergf.io.text import read_pairs
 from supergf.matching.nn import nn_match
+from supergf.matching.workers import pair_workers
 from supergf.weights import sha256_of
 
 # A kill loses at most this many seconds of matching (or 64 pairs, whichever is less).
 CHECKPOINT_SECONDS = 2.0
 MATCHERS = ("nn-mutual", "nn-ratio", "lightglue", "lighterglue")
 
-# (features0, features1) -> (matches0 (N0,), scores0 (N0,)); features are hloc groups as read from HDF5
-PairMatcher = Callable[[dict, dict], tuple[np.ndarray, np.ndarray]]
+
+@dataclass(frozen=True)
+class PairMatcher:
+    """A matcher in two steps: `prepare` turns one image's hloc features (a group as read from
+    HDF5) into the matcher's input, once per image however many pairs it is in; `pair` matches two
+    prepared images into matches0 (N0,) and scores0 (N0,). Calling it does both."""
+
+    prepare: Callable[[dict], Any]
+    pair: Callable[[Any, Any], tuple[np.ndarray, np.ndarray]]
+
+    def __call__(self, feats0: dict, feats1: dict) -> tuple[np.ndarray, np.ndarray]:
+        return self.pair(self.prepare(feats0), self.prepare(feats1))
 
 
 class MatchError(SupergfError, ValueError):
@@ -69,14 +81,23 @@ def match_features(
     with H5Reader(features_path) as features0, _db_reader(features_path, features_db_path) as features1:
         load0, load1 = _cached_loader(features0), _cached_loader(features1)
         producer = matches_producer(matcher, ratio, weights, features0, features1)
-        with H5Writer(out_path, producer=producer, flush_seconds=CHECKPOINT_SECONDS) as writer:
-            for name0, name1 in tqdm(_todo(pairs, writer.done), desc=f"match {matcher}", disable=not progress):
-                feats0, feats1 = load0(name0), load1(name1)
-                _check_dims(feats0, feats1, name0, name1, features0.path, features1.path)
-                try:
-                    matches0, scores0 = pair_matcher(feats0, feats1)
-                except SupergfError as err:
-                    raise MatchError(f"{features0.path}, pair ({name0}, {name1}): {err}") from err
+        prepared0, prepared1 = (lru_cache(maxsize=64)(lambda name, load=load: pair_matcher.prepare(load(name)))
+                                for load in (load0, load1))
+
+        def match_pair(pair: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
+            name0, name1 = pair
+            _check_dims(load0(name0), load1(name1), name0, name1, features0.path, features1.path)
+            try:
+                return pair_matcher.pair(prepared0(name0), prepared1(name1))
+            except SupergfError as err:
+                raise MatchError(f"{features0.path}, pair ({name0}, {name1}): {err}") from err
+
+        with H5Writer(out_path, producer=producer, flush_seconds=CHECKPOINT_SECONDS) as writer, pair_workers() as map_:
+            todo = _todo(pairs, writer.done)
+            results = map_(match_pair, todo)
+            for (name0, name1), (matches0, scores0) in tqdm(
+                zip(todo, results), total=len(todo), desc=f"match {matcher}", disable=not progress
+            ):
                 writer.add(
                     names_to_pair(name0, name1),
                     {"matches0": matches0.astype(np.int32), "matching_scores0": scores0.astype(np.float32)},
@@ -97,24 +118,24 @@ def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -
 
 def make_matcher(name: str, *, ratio: float = 0.8, weights=None, device: str = "cpu") -> PairMatcher:
     """The pair matcher `name`, one of MATCHERS."""
-    if name == "nn-mutual":
-        return lambda f0, f1: _nn(f0, f1, mutual=True, ratio=None)
-    if name == "nn-ratio":
-        return lambda f0, f1: _nn(f0, f1, mutual=True, ratio=ratio)
+    if name in ("nn-mutual", "nn-ratio"):
+        return PairMatcher(_unit_descriptors, partial(_nn, ratio=ratio if name == "nn-ratio" else None))
     if name in ("lightglue", "lighterglue"):
         from supergf.matching.lightglue import LightGlueMatcher
 
         glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device)
-        return lambda f0, f1: glue.match(
-            f0["keypoints"], f0["descriptors"].T, tuple(f0["image_size"]),
-            f1["keypoints"], f1["descriptors"].T, tuple(f1["image_size"]),
+        return PairMatcher(
+            lambda f: glue.prepare(f["keypoints"], f["descriptors"].T, tuple(f["image_size"])), glue.match_prepared
         )
     raise ValueError(f"unknown matcher {name!r}; choose one of {MATCHERS}")
 
 
-def _nn(feats0: dict, feats1: dict, *, mutual: bool, ratio: float | None) -> tuple[np.ndarray, np.ndarray]:
-    desc0, desc1 = (torch.nn.functional.normalize(_descriptors(f), dim=1) for f in (feats0, feats1))
-    matches0, scores0 = nn_match(desc0, desc1, mutual=mutual, ratio=ratio)
+def _unit_descriptors(feats: dict) -> torch.Tensor:
+    return torch.nn.functional.normalize(_descriptors(feats), dim=1)
+
+
+def _nn(desc0: torch.Tensor, desc1: torch.Tensor, *, ratio: float | None) -> tuple[np.ndarray, np.ndarray]:
+    matches0, scores0 = nn_match(desc0, desc1, mutual=True, ratio=ratio)
     return matches0.numpy(), scores0.numpy()
 
 
