@@ -74,7 +74,7 @@ def test_missing_camera_names_the_file(tmp_path, rng):
 def test_covisible_pairs_from_poses():
     from _localization_scene import look_at
 
-    from supergf.localization.pipeline import covisible_pairs
+    from supergf.retrieval.pairs import covisible_pairs
 
     target = np.array([0.0, 0.0, 10.0])
     poses = {f"c{i}": look_at(np.array([float(x), 0.0, 0.0]), target) for i, x in enumerate([0, 1, 3, 7])}

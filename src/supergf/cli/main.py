@@ -18,6 +18,7 @@ from supergf.errors import SupergfError
 COMMANDS: dict[str, tuple[str, str]] = {
     "extract": ("extract", "local features (and, in the same pass, global descriptors) into hloc HDF5"),
     "models": ("models", "list the named SuperGF presets"),
+    "pairs": ("pairs", "image pairs to match: from known poses, exhaustive, or from retrieval"),
     "retrieve": ("retrieve", "global-descriptor retrieval into an hloc pairs file"),
     "match": ("match", "match local features of image pairs into hloc matches HDF5"),
     "rerank": ("rerank", "re-rank retrieved pairs by homography-RANSAC inliers"),

@@ -13,40 +13,19 @@ import logging
 import os
 from pathlib import Path
 
-import numpy as np
-
-from supergf.geometry import camera_center
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import read_cameras, read_poses, write_cameras, write_pairs
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import append_results, guess_camera, localize, unreadable_query
 from supergf.localization.mapping import build_map
+from supergf.retrieval.pairs import covisible_pairs, exhaustive_pairs
 
 log = logging.getLogger(__name__)
 
 RETRIEVAL_MODES = ("global", "exhaustive")
 # Exhaustive query-database matching costs queries x database pairs; beyond this it is a mistake.
 MAX_EXHAUSTIVE_PAIRS = 5000
-
-
-def covisible_pairs(
-    poses: dict[str, tuple[np.ndarray, np.ndarray]], *, num_neighbours: int = 10, max_angle_deg: float = 60.0
-) -> list[tuple[str, str]]:
-    """Database pairs for mapping from the known poses: each image with its `num_neighbours`
-    nearest camera centres among those whose optical axes differ by at most `max_angle_deg`."""
-    names = list(poses)
-    centres = np.array([camera_center(R, t) for R, t in poses.values()]).reshape(-1, 3)
-    axes = np.array([R[2] for R, _ in poses.values()]).reshape(-1, 3)  # viewing directions in the world
-    distance = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
-    distance[axes @ axes.T < np.cos(np.radians(max_angle_deg))] = np.inf
-    np.fill_diagonal(distance, np.inf)
-    k = min(num_neighbours, len(names) - 1)
-    nearest = np.argsort(distance, axis=1)[:, :k]
-    pairs = {
-        tuple(sorted((names[i], names[j]))) for i, row in enumerate(nearest) for j in row if np.isfinite(distance[i, j])
-    }
-    return sorted(pairs)
 
 
 def run_pipeline(
@@ -163,7 +142,7 @@ def _report_failed(failed: dict[str, str], images_dir, *, fatal: bool) -> None:
 def _query_pairs(retrieval: str, out: Path, query_names: list[str], db_names: list[str], top_k: int) -> Path:
     path = out / "pairs-query.txt"
     if retrieval == "exhaustive":
-        return write_pairs(path, [(q, d) for q in query_names for d in db_names])
+        return write_pairs(path, exhaustive_pairs(query_names, db_names))
     from supergf.retrieval.retrieve import retrieve
 
     query_list = _write_list(out / "query-images-extracted.txt", query_names)

@@ -1,0 +1,63 @@
+"""The README's tour runs as written: every ```bash block under its `## Tour` heading is executed,
+in order, with bash -euo pipefail in one empty folder, `supergf` taken from this interpreter's
+environment.
+
+The default test makes one documented substitution to stay fast on a CPU: `--matcher lighterglue`
+becomes `--matcher nn-mutual` (LighterGlue has its own tests in tests/test_matching.py). The slow
+test runs the blocks verbatim. Both need the XFeat weights (SUPERGF_WEIGHTS_DIR)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+FAST = {"--matcher lighterglue": "--matcher nn-mutual"}
+
+
+def tour_blocks(text: str) -> list[str]:
+    """The ```bash blocks between `## Tour` and the next `## ` heading."""
+    section = text.split("\n## Tour\n", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```bash\n(.*?)```", section, flags=re.S)
+
+
+def run_tour(folder: Path, substitutions: dict[str, str]) -> list[str]:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    outputs = []
+    for block in tour_blocks(README.read_text()):
+        for old, new in substitutions.items():
+            block = block.replace(old, new)
+        done = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=folder, env=env,
+                              capture_output=True, text=True)
+        assert done.returncode == 0, f"README block failed:\n{block}\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}"
+        outputs.append(done.stdout)
+    return outputs
+
+
+def test_the_tour_has_every_stage():
+    commands = re.findall(r"^supergf (\S+)", "\n".join(tour_blocks(README.read_text())), flags=re.M)
+    for stage in ("synth", "pipeline", "extract", "pairs", "match", "map", "rerank", "localize", "eval-loc", "eval-vpr"):
+        assert stage in commands
+
+
+def _check_results(folder: Path, outputs: list[str]) -> None:
+    one_call = (folder / "out" / "poses.txt").read_text().splitlines()
+    staged = (folder / "poses.txt").read_text().splitlines()
+    assert len(one_call) >= 2 and len(staged) >= 5  # of 3 night queries and 10 queries
+    assert "localized" in outputs[-1] and (folder / "vpr" / "recall.json").is_file()
+
+
+@pytest.mark.shared
+def test_readme_tour_runs(tmp_path, weights_dir):
+    _check_results(tmp_path, run_tour(tmp_path, FAST))
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_readme_tour_runs_verbatim(tmp_path, weights_dir):
+    _check_results(tmp_path, run_tour(tmp_path, {}))
