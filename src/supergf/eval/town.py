@@ -68,6 +68,7 @@ def evaluate_town(
     max_keypoints: int = 1024,
     positive_dist: float | None = None,
     allow_untrained: bool = False,
+    map_neighbours: int = 10,
     progress: bool = True,
 ) -> list[MethodResult]:
     """Run every method on the town at `town_dir` (from `supergf synth`) and score it.
@@ -75,6 +76,8 @@ def evaluate_town(
     top_k: database images matched per query for localization (the paper's top-n).
     rerank_top: candidates re-ranked by homography inliers (the paper uses 100 on large databases).
     positive_dist: metres for a retrieval to count as correct (default: the reader's, 25 m).
+    map_neighbours: database images each one is matched with to triangulate the map (its nearest
+    camera centres among those looking the same way, `covisible_pairs`).
     """
     town = Path(town_dir)
     dataset = open_dataset(town, format="synthetic")
@@ -86,7 +89,8 @@ def evaluate_town(
         log.info("evaluating %s", method.name)
         results.append(_evaluate_method(method, dataset, town, work, lists, top_k=top_k, rerank_top=rerank_top,
                                         max_keypoints=max_keypoints, positive_dist=positive_dist,
-                                        allow_untrained=allow_untrained, progress=progress))
+                                        allow_untrained=allow_untrained, map_neighbours=map_neighbours,
+                                        progress=progress))
     (work / "results.json").write_text(json.dumps([asdict(r) for r in results], indent=2))
     return results
 
@@ -127,7 +131,7 @@ def method_dir(work: Path, method: Method) -> Path:
 
 
 def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, max_keypoints, positive_dist,
-                     allow_untrained, progress) -> MethodResult:
+                     allow_untrained, map_neighbours, progress) -> MethodResult:
     local = local_dir(work, method, max_keypoints)
     own = method_dir(work, method)
     own.mkdir(parents=True, exist_ok=True)
@@ -149,7 +153,7 @@ def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, m
     result = MethodResult(method.name, work_dir=str(own))
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
-    model = _reference_map(dataset, town, local, features, method.matcher, progress)
+    model = _reference_map(dataset, town, local, features, method.matcher, map_neighbours, progress)
     loc_pairs = _first_per_query(pairs, top_k, own / "pairs-localize.txt")
     _match_replacing_stale(loc_pairs, features, matches, method.matcher, progress)
     poses = localize(model_dir=model, queries_path=_query_cameras(dataset, own), features_path=features,
@@ -193,12 +197,13 @@ def _first_per_query(pairs_path: Path, count: int, out_path: Path) -> Path:
     return write_pairs(out_path, kept)
 
 
-def _reference_map(dataset, town, local_dir, features, matcher, progress) -> Path:
+def _reference_map(dataset, town, local_dir, features, matcher, neighbours, progress) -> Path:
     model_dir = local_dir / f"model-{matcher}"
-    if (model_dir / "points3D.bin").exists():  # written last: a complete model
-        return model_dir
-    db_poses = {d.name: d.pose for d in dataset.database}
-    db_pairs = write_pairs(local_dir / "pairs-db.txt", covisible_pairs(db_poses))
+    pairs = covisible_pairs({d.name: d.pose for d in dataset.database}, num_neighbours=neighbours)
+    db_pairs = local_dir / "pairs-db.txt"
+    if (model_dir / "points3D.bin").exists() and db_pairs.exists() and read_pairs(db_pairs) == pairs:
+        return model_dir  # points3D.bin is written last: a complete model of these pairs
+    write_pairs(db_pairs, pairs)
     db_matches = local_dir / f"matches-db-{matcher}.h5"
     _match_replacing_stale(db_pairs, features, db_matches, matcher, progress)
     return build_map(features_path=features, pairs_path=db_pairs, matches_path=db_matches,
