@@ -448,9 +448,10 @@ def test_strecha_real_cameras_are_world_to_camera(strecha_dir):
     dataset = open_dataset(strecha_dir, queries=["0003.jpg", "0007.jpg"])
     assert len(dataset.database) == 9 and [q.name for q in dataset.queries] == ["0003.jpg", "0007.jpg"]
     K_txt = np.loadtxt(strecha_dir / "images" / "K.txt")
+    K_colmap = K_txt + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])  # pixel centres at half-integers
     items = dataset.database + dataset.queries
     for item in items:
-        assert np.allclose(item.camera.K(), K_txt) and (item.camera.width, item.camera.height) == (3072, 2048)
+        assert np.allclose(item.camera.K(), K_colmap) and (item.camera.width, item.camera.height) == (3072, 2048)
         R, t = item.pose
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.linalg.det(R) == pytest.approx(1.0, abs=1e-5)
     raw = np.loadtxt(strecha_dir / "gt_dense_cameras" / "0000.jpg.camera", skiprows=7, max_rows=1)
@@ -473,6 +474,16 @@ def test_strecha_without_queries_and_ground_truth_of_mismatched_dimensions(strec
 
     with pytest.raises(ValueError, match="3-D, queries 2-D"):
         RadiusGroundTruth(np.zeros((4, 3)), np.zeros((2, 2)), default_dist=1.0, unit="m")
+
+
+def test_strecha_camera_parser_is_the_one_of_the_pose_evaluation(strecha_dir):
+    from supergf.eval.localization import read_strecha_cameras
+
+    cameras, poses = read_strecha_cameras(strecha_dir / "gt_dense_cameras", ["0000.jpg"], max_side=1024)
+    item = open_dataset(strecha_dir).database[0]
+    assert item.name == "0000.jpg" and np.allclose(poses["0000.jpg"][0], item.pose[0])
+    assert (cameras["0000.jpg"].width, cameras["0000.jpg"].height) == (1024, 683)
+    assert np.allclose(cameras["0000.jpg"].params * 3, item.camera.params, rtol=2e-3)
 
 
 def test_strecha_bad_camera_file_and_unknown_query(tmp_path, strecha_dir):

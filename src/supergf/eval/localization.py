@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from supergf.data.readers.strecha import read_strecha_camera
 from supergf.geometry import pose_error
 from supergf.io.text import Camera, read_poses
 
@@ -72,31 +73,11 @@ def format_table(result: dict) -> str:
 
 
 def read_strecha_cameras(camera_dir: str | os.PathLike, names: list[str], max_side: int | None = None) -> tuple[dict[str, Camera], Poses]:
-    """Cameras and world-to-camera poses of Strecha-format `.camera` files (`<name>.camera`).
-
-    Each file holds K (3 lines), distortion (1 line, zero), R camera-to-world (3 lines), the centre C
-    and `W H`, so the pose is (R^T, -R^T C). R is printed to 6 digits, so it is projected onto the
-    nearest rotation (otherwise its non-orthogonality reads as ~0.05 degree of rotation error). K puts pixel centres at integers; COLMAP's principal
-    point is half a pixel further. max_side: the cameras of images downscaled to that longer side.
-    """
+    """Cameras (COLMAP's pixel convention) and world-to-camera poses of the Strecha `.camera` files
+    `<name>.camera` (`data.readers.strecha.read_strecha_camera`); max_side: the cameras of images
+    downscaled to that longer side."""
     cameras, poses = {}, {}
     for name in names:
-        path = Path(camera_dir) / f"{name}.camera"
-        values = np.array(path.read_text().split(), dtype=np.float64)
-        if values.size != 26:
-            raise ValueError(f"{path}: a Strecha .camera file has 26 numbers, found {values.size}")
-        K, R, C, (w, h) = values[:9].reshape(3, 3), values[12:21].reshape(3, 3), values[21:24], values[24:26]
-        scale = 1.0 if not max_side or max(w, h) <= max_side else max_side / max(w, h)
-        size = (max(1, round(w * scale)), max(1, round(h * scale)))
-        sx, sy = size[0] / w, size[1] / h
-        params = np.array([K[0, 0] * sx, K[1, 1] * sy, (K[0, 2] + 0.5) * sx, (K[1, 2] + 0.5) * sy])
-        cameras[name] = Camera("PINHOLE", size[0], size[1], params)
-        R = _nearest_rotation(R)
-        poses[name] = (R.T, -R.T @ C)
+        cameras[name], R, t = read_strecha_camera(Path(camera_dir) / f"{name}.camera", max_side)
+        poses[name] = (R, t)
     return cameras, poses
-
-
-def _nearest_rotation(M: np.ndarray) -> np.ndarray:
-    """The rotation closest to M in the Frobenius norm (SVD projection)."""
-    U, _, Vt = np.linalg.svd(M)
-    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt

@@ -4,8 +4,11 @@
     root/gt_dense_cameras/NNNN.jpg.camera   26 numbers: K (3x3), distortion (3, zero),
                                              R camera-to-world (3x3), C centre (3), W H
 
-The pose is converted to world-to-camera: R_cw = R^T, t = -R^T C. There is no query split in
-the data: the images named in `queries` become queries (held out of the database).
+The pose is converted to world-to-camera: R_cw = R^T, t = -R^T C, with R projected onto the
+nearest rotation (it is printed to 6 digits; unprojected, its non-orthogonality reads as about
+0.05 degrees of rotation error). Pixel convention: K puts pixel centres at integers, COLMAP (and
+supergf's `Camera`) at half-integers, so the principal point is K's plus 0.5 pixel. There is no
+query split in the data: the images named in `queries` become queries (held out of the database).
 """
 
 from __future__ import annotations
@@ -56,8 +59,9 @@ def read_strecha(
     return VPRDataset("strecha", root, image_dir, database, query_items, ground_truth)
 
 
-def read_strecha_camera(path: Path) -> tuple[Camera, np.ndarray, np.ndarray]:
-    """(PINHOLE camera, R world-to-camera (3, 3), t (3,)) of one .camera file."""
+def read_strecha_camera(path: Path, max_side: int | None = None) -> tuple[Camera, np.ndarray, np.ndarray]:
+    """(PINHOLE camera in COLMAP's pixel convention, R world-to-camera (3, 3), t (3,)) of one
+    .camera file; max_side: the camera of the image downscaled to that longer side."""
     try:
         numbers = np.array(path.read_text().split(), dtype=np.float64)
     except (OSError, ValueError) as err:
@@ -68,9 +72,18 @@ def read_strecha_camera(path: Path) -> tuple[Camera, np.ndarray, np.ndarray]:
         )
     K, R_c2w, centre = numbers[:9].reshape(3, 3), numbers[12:21].reshape(3, 3), numbers[21:24]
     width, height = int(numbers[24]), int(numbers[25])
-    camera = Camera("PINHOLE", width, height, np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
-    R = R_c2w.T
-    return camera, R, -R @ centre
+    scale = 1.0 if not max_side or max(width, height) <= max_side else max_side / max(width, height)
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    sx, sy = size[0] / width, size[1] / height
+    params = np.array([K[0, 0] * sx, K[1, 1] * sy, (K[0, 2] + 0.5) * sx, (K[1, 2] + 0.5) * sy])
+    R = nearest_rotation(R_c2w).T
+    return Camera("PINHOLE", size[0], size[1], params), R, -R @ centre
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation closest to M in the Frobenius norm (SVD projection)."""
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
 
 
 def _item(image: Path, camera_dir: Path) -> Item:
