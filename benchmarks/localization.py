@@ -1,19 +1,24 @@
 """Queries per second of online localization: SuperGF (one frontend pass gives the matching features
 and the global descriptor) against the same pipeline with a separate retrieval network of
-NetVLAD-VGG16's cost, on the same map and query photos, in one run.
+NetVLAD-VGG16's cost, on the same map and query photos, interleaved query by query in one run.
 
-Data: Strecha fountain-P11 (8 database images with their GT poses, 3 queries). The map is built once
-by `run_pipeline` (untimed setup); then each query is localized by `supergf.Localizer`, end to end
-(local features, global descriptor, retrieval, matching of the top-k, PnP), and timed.
+Scenes:
+- Strecha fountain-P11: 8 database images with their GT poses, 3 queries; the map is built by
+  `run_pipeline` (untimed setup).
+- a rendered town (`--town DIR --town-work DIR`): the map, database features and global
+  descriptors of a `supergf eval-town` run with the same frontend, preset and matcher (for the
+  validation town: `docs/results.md`), and `--town-queries` of its queries, evenly spread.
+Each query is localized end to end by `supergf.Localizer` (local features, global descriptor,
+retrieval, matching of the top-k, PnP) and timed.
 
-Both global models have RANDOM weights here (the SuperGF preset runs with allow_untrained, the
-NetVLAD-VGG16 of benchmarks/aggregators.py is random by construction), so their retrieval is
-arbitrary. Each variant computes its global descriptor and searches its index (timed), but both then
-match the same database images, the top-k nearest to the query's GT camera centre: LightGlue's cost
-depends on the overlap of a pair, and the comparison is of the retrieval cost, not of luck.
-TIMING ONLY; the poses are not evaluated.
+The one-pass pipeline retrieves with the trained SuperGF head (`--preset`, default the shipped
+supergf-sparse-xfeat). No trained NetVLAD-VGG16 exists here: the separate network has RANDOM
+weights (benchmarks/aggregators.py), so it computes its descriptor of the query and searches its
+index (both timed) and then matches the images the one-pass pipeline retrieved. Both therefore
+match the same pairs and reach the same poses: the pose recall is measured (against the GT poses)
+and equal by construction, and the comparison is of what a separate retrieval network costs.
 
-Run: python benchmarks/localization.py [--matcher lighterglue --top-k 3 --repeats 2]
+Run: python benchmarks/localization.py [--top-k 10] [--town runs/town-val --town-work runs/evaltown-val]
 """
 
 from __future__ import annotations
@@ -24,16 +29,15 @@ import statistics
 import sys
 import tempfile
 import time
-import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from supergf.eval.localization import read_strecha_cameras
-from supergf.io.h5 import H5Reader
+from supergf.eval.localization import evaluate_poses, read_strecha_cameras
 from supergf.io.images import read_image
-from supergf.io.text import write_cameras, write_poses
+from supergf.io.text import Camera, write_cameras, write_poses
 from supergf.localization.localizer import Localizer
 from supergf.localization.pipeline import run_pipeline
 from supergf.retrieval.index import DescriptorIndex
@@ -47,6 +51,17 @@ NAMES = [f"{i:04d}.jpg" for i in range(11)]
 QUERIES = ["0002.jpg", "0005.jpg", "0008.jpg"]
 DATABASE = [n for n in NAMES if n not in QUERIES]
 RETRIEVAL_SIZE = (640, 480)  # NetVLAD-VGG16's usual input
+THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+
+
+@dataclass
+class Scene:
+    name: str
+    model: Path
+    features_db: Path
+    global_db: Path
+    resize_max: int
+    queries: dict[str, tuple[Path, Camera, tuple[np.ndarray, np.ndarray]]]  # name -> image, camera, GT pose
 
 
 class TimedFrontend:
@@ -63,36 +78,38 @@ class TimedFrontend:
         return features
 
 
-class TimedRetrieval(Localizer):
-    """A Localizer that times its retrieval step (global descriptor + search) and its frontend, and
-    then matches the fixed database images `matched[query]` (see the module docstring)."""
+class OnePassLocalizer(Localizer):
+    """A Localizer that times its frontend and its retrieval step (global descriptor + search) and
+    remembers what it retrieved for each query."""
 
-    def prepare(self, matched: dict[str, list[str]]) -> None:
-        self.matched = matched
+    def prepare(self) -> None:
         self.frontend = TimedFrontend(self.frontend)
         self.query = ""
+        self.retrieved: dict[str, list[str]] = {}
         self.reset()
 
     def reset(self) -> None:
         self.retrieval_seconds: list[float] = []
         self.frontend.seconds = []
 
+    def retrieve(self, image, features) -> list[str]:
+        start = time.perf_counter()
+        names = self.search(image, features)
+        self.retrieval_seconds.append(time.perf_counter() - start)
+        return self.retrieved.setdefault(self.query, names)
+
     def search(self, image, features) -> list[str]:
         return super().retrieve(image, features)
 
-    def retrieve(self, image, features):
-        start = time.perf_counter()
-        self.search(image, features)
-        self.retrieval_seconds.append(time.perf_counter() - start)
-        return self.matched[self.query]
 
+class SeparateNetworkLocalizer(OnePassLocalizer):
+    """Retrieval by a second network on the image (NetVLAD-VGG16, random weights), as in hloc; it
+    then matches what the one-pass pipeline retrieved for the query (see the module docstring)."""
 
-class SeparateNetworkLocalizer(TimedRetrieval):
-    """Retrieval by a second network on the image (NetVLAD-VGG16, random weights), as in hloc."""
-
-    def use_network(self, network: torch.nn.Module, db_images: dict[str, np.ndarray]) -> None:
+    def use_network(self, network: torch.nn.Module, db_images: list[Path], one_pass: OnePassLocalizer) -> None:
         self.network = network.eval()
-        descriptors = np.concatenate([self._describe(db_images[n]) for n in self.db_names])
+        self.one_pass = one_pass
+        descriptors = np.concatenate([self._describe(read_image(p)) for p in db_images])
         self.network_index = DescriptorIndex(descriptors.shape[1])
         self.network_index.add(descriptors)
 
@@ -105,12 +122,12 @@ class SeparateNetworkLocalizer(TimedRetrieval):
         return self.network(tensor).numpy().astype(np.float32)
 
     def search(self, image, features) -> list[str]:
-        _, ids = self.network_index.search(self._describe(image), min(self.top_k, len(self.db_names)))
-        return [self.db_names[i] for i in ids[0] if i >= 0]
+        self.network_index.search(self._describe(image), min(self.top_k, len(self.db_names)))
+        return self.one_pass.retrieved[self.query]
 
 
-def build_map(work: Path, args: argparse.Namespace) -> Path:
-    """The map (and the database global descriptors of the SuperGF preset), built once."""
+def fountain_scene(work: Path, args: argparse.Namespace) -> Scene:
+    """The fountain map, built once (untimed)."""
     cameras, poses = read_strecha_cameras(STRECHA / "gt_dense_cameras", NAMES)
     write_cameras(work / "cameras.txt", {n: cameras[n] for n in DATABASE})
     write_cameras(work / "query-cameras.txt", {n: cameras[n] for n in QUERIES})
@@ -119,98 +136,116 @@ def build_map(work: Path, args: argparse.Namespace) -> Path:
         (work / folder).mkdir()
         for name in names:
             (work / folder / name).symlink_to(STRECHA / "images" / name)
+    out = work / "out"
     run_pipeline(
         db_dir=work / "db", db_poses_path=work / "db-poses.txt", cameras_path=work / "cameras.txt",
-        queries_dir=work / "queries", query_cameras_path=work / "query-cameras.txt", out_dir=work / "out",
+        queries_dir=work / "queries", query_cameras_path=work / "query-cameras.txt", out_dir=out,
         frontend=args.frontend, global_preset=args.preset, matcher=args.matcher, top_k=args.top_k,
         map_neighbours=args.map_neighbours, max_keypoints=args.max_keypoints, resize_max=args.resize_max,
-        allow_untrained=True,
     )
-    return work / "out"
+    queries = {n: (STRECHA / "images" / n, cameras[n], poses[n]) for n in QUERIES}
+    return Scene("Strecha fountain-P11", out / "model", out / "features-db.h5", out / "global-db.h5",
+                 args.resize_max, queries)
 
 
-def nearest_database_images(poses, k: int) -> dict[str, list[str]]:
-    """The k database images with the nearest GT camera centres, for each query."""
-    centres = {n: -R.T @ t for n, (R, t) in poses.items()}
-    return {q: sorted(DATABASE, key=lambda d: np.linalg.norm(centres[d] - centres[q]))[:k] for q in QUERIES}
+def town_scene(args: argparse.Namespace) -> Scene:
+    """A town's map and descriptors from an eval-town work folder, and some of its queries."""
+    from supergf.data.readers import open_dataset
+    from supergf.eval.town import Method, extraction_size, local_dir, method_dir
+
+    dataset = open_dataset(args.town, format="synthetic")
+    method = Method("bench", args.frontend, args.preset, args.matcher)
+    local, own = local_dir(Path(args.town_work), method, args.max_keypoints), method_dir(Path(args.town_work), method)
+    picked = np.linspace(0, len(dataset.queries) - 1, args.town_queries).round().astype(int)
+    queries = {q.name: (q.path, q.camera, q.pose) for q in (dataset.queries[i] for i in picked)}
+    return Scene(f"town {Path(args.town).name}", local / f"model-{args.matcher}", local / "features.h5",
+                 own / "global.h5", extraction_size(method), queries)
 
 
-def time_queries(localizer: TimedRetrieval, images: dict[str, np.ndarray], cameras, repeats: int) -> dict:
-    localizer.query = QUERIES[0]
-    localizer.localize(images[QUERIES[0]], cameras[QUERIES[0]])  # warm-up: first-call allocations
-    localizer.reset()
-    totals, statuses = [], []
+def time_queries(localizers: dict[str, OnePassLocalizer], scene: Scene, repeats: int) -> dict[str, dict]:
+    """Each query through each localizer in turn (one-pass first: the other matches its retrieval)."""
+    images = {name: read_image(path) for name, (path, _, _) in scene.queries.items()}
+    first = next(iter(scene.queries))
+    for localizer in localizers.values():  # warm-up: first-call allocations
+        localizer.query = first
+        localizer.localize(images[first], scene.queries[first][1])
+        localizer.reset()
+    totals = {label: [] for label in localizers}
+    poses = {label: {} for label in localizers}
     for _ in range(repeats):
-        for name in QUERIES:
-            localizer.query = name
-            start = time.perf_counter()
-            result = localizer.localize(images[name], cameras[name], name=name)
-            totals.append(time.perf_counter() - start)
-            statuses.append(result.status == "ok")
-    median = statistics.median(totals)
-    features_ms = 1000 * statistics.median(localizer.frontend.seconds)
-    retrieval_ms = 1000 * statistics.median(localizer.retrieval_seconds)
-    return {
-        "ms_per_query": 1000 * median,
-        "qps": 1.0 / median,
-        "features_ms": features_ms,
-        "retrieval_ms": retrieval_ms,
-        "localized": f"{sum(statuses)}/{len(statuses)}",
-    }
+        for name, (_, camera, _) in scene.queries.items():
+            for label, localizer in localizers.items():
+                localizer.query = name
+                start = time.perf_counter()
+                result = localizer.localize(images[name], camera, name=name)
+                totals[label].append(time.perf_counter() - start)
+                if result.status == "ok":
+                    poses[label][name] = (result.R, result.t)
+    truth = {name: pose for name, (_, _, pose) in scene.queries.items()}
+    rows = {}
+    for label, localizer in localizers.items():
+        median = statistics.median(totals[label])
+        recall = evaluate_poses(poses[label], truth, THRESHOLDS)["recall"]
+        rows[label] = {
+            "ms_per_query": 1000 * median,
+            "qps": 1.0 / median,
+            "features_ms": 1000 * statistics.median(localizer.frontend.seconds),
+            "retrieval_ms": 1000 * statistics.median(localizer.retrieval_seconds),
+            "recall": " / ".join(f"{100 * v:.1f}" for v in recall.values()),
+        }
+    return rows
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frontend", default="xfeat")
-    parser.add_argument("--preset", default="supergf-dense-xfeat")
+    parser.add_argument("--preset", default="supergf-sparse-xfeat")
     parser.add_argument("--matcher", default="lighterglue")
-    parser.add_argument("--top-k", type=int, default=3)
+    parser.add_argument("--top-k", type=int, default=10)
     parser.add_argument("--map-neighbours", type=int, default=3)
-    parser.add_argument("--max-keypoints", type=int, default=2048)
-    parser.add_argument("--resize-max", type=int, default=640)
-    parser.add_argument("--repeats", type=int, default=2, help="passes over the 3 queries")
+    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--resize-max", type=int, default=640, help="fountain only; a town uses its preset's size")
+    parser.add_argument("--repeats", type=int, default=2, help="passes over the queries")
+    parser.add_argument("--town", help="a rendered town (supergf synth); also give --town-work")
+    parser.add_argument("--town-work", help="the town's `supergf eval-town --work` folder")
+    parser.add_argument("--town-queries", type=int, default=20)
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()
-    if not STRECHA.is_dir():
+    if args.town is None and not STRECHA.is_dir():
         print(f"{STRECHA} is missing; set SUPERGF_SHARED_DIR to the folder holding data/strecha_fountain-P11")
         return 2
     if args.threads:
         torch.set_num_threads(args.threads)
-    warnings.filterwarnings("ignore", message=".*RANDOM weights.*")
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        out = build_map(Path(tmp), args)
+        scene = town_scene(args) if args.town else fountain_scene(Path(tmp), args)
         setup_s = time.perf_counter() - start
-        cameras, poses = read_strecha_cameras(STRECHA / "gt_dense_cameras", NAMES)
-        matched = nearest_database_images(poses, args.top_k)
-        images = {n: read_image(STRECHA / "images" / n) for n in NAMES}
         common = dict(frontend=args.frontend, matcher=args.matcher, top_k=args.top_k,
-                      max_keypoints=args.max_keypoints, resize_max=args.resize_max)
-        supergf = TimedRetrieval(out / "model", out / "features-db.h5", global_preset=args.preset,
-                                 global_descriptors_path=out / "global-db.h5", allow_untrained=True, **common)
-        baseline = SeparateNetworkLocalizer(out / "model", out / "features-db.h5", **common)
-        baseline.use_network(full_network("NetVLAD-VGG16"), images)
-        supergf.prepare(matched)
-        baseline.prepare(matched)
-        rows = [
-            (f"SuperGF one pass ({args.preset}, untrained)", time_queries(supergf, images, cameras, args.repeats)),
-            ("separate NetVLAD-VGG16 (random weights)", time_queries(baseline, images, cameras, args.repeats)),
-        ]
-        with H5Reader(out / "global-db.h5") as reader:
-            dim = len(reader.get(DATABASE[0], "global_descriptor"))
-    print(f"Strecha fountain-P11: {len(DATABASE)} db images, {len(QUERIES)} queries x {args.repeats}; "
-          f"{args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints at {args.resize_max} px; "
-          f"torch threads {torch.get_num_threads()}; map setup {setup_s:.1f} s (untimed). TIMING ONLY (random weights).")
+                      max_keypoints=args.max_keypoints, resize_max=scene.resize_max)
+        one_pass = OnePassLocalizer(scene.model, scene.features_db, global_preset=args.preset,
+                                    global_descriptors_path=scene.global_db, **common)
+        separate = SeparateNetworkLocalizer(scene.model, scene.features_db, **common)
+        one_pass.prepare()
+        separate.prepare()
+        db_images = [Path(args.town) / "images" / n for n in separate.db_names] if args.town else \
+            [STRECHA / "images" / n for n in separate.db_names]
+        separate.use_network(full_network("NetVLAD-VGG16"), db_images, one_pass)
+        rows = time_queries({f"SuperGF one pass ({args.preset})": one_pass,
+                             "separate NetVLAD-VGG16 (random weights)": separate}, scene, args.repeats)
+    print(f"{scene.name}: {len(one_pass.db_names)} db images in the map, {len(scene.queries)} queries x {args.repeats}; "
+          f"{args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints at {scene.resize_max} px; "
+          f"torch threads {torch.get_num_threads()}; setup {setup_s:.1f} s (untimed); "
+          f"load average {os.getloadavg()[0]:.1f} at the end; {time.strftime('%Y-%m-%d %H:%M')}")
     header = (f"{'pipeline':<48} {'ms/query':>9} {'queries/s':>10} {'features ms':>12} {'retrieval ms':>13}"
-              f" {'match+PnP ms':>13} {'localized':>10}")
+              f" {'match+PnP ms':>13}  pose recall % (0.25m,2° / 0.5m,5° / 5m,10°)")
     print(header)
     print("-" * len(header))
-    for name, r in rows:
+    for name, r in rows.items():
         rest = r["ms_per_query"] - r["features_ms"] - r["retrieval_ms"]
         print(f"{name:<48} {r['ms_per_query']:>9.0f} {r['qps']:>10.3f} {r['features_ms']:>12.0f}"
-              f" {r['retrieval_ms']:>13.0f} {rest:>13.0f} {r['localized']:>10}")
-    print(f"medians per query; SuperGF global descriptor {dim}-d; features ms includes SuperGF's dense map;"
-          f" whole-query speed-up {rows[1][1]['ms_per_query'] / rows[0][1]['ms_per_query']:.2f}x")
+              f" {r['retrieval_ms']:>13.0f} {rest:>13.0f}  {r['recall']}")
+    one, other = rows.values()
+    print(f"medians per query; whole-query speed-up of the one pass {other['ms_per_query'] / one['ms_per_query']:.2f}x")
     return 0
 
 
