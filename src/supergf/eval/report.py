@@ -13,7 +13,7 @@ from supergf.geometry import camera_center
 from supergf.io.h5 import H5Reader
 from supergf.io.images import read_image
 from supergf.io.text import read_pairs, read_poses
-from supergf.matching.match import names_to_pair
+from supergf.io.hloc import read_keypoints, read_pair_matches
 
 
 def _pyplot():
@@ -69,18 +69,17 @@ def match_figure(dataset, query_name: str, db_name: str, features_path: Path, ma
     items = {i.name: i for i in dataset.database + dataset.queries}
     left, right = read_image(items[query_name].path), read_image(items[db_name].path)
     with H5Reader(features_path) as features, H5Reader(matches_path) as matches:
-        kp0, kp1 = features.get(query_name, "keypoints"), features.get(db_name, "keypoints")
-        matches0 = matches.get(names_to_pair(query_name, db_name), "matches0")
-    valid = np.flatnonzero(matches0 >= 0)
-    shown = valid[np.linspace(0, len(valid) - 1, min(150, len(valid))).astype(int)] if len(valid) else valid
+        kp0, kp1 = read_keypoints(features, query_name), read_keypoints(features, db_name)
+        indices = read_pair_matches(matches, query_name, db_name)
+    shown = indices[np.linspace(0, len(indices) - 1, min(150, len(indices))).astype(int)] if len(indices) else indices
     canvas = np.concatenate([left, right], axis=1)
     fig, ax = plt.subplots(figsize=(10, 4))
     ax.imshow(canvas)
     offset = left.shape[1]
-    for i in shown:
-        (x0, y0), (x1, y1) = kp0[i], kp1[matches0[i]]
+    for i, j in shown:
+        (x0, y0), (x1, y1) = kp0[i], kp1[j]
         ax.plot([x0, x1 + offset], [y0, y1], lw=0.6, color="yellow")
-    ax.set_title(f"{query_name} <-> {db_name}: {len(valid)} matches ({len(shown)} drawn)", fontsize=9)
+    ax.set_title(f"{query_name} <-> {db_name}: {len(indices)} matches ({len(shown)} drawn)", fontsize=9)
     ax.axis("off")
     fig.tight_layout()
     fig.savefig(out_png, dpi=80)

@@ -7,6 +7,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from supergf.io.hloc import feature_group
+
 
 @dataclass
 class LocalFeatures:
@@ -61,14 +63,8 @@ class LocalFeatures:
         return replace(self, keypoints=keypoints, image_size=tuple(original_size))
 
     def to_hloc(self, fp16: bool = False) -> dict[str, np.ndarray]:
-        """Datasets of one hloc feature group: descriptors are stored D x N."""
-        dtype = np.float16 if fp16 else np.float32
-        return {
-            "keypoints": self.keypoints.numpy().astype(np.float32),
-            "descriptors": self.descriptors.T.contiguous().numpy().astype(dtype),
-            "scores": self.scores.numpy().astype(dtype),
-            "image_size": np.asarray(self.image_size, dtype=np.int64),
-        }
+        """Datasets of one hloc feature group (`io.hloc.feature_group`: descriptors stored D x N)."""
+        return feature_group(self.keypoints.numpy(), self.descriptors.numpy(), self.scores.numpy(), self.image_size, fp16)
 
 
 def empty_features(image_size: tuple[int, int], descriptor_dim: int) -> LocalFeatures:

@@ -10,9 +10,9 @@ import numpy as np
 
 from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
+from supergf.io.hloc import read_keypoints, read_pair_matches
 from supergf.io.text import Camera
 from supergf.localization.colmap import rescale_camera
-from supergf.matching.match import names_to_pair
 
 
 class LocalizationError(SupergfError, ValueError):
@@ -20,27 +20,21 @@ class LocalizationError(SupergfError, ValueError):
 
 
 def pair_matches(matches: H5Reader, name0: str, name1: str) -> np.ndarray:
-    """(M, 2) int64 keypoint indices (in name0, in name1) of the matches of one pair.
-
-    The pair may be stored in either order, as hloc does.
-    """
-    key, reverse = names_to_pair(name0, name1), names_to_pair(name1, name0)
-    if key in matches:
-        matches0 = np.asarray(matches.get(key, "matches0"), dtype=np.int64)
-        kept = np.flatnonzero(matches0 >= 0)
-        return np.stack([kept, matches0[kept]], axis=1)
-    if reverse in matches:
-        return pair_matches(matches, name1, name0)[:, ::-1]
-    raise LocalizationError(
-        f"{matches.path}: no matches for the pair ({name0}, {name1}); run `supergf match` on the same pairs file"
-    )
+    """(M, 2) int64 keypoint indices (in name0, in name1) of the matches of one pair, stored in
+    either order."""
+    indices = read_pair_matches(matches, name0, name1)
+    if indices is None:
+        raise LocalizationError(
+            f"{matches.path}: no matches for the pair ({name0}, {name1}); run `supergf match` on the same pairs file"
+        )
+    return indices
 
 
 def keypoints_of(features: H5Reader, name: str) -> np.ndarray:
     """(N, 2) float64 hloc keypoints of one image."""
     if name not in features:
         raise LocalizationError(f"{features.path}: no features for {name!r}; run `supergf extract` on its image")
-    return np.asarray(features.get(name, "keypoints"), dtype=np.float64).reshape(-1, 2)
+    return read_keypoints(features, name)
 
 
 def camera_for_features(camera: Camera, features: H5Reader, name: str) -> Camera:

@@ -16,9 +16,9 @@ from tqdm import tqdm
 
 from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
+from supergf.io.hloc import has_keypoints, match_indices, read_keypoints, stored_pair
 from supergf.io.text import read_pairs, write_pairs
 from supergf.localization.colmap import estimate_homography
-from supergf.matching.match import names_to_pair
 
 
 class RerankError(SupergfError, ValueError):
@@ -83,32 +83,29 @@ def matched_points(
     keypoints_query (Nq, 2), keypoints_candidate (Nc, 2): all keypoints of the two images.
     The match stage stores a pair once, in either order, so both keys are looked up.
     """
-    forward, backward = names_to_pair(query, candidate), names_to_pair(candidate, query)
-    if forward in matches:
-        first, second = keypoints_query, keypoints_candidate
-        matches0 = matches.get(forward, "matches0")
-    elif backward in matches:
-        first, second = keypoints_candidate, keypoints_query
-        matches0 = matches.get(backward, "matches0")
-    else:
+    found = stored_pair(matches, query, candidate)
+    if found is None:
         raise RerankError(
             f"{matches.path}: no matches for pair ({query}, {candidate}); "
             "run `supergf match` on the same pairs file first"
         )
+    key, swapped = found
+    matches0 = matches.get(key, "matches0")
+    first, second = (keypoints_candidate, keypoints_query) if swapped else (keypoints_query, keypoints_candidate)
     if len(matches0) != len(first):
         raise RerankError(
             f"{matches.path}: pair ({query}, {candidate}) has {len(matches0)} matches0 entries for {len(first)} "
             "keypoints; the matches were made from other features: rerun `supergf match`"
         )
-    valid = matches0 >= 0
-    points_first, points_second = first[valid], second[matches0[valid]]
-    return (points_first, points_second) if forward in matches else (points_second, points_first)
+    indices = match_indices(matches0)
+    points_first, points_second = first[indices[:, 0]], second[indices[:, 1]]
+    return (points_second, points_first) if swapped else (points_first, points_second)
 
 
 def _keypoints(reader: H5Reader, name: str) -> np.ndarray:
-    if name not in reader or "keypoints" not in reader.file[name]:
+    if not has_keypoints(reader, name):
         raise RerankError(f"{reader.path}: no local features for {name!r}; extract that image first")
-    return reader.get(name, "keypoints")
+    return read_keypoints(reader, name)
 
 
 def _group_by_query(pairs: list[tuple[str, str]]) -> dict[str, list[str]]:
