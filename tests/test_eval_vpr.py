@@ -91,3 +91,15 @@ def test_two_stage_evaluation_on_real_images(tmp_path, corridor_dir, capsys):
     # re-ranking only permutes each query's first 5 candidates, so recall from 5 on cannot change
     assert {k: two[k] for k in ("R@5", "R@10", "R@20")} == {k: single[k] for k in ("R@5", "R@10", "R@20")}
     assert two["R@1"] >= single["R@1"]
+
+
+def test_eval_vpr_offers_every_dataset_reader():
+    import argparse
+
+    from supergf.cli import eval_vpr
+    from supergf.data.readers import FORMAT_ALIASES, READERS
+
+    parser = argparse.ArgumentParser()
+    eval_vpr.add_arguments(parser)
+    choices = next(a.choices for a in parser._actions if a.dest == "format")
+    assert set(choices) == set(READERS) | set(FORMAT_ALIASES)

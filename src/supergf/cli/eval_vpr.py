@@ -4,24 +4,24 @@ from __future__ import annotations
 
 import argparse
 
-FORMATS = ("vpr-folder", "msls", "pitts", "pitts30k", "tokyo", "tokyo247", "nordland", "vpr-bench")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from supergf.data.readers import FORMAT_ALIASES, READERS
     from supergf.matching.match import MATCHERS
     from supergf.retrieval.index import INDEX_KINDS
 
     parser.add_argument("--dataset", help="dataset root (any format); or give --database and --queries")
     parser.add_argument("--database", help="folder of database images (vpr-folder, nordland)")
     parser.add_argument("--queries", help="folder of query images (vpr-folder, nordland)")
-    parser.add_argument("--format", choices=FORMATS, help="dataset layout (default: detected, or vpr-folder)")
+    parser.add_argument("--format", choices=sorted([*READERS, *FORMAT_ALIASES]), help="dataset layout (default: detected, or vpr-folder)")
     parser.add_argument("--global", dest="global_preset", required=True, help="global-descriptor preset")
     parser.add_argument("--global-weights", help="a .safetensors file for --global (default: its trained weights)")
     parser.add_argument("--positive-dist", type=float, help="metres within which a database image is correct")
     parser.add_argument("--rerank", type=int, help="also re-rank each query's top N by homography inliers")
     parser.add_argument("--matcher", default="nn-mutual", choices=MATCHERS, help="matcher of the re-ranking")
     parser.add_argument("--max-keypoints", type=int, default=2048)
-    parser.add_argument("--resize-max", type=int, help="longer image side (default: the preset's, 640)")
+    parser.add_argument("--resize-max", type=int, help="longer image side (default: the preset's resolution)")
     parser.add_argument("--index", default="flat", choices=INDEX_KINDS)
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained preset run (timing only)")
     parser.add_argument("--out", required=True, help="folder for the artifacts and recall.txt / recall.json")

@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from supergf.data.readers import VPRDataset, open_dataset
+from supergf.data.readers import FORMAT_ALIASES, VPRDataset, open_dataset
 from supergf.errors import SupergfError
 from supergf.io.text import read_pairs
 
 KS = (1, 5, 10, 20)
-FORMAT_ALIASES = {"pitts": "pitts30k", "tokyo": "tokyo247"}
 # readers whose database and query folders can be named (as --database / --queries)
 FOLDER_OPTIONS = {
     "vpr-folder": ("database_folder", "queries_folder"),

@@ -23,6 +23,7 @@ READERS = {
     "strecha": "supergf.data.readers.strecha:read_strecha",
     "synthetic": "supergf.data.readers.synthetic:read_synthetic",
 }
+FORMAT_ALIASES = {"pitts": "pitts30k", "tokyo": "tokyo247"}
 
 
 def detect_format(root: str | os.PathLike) -> str:
@@ -51,7 +52,7 @@ def detect_format(root: str | os.PathLike) -> str:
 
 def open_dataset(root: str | os.PathLike, format: str | None = None, **options) -> VPRDataset:
     """Read the dataset at `root` in `format` (None: detected); options go to that format's reader."""
-    name = detect_format(root) if format is None else format
+    name = detect_format(root) if format is None else FORMAT_ALIASES.get(format, format)
     if name not in READERS:
         raise DatasetFormatError(f"unknown dataset format {name!r}; choose one of {sorted(READERS)}")
     module, function = READERS[name].split(":")
@@ -62,4 +63,4 @@ def _msls_cities(root: Path) -> list[Path]:
     return [c for split in ("train_val", "test") for c in (root / split).glob("*/query/seq_info.csv")]
 
 
-__all__ = ["READERS", "DatasetFormatError", "Item", "VPRDataset", "detect_format", "fov_overlap_labels", "open_dataset"]
+__all__ = ["FORMAT_ALIASES", "READERS", "DatasetFormatError", "Item", "VPRDataset", "detect_format", "fov_overlap_labels", "open_dataset"]
