@@ -27,6 +27,7 @@ demo: $(STAMP)
 	$(VENV)/bin/supergf demo --out demo-output
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check src tests benchmarks
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 test-slow: $(STAMP)

@@ -193,7 +193,7 @@ def measure_frontend(name: str) -> list[dict]:
                 f"{features.num_keypoints} kp on {source}")]
     for preset in heads_for(name):
         model = load_untrained(preset)
-        head_ms, head_gflop = timed(lambda: model.describe([features]), repeats=2)
+        head_ms, head_gflop = timed(lambda model=model: model.describe([features]), repeats=2)
         rows.append(row(f"  {name} + {preset.split('-', 2)[1]}{'-paper' if preset.endswith('paper') else ''}",
                         ms + head_ms, (gflop or 0) + head_gflop, model.head.num_parameters(),
                         peak_rss_mb() - before, f"aggregator {head_ms:.0f} ms"))
