@@ -29,3 +29,10 @@ def test_unknown_command_and_bad_input_are_one_line_errors(capsys):
         main(["no-such-command"])
     assert main(["bench", "no-such-benchmark"]) == 2
     assert "unknown benchmark" in capsys.readouterr().err
+
+
+def test_bench_runs_the_benchmarks_of_the_folder_it_is_given(tmp_path, capsys):
+    (tmp_path / "hello.py").write_text("print('benchmark ran')\n")
+    assert main(["bench", "--dir", str(tmp_path)]) == 0
+    assert "== benchmarks/hello.py" in capsys.readouterr().out
+    assert main(["bench", "--dir", str(tmp_path / "none")]) == 2
