@@ -1,0 +1,59 @@
+"""`supergf.Localizer` end to end on a rendered town, with nothing from ../shared: procedural
+textures, OpenCV SIFT, nn-ratio matching and the shipped `supergf-sparse-sift` head. The map and
+the database descriptors come from `run_pipeline`; the Localizer must then give each query the
+pose the pipeline's localize stage gave it, and that pose must be near the ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from supergf.data.synthetic import render_town
+from supergf.geometry import pose_error
+from supergf.io.images import read_image
+from supergf.io.text import read_cameras, read_poses
+from supergf.localization import Localizer
+from supergf.localization.pipeline import run_pipeline
+
+SETTINGS = dict(frontend="sift", matcher="nn-ratio", global_preset="supergf-sparse-sift", top_k=5)
+
+
+@pytest.fixture(scope="module")
+def mapped_town(tmp_path_factory):
+    town = render_town("town-tiny", tmp_path_factory.mktemp("town") / "tiny", seed=0)
+    out = tmp_path_factory.mktemp("pipeline")
+    run_pipeline(db_dir=town / "images", db_poses_path=town / "db_poses.txt", cameras_path=town / "db_with_intrinsics.txt",
+                 queries_dir=town / "images" / "query_day", out_dir=out,
+                 query_cameras_path=_query_day_cameras(town, out), **SETTINGS)
+    return town, out
+
+
+def _query_day_cameras(town, out):
+    """The day queries' cameras, named relative to the query folder as the pipeline names them."""
+    lines = [line.removeprefix("query_day/") for line in (town / "queries_with_intrinsics.txt").read_text().splitlines()
+             if line.startswith("query_day/")]
+    path = out / "query-day-cameras.txt"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_localizer_gives_the_pipeline_pose_near_the_ground_truth(mapped_town):
+    town, out = mapped_town
+    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5", **SETTINGS)
+    staged, truth = read_poses(out / "poses.txt"), read_poses(town / "query_poses.txt")
+    cameras = read_cameras(out / "query-day-cameras.txt")
+    assert len(staged) >= 2  # of the 4 day queries (SIFT on procedural textures)
+    for name, (R_stage, t_stage) in staged.items():
+        result = localizer.localize(read_image(town / "images" / "query_day" / name), cameras[name], name=name)
+        assert result.status == "ok" and result.num_inliers >= 12
+        assert np.allclose(result.R, R_stage, atol=1e-6) and np.allclose(result.t, t_stage, atol=1e-4)
+        metres, degrees = pose_error(result.R, result.t, *truth[f"query_day/{name}"])
+        assert metres < 1.0 and degrees < 2.0
+
+
+def test_localizer_refuses_half_a_retrieval_setup(mapped_town):
+    from supergf.localization.inputs import LocalizationError
+
+    _, out = mapped_town
+    with pytest.raises(LocalizationError, match="global_preset and global_descriptors_path"):
+        Localizer(out / "model", out / "features-db.h5", frontend="sift", global_preset="supergf-sparse-sift")
