@@ -156,7 +156,9 @@ class H5Reader:
                 if key not in group:
                     raise ArtifactError(f"{self.path}: entry {name!r} has no {key!r}; rerun the stage that writes it")
                 return _checked(self.path, name, key, group[key])
-            return {k: _checked(self.path, name, k, v) for k, v in group.items()}
+            # not group.items(): its generator holds h5py's global lock, and an error raised while it
+            # is suspended would leave the lock taken (the next close() of any file then hangs)
+            return {key: _checked(self.path, name, key, group[key]) for key in list(group)}
 
     def close(self) -> None:
         self.file.close()

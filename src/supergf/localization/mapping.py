@@ -82,6 +82,11 @@ def build_map(
     else:
         model = _incremental(database_path, pairs, out_dir=out_dir, image_dir=image_dir, random_seed=random_seed)
     log.info("map: %d images, %d 3D points -> %s", model.num_reg_images(), model.num_points3D(), out_dir)
+    if model.num_points3D() == 0:
+        raise LocalizationError(
+            f"{out_dir}: the map of {model.num_reg_images()} images has no 3D points, so no query can be localized; "
+            f"the {len(pairs)} pairs of {matches_path} gave none that triangulate: give more, overlapping database images"
+        )
     return out_dir
 
 

@@ -1,0 +1,361 @@
+"""A hostile user's inputs, stage by stage, through the command line: each is a one-line error naming
+the file and the fix (exit 2), or a per-item failure while the rest goes on (exit 1); never a
+traceback, a NaN written, or an empty file presented as a result."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import re
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from _localization_scene import make_scene
+from PIL import Image
+
+from supergf.cli.main import main
+from supergf.io.h5 import H5Writer, list_entries
+from supergf.io.images import image_size, read_image
+from supergf.io.text import FormatError, read_cameras, read_poses, write_pairs
+from supergf.localization.inputs import LocalizationError
+from supergf.localization.mapping import build_map
+
+
+def _run(argv: list[str], capsys) -> tuple[int, str]:
+    status = main(argv)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return status, err
+
+
+def _one_line_error(argv: list[str], capsys, *fragments: str) -> str:
+    """Run a command that must fail as a whole: exit 2 and one stderr line holding every fragment."""
+    status, err = _run(argv, capsys)
+    lines = [line for line in err.splitlines() if line.startswith("supergf ")]  # not the progress bars
+    assert status == 2 and len(lines) == 1, err
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+    return lines[0]
+
+
+def _noise(rng, size=(48, 64)) -> np.ndarray:
+    return (rng.random((*size, 3)) * 255).astype(np.uint8)
+
+
+@pytest.fixture
+def images(tmp_path, rng) -> Path:
+    root = tmp_path / "images"
+    root.mkdir()
+    for i in range(3):
+        Image.fromarray(_noise(rng)).save(root / f"{i}.png")
+    return root
+
+
+def _features(path: Path, rng, names=("a.jpg", "b.jpg"), dim: int = 64, n: int = 300) -> Path:
+    with H5Writer(path) as writer:
+        for name in names:
+            writer.add(name, {
+                "keypoints": (rng.random((n, 2)) * 60).astype(np.float32),
+                "descriptors": rng.normal(size=(dim, n)).astype(np.float32),
+                "scores": rng.random(n).astype(np.float32),
+                "image_size": np.array([64, 48]),
+            })
+    return path
+
+
+# --- extract: the whole run cannot be right ---------------------------------------------------------
+
+@pytest.mark.parametrize("change, fragments", [
+    (lambda a, t: a.__setitem__(a.index("--images") + 1, str(t / "nowhere")), ["nowhere", "no such folder"]),
+    (lambda a, t: a.__setitem__(a.index("--images") + 1, str((t / "empty").mkdir() or t / "empty")),
+     ["empty", "no images"]),
+    (lambda a, t: a.extend(["--image-list", str(t / "list.txt")]), ["list.txt", "no such image list"]),
+    (lambda a, t: a.extend(["--max-keypoints", "0"]), ["max_keypoints must be at least 1, got 0", "--max-keypoints"]),
+    (lambda a, t: a.extend(["--max-keypoints", "-5"]), ["max_keypoints must be at least 1, got -5"]),
+    (lambda a, t: a.extend(["--resize-max", "-10"]), ["resize_max must be at least 32", "--resize-max"]),
+    (lambda a, t: a.__setitem__(a.index("--out") + 1, str(t / "notes" / "f.h5")), ["notes/f.h5", "cannot write"]),
+], ids=["missing-folder", "empty-folder", "missing-list", "max-keypoints-0", "max-keypoints-negative",
+        "resize-max-negative", "unwritable-out"])
+def test_extract_refuses_a_run_that_cannot_be_right(images, tmp_path, capsys, change, fragments):
+    (tmp_path / "notes").write_text("a file, not a folder")
+    argv = ["extract", "--images", str(images), "--frontend", "sift", "--out", str(tmp_path / "f.h5")]
+    change(argv, tmp_path)
+    _one_line_error(argv, capsys, *fragments)
+    assert not (tmp_path / "f.h5").exists()
+
+
+def test_extract_fails_bad_images_one_by_one_and_does_the_rest(images, tmp_path, capsys, monkeypatch, rng):
+    Image.fromarray(_noise(rng, (300, 400))).save(images / "bomb.png")
+    Image.fromarray(_noise(rng, (1, 1))).save(images / "dot.png")
+    Image.fromarray(_noise(rng)).save(images / "my photo.png")
+    # PIL refuses images over twice MAX_IMAGE_PIXELS (a 20000 x 15000 JPEG by default): 400 x 300 here
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 20_000)
+    out = tmp_path / "f.h5"
+    status, err = _run(["extract", "--images", str(images), "--frontend", "sift", "--out", str(out)], capsys)
+    assert status == 1
+    for name, reason in [("bomb.png", "too large to decode safely"), ("dot.png", "too small (1x1 px"),
+                         ("my photo.png", "white space")]:
+        assert any(name in line and reason in line for line in err.splitlines()), (name, err)
+    assert sorted(list_entries(out)) == ["0.png", "1.png", "2.png"]
+
+
+def test_extract_with_no_readable_image_writes_no_file(tmp_path, capsys):
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "a.jpg").write_text("not an image")
+    status, err = _run(["extract", "--images", str(tmp_path / "images"), "--frontend", "sift",
+                        "--out", str(tmp_path / "f.h5")], capsys)
+    assert status == 2 and "no image could be read" in err and "a.jpg: not an image" in err
+    assert not (tmp_path / "f.h5").exists()
+
+
+def test_exif_orientation_is_applied(tmp_path):
+    ys, xs = np.mgrid[0:48, 0:64]
+    pixels = np.stack([xs * 4, ys * 5, np.full_like(xs, 128)], axis=-1).astype(np.uint8)  # smooth: JPEG keeps it
+    exif = Image.Exif()
+    exif[0x0112] = 6  # stored sideways: turn 90 degrees clockwise to show
+    Image.fromarray(pixels).save(tmp_path / "turned.jpg", exif=exif, quality=98)
+    image = read_image(tmp_path / "turned.jpg")
+    assert image.shape == (64, 48, 3) and image_size(tmp_path / "turned.jpg") == (48, 64)
+    def error(k):
+        return np.abs(image.astype(int) - np.rot90(pixels, k=k).astype(int)).mean()
+
+    assert error(-1) < 5 < 40 < error(1)  # turned clockwise, not the other way
+
+
+def test_a_second_extract_on_the_same_output_is_refused_while_the_first_runs(images, tmp_path, capsys):
+    out = tmp_path / "f.h5"
+    with H5Writer(out):  # a run of this process, writing out
+        _one_line_error(["extract", "--images", str(images), "--frontend", "sift", "--out", str(out)], capsys,
+                        "f.h5 is being written by another run", f"pid {os.getpid()}", "wait")
+    status, _ = _run(["extract", "--images", str(images), "--frontend", "sift", "--out", str(out)], capsys)
+    assert status == 0 and len(list_entries(out)) == 3
+
+
+def test_concurrent_extract_processes_one_refused_result_complete(images, tmp_path):
+    out = tmp_path / "f.h5"
+    command = [sys.executable, "-m", "supergf.cli.main", "extract", "--images", str(images), "--frontend", "sift",
+               "--out", str(out)]
+    runs = [subprocess.Popen(command, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [(run.wait(timeout=120), run.stderr.read()) for run in runs]
+    for status, err in results:
+        assert "Traceback" not in err
+        assert status == 0 or (status == 2 and "is being written by another run" in err), err
+    assert any(status == 0 for status, _ in results)
+    assert len(list_entries(out)) == 3
+
+
+# --- match -------------------------------------------------------------------------------------------
+
+def _match_argv(tmp_path, *extra: str) -> list[str]:
+    return ["match", "--pairs", str(tmp_path / "pairs.txt"), "--features", str(tmp_path / "f.h5"),
+            "--out", str(tmp_path / "m.h5"), *extra]
+
+
+@pytest.fixture
+def match_inputs(tmp_path, rng) -> Path:
+    _features(tmp_path / "f.h5", rng)
+    write_pairs(tmp_path / "pairs.txt", [("a.jpg", "b.jpg")])
+    return tmp_path
+
+
+def test_match_of_overwritten_features_is_refused(match_inputs, capsys):
+    """Garbage over a descriptor block (the same file size): caught by the checksum, nothing written."""
+    features = match_inputs / "f.h5"
+    with h5py.File(features, "r") as f:
+        offset = f["b.jpg"]["descriptors"].id.get_offset()
+    with open(features, "r+b") as f:
+        f.seek(offset)
+        f.write(b"\xff" * 4096)  # NaN bytes
+    _one_line_error(_match_argv(match_inputs), capsys, "f.h5", "b.jpg/descriptors fails its checksum", "rerun")
+    assert not (match_inputs / "m.h5").exists()
+
+
+@pytest.mark.parametrize("extra, pairs, fragments", [
+    (["--ratio", "1.5", "--matcher", "nn-ratio"], None, ["ratio must be in (0, 1], got 1.5"]),
+    ([], "", ["pairs.txt: no pairs"]),
+    ([], "a.jpg c.jpg\n", ["f.h5: no local features for 'c.jpg'"]),
+], ids=["ratio", "empty-pairs", "unknown-name"])
+def test_match_refuses_bad_settings_and_pairs(match_inputs, capsys, extra, pairs, fragments):
+    if pairs is not None:
+        (match_inputs / "pairs.txt").write_text(pairs)
+    _one_line_error(_match_argv(match_inputs, *extra), capsys, *fragments)
+    assert not (match_inputs / "m.h5").exists()
+
+
+def test_lightglue_on_xfeat_features_and_a_wrong_checkpoint_are_one_line(match_inputs, capsys, weights_dir):
+    line = _one_line_error(_match_argv(match_inputs, "--matcher", "lightglue"), capsys,
+                           "f.h5, pair (a.jpg, b.jpg)", "takes 128-d descriptors", "got 64-d", "lighterglue for xfeat")
+    assert len(line) < 400
+    wrong = weights_dir / "xfeat-lighterglue.pt"
+    line = _one_line_error(_match_argv(match_inputs, "--matcher", "lightglue", "--weights", str(wrong)), capsys,
+                           "xfeat-lighterglue.pt does not fit the lightglue network", "give a lightglue checkpoint")
+    assert len(line) < 600  # a summary, not torch's dump of every key
+
+
+def test_match_checkpoints_by_time(tmp_path):
+    """The time rule that bounds what a kill loses (match uses 2 s): due parts are written on add."""
+    out = tmp_path / "m.h5"
+    writer = H5Writer(out, flush_seconds=0.0)
+    writer.add("a/b", {"matches0": np.zeros(3, np.int32)})
+    assert len(list((tmp_path / "m.h5.parts").glob("*.h5"))) == 1
+    writer.close()
+
+
+SLOW_MATCH = """
+import sys, time
+import supergf.matching.match as match
+fast = match.nn_match
+
+def slow(*args, **kwargs):
+    time.sleep(0.2)
+    return fast(*args, **kwargs)
+
+match.nn_match = slow
+from supergf.cli.main import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_sigkill_of_match_after_a_few_seconds_keeps_the_pairs_done(tmp_path, rng):
+    names = [f"{i}.jpg" for i in range(20)]
+    _features(tmp_path / "f.h5", rng, names=names)
+    write_pairs(tmp_path / "pairs.txt", [(a, b) for a in names for b in names if a < b])
+    run = subprocess.Popen([sys.executable, "-c", SLOW_MATCH, *_match_argv(tmp_path)], stderr=subprocess.DEVNULL)
+    parts = tmp_path / "m.h5.parts"
+    try:
+        for _ in range(300):
+            if list(parts.glob("*.h5")):
+                break
+            time.sleep(0.05)
+    finally:
+        run.send_signal(signal.SIGKILL)
+        run.wait()
+    kept = sum(len(list_entries(p)) for p in parts.glob("*.h5"))
+    assert 0 < kept < 64  # checkpointed by time, long before 64 pairs (the old rule: 64 pairs or 30 s)
+    _run_status = main(_match_argv(tmp_path))
+    assert _run_status == 0 and len(list_entries(tmp_path / "m.h5")) == len(names) * (len(names) - 1) // 2
+
+
+# --- retrieve ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("make, fragments", [
+    (lambda p, rng: _features(p, rng), ["no global descriptors", "--global-out"]),
+    (lambda p, rng: h5py.File(p, "w").close(), ["no global descriptors"]),
+    (lambda p, rng: p.write_bytes(b""), ["not a readable HDF5 file"]),
+], ids=["local-features", "empty-hdf5", "zero-bytes"])
+def test_retrieve_refuses_a_query_file_without_global_descriptors(tmp_path, rng, capsys, make, fragments):
+    with H5Writer(tmp_path / "db.h5") as writer:
+        writer.add("d.jpg", {"global_descriptor": np.ones(8, np.float32)})
+    make(tmp_path / "q.h5", rng)
+    _one_line_error(["retrieve", "--query", str(tmp_path / "q.h5"), "--db", str(tmp_path / "db.h5"),
+                     "--out", str(tmp_path / "pairs.txt")], capsys, "q.h5", *fragments)
+    assert not (tmp_path / "pairs.txt").exists()
+
+
+def test_retrieve_to_an_unwritable_out_is_one_line(tmp_path, capsys):
+    with H5Writer(tmp_path / "g.h5") as writer:
+        writer.add("a.jpg", {"global_descriptor": np.ones(8, np.float32)})
+        writer.add("b.jpg", {"global_descriptor": np.full(8, 2.0, np.float32)})
+    (tmp_path / "notes").write_text("a file")
+    _one_line_error(["retrieve", "--query", str(tmp_path / "g.h5"), "--db", str(tmp_path / "g.h5"),
+                     "--out", str(tmp_path / "notes" / "pairs.txt")], capsys, "notes", "check that the path")
+
+
+# --- text files: poses and cameras -------------------------------------------------------------------
+
+GOOD_POSE = "a.jpg 1 0 0 0 0 0 0"
+GOOD_CAMERA = "a.jpg PINHOLE 640 480 500 500 320 240"
+
+
+@pytest.mark.parametrize("line, fragment", [
+    ("b.jpg nan 0 0 0 0 0 0", "pose values must be finite"),
+    ("b.jpg 1 0 0 0 inf 0 0", "pose values must be finite"),
+    ("b.jpg 0 0 0 0 1 2 3", "quaternion qw qx qy qz is zero"),
+    ("b.jpg 1 0 0 zero 0 0 0", "pose values must be numbers"),
+    ("b.jpg 1 0 0 0 0 0", "expected `name qw qx qy qz tx ty tz`"),
+    ("a.jpg 1 0 0 0 1 1 1", "a.jpg is already on line 1"),
+], ids=["nan", "inf", "zero-quaternion", "word", "fields", "duplicate"])
+def test_bad_pose_lines_name_the_line(tmp_path, line, fragment):
+    path = tmp_path / "poses.txt"
+    path.write_text(f"{GOOD_POSE}\n{line}\n")
+    with pytest.raises(FormatError, match=rf"poses\.txt:2: .*{re.escape(fragment)}"):
+        read_poses(path)
+
+
+@pytest.mark.parametrize("line, fragment", [
+    ("b.jpg PINHOLE 640 480 nan 500 320 240", "camera parameters must be finite"),
+    ("b.jpg PINHOLE 640 480 -500 500 320 240", "focal length must be positive"),
+    ("b.jpg SIMPLE_RADIAL 640 480 0 320 240 0", "focal length must be positive"),
+    ("b.jpg PINHOLE 3072.5 480 500 500 320 240", "positive whole pixels, got 3072.5"),
+    ("b.jpg PINHOLE 640 480 500 f 320 240", "camera parameters must be numbers"),
+    ("b.jpg PINHOLE 640 0 500 500 320 240", "positive whole pixels, got 0"),
+    ("a.jpg PINHOLE 640 480 500 500 320 240", "a.jpg is already on line 1"),
+], ids=["nan-focal", "negative-focal", "zero-focal", "fractional-width", "word", "zero-height", "duplicate"])
+def test_bad_camera_lines_name_the_line(tmp_path, line, fragment):
+    path = tmp_path / "cameras.txt"
+    path.write_text(f"{GOOD_CAMERA}\n{line}\n")
+    with pytest.raises(FormatError, match=rf"cameras\.txt:2: .*{re.escape(fragment)}"):
+        read_cameras(path)
+
+
+def test_names_with_white_space_are_never_written(tmp_path):
+    with pytest.raises(FormatError, match=r"cannot write image 'my photo\.jpg': the name holds white space"):
+        write_pairs(tmp_path / "pairs.txt", [("a.jpg", "my photo.jpg")])
+    assert not (tmp_path / "pairs.txt").exists()
+
+
+# --- map ---------------------------------------------------------------------------------------------
+
+def _map_argv(paths, out: Path) -> list[str]:
+    return ["map", "--db-poses", str(paths["db_poses"]), "--cameras", str(paths["cameras"]),
+            "--features", str(paths["features"]), "--pairs", str(paths["db_pairs"]),
+            "--matches", str(paths["matches"]), "--out", str(out)]
+
+
+@pytest.mark.parametrize("key, line, fragment", [
+    ("db_poses", "{name} nan 0 0 0 0 0 0", "must be finite"),
+    ("db_poses", "{name} 0 0 0 0 0 0 0", "quaternion qw qx qy qz is zero"),
+    ("cameras", "{name} PINHOLE 640 480 nan 500 320 240", "must be finite"),
+    ("cameras", "{name} PINHOLE 640 480 -1 500 320 240", "focal length must be positive"),
+], ids=["nan-pose", "zero-quaternion", "nan-focal", "negative-focal"])
+def test_map_refuses_non_finite_poses_and_cameras(tmp_path, rng, capsys, key, line, fragment):
+    scene = make_scene(rng)
+    paths = scene.write(tmp_path / "scene", db=list(scene.poses)[:3], queries=[], rng=rng)
+    lines = paths[key].read_text().splitlines()
+    lines[1] = line.format(name=lines[1].split()[0])
+    paths[key].write_text("\n".join(lines) + "\n")
+    _one_line_error(_map_argv(paths, tmp_path / "model"), capsys, f"{paths[key].name}:2:", fragment)
+    assert not (tmp_path / "model" / "points3D.bin").exists()
+
+
+def test_a_map_without_3d_points_is_an_error(tmp_path, rng):
+    scene = make_scene(rng)
+    paths = scene.write(tmp_path / "scene", db=list(scene.poses)[:2], queries=[], outlier_fraction=1.0, rng=rng)
+    with pytest.raises(LocalizationError, match="has no 3D points, so no query can be localized"):
+        build_map(features_path=paths["features"], pairs_path=paths["db_pairs"], matches_path=paths["matches"],
+                  cameras_path=paths["cameras"], out_dir=tmp_path / "model", db_poses_path=paths["db_poses"])
+
+
+# --- the command line's error funnel -----------------------------------------------------------------
+
+def test_verbose_shows_the_traceback_of_an_input_error(tmp_path, capsys):
+    argv = ["extract", "--images", str(tmp_path / "nowhere"), "--out", str(tmp_path / "f.h5")]
+    assert main(["-v", *argv]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1].startswith("supergf extract: error:")
+
+
+def test_a_bug_is_not_hidden(monkeypatch):
+    import supergf.cli.models as module
+
+    def bug(args):
+        raise ZeroDivisionError("a genuine bug")
+
+    monkeypatch.setattr(module, "run", bug)
+    with pytest.raises(ZeroDivisionError):
+        main(["models"])
