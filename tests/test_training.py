@@ -122,7 +122,7 @@ def test_resume_on_another_device_setting_is_allowed(uninterrupted, town, cache_
 def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, town, cache_dir, tmp_path):
     _, reference = uninterrupted
     out_dir = tmp_path / "killed"
-    command = [sys.executable, "-m", "supergf.training", "--config", "tiny.yaml", "--no-progress",
+    command = [sys.executable, "-m", "supergf", "train", "--config", "tiny.yaml", "--no-progress",
                *tiny_overrides(town, out_dir, cache_dir, epochs=3)]
     metrics = out_dir / "metrics.jsonl"
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -197,7 +197,7 @@ def test_torchrun_two_processes_match_one(uninterrupted, town, cache_dir, tmp_pa
     out_dir = tmp_path / "ddp"
     torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
     subprocess.run(
-        [torchrun, "--nproc_per_node=2", "--master_port=29533", "-m", "supergf.training", "--config", "tiny.yaml",
+        [torchrun, "--nproc_per_node=2", "--master_port=29533", "-m", "supergf", "train", "--config", "tiny.yaml",
          "--no-progress", *tiny_overrides(town, out_dir, cache_dir, epochs=3)],
         check=True, capture_output=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,9 +27,3 @@ def run(args: argparse.Namespace) -> int:
           f"{result.skipped_steps} non-finite steps skipped -> {result.model_path}")
     return 0
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `python -m supergf.training` (torchrun), without the `supergf` prefix."""
-    from supergf.cli.main import main as supergf_main
-
-    return supergf_main(["train", *(sys.argv[1:] if argv is None else argv)])
