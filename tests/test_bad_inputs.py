@@ -359,3 +359,13 @@ def test_a_bug_is_not_hidden(monkeypatch):
     monkeypatch.setattr(module, "run", bug)
     with pytest.raises(ZeroDivisionError):
         main(["models"])
+
+
+def test_a_blank_image_gets_no_global_descriptor_from_a_sparse_head(images, tmp_path, capsys):
+    Image.fromarray(np.full((48, 64, 3), 128, np.uint8)).save(images / "blank.png")
+    out, global_out = tmp_path / "f.h5", tmp_path / "g.h5"
+    status, err = _run(["extract", "--images", str(images), "--frontend", "sift", "--out", str(out),
+                        "--global", "supergf-sparse-sift", "--global-out", str(global_out)], capsys)
+    assert status == 1 and "blank.png: no keypoints found" in err
+    assert sorted(list_entries(out)) == ["0.png", "1.png", "2.png", "blank.png"]
+    assert sorted(list_entries(global_out)) == ["0.png", "1.png", "2.png"]

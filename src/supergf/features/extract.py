@@ -24,6 +24,8 @@ log = logging.getLogger(__name__)
 
 # Smaller images give no keypoints and a global descriptor that says nothing about them.
 MIN_IMAGE_SIDE = 32
+# A sparse head's descriptor of no keypoints is the same constant for every such image: not written.
+NO_KEYPOINTS = "no keypoints found (a blank image?): its local features are kept, no global descriptor is written"
 
 
 @dataclass(frozen=True)
@@ -113,12 +115,15 @@ def extract_features(
                     local_writer.add(item.name, feats.rescaled_to(item.original_size).to_hloc(fp16=fp16))
                 if global_model is not None:
                     descriptors = global_model.describe(features)
-                    for item, desc in zip(batch, descriptors):
+                    for item, feats, desc in zip(batch, features, descriptors):
+                        if not dense and feats.num_keypoints == 0:
+                            failed[item.name] = NO_KEYPOINTS
+                            continue
                         global_writer.add(item.name, {"global_descriptor": desc.astype(np.float16 if fp16 else np.float32)})
                 bar.update(len(batch))
             bar.update(len(todo) - bar.n)
     for name, reason in failed.items():
-        log.error("could not read %s: %s", name, reason)
+        log.error("%s: %s", name, reason)
     return ExtractResult(
         path=Path(out_path),
         global_path=Path(global_out) if global_model else None,
