@@ -8,7 +8,7 @@ import pytest
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_pairs, write_pairs
 from supergf.matching.match import match_features
-from supergf.retrieval.rerank import RerankError, rerank
+from supergf.localization.rerank import RerankError, rerank
 
 HOMOGRAPHY = np.array([[0.9, -0.1, 30.0], [0.08, 0.95, -12.0], [1e-4, 5e-5, 1.0]])
 

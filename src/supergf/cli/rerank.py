@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from supergf.retrieval.rerank import rerank
+    from supergf.localization.rerank import rerank
 
     out = rerank(
         args.pairs,

@@ -31,7 +31,7 @@ from supergf.localization.mapping import build_map
 from supergf.localization.pipeline import covisible_pairs
 from supergf.matching.match import match_features
 from supergf.models.registry import get_preset
-from supergf.retrieval.rerank import rerank
+from supergf.localization.rerank import rerank
 from supergf.retrieval.retrieve import retrieve
 
 log = logging.getLogger(__name__)

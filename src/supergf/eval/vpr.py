@@ -179,7 +179,7 @@ def _two_stage(
     """Match each query's first `top` candidates and re-rank them; returns the pairs and the two timings."""
     from supergf.io.text import write_pairs
     from supergf.matching.match import match_features
-    from supergf.retrieval.rerank import rerank
+    from supergf.localization.rerank import rerank
 
     rank_in_query: dict[str, int] = {}
     head = []

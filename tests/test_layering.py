@@ -1,0 +1,36 @@
+"""Layering of src/supergf: subpackages import each other without cycles, and pycolmap is imported
+by localization/colmap.py alone."""
+
+from __future__ import annotations
+
+import re
+from collections import defaultdict
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "src" / "supergf"
+IMPORT = re.compile(r"^\s*(?:from|import) supergf\.([a-z_]+)", re.M)
+# the extract stage (features/extract.py) loads a global head while the heads read LocalFeatures
+KNOWN_CYCLES = {frozenset({"features", "models"})}
+
+
+def subpackage_imports() -> dict[str, set[str]]:
+    edges: dict[str, set[str]] = defaultdict(set)
+    for path in PACKAGE.rglob("*.py"):
+        parts = path.relative_to(PACKAGE).parts
+        if len(parts) < 2:  # top-level modules (errors, geometry, weights, __main__) are not subpackages
+            continue
+        edges[parts[0]] |= {name for name in IMPORT.findall(path.read_text()) if name != parts[0]}
+    return edges
+
+
+def test_no_import_cycles_between_subpackages():
+    edges = subpackage_imports()
+    assert {"cli", "localization", "retrieval", "training"} <= set(edges)
+    cycles = {frozenset({a, b}) for a, targets in edges.items() for b in targets if a in edges.get(b, set())}
+    assert cycles <= KNOWN_CYCLES, sorted(tuple(sorted(c)) for c in cycles - KNOWN_CYCLES)
+
+
+def test_only_the_colmap_adapter_imports_pycolmap():
+    importers = {path.relative_to(PACKAGE).as_posix() for path in PACKAGE.rglob("*.py")
+                 if re.search(r"^\s*(?:import|from) pycolmap\b", path.read_text(), re.M)}
+    assert importers == {"localization/colmap.py"}
