@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader, H5Writer
+from supergf.io.hloc import descriptors_of, names_to_pair
 from supergf.io.text import read_pairs
 from supergf.matching.nn import nn_match
 from supergf.matching.workers import pair_workers
@@ -47,11 +48,6 @@ class PairMatcher:
 
 class MatchError(SupergfError, ValueError):
     pass
-
-
-def names_to_pair(name0: str, name1: str) -> str:
-    """hloc's key of the pair's group in a matches file."""
-    return name0.replace("/", "-") + "/" + name1.replace("/", "-")
 
 
 def match_features(
@@ -129,7 +125,7 @@ def make_matcher(name: str, *, ratio: float = 0.8, weights=None, device: str = "
 
         glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device)
         return PairMatcher(
-            lambda f: glue.prepare(f["keypoints"], f["descriptors"].T, tuple(f["image_size"])), glue.match_prepared
+            lambda f: glue.prepare(f["keypoints"], descriptors_of(f), tuple(f["image_size"])), glue.match_prepared
         )
     raise ValueError(f"unknown matcher {name!r}; choose one of {MATCHERS}")
 
@@ -145,7 +141,7 @@ def _nn(desc0: torch.Tensor, desc1: torch.Tensor, *, ratio: float | None) -> tup
 
 def _descriptors(feats: dict) -> torch.Tensor:
     """hloc's (D, N) descriptors as (N, D) float32."""
-    return torch.from_numpy(np.ascontiguousarray(feats["descriptors"].T, dtype=np.float32))
+    return torch.from_numpy(descriptors_of(feats))
 
 
 def _todo(pairs: list[tuple[str, str]], done: set[str]) -> list[tuple[str, str]]:
