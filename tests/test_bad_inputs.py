@@ -21,6 +21,7 @@ from PIL import Image
 from supergf.cli.main import main
 from supergf.io.h5 import H5Writer, list_entries
 from supergf.io.images import image_size, read_image
+from supergf.io.lock import OutputLock
 from supergf.io.text import FormatError, read_cameras, read_poses, write_pairs
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.mapping import build_map
@@ -369,3 +370,11 @@ def test_a_blank_image_gets_no_global_descriptor_from_a_sparse_head(images, tmp_
     assert status == 1 and "blank.png: no keypoints found" in err
     assert sorted(list_entries(out)) == ["0.png", "1.png", "2.png", "blank.png"]
     assert sorted(list_entries(global_out)) == ["0.png", "1.png", "2.png"]
+
+
+def test_a_second_map_into_the_same_folder_is_refused(tmp_path, rng, capsys):
+    scene = make_scene(rng)
+    paths = scene.write(tmp_path / "scene", db=list(scene.poses)[:3], queries=[], rng=rng)
+    with OutputLock(tmp_path / "model"):
+        _one_line_error(_map_argv(paths, tmp_path / "model"), capsys, "model is being written by another run")
+    assert not (tmp_path / "model").exists()

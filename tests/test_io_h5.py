@@ -11,6 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
+from supergf.io.lock import OutputLockError
 from supergf.io.h5 import CHECKSUM_ATTR, ArtifactError, H5Reader, H5Writer, list_entries, open_h5, read_entry
 
 
@@ -158,7 +159,7 @@ def test_a_second_live_writer_is_refused_with_the_owners_pid(tmp_path):
     owner = _writer_process(out, hold=True)
     try:
         assert owner.stdout.readline().strip() == "ready"
-        with pytest.raises(ArtifactError, match=rf"f\.h5 is being written by another run \(pid {owner.pid}"):
+        with pytest.raises(OutputLockError, match=rf"f\.h5 is being written by another run \(pid {owner.pid}"):
             H5Writer(out)
         assert (tmp_path / "f.h5.parts" / "000000.h5").exists()  # the refused writer touched nothing
     finally:
@@ -176,7 +177,7 @@ def test_a_second_live_writer_is_refused_with_the_owners_pid(tmp_path):
 def test_writers_in_one_process_exclude_each_other_until_closed(tmp_path):
     out = tmp_path / "f.h5"
     first = H5Writer(out)
-    with pytest.raises(ArtifactError, match="being written by another run"):
+    with pytest.raises(OutputLockError, match="being written by another run"):
         H5Writer(out)
     first.close()
     H5Writer(out).close()
@@ -189,7 +190,7 @@ def test_an_unwritable_output_is_one_clear_error(tmp_path):
     try:
         if os.access(locked, os.W_OK):
             pytest.skip("running as root: permissions are not enforced")
-        with pytest.raises(ArtifactError, match=r"ro/f\.h5: cannot write here .*writable output path"):
+        with pytest.raises(OutputLockError, match=r"ro/f\.h5: cannot write here .*writable output path"):
             H5Writer(locked / "f.h5")
     finally:
         locked.chmod(0o700)
@@ -197,7 +198,7 @@ def test_an_unwritable_output_is_one_clear_error(tmp_path):
 
 def test_an_output_under_a_regular_file_is_one_clear_error(tmp_path):
     (tmp_path / "notes").write_text("a file, not a folder")
-    with pytest.raises(ArtifactError, match=r"notes/f\.h5: cannot write here"):
+    with pytest.raises(OutputLockError, match=r"notes/f\.h5: cannot write here"):
         H5Writer(tmp_path / "notes" / "f.h5")
 
 

@@ -20,7 +20,6 @@ kernel releases the lock when its owner dies, so the lock file a killed run leav
 
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 import time
@@ -33,6 +32,7 @@ import h5py
 import numpy as np
 
 from supergf.errors import SupergfError
+from supergf.io.lock import OutputLock
 
 # One of these datasets marks an HDF5 group as an image entry.
 ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0", "dense")
@@ -199,54 +199,6 @@ def _write_groups(f: h5py.File, entries: Iterable[tuple[str, dict[str, np.ndarra
                 dataset.attrs[CHECKSUM_ATTR] = np.uint32(checksum)
 
 
-class _Lock:
-    """An exclusive flock on `<target>.lock`, the file holding the owner's pid."""
-
-    def __init__(self, target: Path):
-        self.target = target
-        self.path = target.with_name(target.name + ".lock")
-        self.file = None
-
-    def acquire(self) -> None:
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            while self.file is None:
-                self.file = self._try_once()
-        except OSError as err:
-            raise ArtifactError(f"{self.target}: cannot write here ({err.strerror}: {err.filename}); give a writable output path") from err
-
-    def _try_once(self):
-        handle = open(self.path, "a+")
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            owner = handle.read().strip() or "unknown"
-            handle.close()
-            raise ArtifactError(
-                f"{self.target} is being written by another run (pid {owner}, lock {self.path}); "
-                "wait for it to finish, or write to another file"
-            ) from None
-        try:
-            same = os.fstat(handle.fileno()).st_ino == os.stat(self.path).st_ino
-        except FileNotFoundError:
-            same = False
-        if not same:  # the previous owner removed the file between our open and our lock: start over
-            handle.close()
-            return None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        return handle
-
-    def release(self) -> None:
-        if self.file is not None:
-            self.path.unlink(missing_ok=True)  # while still locked, so it is never another owner's file
-            self.file.close()
-            self.file = None
-
-
 class H5Writer:
     """Adds entries to an hloc HDF5 file; resumable and safe to kill (see the module docstring)."""
 
@@ -261,7 +213,7 @@ class H5Writer:
         self.flush_seconds = flush_seconds
         self._buffer: list[tuple[str, dict[str, np.ndarray]]] = []
         self._last_flush = time.monotonic()
-        self._lock = _Lock(self.path)
+        self._lock = OutputLock(self.path)
         self._lock.acquire()
         try:
             self._clean_leftovers()

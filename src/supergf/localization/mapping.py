@@ -14,6 +14,7 @@ import numpy as np
 
 from supergf.geometry import fundamental_from_poses, sampson_error
 from supergf.io.h5 import H5Reader
+from supergf.io.lock import OutputLock
 from supergf.io.text import Camera, read_cameras, read_pairs, read_poses, write_pairs
 from supergf.localization import colmap
 from supergf.localization.inputs import (
@@ -51,43 +52,44 @@ def build_map(
     image_dir:     the database images, only to colour the 3D points.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    cameras = read_cameras(cameras_path)
-    poses = read_poses(db_poses_path) if db_poses_path is not None else None
-    names = list(poses) if poses is not None else list(cameras)
-    require_cameras(cameras, names, cameras_path)
-    pairs = _database_pairs(read_pairs(pairs_path), set(names), pairs_path)
-    with H5Reader(features_path) as features, H5Reader(matches_path) as matches:
-        keypoints = {name: keypoints_of(features, name) for name in names}
-        cameras = {name: camera_for_features(cameras[name], features, name) for name in names}
-        pair_to_matches = {(a, b): pair_matches(matches, a, b) for a, b in pairs}
-    if poses is not None:
-        pair_to_matches = {
-            pair: _epipolar_inliers(m, pair, keypoints=keypoints, cameras=cameras, poses=poses, max_error_px=max_epipolar_error_px)
-            for pair, m in pair_to_matches.items()
-        }
-    reconstruction = colmap.build_reconstruction(cameras=cameras, keypoints=keypoints, poses=poses)
-    database_path = colmap.write_database(
-        out_dir / DATABASE_NAME,
-        reconstruction=reconstruction,
-        keypoints=keypoints,
-        matches=pair_to_matches,
-        verified=poses is not None,
-    )
-    image_dir = Path(image_dir) if image_dir is not None else None
-    if poses is not None:
-        model = colmap.triangulate_known_poses(
-            reconstruction, database_path=database_path, output_dir=out_dir, image_dir=image_dir, random_seed=random_seed
+    with OutputLock(out_dir):  # two maps into one folder would overwrite each other's database
+        out_dir.mkdir(parents=True, exist_ok=True)
+        cameras = read_cameras(cameras_path)
+        poses = read_poses(db_poses_path) if db_poses_path is not None else None
+        names = list(poses) if poses is not None else list(cameras)
+        require_cameras(cameras, names, cameras_path)
+        pairs = _database_pairs(read_pairs(pairs_path), set(names), pairs_path)
+        with H5Reader(features_path) as features, H5Reader(matches_path) as matches:
+            keypoints = {name: keypoints_of(features, name) for name in names}
+            cameras = {name: camera_for_features(cameras[name], features, name) for name in names}
+            pair_to_matches = {(a, b): pair_matches(matches, a, b) for a, b in pairs}
+        if poses is not None:
+            pair_to_matches = {
+                pair: _epipolar_inliers(m, pair, keypoints=keypoints, cameras=cameras, poses=poses, max_error_px=max_epipolar_error_px)
+                for pair, m in pair_to_matches.items()
+            }
+        reconstruction = colmap.build_reconstruction(cameras=cameras, keypoints=keypoints, poses=poses)
+        database_path = colmap.write_database(
+            out_dir / DATABASE_NAME,
+            reconstruction=reconstruction,
+            keypoints=keypoints,
+            matches=pair_to_matches,
+            verified=poses is not None,
         )
-    else:
-        model = _incremental(database_path, pairs, out_dir=out_dir, image_dir=image_dir, random_seed=random_seed)
-    log.info("map: %d images, %d 3D points -> %s", model.num_reg_images(), model.num_points3D(), out_dir)
-    if model.num_points3D() == 0:
-        raise LocalizationError(
-            f"{out_dir}: the map of {model.num_reg_images()} images has no 3D points, so no query can be localized; "
-            f"the {len(pairs)} pairs of {matches_path} gave none that triangulate: give more, overlapping database images"
-        )
-    return out_dir
+        image_dir = Path(image_dir) if image_dir is not None else None
+        if poses is not None:
+            model = colmap.triangulate_known_poses(
+                reconstruction, database_path=database_path, output_dir=out_dir, image_dir=image_dir, random_seed=random_seed
+            )
+        else:
+            model = _incremental(database_path, pairs, out_dir=out_dir, image_dir=image_dir, random_seed=random_seed)
+        log.info("map: %d images, %d 3D points -> %s", model.num_reg_images(), model.num_points3D(), out_dir)
+        if model.num_points3D() == 0:
+            raise LocalizationError(
+                f"{out_dir}: the map of {model.num_reg_images()} images has no 3D points, so no query can be localized; "
+                f"the {len(pairs)} pairs of {matches_path} gave none that triangulate: give more, overlapping database images"
+            )
+        return out_dir
 
 
 def _database_pairs(pairs: list[tuple[str, str]], names: set[str], pairs_path) -> list[tuple[str, str]]:
