@@ -378,3 +378,14 @@ def test_a_second_map_into_the_same_folder_is_refused(tmp_path, rng, capsys):
     with OutputLock(tmp_path / "model"):
         _one_line_error(_map_argv(paths, tmp_path / "model"), capsys, "model is being written by another run")
     assert not (tmp_path / "model").exists()
+
+
+def test_retrieve_refuses_an_empty_query_list(tmp_path, capsys):
+    with H5Writer(tmp_path / "g.h5") as writer:
+        writer.add("a.jpg", {"global_descriptor": np.ones(8, np.float32)})
+        writer.add("b.jpg", {"global_descriptor": np.full(8, 2.0, np.float32)})
+    (tmp_path / "list.txt").write_text("# nothing here\n")
+    _one_line_error(["retrieve", "--query", str(tmp_path / "g.h5"), "--db", str(tmp_path / "g.h5"),
+                     "--query-list", str(tmp_path / "list.txt"), "--out", str(tmp_path / "pairs.txt")], capsys,
+                    "list.txt: names no images")
+    assert not (tmp_path / "pairs.txt").exists()

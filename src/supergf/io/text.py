@@ -170,10 +170,11 @@ def _check_names(path, names) -> None:
 
 
 def _write(path: str | os.PathLike, lines: list[str]) -> Path:
-    """Write atomically: a temporary file renamed over the target."""
+    """Write atomically: a temporary file (one per process, so concurrent runs never share one)
+    renamed over the target."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text("".join(line + "\n" for line in lines))
     os.replace(tmp, path)
     return path
