@@ -389,3 +389,17 @@ def test_retrieve_refuses_an_empty_query_list(tmp_path, capsys):
                      "--query-list", str(tmp_path / "list.txt"), "--out", str(tmp_path / "pairs.txt")], capsys,
                     "list.txt: names no images")
     assert not (tmp_path / "pairs.txt").exists()
+
+
+@pytest.mark.parametrize("option", ["--top-k", "--chunk-size"])
+def test_retrieve_refuses_counts_below_one(tmp_path, capsys, option):
+    with H5Writer(tmp_path / "g.h5") as writer:
+        writer.add("a.jpg", {"global_descriptor": np.ones(8, np.float32)})
+    _one_line_error(["retrieve", "--query", str(tmp_path / "g.h5"), "--db", str(tmp_path / "g.h5"), option, "0",
+                     "--out", str(tmp_path / "pairs.txt")], capsys, "must be at least 1")
+
+
+def test_localize_without_a_model_is_one_line(tmp_path, capsys):
+    _one_line_error(["localize", "--model", str(tmp_path / "nowhere"), "--queries", "q.txt", "--features", "f.h5",
+                     "--pairs", "p.txt", "--matches", "m.h5", "--out", str(tmp_path / "poses.txt")], capsys,
+                    "nowhere: no COLMAP model", "supergf map")

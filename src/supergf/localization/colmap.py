@@ -14,7 +14,12 @@ from typing import Iterator
 import numpy as np
 import pycolmap
 
+from supergf.errors import SupergfError
 from supergf.io.text import Camera
+
+
+class ModelNotFoundError(SupergfError, FileNotFoundError):
+    pass
 
 
 @contextmanager
@@ -261,7 +266,7 @@ def load_model(model_dir: Path) -> ReferenceModel:
     """Read a COLMAP model (binary or text) written by `supergf map`, hloc or COLMAP."""
     model_dir = Path(model_dir)
     if not any((model_dir / f"images{ext}").is_file() for ext in (".bin", ".txt")):
-        raise FileNotFoundError(f"{model_dir}: no COLMAP model (images.bin/.txt); build one with `supergf map`")
+        raise ModelNotFoundError(f"{model_dir}: no COLMAP model (images.bin/.txt); build one with `supergf map`")
     reconstruction = pycolmap.Reconstruction(model_dir)
     point_ids = np.fromiter(reconstruction.points3D.keys(), dtype=np.int64, count=reconstruction.num_points3D())
     points3D = np.array([reconstruction.points3D[int(i)].xyz for i in point_ids], dtype=np.float64).reshape(-1, 3)

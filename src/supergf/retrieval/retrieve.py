@@ -44,8 +44,8 @@ def retrieve(
     index: "flat" (exact), "hnsw" or "ivf" (approximate, for large databases).
     When query_path and db_path are the same file, an image is never paired with itself.
     """
-    if top_k < 1:
-        raise RetrievalError(f"--top-k must be at least 1, got {top_k}")
+    if top_k < 1 or chunk_size < 1:
+        raise RetrievalError(f"--top-k and --chunk-size must be at least 1, got {top_k} and {chunk_size}")
     with H5Reader(query_path) as queries, H5Reader(db_path) as database:
         query_names = _names(queries, query_list)
         db_names = _names(database, db_list)
