@@ -19,6 +19,7 @@ from _localization_scene import make_scene
 from PIL import Image
 
 from supergf.cli.main import main
+from supergf.errors import SupergfError
 from supergf.io.h5 import H5Writer, list_entries
 from supergf.io.images import image_size, read_image
 from supergf.io.lock import OutputLock
@@ -218,6 +219,7 @@ def slow(*args, **kwargs):
 
 match.nn_match = slow
 from supergf.cli.main import main
+from supergf.errors import SupergfError
 sys.exit(main(sys.argv[1:]))
 """
 
@@ -403,3 +405,19 @@ def test_localize_without_a_model_is_one_line(tmp_path, capsys):
     _one_line_error(["localize", "--model", str(tmp_path / "nowhere"), "--queries", "q.txt", "--features", "f.h5",
                      "--pairs", "p.txt", "--matches", "m.h5", "--out", str(tmp_path / "poses.txt")], capsys,
                     "nowhere: no COLMAP model", "supergf map")
+
+
+def test_a_failed_extract_releases_its_output_while_its_error_is_still_held(images, tmp_path, monkeypatch):
+    import supergf.features.extract as extract
+
+    def no_weights(*args, **kwargs):
+        raise SupergfError("no weights for this frontend")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(extract, "get_frontend", no_weights)
+        with pytest.raises(SupergfError, match="no weights") as failure:
+            extract.extract_features(images, tmp_path / "f.h5", frontend="sift", progress=False)
+    # `failure` keeps the failed call's frames (and any writer in them) alive: the lock must be gone anyway
+    assert failure.value is not None
+    extract.extract_features(images, tmp_path / "f.h5", frontend="sift", progress=False)
+    assert len(list_entries(tmp_path / "f.h5")) == 3

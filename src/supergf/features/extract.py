@@ -104,8 +104,8 @@ def extract_features(
             raise
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
     failed: dict[str, str] = {}
-    extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
     with local_writer, (global_writer or nullcontext()):
+        extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
         batches = _batches(_load_all(images_dir, todo, resize_max, failed), batch_size)
         with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
