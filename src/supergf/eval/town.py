@@ -25,13 +25,11 @@ from supergf.eval.localization import evaluate_poses
 from supergf.eval.vpr import KS, ranked_indices, recall_at_k
 from supergf.features.extract import extract_features
 from supergf.io.h5 import ProducerMismatchError
-from supergf.io.text import read_pairs, read_poses, write_cameras, write_pairs
-from supergf.localization.localize import localize
-from supergf.localization.mapping import build_map
-from supergf.localization.pipeline import covisible_pairs
+from supergf.io.text import read_pairs, read_poses, write_cameras
+from supergf.localization.pipeline import localize_retrieved, map_from_poses, two_stage
 from supergf.matching.match import match_features
 from supergf.models.registry import get_preset
-from supergf.localization.rerank import rerank
+from supergf.retrieval.pairs import covisible_pairs
 from supergf.retrieval.retrieve import retrieve
 
 log = logging.getLogger(__name__)
@@ -147,17 +145,14 @@ def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, m
     pairs = retrieve(own / "global.h5", own / "global.h5", own / "pairs-retrieved.txt",
                      top_k=depth, query_list=lists.queries, db_list=lists.db)
     matches = local / f"matches-{method.matcher}.h5"
-    head = _first_per_query(pairs, rerank_top, own / "pairs-rerank-input.txt")
-    _match_replacing_stale(head, features, matches, method.matcher, progress)
-    reranked = rerank(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top, progress=progress)
+    reranked = two_stage(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top, matcher=method.matcher,
+                         match=match_replacing_stale, progress=progress)
     result = MethodResult(method.name, work_dir=str(own))
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
     model = _reference_map(dataset, town, local, features, method.matcher, map_neighbours, progress)
-    loc_pairs = _first_per_query(pairs, top_k, own / "pairs-localize.txt")
-    _match_replacing_stale(loc_pairs, features, matches, method.matcher, progress)
-    poses = localize(model_dir=model, queries_path=_query_cameras(dataset, own), features_path=features,
-                     pairs_path=loc_pairs, matches_path=matches, out_path=own / "poses.txt")
+    poses = localize_retrieved(model, _query_cameras(dataset, own), features, pairs, matches, own / "poses.txt",
+                               top_k=top_k, matcher=method.matcher, match=match_replacing_stale, progress=progress)
     result.localization = _pose_recall_by_condition(dataset, poses)
     return result
 
@@ -182,19 +177,9 @@ def replacing_stale_artifacts(make, derived: dict[Path, Path]):
     return make()
 
 
-def _match_replacing_stale(pairs: Path, features: Path, matches: Path, matcher: str, progress: bool) -> Path:
-    return replacing_stale_artifacts(
-        lambda: match_features(pairs, features, matches, matcher=matcher, progress=progress), {matches: matches}
-    )
-
-
-def _first_per_query(pairs_path: Path, count: int, out_path: Path) -> Path:
-    kept, seen = [], {}
-    for query, db in read_pairs(pairs_path):
-        seen[query] = seen.get(query, 0) + 1
-        if seen[query] <= count:
-            kept.append((query, db))
-    return write_pairs(out_path, kept)
+def match_replacing_stale(pairs: Path, features: Path, matches: Path, **options) -> Path:
+    """`match_features`, recomputing a matches file made from other features (the pipeline layer's `match`)."""
+    return replacing_stale_artifacts(lambda: match_features(pairs, features, matches, **options), {matches: matches})
 
 
 def _reference_map(dataset, town, local_dir, features, matcher, neighbours, progress) -> Path:
@@ -203,12 +188,9 @@ def _reference_map(dataset, town, local_dir, features, matcher, neighbours, prog
     db_pairs = local_dir / "pairs-db.txt"
     if (model_dir / "points3D.bin").exists() and db_pairs.exists() and read_pairs(db_pairs) == pairs:
         return model_dir  # points3D.bin is written last: a complete model of these pairs
-    write_pairs(db_pairs, pairs)
-    db_matches = local_dir / f"matches-db-{matcher}.h5"
-    _match_replacing_stale(db_pairs, features, db_matches, matcher, progress)
-    return build_map(features_path=features, pairs_path=db_pairs, matches_path=db_matches,
-                     cameras_path=town / "db_with_intrinsics.txt", db_poses_path=town / "db_poses.txt",
-                     out_dir=model_dir)
+    return map_from_poses(features, town / "db_poses.txt", town / "db_with_intrinsics.txt", pairs_path=db_pairs,
+                          matches_path=local_dir / f"matches-db-{matcher}.h5", model_dir=model_dir, matcher=matcher,
+                          neighbours=neighbours, match=match_replacing_stale, progress=progress)
 
 
 def _query_cameras(dataset, method_dir: Path) -> Path:

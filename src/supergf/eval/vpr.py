@@ -118,7 +118,7 @@ def evaluate_vpr(
     Writes into out_dir: features.h5, global.h5, pairs.txt (and matches.h5, reranked.txt),
     recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
     global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
-    resize_max: longer image side for the frontend (default: the preset's, 640 as in the paper).
+    resize_max: longer image side for the frontend (default: the preset's resolution).
     """
     from supergf.features.extract import extract_features
     from supergf.models.registry import get_preset
@@ -160,7 +160,12 @@ def evaluate_vpr(
     pairs = read_pairs(pairs_path)
     results = {"single-pass": recall_at_k(ranked_indices(pairs, query_names, db_names, depth), positives, ks)}
     if rerank_top:
-        reranked, seconds["match"], seconds["rerank"] = _two_stage(pairs, out_dir, features, rerank_top, matcher)
+        from supergf.localization.pipeline import two_stage
+
+        start = time.perf_counter()
+        reranked = read_pairs(two_stage(pairs_path, features, out_dir / f"matches-{matcher}.h5",
+                                        out_dir / f"reranked-{matcher}.txt", top=rerank_top, matcher=matcher))
+        seconds["match+rerank"] = time.perf_counter() - start
         results["two-stage"] = recall_at_k(ranked_indices(reranked, query_names, db_names, depth), positives, ks)
     info = {
         "preset": global_preset,
@@ -171,29 +176,6 @@ def evaluate_vpr(
         "seconds": seconds,
     }
     return _write_results(out_dir, results, dataset=dataset, positives=positives, info=info)
-
-
-def _two_stage(
-    pairs: list[tuple[str, str]], out_dir: Path, features: Path, top: int, matcher: str
-) -> tuple[list[tuple[str, str]], float, float]:
-    """Match each query's first `top` candidates and re-rank them; returns the pairs and the two timings."""
-    from supergf.io.text import write_pairs
-    from supergf.matching.match import match_features
-    from supergf.localization.rerank import rerank
-
-    rank_in_query: dict[str, int] = {}
-    head = []
-    for query, candidate in pairs:
-        rank_in_query[query] = rank_in_query.get(query, 0) + 1
-        if rank_in_query[query] <= top:
-            head.append((query, candidate))
-    head_path = write_pairs(out_dir / f"pairs-top{top}.txt", head)
-    start = time.perf_counter()
-    matches = match_features(head_path, features, out_dir / f"matches-{matcher}.h5", matcher=matcher)
-    match_seconds = time.perf_counter() - start
-    start = time.perf_counter()
-    reranked = rerank(out_dir / "pairs.txt", features, matches, out_dir / f"reranked-{matcher}.txt", top=top)
-    return read_pairs(reranked), match_seconds, time.perf_counter() - start
 
 
 def format_table(results: dict[str, dict[int, float]]) -> str:

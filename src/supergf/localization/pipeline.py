@@ -1,10 +1,15 @@
-"""The whole job in one call: a mapped area (database images with known poses) and new photos ->
-the photos' 6-DoF poses.
+"""The pipeline layer: the stage functions composed, once, into the steps every orchestrator
+runs (`run_pipeline` here, `eval.town`, `eval.vpr`):
 
-Stages, each writing its artifact under `out_dir` (a rerun resumes the extract and match stages):
-extract database and queries (local features, and global descriptors with a global preset) ->
-database pairs from the known poses -> match -> triangulate the map -> query-database pairs
-(global retrieval, or exhaustive) -> match -> localize -> `out_dir/poses.txt`.
+- `map_from_poses`: database pairs from the known poses -> match -> triangulate the map;
+- `two_stage`: match each query's first retrieved candidates -> re-rank them by homography inliers;
+- `localize_retrieved`: match each query's first retrieved candidates -> PnP against the map.
+
+`run_pipeline` is the whole job in one call: a mapped area (database images with known poses) and
+new photos -> the photos' 6-DoF poses. Stages, each writing its artifact under `out_dir` (a rerun
+resumes the extract and match stages): extract database and queries (local features, and global
+descriptors with a global preset) -> `map_from_poses` -> query-database pairs (global retrieval,
+or exhaustive) -> `localize_retrieved` -> `out_dir/poses.txt`.
 """
 
 from __future__ import annotations
@@ -15,17 +20,89 @@ from pathlib import Path
 
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
-from supergf.io.text import read_cameras, read_poses, write_cameras, write_pairs
+from supergf.io.text import read_cameras, read_pairs, read_poses, write_cameras, write_pairs
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import append_results, guess_camera, localize, unreadable_query
 from supergf.localization.mapping import build_map
-from supergf.retrieval.pairs import covisible_pairs, exhaustive_pairs
+from supergf.localization.rerank import rerank
+from supergf.matching.match import match_features
+from supergf.retrieval.pairs import covisible_pairs, exhaustive_pairs, top_pairs_per_query
 
 log = logging.getLogger(__name__)
 
 RETRIEVAL_MODES = ("global", "exhaustive")
 # Exhaustive query-database matching costs queries x database pairs; beyond this it is a mistake.
 MAX_EXHAUSTIVE_PAIRS = 5000
+
+
+def map_from_poses(
+    features_path: str | os.PathLike,
+    db_poses_path: str | os.PathLike,
+    cameras_path: str | os.PathLike,
+    *,
+    pairs_path: str | os.PathLike,
+    matches_path: str | os.PathLike,
+    model_dir: str | os.PathLike,
+    matcher: str,
+    neighbours: int = 10,
+    image_dir: str | os.PathLike | None = None,
+    match=match_features,
+    progress: bool = False,
+) -> Path:
+    """The reference map of the database images of `db_poses_path`: pairs from the poses
+    (`covisible_pairs`) to `pairs_path`, matched into `matches_path` by `match` (a
+    `match_features`-like callable), triangulated into `model_dir`, which is returned."""
+    pairs = write_pairs(pairs_path, covisible_pairs(read_poses(db_poses_path), num_neighbours=neighbours))
+    matches = match(pairs, features_path, matches_path, matcher=matcher, features_db_path=None, progress=progress)
+    return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
+                     db_poses_path=db_poses_path, out_dir=model_dir, image_dir=image_dir)
+
+
+def two_stage(
+    pairs_path: str | os.PathLike,
+    features_path: str | os.PathLike,
+    matches_path: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    top: int,
+    matcher: str,
+    match=match_features,
+    progress: bool = False,
+) -> Path:
+    """The paper's two-stage retrieval: each query's first `top` pairs of `pairs_path` (written to
+    `<out_path stem>-top<top>.txt`) matched into `matches_path` by `match`, then every query's list
+    re-ranked by homography inliers into `out_path`."""
+    out_path = Path(out_path)
+    head = write_pairs(out_path.with_name(f"{out_path.stem}-top{top}.txt"), top_pairs_per_query(read_pairs(pairs_path), top))
+    matches = match(head, features_path, matches_path, matcher=matcher, features_db_path=None, progress=progress)
+    return rerank(pairs_path, features_path, matches, out_path, top=top, progress=progress)
+
+
+def localize_retrieved(
+    model_dir: str | os.PathLike,
+    queries_path: str | os.PathLike,
+    features_path: str | os.PathLike,
+    pairs_path: str | os.PathLike,
+    matches_path: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    matcher: str,
+    top_k: int | None = None,
+    features_db_path: str | os.PathLike | None = None,
+    estimate_focal: bool = False,
+    match=match_features,
+    progress: bool = False,
+) -> Path:
+    """The pairs of `pairs_path` (with `top_k`: each query's first `top_k`, written to
+    `pairs-localize.txt` beside `out_path`) matched into `matches_path` by `match`, then localized
+    against the map; returns the poses file `out_path`."""
+    head = Path(pairs_path)
+    if top_k is not None:
+        head = write_pairs(Path(out_path).with_name("pairs-localize.txt"), top_pairs_per_query(read_pairs(pairs_path), top_k))
+    matches = match(head, features_path, matches_path, matcher=matcher, features_db_path=features_db_path,
+                    progress=progress)
+    return localize(model_dir=model_dir, queries_path=queries_path, features_path=features_path, pairs_path=head,
+                    matches_path=matches, out_path=out_path, estimate_focal=estimate_focal)
 
 
 def run_pipeline(
@@ -60,7 +137,6 @@ def run_pipeline(
                         when a global preset is given, else "exhaustive".
     """
     from supergf.features.extract import extract_features
-    from supergf.matching.match import match_features
 
     retrieval = retrieval or ("global" if global_preset else "exhaustive")
     _check_retrieval(retrieval, global_preset)
@@ -88,31 +164,16 @@ def run_pipeline(
     _report_failed(db_extract.failed, db_dir, fatal=True)
     _report_failed(query_extract.failed, queries_dir, fatal=False)
 
-    db_pairs = write_pairs(out / "pairs-db.txt", covisible_pairs(poses, num_neighbours=map_neighbours))
-    match_features(db_pairs, out / "features-db.h5", out / "matches-db.h5", matcher=matcher, progress=progress)
-    model_dir = build_map(
-        features_path=out / "features-db.h5",
-        pairs_path=db_pairs,
-        matches_path=out / "matches-db.h5",
-        cameras_path=cameras_path,
-        db_poses_path=db_poses_path,
-        out_dir=out / "model",
-        image_dir=db_dir,
-    )
+    model_dir = map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, pairs_path=out / "pairs-db.txt",
+                               matches_path=out / "matches-db.h5", model_dir=out / "model", matcher=matcher,
+                               neighbours=map_neighbours, image_dir=db_dir, progress=progress)
     query_names = [n for n in query_names if n not in query_extract.failed]
     query_pairs = _query_pairs(retrieval, out, query_names, db_names, top_k)
-    match_features(query_pairs, out / "features-query.h5", out / "matches-query.h5", matcher=matcher,
-                   features_db_path=out / "features-db.h5", progress=progress)
     queries_path, estimate_focal = _query_cameras(query_cameras_path, out, query_names)
-    poses_path = localize(
-        model_dir=model_dir,
-        queries_path=queries_path,
-        features_path=out / "features-query.h5",
-        pairs_path=query_pairs,
-        matches_path=out / "matches-query.h5",
-        out_path=out / "poses.txt",
-        estimate_focal=estimate_focal,
-    )
+    poses_path = localize_retrieved(model_dir, queries_path, out / "features-query.h5", query_pairs,
+                                    out / "matches-query.h5", out / "poses.txt", matcher=matcher,
+                                    features_db_path=out / "features-db.h5", estimate_focal=estimate_focal,
+                                    progress=progress)
     return append_results([unreadable_query(n, r) for n, r in query_extract.failed.items()], poses_path)
 
 

@@ -57,6 +57,16 @@ def exhaustive_pairs(names: list[str], db_names: list[str] | None = None) -> lis
     return [(q, d) for q in names for d in db_names]
 
 
+def top_pairs_per_query(pairs: list[tuple[str, str]], count: int) -> list[tuple[str, str]]:
+    """The first `count` pairs of each query (the first name), in file order."""
+    kept, seen = [], {}
+    for query, db in pairs:
+        seen[query] = seen.get(query, 0) + 1
+        if seen[query] <= count:
+            kept.append((query, db))
+    return kept
+
+
 def pairs_from_poses(
     poses_path: str | os.PathLike, out_path: str | os.PathLike, *, num_neighbours: int = 10,
     max_angle_deg: float = 60.0,
