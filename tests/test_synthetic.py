@@ -361,3 +361,9 @@ def test_the_cli_offers_every_town_preset():
     from supergf.cli.synth import PRESET_NAMES
 
     assert PRESET_NAMES == tuple(PRESETS)
+
+
+def test_synth_offers_every_town_preset():
+    from supergf.cli.synth import PRESET_NAMES
+
+    assert set(PRESET_NAMES) == set(PRESETS)
