@@ -5,9 +5,10 @@ traceback, a NaN written, or an empty file presented as a result."""
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import signal
 import subprocess
-import re
 import sys
 import time
 from pathlib import Path
@@ -24,6 +25,7 @@ from supergf.io.h5 import H5Writer, list_entries
 from supergf.io.images import image_size, read_image
 from supergf.io.lock import OutputLock
 from supergf.io.text import FormatError, read_cameras, read_poses, write_pairs
+from supergf.localization.colmap import ModelError, load_model
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.mapping import build_map
 
@@ -421,3 +423,29 @@ def test_a_failed_extract_releases_its_output_while_its_error_is_still_held(imag
     assert failure.value is not None
     extract.extract_features(images, tmp_path / "f.h5", frontend="sift", progress=False)
     assert len(list_entries(tmp_path / "f.h5")) == 3
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory) -> Path:
+    rng = np.random.default_rng(0)
+    root = tmp_path_factory.mktemp("model")
+    scene = make_scene(rng)
+    paths = scene.write(root / "scene", db=list(scene.poses), queries=[], rng=rng)
+    return build_map(features_path=paths["features"], pairs_path=paths["db_pairs"], matches_path=paths["matches"],
+                     cameras_path=paths["cameras"], out_dir=root / "model", db_poses_path=paths["db_poses"])
+
+
+@pytest.mark.parametrize("file, damage", [
+    ("points3D.bin", "truncate"), ("images.bin", "truncate"), ("cameras.bin", "truncate"), ("cameras.bin", "ones"),
+])
+def test_a_damaged_model_is_one_line(model_dir, tmp_path, capsys, file, damage):
+    damaged = tmp_path / "model"
+    shutil.copytree(model_dir, damaged)
+    data = (damaged / file).read_bytes()
+    half = len(data) // 2
+    (damaged / file).write_bytes(data[:half] if damage == "truncate" else data[:half] + b"\xff" * (len(data) - half))
+    with pytest.raises(ModelError, match=r"model: damaged COLMAP model .*rerun `supergf map`"):
+        load_model(damaged)
+    _one_line_error(["localize", "--model", str(damaged), "--queries", "q.txt", "--features", "f.h5",
+                     "--pairs", "p.txt", "--matches", "m.h5", "--out", str(tmp_path / "poses.txt")], capsys,
+                    "damaged COLMAP model")

@@ -56,6 +56,10 @@ class Camera:
     height: int
     params: np.ndarray
 
+    def focal_lengths(self) -> np.ndarray:
+        """(f,) or (fx, fy), as the model has one focal length or two."""
+        return self.params[:1] if self.model in SINGLE_FOCAL else self.params[:2]
+
     def K(self) -> np.ndarray:
         """Pinhole intrinsics (distortion, if any, ignored)."""
         p = self.params
@@ -126,11 +130,11 @@ def read_cameras(path: str | os.PathLike) -> dict[str, Camera]:
         params = _numbers(path, number, fields[4:], "camera parameters")
         if len(params) != CAMERA_MODELS[model]:
             raise FormatError(f"{path}:{number}: {model} takes {CAMERA_MODELS[model]} parameters, got {len(params)}")
-        focals = params[:1] if model in SINGLE_FOCAL else params[:2]
-        if (focals <= 0).any():
+        camera = Camera(model, width, height, params)
+        if (camera.focal_lengths() <= 0).any():
             raise FormatError(f"{path}:{number}: focal length must be positive, got {' '.join(fields[4:6])}")
         _once(path, number, fields[0], lines)
-        cameras[fields[0]] = Camera(model, width, height, params)
+        cameras[fields[0]] = camera
     return cameras
 
 

@@ -22,6 +22,10 @@ class ModelNotFoundError(SupergfError, FileNotFoundError):
     pass
 
 
+class ModelError(SupergfError, ValueError):
+    pass
+
+
 @contextmanager
 def _quiet(min_level: int = 2) -> Iterator[None]:
     """COLMAP's glog output below `min_level` (2: errors) silenced for one call; the stages log for it."""
@@ -267,7 +271,12 @@ def load_model(model_dir: Path) -> ReferenceModel:
     model_dir = Path(model_dir)
     if not any((model_dir / f"images{ext}").is_file() for ext in (".bin", ".txt")):
         raise ModelNotFoundError(f"{model_dir}: no COLMAP model (images.bin/.txt); build one with `supergf map`")
-    reconstruction = pycolmap.Reconstruction(model_dir)
+    damaged = f"{model_dir}: damaged COLMAP model"
+    fix = "rerun `supergf map` into a new folder"
+    try:
+        reconstruction = pycolmap.Reconstruction(model_dir)
+    except (ValueError, IndexError, RuntimeError) as err:
+        raise ModelError(f"{damaged} ({' '.join(str(err).split())[:200]}); {fix}") from err
     point_ids = np.fromiter(reconstruction.points3D.keys(), dtype=np.int64, count=reconstruction.num_points3D())
     points3D = np.array([reconstruction.points3D[int(i)].xyz for i in point_ids], dtype=np.float64).reshape(-1, 3)
     # pycolmap exposes observations only as objects: one pass over the tracks gives flat arrays.
@@ -289,6 +298,9 @@ def load_model(model_dir: Path) -> ReferenceModel:
         first, last = np.searchsorted(observations[:, 0], [image_id, image_id + 1])
         index[observations[first:last, 1]] = observations[first:last, 2]
         point3D_index[image.name] = index
+    values = [points3D, *(c.params for c in cameras.values()), *(v for pose in poses.values() for v in pose)]
+    if not all(np.isfinite(v).all() for v in values) or any((c.focal_lengths() <= 0).any() for c in cameras.values()):
+        raise ModelError(f"{damaged} (NaN or inf in its points, poses or cameras, or a focal length <= 0); {fix}")
     return ReferenceModel(cameras=cameras, poses=poses, points3D=points3D, point3D_index=point3D_index)
 
 
