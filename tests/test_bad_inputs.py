@@ -191,6 +191,12 @@ def test_match_refuses_bad_settings_and_pairs(match_inputs, capsys, extra, pairs
     assert not (match_inputs / "m.h5").exists()
 
 
+def test_match_to_an_unwritable_out_is_one_line(match_inputs, capsys):
+    (match_inputs / "notes").write_text("a file, not a folder")
+    _one_line_error(_match_argv(match_inputs, "--out", str(match_inputs / "notes" / "m.h5")), capsys,
+                    "notes/m.h5: cannot write here")
+
+
 def test_lightglue_on_xfeat_features_and_a_wrong_checkpoint_are_one_line(match_inputs, capsys, weights_dir):
     line = _one_line_error(_match_argv(match_inputs, "--matcher", "lightglue"), capsys,
                            "f.h5, pair (a.jpg, b.jpg)", "takes 128-d descriptors", "got 64-d", "lighterglue for xfeat")
