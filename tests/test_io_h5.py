@@ -252,3 +252,22 @@ def test_nan_is_never_written_and_never_read(tmp_path):
         f.create_group("a.jpg").create_dataset("descriptors", data=bad["descriptors"])
     with H5Reader(foreign) as reader, pytest.raises(ArtifactError, match=r"hloc\.h5: a\.jpg/descriptors holds NaN"):
         reader.get("a.jpg", "descriptors")
+
+
+def test_resuming_into_a_damaged_file_is_one_clear_error(tmp_path):
+    out = tmp_path / "f.h5"
+    with H5Writer(out) as writer:
+        for i in range(4):
+            writer.add(f"im{i}.jpg", entry(i, n=100))
+    clean = out.read_bytes()
+    rng = np.random.default_rng(2)
+    seen = set()
+    for start in range(0, len(clean), len(clean) // 100):  # some offsets break the structure, others the data
+        data = bytearray(clean)
+        data[start : start + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+        out.write_bytes(bytes(data))
+        try:
+            H5Writer(out).close()
+        except ArtifactError as err:
+            seen.add(str(err).split(" (")[0].split(": ")[-1])
+    assert seen and all(message.startswith(("damaged HDF5 file", "not a readable HDF5 file")) for message in seen), seen

@@ -66,7 +66,7 @@ def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
 
 def list_entries(path: str | os.PathLike) -> list[str]:
     """Names of all image entries (groups with one of ENTRY_DATASETS), nested names joined by '/'."""
-    with open_h5(path) as f:
+    with open_h5(path) as f, _reading(Path(path)):
         return _entries(f)
 
 
@@ -242,7 +242,7 @@ class H5Writer:
         """Names in the target and the finished parts, each file opened once; refuses another producer's."""
         names: set[str] = set()
         for path in ([self.path] if self.path.exists() else []) + self._parts():
-            with open_h5(path) as f:
+            with open_h5(path) as f, _reading(path):
                 entries = _entries(f)
                 if entries:
                     self._refuse_other_producer(path, f.attrs.get(PRODUCER_ATTR, ""))
