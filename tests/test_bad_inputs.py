@@ -179,6 +179,19 @@ def test_match_of_overwritten_features_is_refused(match_inputs, capsys):
     assert not (match_inputs / "m.h5").exists()
 
 
+def test_match_of_features_with_three_64_kib_blocks_overwritten_is_refused(tmp_path, rng, capsys):
+    features = _features(tmp_path / "f.h5", rng, names=[f"{i}.jpg" for i in range(6)], n=2048)
+    write_pairs(tmp_path / "pairs.txt", [(f"{i}.jpg", f"{j}.jpg") for i in range(6) for j in range(i + 1, 6)])
+    size = features.stat().st_size
+    with open(features, "r+b") as f:
+        for quarter in (1, 2, 3):
+            f.seek(size * quarter // 4)
+            f.write(rng.integers(0, 256, 64 * 1024, dtype=np.uint8).tobytes())
+    assert features.stat().st_size == size
+    _one_line_error(_match_argv(tmp_path), capsys, "f.h5", "the file is corrupt")
+    assert not (tmp_path / "m.h5").exists()
+
+
 @pytest.mark.parametrize("extra, pairs, fragments", [
     (["--ratio", "1.5", "--matcher", "nn-ratio"], None, ["ratio must be in (0, 1], got 1.5"]),
     ([], "", ["pairs.txt: no pairs"]),
