@@ -54,6 +54,8 @@ class ProducerMismatchError(ArtifactError):
 
 def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
     """Open an artifact, with an error that names the file and the fix."""
+    if Path(path).is_dir():
+        raise ArtifactError(f"{path}: a folder, not an HDF5 file; give the path of a file")
     try:
         return h5py.File(path, mode)
     except FileNotFoundError as err:
