@@ -358,12 +358,28 @@ def test_map_refuses_non_finite_poses_and_cameras(tmp_path, rng, capsys, key, li
     assert not (tmp_path / "model" / "points3D.bin").exists()
 
 
+def test_a_two_image_database_gives_a_map(tmp_path, rng):
+    """Every track of a two-image map is seen twice: COLMAP's rule of ignoring such tracks left it empty."""
+    scene = make_scene(rng)
+    db = list(scene.poses)[:2]
+    paths = scene.write(tmp_path / "scene", db=db, queries=[], rng=rng)
+    model = load_model(build_map(features_path=paths["features"], pairs_path=paths["db_pairs"],
+                                 matches_path=paths["matches"], cameras_path=paths["cameras"],
+                                 out_dir=tmp_path / "model", db_poses_path=paths["db_poses"]))
+    index = model.point3D_index[db[0]]
+    observed = index >= 0
+    assert observed.mean() > 0.9
+    # points about 10 units away, seen 6 degrees apart: within 1% of their depth
+    assert np.median(np.linalg.norm(model.points3D[index[observed]] - scene.points[observed], axis=1)) < 0.1
+
+
 def test_a_map_without_3d_points_is_an_error(tmp_path, rng):
     scene = make_scene(rng)
-    paths = scene.write(tmp_path / "scene", db=list(scene.poses)[:2], queries=[], outlier_fraction=1.0, rng=rng)
+    paths = scene.write(tmp_path / "scene", db=list(scene.poses)[:3], queries=[], rng=rng)
     with pytest.raises(LocalizationError, match="has no 3D points, so no query can be localized"):
         build_map(features_path=paths["features"], pairs_path=paths["db_pairs"], matches_path=paths["matches"],
-                  cameras_path=paths["cameras"], out_dir=tmp_path / "model", db_poses_path=paths["db_poses"])
+                  cameras_path=paths["cameras"], out_dir=tmp_path / "model", db_poses_path=paths["db_poses"],
+                  max_epipolar_error_px=0.0)  # every match dropped
 
 
 # --- the command line's error funnel -----------------------------------------------------------------

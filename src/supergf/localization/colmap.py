@@ -177,8 +177,10 @@ def write_database(
     return path
 
 
-def _pipeline_options(*, image_dir: Path | None, random_seed: int, num_threads: int) -> pycolmap.IncrementalPipelineOptions:
+def _pipeline_options(*, image_dir: Path | None, random_seed: int, num_threads: int,
+                      two_view_tracks: bool = False) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
+    options.triangulation.ignore_two_view_tracks = not two_view_tracks
     options.extract_colors = image_dir is not None
     options.random_seed = int(random_seed)
     options.num_threads = int(num_threads)
@@ -199,6 +201,8 @@ def triangulate_known_poses(
     pycolmap's point triangulator keeps the poses and intrinsics fixed, triangulates, merges and
     completes tracks, and bundle-adjusts the points only. The model is written to output_dir.
     image_dir: the images, only to colour the points (None: grey points).
+    Tracks seen by two images only are ignored (COLMAP's default), except in a model of two
+    images, where every track is one and ignoring them would leave no point.
     """
     Path(output_dir).mkdir(parents=True, exist_ok=True)
     with _quiet():
@@ -208,7 +212,8 @@ def triangulate_known_poses(
             image_dir or output_dir,  # must exist even when colours are not extracted
             output_dir,
             clear_points=True,
-            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
+            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
+                                      two_view_tracks=reconstruction.num_reg_images() == 2),
             refine_intrinsics=False,
         )
 
