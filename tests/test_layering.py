@@ -1,5 +1,6 @@
-"""Layering of src/supergf: subpackages import each other without cycles, and pycolmap is imported
-by localization/colmap.py alone."""
+"""Layering of src/supergf: subpackages import each other without cycles, the global heads
+(models/) do not import the frontends (features/), and pycolmap is imported by
+localization/colmap.py alone."""
 
 from __future__ import annotations
 
@@ -9,8 +10,6 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "supergf"
 IMPORT = re.compile(r"^\s*(?:from|import) supergf\.([a-z_]+)", re.M)
-# the extract stage (features/extract.py) loads a global head while the heads read LocalFeatures
-KNOWN_CYCLES = {frozenset({"features", "models"})}
 
 
 def subpackage_imports() -> dict[str, set[str]]:
@@ -27,7 +26,11 @@ def test_no_import_cycles_between_subpackages():
     edges = subpackage_imports()
     assert {"cli", "localization", "retrieval", "training"} <= set(edges)
     cycles = {frozenset({a, b}) for a, targets in edges.items() for b in targets if a in edges.get(b, set())}
-    assert cycles <= KNOWN_CYCLES, sorted(tuple(sorted(c)) for c in cycles - KNOWN_CYCLES)
+    assert not cycles, sorted(tuple(sorted(c)) for c in cycles)
+
+
+def test_heads_read_local_features_without_importing_the_frontends():
+    assert "features" not in subpackage_imports()["models"]
 
 
 def test_only_the_colmap_adapter_imports_pycolmap():

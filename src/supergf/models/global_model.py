@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from supergf.errors import SupergfError
-from supergf.features.base import LocalFeatures
+from supergf.local_features import LocalFeatures
 from supergf.models.base import GlobalHead, ModelFileError, config_of, head_class, read_header
 from supergf.models.inputs import SparseBatch
 from supergf.models.registry import Preset, get_preset

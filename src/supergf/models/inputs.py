@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from supergf.features.base import LocalFeatures
+from supergf.local_features import LocalFeatures
 
 
 @dataclass
