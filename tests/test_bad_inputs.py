@@ -328,6 +328,14 @@ def test_bad_camera_lines_name_the_line(tmp_path, line, fragment):
         read_cameras(path)
 
 
+def test_a_binary_file_given_as_a_text_file_is_one_line(images, tmp_path, capsys):
+    binary = images / "0.png"
+    with pytest.raises(FormatError, match=r"0\.png: not a text file"):
+        read_poses(binary)
+    _one_line_error(["extract", "--images", str(images), "--image-list", str(binary), "--out", str(tmp_path / "f.h5")],
+                    capsys, "0.png: not a text file")
+
+
 def test_names_with_white_space_are_never_written(tmp_path):
     with pytest.raises(FormatError, match=r"cannot write image 'my photo\.jpg': the name holds white space"):
         write_pairs(tmp_path / "pairs.txt", [("a.jpg", "my photo.jpg")])

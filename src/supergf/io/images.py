@@ -10,6 +10,7 @@ import numpy as np
 from PIL import Image, ImageFile, ImageOps
 
 from supergf.errors import SupergfError
+from supergf.io.text import read_text
 
 EXIF_ORIENTATION = 0x0112  # values 5-8 turn the image by 90 degrees
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
@@ -99,7 +100,7 @@ def list_images(root: str | os.PathLike, image_list: str | os.PathLike | None = 
     if image_list is not None:
         if not Path(image_list).is_file():
             raise SupergfError(f"{image_list}: no such image list; give a text file naming one image per line")
-        lines = Path(image_list).read_text().splitlines()
+        lines = read_text(Path(image_list)).splitlines()
         return [line.split()[0] for line in lines if line.strip() and not line.startswith("#")]
     return sorted(
         str(p.relative_to(root)) for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()

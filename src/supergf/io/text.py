@@ -69,11 +69,19 @@ class Camera:
         return np.array([[p[0], 0, p[2]], [0, p[1], p[3]], [0, 0, 1.0]])
 
 
+def read_text(path: Path) -> str:
+    """The text of a UTF-8 file; FormatError for a binary one (an image or HDF5 file given by mistake)."""
+    try:
+        return path.read_text()
+    except UnicodeDecodeError:
+        raise FormatError(f"{path}: not a text file; give the text file this option expects") from None
+
+
 def _lines(path: str | os.PathLike):
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{path}: no such file")
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(read_text(path).splitlines(), 1):
         line = line.strip()
         if line and not line.startswith("#"):
             yield number, line.split()
@@ -131,8 +139,9 @@ def read_cameras(path: str | os.PathLike) -> dict[str, Camera]:
         if len(params) != CAMERA_MODELS[model]:
             raise FormatError(f"{path}:{number}: {model} takes {CAMERA_MODELS[model]} parameters, got {len(params)}")
         camera = Camera(model, width, height, params)
-        if (camera.focal_lengths() <= 0).any():
-            raise FormatError(f"{path}:{number}: focal length must be positive, got {' '.join(fields[4:6])}")
+        focals = camera.focal_lengths()
+        if (focals <= 0).any():
+            raise FormatError(f"{path}:{number}: focal length must be positive, got {' '.join(fields[4:4 + len(focals)])}")
         _once(path, number, fields[0], lines)
         cameras[fields[0]] = camera
     return cameras
