@@ -394,9 +394,10 @@ def test_a_map_without_3d_points_is_an_error(tmp_path, rng):
 
 def test_verbose_shows_the_traceback_of_an_input_error(tmp_path, capsys):
     argv = ["extract", "--images", str(tmp_path / "nowhere"), "--out", str(tmp_path / "f.h5")]
-    assert main(["-v", *argv]) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" in err and err.strip().splitlines()[-1].startswith("supergf extract: error:")
+    for verbose in (["-v", *argv], [*argv, "-v"]):
+        assert main(verbose) == 2
+        err = capsys.readouterr().err
+        assert "Traceback" in err and err.strip().splitlines()[-1].startswith("supergf extract: error:")
 
 
 def test_a_bug_is_not_hidden(monkeypatch):
