@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from importlib import import_module
-
 from supergf.errors import SupergfError
 from supergf.features.base import Frontend, LocalFeatures
+from supergf.plugins import load_entry
 
 FRONTENDS = {
     "sift": "supergf.features.sift:SIFT",
@@ -20,8 +19,7 @@ def get_frontend(name: str, **kwargs) -> Frontend:
     """Build the frontend `name` (one of FRONTENDS) with its keyword arguments."""
     if name not in FRONTENDS:
         raise SupergfError(f"unknown frontend {name!r}; choose one of {sorted(FRONTENDS)}")
-    module, cls = FRONTENDS[name].split(":")
-    return getattr(import_module(module), cls)(**kwargs)
+    return load_entry(FRONTENDS[name])(**kwargs)
 
 
 __all__ = ["FRONTENDS", "Frontend", "LocalFeatures", "get_frontend"]

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-from importlib import import_module
 from pathlib import Path
 from typing import Any, Literal
 
@@ -18,6 +17,7 @@ import torch
 from torch import nn
 
 from supergf.errors import SupergfError
+from supergf.plugins import load_entry
 
 InputKind = Literal["dense", "sparse"]
 
@@ -26,11 +26,11 @@ CONFIG_KEY = "supergf_config"
 
 # Every head class by name, so a file can be loaded without knowing its class in advance.
 HEAD_CLASSES = {
-    "SuperGFDense": "supergf.models.supergf_dense",
-    "SuperGFSparse": "supergf.models.supergf_sparse",
-    "GeMHead": "supergf.models.gem_head",
-    "NetVLAD": "supergf.models.netvlad",
-    "VLAD": "supergf.models.vlad",
+    "SuperGFDense": "supergf.models.supergf_dense:SuperGFDense",
+    "SuperGFSparse": "supergf.models.supergf_sparse:SuperGFSparse",
+    "GeMHead": "supergf.models.gem_head:GeMHead",
+    "NetVLAD": "supergf.models.netvlad:NetVLAD",
+    "VLAD": "supergf.models.vlad:VLAD",
 }
 
 
@@ -113,7 +113,7 @@ class GlobalHead(nn.Module):
 def head_class(class_name: str) -> type[GlobalHead]:
     if class_name not in HEAD_CLASSES:
         raise ModelFileError(f"unknown head class {class_name!r}; known: {sorted(HEAD_CLASSES)}")
-    return getattr(import_module(HEAD_CLASSES[class_name]), class_name)
+    return load_entry(HEAD_CLASSES[class_name])
 
 
 def read_header(path: Path) -> tuple[str, dict[str, Any]]:

@@ -7,10 +7,10 @@
 from __future__ import annotations
 
 import os
-from importlib import import_module
 from pathlib import Path
 
 from supergf.data.readers.base import DatasetFormatError, Item, VPRDataset, fov_overlap_labels
+from supergf.plugins import load_entry
 
 READERS = {
     "vpr-folder": "supergf.data.readers.vpr_folder:read_vpr_folder",
@@ -55,8 +55,7 @@ def open_dataset(root: str | os.PathLike, format: str | None = None, **options) 
     name = detect_format(root) if format is None else FORMAT_ALIASES.get(format, format)
     if name not in READERS:
         raise DatasetFormatError(f"unknown dataset format {name!r}; choose one of {sorted(READERS)}")
-    module, function = READERS[name].split(":")
-    return getattr(import_module(module), function)(root, **options)
+    return load_entry(READERS[name])(root, **options)
 
 
 def _msls_cities(root: Path) -> list[Path]:
