@@ -31,8 +31,6 @@ class GluePreset:
     weights: str  # file name known to supergf.weights
     frontend: str  # the local features it was trained on
     state_prefix: str = ""  # the checkpoint's prefix for the matcher's tensors
-    # supergf's values of kornia's tuning knobs over the architecture preset; a matches file records them
-    settings: tuple[tuple[str, float], ...] = ()
 
 
 PRESETS: dict[str, GluePreset] = {
@@ -72,7 +70,7 @@ class LightGlueMatcher:
             raise ValueError(f"unknown LightGlue preset {name!r}; choose one of {sorted(PRESETS)}")
         preset = PRESETS[name]
         architecture = {k: v for k, v in KorniaLightGlue.features[preset.kornia_features].items() if k != "weights"}
-        model = KorniaLightGlue(features=None, **{**architecture, **dict(preset.settings), **conf})
+        model = KorniaLightGlue(features=None, **{**architecture, **conf})
         path = find_weights(preset.weights, explicit=weights)
         state = _matcher_state(load_state_dict(path), preset.state_prefix)
         for buffer in DERIVED_BUFFERS:

@@ -106,10 +106,7 @@ def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -
     settings = [matcher]
     if matcher == "nn-ratio":
         settings.append(f"ratio={ratio}")
-    if matcher in ("lightglue", "lighterglue"):
-        from supergf.matching.lightglue import PRESETS
 
-        settings += [f"{key}={value}" for key, value in PRESETS[matcher].settings]
     if weights is not None:
         settings.append(f"weights=sha256:{sha256_of(Path(weights))}")
     sources = dict.fromkeys(f.producer or f"unrecorded features {f.path.name}" for f in features)
