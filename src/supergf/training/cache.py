@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from supergf.features import get_frontend
 from supergf.io.h5 import H5Reader, H5Writer
+from supergf.io.hloc import descriptors_of
 from supergf.io.images import image_size, read_image, resize_max, resized_size
 from supergf.models.inputs import SparseBatch, normalise_keypoints
 
@@ -133,6 +134,6 @@ def _load(cache_file: Path, count: int, input_kind: str) -> CachedFeatures:
         size = (int(e["image_size"][0]), int(e["image_size"][1]))
         keypoints[i, :n] = normalise_keypoints(torch.from_numpy(e["keypoints"]).float(), size).half()
         scores[i, :n] = torch.from_numpy(e["scores"].astype(np.float16))
-        descriptors[i, :n] = torch.from_numpy(e["descriptors"].T.astype(np.float16))
+        descriptors[i, :n] = torch.from_numpy(descriptors_of(e).astype(np.float16))
         mask[i, :n] = True
     return CachedFeatures("sparse", keypoints=keypoints, scores=scores, descriptors=descriptors, mask=mask)
