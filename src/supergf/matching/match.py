@@ -106,7 +106,6 @@ def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -
     settings = [matcher]
     if matcher == "nn-ratio":
         settings.append(f"ratio={ratio}")
-
     if weights is not None:
         settings.append(f"weights=sha256:{sha256_of(Path(weights))}")
     sources = dict.fromkeys(f.producer or f"unrecorded features {f.path.name}" for f in features)
