@@ -61,8 +61,9 @@ def textures_dir() -> Path | None:
 
 def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", seed: int = 0,
              frontend: str | None = None, top_k: int = 10, rerank_top: int = 20, max_keypoints: int = 1024,
-             progress: bool = True) -> Path:
-    """Run the demo into `out_dir`; returns the report's path."""
+             map_neighbours: int = 5, progress: bool = True) -> Path:
+    """Run the demo into `out_dir`; returns the report's path. map_neighbours: covisible database
+    images matched per database image for the map (eval-town's default is 10; 5 keep the demo short)."""
     started = time.perf_counter()
     out = Path(out_dir)
     textures = textures_dir()
@@ -75,7 +76,7 @@ def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", see
     notes += method_notes
     print("\n".join(notes))
     results = evaluate_town(town, out / "work", methods, top_k=top_k, rerank_top=rerank_top,
-                            max_keypoints=max_keypoints, progress=progress)
+                            max_keypoints=max_keypoints, map_neighbours=map_neighbours, progress=progress)
     tables = markdown_tables(results)
     print(tables)
     figures = _figures(town, out, methods[0], results[0], max_keypoints)
