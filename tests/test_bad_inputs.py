@@ -25,7 +25,7 @@ from supergf.io.h5 import H5Writer, list_entries
 from supergf.io.images import image_size, read_image
 from supergf.io.lock import OutputLock
 from supergf.io.text import FormatError, read_cameras, read_poses, write_pairs
-from supergf.localization.colmap import ModelError, load_model
+from supergf.localization.colmap import ModelError, ModelNotFoundError, load_model
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.mapping import build_map
 
@@ -494,3 +494,31 @@ def test_a_damaged_model_is_one_line(model_dir, tmp_path, capsys, file, damage):
     _one_line_error(["localize", "--model", str(damaged), "--queries", "q.txt", "--features", "f.h5",
                      "--pairs", "p.txt", "--matches", "m.h5", "--out", str(tmp_path / "poses.txt")], capsys,
                     "damaged COLMAP model")
+
+
+def test_a_map_killed_while_replacing_a_model_leaves_no_mix_of_two(tmp_path, rng, monkeypatch):
+    import supergf.localization.mapping as mapping
+
+    scene = make_scene(rng)
+    paths = scene.write(tmp_path / "scene", db=list(scene.poses), queries=[], rng=rng)
+
+    def run():
+        return build_map(features_path=paths["features"], pairs_path=paths["db_pairs"], matches_path=paths["matches"],
+                         cameras_path=paths["cameras"], out_dir=tmp_path / "model", db_poses_path=paths["db_poses"])
+
+    run()
+    moves = []
+
+    def dies_on_the_third_move(src, dst):
+        moves.append(dst)
+        if len(moves) == 3:
+            raise KeyboardInterrupt("killed")
+        os.rename(src, dst)
+
+    monkeypatch.setattr(mapping.os, "replace", dies_on_the_third_move)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    monkeypatch.undo()
+    with pytest.raises(ModelNotFoundError, match="no COLMAP model"):
+        load_model(tmp_path / "model")  # the old model is gone and the new one is not whole yet
+    assert len(load_model(run()).points3D) > 0.9 * len(scene.points)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,7 @@ from supergf.localization.inputs import (
 log = logging.getLogger(__name__)
 
 DATABASE_NAME = "database.db"
+STAGING_NAME = "model.partial"  # where a model is written before it replaces the folder's model
 
 
 def build_map(
@@ -77,19 +79,36 @@ def build_map(
             verified=poses is not None,
         )
         image_dir = Path(image_dir) if image_dir is not None else None
+        staging = out_dir / STAGING_NAME
+        shutil.rmtree(staging, ignore_errors=True)
         if poses is not None:
             model = colmap.triangulate_known_poses(
-                reconstruction, database_path=database_path, output_dir=out_dir, image_dir=image_dir, random_seed=random_seed
+                reconstruction, database_path=database_path, output_dir=staging, image_dir=image_dir, random_seed=random_seed
             )
         else:
-            model = _incremental(database_path, pairs, out_dir=out_dir, image_dir=image_dir, random_seed=random_seed)
+            model = _incremental(database_path, pairs, out_dir=staging, image_dir=image_dir, random_seed=random_seed)
         log.info("map: %d images, %d 3D points -> %s", model.num_reg_images(), model.num_points3D(), out_dir)
         if model.num_points3D() == 0:
+            shutil.rmtree(staging)
             raise LocalizationError(
                 f"{out_dir}: the map of {model.num_reg_images()} images has no 3D points, so no query can be localized; "
                 f"the {len(pairs)} pairs of {matches_path} gave none that triangulate: give more, overlapping database images"
             )
+        _commit(staging, out_dir)
         return out_dir
+
+
+def _commit(staging: Path, out_dir: Path) -> None:
+    """Move a finished model from `staging` into `out_dir`, images.bin last. load_model needs that
+    file, so a kill at any moment leaves either a whole model or a folder read as no model, never
+    the mix of two."""
+    (out_dir / "images.bin").unlink(missing_ok=True)
+    for item in sorted(staging.iterdir(), key=lambda p: p.name == "images.bin"):
+        target = out_dir / item.name
+        if target.is_dir():
+            shutil.rmtree(target)
+        os.replace(item, target)
+    staging.rmdir()
 
 
 def _database_pairs(pairs: list[tuple[str, str]], names: set[str], pairs_path) -> list[tuple[str, str]]:
