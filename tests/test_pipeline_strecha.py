@@ -48,6 +48,7 @@ def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool,
     write_poses(tmp_path / "db-poses.txt", {n: poses[n] for n in DATABASE})
     queries_dir = _link_images(strecha_dir / "images", tmp_path / "queries", QUERIES)
     (queries_dir / "broken.jpg").write_bytes(b"not a JPEG")  # an unreadable photo among the new ones
+    (queries_dir / "my photo.jpg").write_bytes((queries_dir / QUERIES[0]).read_bytes())  # a name hloc cannot hold
     poses_path = run_pipeline(
         db_dir=_link_images(strecha_dir / "images", tmp_path / "db", DATABASE),
         db_poses_path=tmp_path / "db-poses.txt",
@@ -68,6 +69,7 @@ def _assert_localized(result: dict, log: dict, poses_path: Path) -> None:
     assert result["num_localized"] == len(QUERIES)
     assert log["broken.jpg"]["status"] == "failed" and log["broken.jpg"]["reason"].startswith("unreadable image")
     assert "broken.jpg" not in read_poses(poses_path)
+    assert log["my photo.jpg"]["status"] == "failed" and "white space" in log["my photo.jpg"]["reason"]
     for name, error in result["errors"].items():
         assert error["position"] < 0.25 and error["rotation_deg"] < 2.0, name
     assert result["recall"]["0.25m,2deg"] == 1.0

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
-from supergf.io.text import read_cameras, read_pairs, read_poses, write_cameras, write_pairs
+from supergf.io.text import SPACE_IN_NAME, has_space, read_cameras, read_pairs, read_poses, write_cameras, write_pairs
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import append_results, guess_camera, localize, unreadable_query
 from supergf.localization.mapping import build_map
@@ -151,6 +151,8 @@ def run_pipeline(
         raise LocalizationError(
             f"exhaustive retrieval would match {len(query_names)} x {len(db_names)} pairs; give --global PRESET"
         )
+    unlisted = {n: SPACE_IN_NAME for n in query_names if has_space(n)}  # an image list cannot hold them
+    query_names = [n for n in query_names if n not in unlisted]
     _write_list(out / "db-images.txt", db_names)
     _write_list(out / "query-images.txt", query_names)
     extract = dict(
@@ -162,19 +164,20 @@ def run_pipeline(
     query_extract = extract_features(queries_dir, out / "features-query.h5", image_list=out / "query-images.txt",
                                      global_out=out / "global-query.h5", **extract)
     _report_failed(db_extract.failed, db_dir, fatal=True)
-    _report_failed(query_extract.failed, queries_dir, fatal=False)
+    query_failed = {**unlisted, **query_extract.failed}
+    _report_failed(query_failed, queries_dir, fatal=False)
 
     model_dir = map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, pairs_path=out / "pairs-db.txt",
                                matches_path=out / "matches-db.h5", model_dir=out / "model", matcher=matcher,
                                neighbours=map_neighbours, image_dir=db_dir, progress=progress)
-    query_names = [n for n in query_names if n not in query_extract.failed]
+    query_names = [n for n in query_names if n not in query_failed]
     query_pairs = _query_pairs(retrieval, out, query_names, db_names, top_k)
     queries_path, estimate_focal = _query_cameras(query_cameras_path, out, query_names)
     poses_path = localize_retrieved(model_dir, queries_path, out / "features-query.h5", query_pairs,
                                     out / "matches-query.h5", out / "poses.txt", matcher=matcher,
                                     features_db_path=out / "features-db.h5", estimate_focal=estimate_focal,
                                     progress=progress)
-    return append_results([unreadable_query(n, r) for n, r in query_extract.failed.items()], poses_path)
+    return append_results([unreadable_query(n, r) for n, r in query_failed.items()], poses_path)
 
 
 def _write_list(path: Path, names: list[str]) -> Path:
