@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "localize": ("localize", "6-DoF poses of query images against a reference model"),
     "pipeline": ("pipeline", "all stages from image folders to query poses"),
     "eval-vpr": ("eval_vpr", "place-recognition recall on a benchmark layout"),
+    "eval-real": ("eval_real", "global heads and baselines side by side on real-image checks"),
     "eval-loc": ("eval_loc", "pose recall and median errors against ground truth"),
     "eval-town": ("eval_town", "the paper's three tables on a rendered town"),
     "train": ("train", "train a SuperGF aggregator"),

@@ -1,0 +1,30 @@
+"""supergf eval-real: R@1/5/10 of global heads and baselines side by side on real-image checks."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from supergf.eval.real import CHECKS, DEFAULT_PRESETS
+
+    parser.add_argument("--out", required=True, help="folder for the checks, the runs, real.txt and real.json")
+    parser.add_argument("--shared", default=os.environ.get("SUPERGF_SHARED_DIR"),
+                        help="folder holding data/corridor and textures/ (default: $SUPERGF_SHARED_DIR)")
+    parser.add_argument("--checks", nargs="+", default=list(CHECKS), choices=sorted(CHECKS), help="checks to run")
+    parser.add_argument("--presets", nargs="+", default=list(DEFAULT_PRESETS), metavar="PRESET[=FILE]",
+                        help="presets to compare; PRESET=FILE uses a trained .safetensors of that preset")
+
+
+def run(args: argparse.Namespace) -> int:
+    from supergf.eval.real import RealCheckError, evaluate_real
+
+    if not args.shared:
+        raise RealCheckError("no shared folder: pass --shared DIR (holding data/corridor and textures/) "
+                             "or set SUPERGF_SHARED_DIR")
+    path = evaluate_real(args.out, shared_dir=Path(args.shared), checks=args.checks, presets=args.presets)
+    print(path.with_name("real.txt").read_text(), end="")
+    print(f"-> {path}")
+    return 0

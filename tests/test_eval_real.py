@@ -1,0 +1,114 @@
+"""The real-image checks: how each check is built, and `eval-real` end to end on a small copy of shared/."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from supergf.cli.main import main
+from supergf.data.readers import open_dataset
+from supergf.eval.real import TINY_SIZE, RealCheckError, build_check, evaluate_real, night_photometric, random_view
+from supergf.io.images import read_image
+
+
+@pytest.fixture
+def small_shared(tmp_path, corridor_dir, textures_dir):
+    """A shared/ folder with the first 12 corridor places and 6 facade photographs."""
+    shared = tmp_path / "shared"
+    corridor = shared / "data" / "corridor"
+    for folder in ("query", "ref"):
+        (corridor / folder).mkdir(parents=True)
+        for i in range(12):
+            shutil.copy2(corridor_dir / folder / f"{i:07d}.jpg", corridor / folder / f"{i:07d}.jpg")
+    rows = ["query_index,query_file,positive_ref_indices"]
+    rows += [f"{i},query/{i:07d}.jpg," + " ".join(str(j) for j in range(max(0, i - 2), min(12, i + 3))) for i in range(12)]
+    (corridor / "ground_truth.csv").write_text("\n".join(rows) + "\n")
+    (shared / "textures" / "facade").mkdir(parents=True)
+    for path in sorted((textures_dir / "facade").glob("*.jpg"))[:6]:
+        shutil.copy2(path, shared / "textures" / "facade" / path.name)
+    return shared
+
+
+def test_night_photometric_darkens_deterministically():
+    day = np.full((48, 64, 3), 180, dtype=np.uint8)
+    first = night_photometric(day, np.random.default_rng(1))
+    again = night_photometric(day, np.random.default_rng(1))
+    assert first.dtype == np.uint8 and first.shape == day.shape
+    assert np.array_equal(first, again)
+    assert first.mean() < 0.7 * day.mean()
+    assert first[..., 0].mean() > first[..., 2].mean()  # the warm cast: more red than blue
+
+
+def test_random_view_keeps_the_photo_within_its_jitter():
+    photo = np.zeros((100, 200, 3), dtype=np.uint8)
+    photo[:, :100] = 255  # left half white
+    view = random_view(photo, np.random.default_rng(0), (80, 60), jitter=0.05)
+    assert view.shape == (60, 80, 3)
+    assert view[:, :30].mean() > 200 and view[:, 50:].mean() < 50
+
+
+def test_checks_are_built_with_their_ground_truth(tmp_path, small_shared):
+    corridor = open_dataset(build_check("corridor", small_shared, tmp_path), "vpr-bench")
+    night = open_dataset(build_check("corridor-night", small_shared, tmp_path), "vpr-bench")
+    tiny = open_dataset(build_check("corridor-tiny", small_shared, tmp_path), "vpr-bench")
+    photos = open_dataset(build_check("photos-night", small_shared, tmp_path), "vpr-bench")
+    assert len(corridor.queries) == len(night.queries) == len(tiny.queries) == 12
+    assert [list(p) for p in night.all_positives()] == [list(p) for p in corridor.all_positives()]
+    assert read_image(night.queries[0].path).mean() < 0.7 * read_image(corridor.queries[0].path).mean()
+    assert read_image(night.database[0].path).shape == read_image(corridor.database[0].path).shape
+    assert read_image(tiny.queries[3].path).shape[:2] == TINY_SIZE[::-1]
+    assert read_image(tiny.database[3].path).shape[:2] == TINY_SIZE[::-1]
+    assert len(photos.queries) == len(photos.database) == 6
+    assert [list(p) for p in photos.all_positives()] == [[i] for i in range(6)]
+
+
+def test_a_built_check_is_reused(tmp_path, small_shared):
+    root = build_check("photos-night", small_shared, tmp_path)
+    stamp = (root / "ground_truth.csv").stat().st_mtime_ns
+    assert build_check("photos-night", small_shared, tmp_path) == root
+    assert (root / "ground_truth.csv").stat().st_mtime_ns == stamp
+
+
+@pytest.mark.shared
+def test_eval_real_compares_presets_side_by_side(tmp_path, small_shared, weights_dir):
+    path = evaluate_real(tmp_path / "out", shared_dir=small_shared, checks=("corridor", "photos-night"),
+                         presets=("gem-xfeat", "vlad-xfeat"))
+    record = json.loads(path.read_text())
+    assert record["checks"] == ["corridor", "photos-night"]
+    assert set(record["recall"]) == {"gem-xfeat", "vlad-xfeat"}
+    for per_check in record["recall"].values():
+        for recall in per_check.values():
+            assert 0 <= recall["R@1"] <= recall["R@5"] <= recall["R@10"] <= 100
+    # 12 corridor places, 5 positives each at most: a VLAD vocabulary of the database finds most at R@5
+    assert record["recall"]["vlad-xfeat"]["corridor"]["R@5"] >= 50
+    table = (tmp_path / "out" / "real.txt").read_text().splitlines()
+    assert "corridor R@1/5/10" in table[0] and "photos-night R@1/5/10" in table[0]
+    assert [line.split()[0] for line in table[1:]] == ["gem-xfeat", "vlad-xfeat"]
+
+
+@pytest.mark.shared
+def test_eval_real_cli_takes_a_trained_file(tmp_path, small_shared, weights_dir, capsys):
+    from supergf.models.registry import get_preset
+
+    weights = get_preset("netvlad-xfeat").weight_file
+    status = main(["eval-real", "--out", str(tmp_path / "out"), "--shared", str(small_shared),
+                   "--checks", "corridor-tiny", "--presets", f"netvlad-xfeat={weights}"])
+    assert status == 0
+    printed = capsys.readouterr().out
+    assert f"netvlad-xfeat={weights}" in printed and "corridor-tiny R@1/5/10" in printed
+
+
+def test_eval_real_without_shared_is_one_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("SUPERGF_SHARED_DIR", raising=False)
+    assert main(["eval-real", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--shared" in err and "Traceback" not in err
+
+
+def test_missing_corridor_names_the_folder(tmp_path):
+    with pytest.raises(RealCheckError, match="corridor set is missing"):
+        build_check("corridor", tmp_path / "nowhere", tmp_path / "out")
