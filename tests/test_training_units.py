@@ -138,6 +138,17 @@ def test_hard_negatives_are_the_most_similar(data):
     assert set(tuples.candidates[0, 3:]) == expected
 
 
+def test_a_pool_of_only_overlapping_images_falls_back_to_the_negatives():
+    # 6 database images, both queries overlap the first 5: a random pool of 1 is mostly an overlapping one
+    labels = sparse.csr_matrix(np.array([[0.6] * 5 + [0.0]] * 2, dtype=np.float32))
+    small = split_queries(paths=[Path(f"{i}.jpg") for i in range(8)], num_db=6, labels=labels,
+                          val_fraction=0.0, positive_threshold=0.5, seed=0)
+    config = TrainConfig(negatives=2, soft_negatives=0, queries_per_step=2, mining_pool=1)
+    for step in range(10):
+        tuples = sample_step(small, config, step=step, descriptors=None)
+        assert set(tuples.candidates[:, 1:].ravel()) == {5}  # their only S = 0 image, each time
+
+
 def test_checkpoint_round_trip(tmp_path):
     config = load_config("tiny.yaml")
     head = build_head(config)

@@ -47,6 +47,8 @@ class Preset:
     # Sparse SuperGF heads read only an image's `keypoints` best keypoints, whatever the extraction
     # budget (which matching wants large); None: every extracted keypoint.
     keypoints: int | None = None
+    # keypoints extracted per training image (the trainer's default max_keypoints)
+    train_keypoints: int = 2048
 
     @property
     def in_dim(self) -> int:
@@ -98,16 +100,20 @@ FRONTEND_INPUTS = {
 # output length, and 128 clusters refined 3 times, sized for CPUs and for a short training on 2
 # cores, plus a learned whitening after GeM (supergf.models.whitening: without it the AP loss
 # collapses a head trained from scratch). "-paper" is the paper's configuration (Sec. 3, 4.1) at
-# 640x480, untrained here.
+# 640x480, untrained here, with the same whitening so that the shipped recipe trains it
+# (scripts/train-paper.sh).
 SUPERGF_CONFIGS = {
     "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 1024, "whiten": True},
-    "-paper": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024},
+    "-paper": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024, "whiten": True},
 }
 SPARSE_EXTRA = {"": {"slots": 128, "iterations": 3}, "-paper": {"slots": 512, "iterations": 6}}
 CONFIG_RESOLUTION = {"": CPU_RESOLUTION, "-paper": PAPER_RESOLUTION}
 # The keypoint budget of the sparse heads: the training budget (512), or the one measured best on the
 # selection town (docs/models.md); the paper gives none, so "-paper" reads every extracted keypoint.
 SPARSE_KEYPOINTS = {"": 512, "-paper": None}
+# The training budget: 512 for the CPU configuration; the paper's configuration trains on every keypoint of
+# extract's default budget, the ones it reads at inference.
+TRAIN_KEYPOINTS = {"": 512, "-paper": 2048}
 MEASURED_KEYPOINTS = {"supergf-sparse-xfeat": 1024}
 
 
@@ -126,6 +132,7 @@ def _supergf_presets() -> list[Preset]:
                 {"desc_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
                 source.sparse_frontend, "sparse", CONFIG_RESOLUTION[suffix], source.license,
                 keypoints=MEASURED_KEYPOINTS.get(name, SPARSE_KEYPOINTS[suffix]),
+                train_keypoints=TRAIN_KEYPOINTS[suffix],
             ))
     return presets
 

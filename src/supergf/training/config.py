@@ -32,8 +32,12 @@ class TrainConfig:
     dataset_format: str = "auto"
     out_dir: str = "runs/train"
     cache_dir: str = ""  # default: <out_dir>/cache
-    resolution: tuple[int, int] = (320, 240)  # (W, H) of the frontend input
-    max_keypoints: int = 1024
+    # (W, H) of the frontend input; default: the preset's, the resolution its head infers at. Another
+    # one is refused unless head_overrides make the head an architecture the preset does not load
+    resolution: tuple[int, int] | None = None
+    # keypoints extracted per training image; default: the preset's training budget
+    # (Preset.train_keypoints); dense heads ignore the keypoints
+    max_keypoints: int | None = None
     head_overrides: dict[str, Any] = field(default_factory=dict)  # e.g. {"dim": 128}
     epochs: int = 10
     steps_per_epoch: int = 100
@@ -70,7 +74,7 @@ class TrainConfig:
     device: str = "auto"
 
     def __post_init__(self) -> None:
-        self.resolution = tuple(int(v) for v in self.resolution)
+        self._fill_from_preset()
         if self.whitening not in WHITENING_MODES:
             raise ConfigError(f"whitening={self.whitening!r}: choose one of {WHITENING_MODES}")
         if self.precision not in PRECISIONS:
@@ -80,6 +84,23 @@ class TrainConfig:
         for f in dataclasses.fields(self):
             if f.type in _SCALARS:
                 setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))
+
+    def _fill_from_preset(self) -> None:
+        from supergf.models.registry import get_preset
+
+        try:
+            preset = get_preset(self.preset)
+        except KeyError as err:
+            raise ConfigError(str(err)) from None
+        self.resolution = tuple(int(v) for v in (self.resolution or preset.resolution))
+        if self.max_keypoints is None:
+            self.max_keypoints = preset.train_keypoints
+        if self.resolution != preset.resolution and not self.head_overrides:
+            w, h = preset.resolution
+            raise ConfigError(
+                f"resolution={list(self.resolution)}, but {self.preset} reads images at {w}x{h}; "
+                f"drop the resolution key (it defaults to the preset's) or train a preset of that resolution"
+            )
 
     @property
     def cache_path(self) -> Path:

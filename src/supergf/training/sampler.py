@@ -65,7 +65,12 @@ def _mine_negatives(data, config, query, overlapping, count, rng, descriptors) -
     pool = rng.choice(data.num_db, size=min(config.mining_pool, data.num_db), replace=False)
     pool = pool[~np.isin(pool, overlapping)]
     if len(pool) == 0:
-        raise ValueError(f"query {query} overlaps every database image: no negative exists")
+        # the random pool held only overlapping images (a small town): draw from the S = 0 ones
+        # (only here, so the draws of every other step stay as they were)
+        pool = np.setdiff1d(np.arange(data.num_db), overlapping)
+        if len(pool) == 0:
+            raise ValueError(f"query {query} overlaps every database image: no negative exists")
+        pool = rng.choice(pool, size=min(config.mining_pool, len(pool)), replace=False)
     if descriptors is not None:
         query_desc = descriptors[data.query_image(query)]
         similarity = (descriptors[pool] @ query_desc).numpy()
