@@ -24,7 +24,7 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Writer, list_entries
 from supergf.io.images import image_size, read_image
 from supergf.io.lock import OutputLock
-from supergf.io.text import FormatError, read_cameras, read_poses, write_pairs
+from supergf.io.text import Camera, FormatError, read_cameras, read_poses, write_cameras, write_pairs, write_poses
 from supergf.localization.colmap import ModelError, ModelNotFoundError, load_model
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.mapping import build_map
@@ -334,6 +334,14 @@ def test_a_binary_file_given_as_a_text_file_is_one_line(images, tmp_path, capsys
         read_poses(binary)
     _one_line_error(["extract", "--images", str(images), "--image-list", str(binary), "--out", str(tmp_path / "f.h5")],
                     capsys, "0.png: not a text file")
+
+
+def test_nan_is_never_written_to_poses_or_cameras(tmp_path):
+    with pytest.raises(FormatError, match=r"poses\.txt: cannot write a\.jpg: its values hold NaN or inf"):
+        write_poses(tmp_path / "poses.txt", {"a.jpg": (np.eye(3), np.array([0.0, np.nan, 0.0]))})
+    with pytest.raises(FormatError, match=r"cameras\.txt: cannot write a\.jpg"):
+        write_cameras(tmp_path / "cameras.txt", {"a.jpg": Camera("PINHOLE", 64, 48, np.array([np.inf, 50, 32, 24]))})
+    assert not list(tmp_path.iterdir())
 
 
 def test_names_with_white_space_are_never_written(tmp_path):

@@ -119,6 +119,7 @@ def read_poses(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarra
 
 def write_poses(path: str | os.PathLike, poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> Path:
     _check_names(path, poses)
+    _check_finite(path, {name: np.concatenate([np.ravel(R), np.ravel(t)]) for name, (R, t) in poses.items()})
     lines = []
     for name, (R, t) in poses.items():
         q = rotmat_to_qvec(R)
@@ -155,6 +156,7 @@ def _size(path, number: int, field: str) -> int:
 
 def write_cameras(path: str | os.PathLike, cameras: dict[str, Camera]) -> Path:
     _check_names(path, cameras)
+    _check_finite(path, {name: camera.params for name, camera in cameras.items()})
     lines = [
         " ".join([name, c.model, str(c.width), str(c.height), *(f"{v:.10g}" for v in c.params)])
         for name, c in cameras.items()
@@ -180,6 +182,12 @@ def _check_names(path, names) -> None:
     spaced = next((name for name in names if has_space(name)), None)
     if spaced is not None:
         raise FormatError(f"{path}: cannot write image {spaced!r}: {SPACE_IN_NAME}")
+
+
+def _check_finite(path, values: dict[str, np.ndarray]) -> None:
+    bad = next((name for name, v in values.items() if not np.isfinite(v).all()), None)
+    if bad is not None:
+        raise FormatError(f"{path}: cannot write {bad}: its values hold NaN or inf")
 
 
 def _write(path: str | os.PathLike, lines: list[str]) -> Path:
