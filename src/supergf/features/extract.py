@@ -70,8 +70,11 @@ def extract_features(
 ) -> ExtractResult:
     """Extract features of every image under `images_dir` (or those in `image_list`) into `out_path`.
 
-    Images already in the output are skipped, so a rerun resumes. Unreadable images are logged one
-    line each and returned in `ExtractResult.failed`; the others are processed. With `global_preset`
+    Images already in the output are skipped, so a rerun resumes. Unreadable images, images under
+    MIN_IMAGE_SIDE, names with white space (hloc's text files cannot hold them) and, for a sparse
+    global head, images without keypoints are logged one line each and returned in
+    `ExtractResult.failed`; the others are processed. Settings below 1 and a run with no image
+    raise SupergfError. With `global_preset`
     the frontend runs once per image and feeds the global model too, written to `global_out`;
     `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
     640x480; the training cache resizes the same way). `global_weights` replaces the preset's own file.
