@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import supergf  # noqa: F401, I001  (first: it sets OpenMP's wait policy before torch loads OpenMP)
 import numpy as np
 import torch
 

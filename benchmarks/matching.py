@@ -28,6 +28,7 @@ import statistics
 import time
 from pathlib import Path
 
+import supergf  # noqa: F401, I001  (first: it sets OpenMP's wait policy before torch loads OpenMP)
 import cv2
 import numpy as np
 import torch
