@@ -233,8 +233,9 @@ def main() -> int:
         separate.use_network(full_network("NetVLAD-VGG16"), db_images, one_pass)
         rows = time_queries({f"SuperGF one pass ({args.preset})": one_pass,
                              "separate NetVLAD-VGG16 (random weights)": separate}, scene, args.repeats)
-    print(f"{scene.name}: {len(one_pass.db_names)} db images in the map, {len(scene.queries)} queries x {args.repeats}; "
-          f"{args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints at {scene.resize_max} px; "
+    print(f"{scene.name}: {len(one_pass.db_names)} db images in the map, {len(scene.queries)} queries "
+          f"x {args.repeats}; {args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints "
+          f"at {scene.resize_max} px; "
           f"torch threads {torch.get_num_threads()}; setup {setup_s:.1f} s (untimed); "
           f"load average {os.getloadavg()[0]:.1f} at the end; {time.strftime('%Y-%m-%d %H:%M')}")
     header = (f"{'pipeline':<48} {'ms/query':>9} {'queries/s':>10} {'features ms':>12} {'retrieval ms':>13}"

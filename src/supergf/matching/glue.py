@@ -105,9 +105,9 @@ class GlueNet:
         block = self.model.transformers[i].cross_attn
         qk0, qk1 = (self._heads(block.to_qk(x)) for x in (x0, x1))
         v0, v1 = (self._heads(block.to_v(x)) for x in (x0, x1))
-        m0 = _flat(F.scaled_dot_product_attention(qk0, qk1, v1))
-        m1 = _flat(F.scaled_dot_product_attention(qk1, qk0, v0))
-        return x0 + block.ffn(torch.cat([x0, block.to_out(m0)], -1)), x1 + block.ffn(torch.cat([x1, block.to_out(m1)], -1))
+        m0 = block.to_out(_flat(F.scaled_dot_product_attention(qk0, qk1, v1)))
+        m1 = block.to_out(_flat(F.scaled_dot_product_attention(qk1, qk0, v0)))
+        return x0 + block.ffn(torch.cat([x0, m0], -1)), x1 + block.ffn(torch.cat([x1, m1], -1))
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         """(N, d) -> (1, H, N, d_head), contiguous: the layout of torch's fused CPU attention kernel."""
