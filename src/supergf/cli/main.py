@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "models": ("models", "list the named SuperGF presets"),
     "pairs": ("pairs", "image pairs to match: from known poses, exhaustive, or from retrieval"),
     "retrieve": ("retrieve", "global-descriptor retrieval into an hloc pairs file"),
+    "fit-vlad": ("fit_vlad", "fit a VLAD vocabulary to your database images (label-free)"),
     "match": ("match", "match local features of image pairs into hloc matches HDF5"),
     "rerank": ("rerank", "re-rank retrieved pairs by homography-RANSAC inliers"),
     "map": ("map", "build a reference SfM model from known or unknown database poses"),

@@ -135,7 +135,7 @@ def evaluate_real(
 
     presets: names from `supergf models`, each optionally `NAME=FILE.safetensors` to use a trained
     file of that preset's architecture. VLAD presets take their vocabulary from each check's
-    database images (no labels used).
+    database images (`supergf fit-vlad`, no labels used).
     """
     from supergf.data.readers import open_dataset
 
@@ -167,27 +167,16 @@ def format_real_table(results: dict[str, dict[str, dict[str, float]]], checks: l
 
 
 def _vlad_weights(dataset, preset: str, run_dir: Path) -> Path:
-    """A VLAD vocabulary fitted on the local descriptors of the check's database images."""
-    import torch
-
-    from supergf.features.extract import extract_features
-    from supergf.io.h5 import H5Reader
-    from supergf.models.base import head_class
-    from supergf.models.registry import get_preset
+    """A VLAD vocabulary fitted on the check's database images (`supergf fit-vlad`)."""
+    from supergf.retrieval.vocabulary import fit_vlad
 
     path = run_dir / "vocabulary.safetensors"
     if path.is_file():
         return path
-    spec = get_preset(preset)
     run_dir.mkdir(parents=True, exist_ok=True)
     db_list = run_dir / "vocabulary-images.txt"
     db_list.write_text("".join(item.name + "\n" for item in dataset.database))
-    features = extract_features(dataset.image_dir, run_dir / "vocabulary-features.h5", frontend=spec.frontend,
-                                image_list=db_list, resize_max=max(spec.resolution), progress=False)
-    with H5Reader(features) as reader:
-        descriptors = np.concatenate([reader.get(name, "descriptors").T for name in reader.names()])
-    head = head_class(spec.head)(**spec.head_kwargs).fit(torch.from_numpy(descriptors.astype(np.float32)))
-    return head.save_pretrained(path)
+    return fit_vlad(dataset.image_dir, path, preset=preset, image_list=db_list, progress=False)
 
 
 def _slug(row: str) -> str:

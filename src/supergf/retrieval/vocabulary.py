@@ -1,0 +1,68 @@
+"""Fitting a VLAD vocabulary to the database being indexed: label-free adaptation of the VLAD presets.
+
+VLAD's only parameters are its k-means centres, so fitting them to the user's own database images
+is the whole of its training. On the real-image checks (docs/results.md) a vocabulary of the
+database beats every head trained on the synthetic towns.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from supergf.errors import SupergfError
+
+MAX_DESCRIPTORS = 200_000  # k-means sample: enough for 64 centres, bounded for a city-sized database
+
+
+class VocabularyError(SupergfError, ValueError):
+    pass
+
+
+def fit_vlad(
+    images_dir: str | os.PathLike,
+    out_path: str | os.PathLike,
+    *,
+    preset: str,
+    image_list: str | os.PathLike | None = None,
+    max_keypoints: int = 2048,
+    seed: int = 0,
+    progress: bool = True,
+) -> Path:
+    """Fit the vocabulary of VLAD preset `preset` to the images under `images_dir` and save it.
+
+    The local features are extracted as `extract --global preset` extracts them (the preset's
+    frontend and resolution) into `<out_path>.features.h5`, which a rerun resumes; at most
+    MAX_DESCRIPTORS of their descriptors, drawn with `seed`, feed k-means. Returns `out_path`, a
+    .safetensors file for `--global-weights` with `--global preset`.
+    """
+    from supergf.features.extract import extract_features
+    from supergf.io.h5 import H5Reader
+    from supergf.io.hloc import descriptors_of
+    from supergf.io.images import list_images
+    from supergf.models.base import head_class
+    from supergf.models.registry import get_preset
+
+    spec = get_preset(preset)
+    if spec.head != "VLAD":
+        raise VocabularyError(f"{preset} is a {spec.head} head, not VLAD; pick a vlad-* preset (`supergf models`)")
+    out_path = Path(out_path)
+    features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"),
+                                frontend=spec.frontend, image_list=image_list, max_keypoints=max_keypoints,
+                                resize_max=max(spec.resolution), progress=progress)
+    names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
+    with H5Reader(features) as reader:
+        descriptors = np.concatenate([descriptors_of(reader.get(name)) for name in names])
+    clusters = spec.head_kwargs["clusters"]
+    if len(descriptors) < clusters:
+        raise VocabularyError(f"{images_dir}: {len(descriptors)} local descriptors, fewer than the {clusters} "
+                              "centres of the vocabulary; give more database images")
+    rng = np.random.default_rng(seed)
+    if len(descriptors) > MAX_DESCRIPTORS:
+        descriptors = descriptors[rng.choice(len(descriptors), MAX_DESCRIPTORS, replace=False)]
+    head = head_class(spec.head)(**spec.head_kwargs)
+    head.fit(torch.from_numpy(descriptors.astype(np.float32)), seed=seed)
+    return head.save_pretrained(out_path)

@@ -1,0 +1,59 @@
+"""fit-vlad: a VLAD vocabulary of the user's database, used through extract --global-weights."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from supergf.cli.main import main
+from supergf.io.h5 import H5Reader
+from supergf.models.global_model import load_global_model
+from supergf.retrieval.vocabulary import VocabularyError, fit_vlad
+
+
+@pytest.fixture
+def db_images(tmp_path, corridor_dir):
+    folder = tmp_path / "db"
+    folder.mkdir()
+    for i in range(0, 40, 5):
+        shutil.copy2(corridor_dir / "ref" / f"{i:07d}.jpg", folder / f"{i:07d}.jpg")
+    return folder
+
+
+@pytest.mark.shared
+def test_fitted_vocabulary_describes_like_the_preset(tmp_path, db_images, weights_dir):
+    path = fit_vlad(db_images, tmp_path / "vocab.safetensors", preset="vlad-xfeat", progress=False)
+    model = load_global_model("vlad-xfeat", weights=path)
+    centroids = model.head.centroids.float().numpy()
+    assert centroids.shape == (64, 64) and bool(model.head.fitted)
+    assert np.allclose(np.linalg.norm(centroids, axis=1), 1, atol=0.2)  # k-means of unit descriptors
+    again = fit_vlad(db_images, tmp_path / "again.safetensors", preset="vlad-xfeat", progress=False)
+    assert np.array_equal(load_global_model("vlad-xfeat", weights=again).head.centroids.numpy(),
+                          model.head.centroids.numpy())  # seeded
+
+
+@pytest.mark.shared
+def test_fit_vlad_then_extract_from_the_command_line(tmp_path, db_images, weights_dir, capsys):
+    vocab = tmp_path / "vocab.safetensors"
+    assert main(["fit-vlad", "--images", str(db_images), "--out", str(vocab)]) == 0
+    assert "--global-weights" in capsys.readouterr().out
+    assert main(["extract", "--images", str(db_images), "--frontend", "xfeat", "--out", str(tmp_path / "f.h5"),
+                 "--global", "vlad-xfeat", "--global-weights", str(vocab), "--global-out", str(tmp_path / "g.h5")]) == 0
+    with H5Reader(tmp_path / "g.h5") as reader:
+        descriptors = np.stack([reader.get(n, "global_descriptor") for n in reader.names()])
+    assert descriptors.shape == (8, 4096)
+    assert np.allclose(np.linalg.norm(descriptors, axis=1), 1, atol=1e-3)
+    assert len({d.tobytes() for d in descriptors}) == 8
+
+
+def test_fit_vlad_refuses_a_head_that_is_not_vlad(tmp_path):
+    with pytest.raises(VocabularyError, match="not VLAD"):
+        fit_vlad(tmp_path, tmp_path / "v.safetensors", preset="netvlad-xfeat")
+
+
+@pytest.mark.shared
+def test_too_few_descriptors_for_the_vocabulary(tmp_path, db_images, weights_dir):
+    with pytest.raises(VocabularyError, match="fewer than the 64 centres"):
+        fit_vlad(db_images, tmp_path / "v.safetensors", preset="vlad-xfeat", max_keypoints=4, progress=False)
