@@ -37,6 +37,8 @@ TINY_SIZE = (64, 48)
 PHOTO_SIZE = (320, 240)
 DEFAULT_PRESETS = ("supergf-sparse-xfeat", "supergf-dense-xfeat", "netvlad-xfeat", "gem-xfeat", "vlad-xfeat")
 KS = (1, 5, 10)
+# (image (H, W, 3) uint8, generator) -> image: how a check changes one side of a set
+Transform = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
 
 class RealCheckError(SupergfError, ValueError):
@@ -64,8 +66,9 @@ def random_view(image: np.ndarray, rng: np.random.Generator, size: tuple[int, in
     return cv2.warpPerspective(image, warp, size, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT)
 
 
-def _copy_corridor(shared: Path, root: Path, query_transform: Callable[[np.ndarray, np.random.Generator], np.ndarray]
-                   | None = None, ref_transform: Callable | None = None) -> Path:
+def _copy_corridor(shared: Path, root: Path, query_transform: Transform | None = None,
+                   ref_transform: Transform | None = None) -> Path:
+    """The corridor set with its queries and references through the transforms (files copied as they are without one)."""
     source = shared / CORRIDOR
     if not (source / "ground_truth.csv").is_file():
         raise RealCheckError(f"{source}: the corridor set is missing; pass --shared, the folder holding data/corridor")
@@ -73,8 +76,10 @@ def _copy_corridor(shared: Path, root: Path, query_transform: Callable[[np.ndarr
     for folder, transform in (("ref", ref_transform), ("query", query_transform)):
         (root / folder).mkdir(parents=True, exist_ok=True)
         for path in sorted((source / folder).glob("*.jpg")):
-            image = read_image(path)
-            _write_jpeg(root / folder / path.name, transform(image, rng) if transform else image)
+            if transform is None:
+                shutil.copy2(path, root / folder / path.name)
+            else:
+                _write_jpeg(root / folder / path.name, transform(read_image(path), rng))
     shutil.copy2(source / "ground_truth.csv", root / "ground_truth.csv")
     return root
 

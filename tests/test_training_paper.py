@@ -1,0 +1,72 @@
+"""The trainer takes resolution and keypoint budget from the preset; scripts/train-paper.sh end to end."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from supergf.data.synthetic import render_town
+from supergf.models.registry import get_preset
+from supergf.training.config import ConfigError, load_config, shipped_configs
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "train-paper.sh"
+
+
+def test_resolution_and_keypoints_come_from_the_preset():
+    config = load_config("supergf-sparse-xfeat-paper.yaml")
+    assert config.resolution == (640, 480) == get_preset("supergf-sparse-xfeat-paper").resolution
+    assert config.max_keypoints == 2048
+    cpu = load_config("supergf-sparse-xfeat.yaml", ["resolution=null", "max_keypoints=null"])
+    assert cpu.resolution == (320, 240) and cpu.max_keypoints == 512
+
+
+def test_every_shipped_config_trains_at_its_preset_resolution():
+    for name in shipped_configs():
+        config = load_config(name)
+        if not config.head_overrides:
+            assert config.resolution == get_preset(config.preset).resolution, name
+
+
+def test_another_resolution_is_refused_for_the_preset_architecture():
+    with pytest.raises(ConfigError, match="reads images at 640x480"):
+        load_config("supergf-dense-xfeat-paper.yaml", ["resolution=[320, 240]"])
+
+
+def test_another_resolution_is_accepted_for_another_architecture():
+    config = load_config("supergf-dense-xfeat-paper.yaml", ["resolution=[160, 120]", "head_overrides={dim: 64}"])
+    assert config.resolution == (160, 120)
+
+
+def test_an_unknown_preset_is_a_config_error():
+    with pytest.raises(ConfigError, match="unknown preset"):
+        load_config("tiny.yaml", ["preset=supergf-nothing"])
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_train_paper_script_runs_on_a_tiny_town(tmp_path, weights_dir, corridor_dir, textures_dir):
+    """The script as shipped, on a tiny town (its 160x120 images stay that size at the paper's
+    640x480: never upscaled) and one real check, a few steps (about 3 minutes on 2 cores)."""
+    town = render_town("town-tiny", tmp_path / "town", seed=3)
+    shared = tmp_path / "shared"
+    (shared / "data").mkdir(parents=True)
+    os.symlink(corridor_dir, shared / "data" / "corridor")
+    os.symlink(textures_dir, shared / "textures")
+    env = {**os.environ, "TOWN": str(town), "VAL_TOWN": str(town), "SHARED": str(shared),
+           "REAL_CHECKS": "corridor-tiny", "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    steps = ["epochs=1", "steps_per_epoch=2", "queries_per_step=2", "negatives=1", "soft_negatives=1",
+             "max_keypoints=128", "threads=1", "query_weights={}"]
+    result = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), *steps], env=env,
+                            capture_output=True, text=True, timeout=1200)
+    assert result.returncode == 0, result.stderr[-3000:]
+    for preset in ("supergf-sparse-xfeat-paper", "supergf-dense-xfeat-paper"):
+        assert (tmp_path / "out" / f"train-{preset}" / "best.safetensors").is_file()
+        real = (tmp_path / "out" / f"real-{preset}" / "real.txt").read_text()
+        assert preset in real and "corridor-tiny" in real
+        assert (tmp_path / "out" / f"val-{preset}" / "recall.json").is_file()
+    shutil.rmtree(tmp_path / "out")
