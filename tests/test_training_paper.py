@@ -51,7 +51,7 @@ def test_an_unknown_preset_is_a_config_error():
 @pytest.mark.shared
 def test_train_paper_script_runs_on_a_tiny_town(tmp_path, weights_dir, corridor_dir, textures_dir):
     """The script as shipped, on a tiny town (its 160x120 images stay that size at the paper's
-    640x480: never upscaled) and one real check, a few steps (about 3 minutes on 2 cores)."""
+    640x480: never upscaled) and one real check, a few steps."""
     town = render_town("town-tiny", tmp_path / "town", seed=3)
     shared = tmp_path / "shared"
     (shared / "data").mkdir(parents=True)
