@@ -60,10 +60,12 @@ def textures_dir() -> Path | None:
 
 
 def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", seed: int = 0,
-             frontend: str | None = None, top_k: int = 10, rerank_top: int = 20, max_keypoints: int = 1024,
+             frontend: str | None = None, top_k: int = 10, rerank_top: int = 10, max_keypoints: int = 1024,
              map_neighbours: int = 5, progress: bool = True) -> Path:
-    """Run the demo into `out_dir`; returns the report's path. map_neighbours: covisible database
-    images matched per database image for the map (eval-town's default is 10; 5 keep the demo short)."""
+    """Run the demo into `out_dir`; returns the report's path. Short settings, as docs/results.md
+    uses on the validation town: the first `rerank_top` candidates are re-ranked (the ones matched
+    to localize, so each query's pairs are matched once) and the map matches each database image
+    with its `map_neighbours` nearest covisible ones (eval-town: 25 and 10)."""
     started = time.perf_counter()
     out = Path(out_dir)
     textures = textures_dir()
