@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, help="COLMAP model folder (from `supergf map`, hloc or COLMAP)")
@@ -17,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-inliers", type=int, default=12, help="fewer PnP inliers: the query failed")
     parser.add_argument("--estimate-focal", action="store_true",
                         help="the query focal lengths are guesses: estimate them with the poses")
+    parser.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
+                        help="a pose of lower confidence (estimated probability of being within 5 m / 10 deg) "
+                             "is rejected: logged with the reason, not written (default %(default)s; 0 keeps every pose)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,13 +37,15 @@ def run(args: argparse.Namespace) -> int:
         max_error_px=args.max_error,
         min_inliers=args.min_inliers,
         estimate_focal=args.estimate_focal,
+        min_confidence=args.min_confidence,
     )
     print(summary(log_path_for(out)))
     return 0
 
 
 def summary(log_path) -> str:
-    """`localized K/N queries` with the log's path, from a localize log."""
+    """`localized K/N queries (R rejected)` with the log's path, from a localize log."""
     records = [json.loads(line) for line in open(log_path)]
     ok = sum(record["status"] == "ok" for record in records)
-    return f"localized {ok}/{len(records)} queries; per-query log: {log_path}"
+    rejected = sum(record["status"] == "rejected" for record in records)
+    return f"localized {ok}/{len(records)} queries ({rejected} rejected below the minimum confidence); per-query log: {log_path}"

@@ -7,6 +7,7 @@ import logging
 
 from supergf.features import FRONTENDS
 from supergf.localization.pipeline import RETRIEVAL_MODES
+from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
 from supergf.matching.match import MATCHERS
 
 
@@ -26,6 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-neighbours", type=int, default=10, help="pose neighbours matched per database image")
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--resize-max", type=int, default=1024, help="longer image side given to the frontend")
+    parser.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
+                        help="a pose of lower confidence (estimated probability of being within 5 m / 10 deg) "
+                             "is rejected: logged with the reason, not written (default %(default)s; 0 keeps every pose)")
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained --global preset run (testing only)")
 
 
@@ -51,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,
         allow_untrained=args.allow_untrained,
+        min_confidence=args.min_confidence,
         progress=True,
     )
     print(f"poses -> {poses}")

@@ -10,14 +10,15 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from supergf.geometry import rotmat_to_qvec
 from supergf.io.h5 import H5Reader
 from supergf.io.text import Camera, read_cameras, read_pairs, write_poses
-from supergf.localization import colmap
+from supergf.localization import colmap, verify
 from supergf.localization.inputs import (
     LocalizationError,
     camera_for_features,
@@ -29,10 +30,14 @@ from supergf.localization.inputs import (
 
 @dataclass
 class QueryResult:
-    """The outcome for one query; R, t are world-to-camera and None when it failed."""
+    """The outcome for one query; R, t are world-to-camera and None when it failed or was rejected.
+
+    confidence: `verify.confidence` of the pose (0 when PnP failed); signals: what it was made of.
+    A rejected query's pose (below the minimum confidence) is only in its log line, as `pose`.
+    """
 
     name: str
-    status: str  # "ok" or "failed"
+    status: str  # "ok", "rejected" or "failed"
     reason: str
     num_db_images: int
     num_matches: int  # 2D-3D correspondences
@@ -41,10 +46,18 @@ class QueryResult:
     R: np.ndarray | None = None
     t: np.ndarray | None = None
     camera: Camera | None = None  # as used for the pose (focal length estimated when asked for)
+    confidence: float = 0.0
+    signals: dict[str, float] = field(default_factory=dict)
+    rejected_pose: tuple[np.ndarray, np.ndarray] | None = None
 
     def log_line(self) -> str:
-        record = {k: v for k, v in asdict(self).items() if k not in ("R", "t", "camera")}
+        record = {k: v for k, v in asdict(self).items() if k not in ("R", "t", "camera", "rejected_pose", "signals")}
         record["time_s"] = round(self.time_s, 4)
+        record["confidence"] = round(self.confidence, 4)
+        record["signals"] = {k: round(v, 4) for k, v in self.signals.items()}
+        if self.rejected_pose is not None:
+            R, t = self.rejected_pose
+            record["pose"] = [*map(float, rotmat_to_qvec(R)), *map(float, t)]
         if self.camera is not None:
             record["camera"] = [self.camera.model, self.camera.width, self.camera.height, *map(float, self.camera.params)]
         return json.dumps(record)
@@ -87,11 +100,15 @@ def localize_query(
     max_error_px: float = 12.0,
     min_inliers: int = 12,
     estimate_focal: bool = False,
+    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
 ) -> QueryResult:
     """Pose of one query from its keypoints (N, 2) and its matches to database images.
 
     estimate_focal: the camera's focal length is a guess; estimate it with the pose.
+    min_confidence: a pose of lower `verify.confidence` is rejected (status "rejected", no pose).
     """
+    if not 0.0 <= min_confidence <= 1.0:
+        raise LocalizationError(f"min_confidence {min_confidence:g} is not a probability; give a value in [0, 1]")
     start = time.perf_counter()
     query_idx, point_idx = lift_matches(model, db_matches)
     if len(query_idx) and query_idx.max() >= len(keypoints):
@@ -108,24 +125,24 @@ def localize_query(
         min_inliers=min_inliers,
         estimate_focal=estimate_focal,
     )
-    elapsed = time.perf_counter() - start
     if pose is None:
         reason = (
             f"fewer than {min_inliers} PnP inliers from {len(query_idx)} 2D-3D matches"
             if db_matches
             else "no retrieved database image in the pairs file"
         )
-        return QueryResult(status="failed", reason=reason, num_inliers=0, time_s=elapsed, **counts)
-    return QueryResult(
-        status="ok",
-        reason="",
-        num_inliers=pose.num_inliers,
-        time_s=elapsed,
-        R=pose.R,
-        t=pose.t,
-        camera=pose.camera,
-        **counts,
-    )
+        return QueryResult(status="failed", reason=reason, num_inliers=0, time_s=time.perf_counter() - start, **counts)
+    signals = verify.pose_signals(pose, keypoints[query_idx])
+    confidence = verify.confidence(signals)
+    result = QueryResult(status="ok", reason="", num_inliers=pose.num_inliers, time_s=0.0, camera=pose.camera,
+                         confidence=confidence, signals=signals, **counts)
+    if confidence < min_confidence:
+        result.status, result.reason = "rejected", f"confidence {confidence:.3f} < {min_confidence:g}"
+        result.rejected_pose = (pose.R, pose.t)
+    else:
+        result.R, result.t = pose.R, pose.t
+    result.time_s = time.perf_counter() - start
+    return result
 
 
 def guess_camera(image_size: tuple[int, int]) -> Camera:
@@ -153,6 +170,7 @@ def localize(
     max_error_px: float = 12.0,
     min_inliers: int = 12,
     estimate_focal: bool = False,
+    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
 ) -> Path:
     """Localize every query of `queries_path` (`name MODEL W H params...`, hloc's query list with
     intrinsics) against the model; write the poses of the localized ones to `out_path` and one JSON
@@ -160,7 +178,8 @@ def localize(
 
     pairs_path: query-database pairs (retrieval); matches_path: their matches; features_path holds
     the query keypoints (the database side comes from the model). estimate_focal: the query focal
-    lengths are guesses (see `guess_camera`); estimate each with its pose.
+    lengths are guesses (see `guess_camera`); estimate each with its pose. min_confidence: a query
+    whose pose has a lower `verify.confidence` is logged as rejected and left out of the poses file.
     """
     model = colmap.load_model(Path(model_dir))
     cameras = read_cameras(queries_path)
@@ -181,6 +200,7 @@ def localize(
                     max_error_px=max_error_px,
                     min_inliers=min_inliers,
                     estimate_focal=estimate_focal,
+                    min_confidence=min_confidence,
                 )
             )
     return write_results(results, out_path)

@@ -14,7 +14,7 @@ import numpy as np
 from supergf.io.h5 import H5Reader
 from supergf.io.images import resize_max
 from supergf.io.text import Camera
-from supergf.localization import colmap
+from supergf.localization import colmap, verify
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import QueryResult, guess_camera, localize_query
 
@@ -29,6 +29,7 @@ class Localizer:
                         these global descriptors (`global-db.h5` of a pipeline run); without, every
                         registered database image is matched (small maps only).
     frontend, matcher, max_keypoints, resize_max: as for the features of the map; they must match.
+    min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
     def __init__(
@@ -46,6 +47,7 @@ class Localizer:
         allow_untrained: bool = False,
         max_error_px: float = 12.0,
         min_inliers: int = 12,
+        min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
         from supergf.features import get_frontend
         from supergf.matching.match import make_matcher
@@ -72,6 +74,7 @@ class Localizer:
         self.resize_max = resize_max
         self.max_error_px = max_error_px
         self.min_inliers = min_inliers
+        self.min_confidence = min_confidence
 
     def _load_retrieval(self, preset: str, descriptors_path: Path, allow_untrained: bool) -> None:
         from supergf.models.global_model import load_global_model
@@ -112,6 +115,7 @@ class Localizer:
             max_error_px=self.max_error_px,
             min_inliers=self.min_inliers,
             estimate_focal=camera is None,
+            min_confidence=self.min_confidence,
         )
         return replace(result, time_s=time.perf_counter() - start)
 

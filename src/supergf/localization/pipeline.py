@@ -21,6 +21,7 @@ from pathlib import Path
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import SPACE_IN_NAME, has_space, read_cameras, read_pairs, read_poses, write_cameras, write_pairs
+from supergf.localization import verify
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import append_results, guess_camera, localize, unreadable_query
 from supergf.localization.mapping import build_map
@@ -90,6 +91,7 @@ def localize_retrieved(
     top_k: int | None = None,
     features_db_path: str | os.PathLike | None = None,
     estimate_focal: bool = False,
+    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     match=match_features,
     progress: bool = False,
 ) -> Path:
@@ -102,7 +104,8 @@ def localize_retrieved(
     matches = match(head, features_path, matches_path, matcher=matcher, features_db_path=features_db_path,
                     progress=progress)
     return localize(model_dir=model_dir, queries_path=queries_path, features_path=features_path, pairs_path=head,
-                    matches_path=matches, out_path=out_path, estimate_focal=estimate_focal)
+                    matches_path=matches, out_path=out_path, estimate_focal=estimate_focal,
+                    min_confidence=min_confidence)
 
 
 def run_pipeline(
@@ -122,6 +125,7 @@ def run_pipeline(
     max_keypoints: int = 2048,
     resize_max: int | None = 1024,
     allow_untrained: bool = False,
+    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     progress: bool = False,
 ) -> Path:
     """Localize every image of `queries_dir` in the area mapped by the images of `db_dir`; returns
@@ -135,6 +139,8 @@ def run_pipeline(
     retrieval:          "global" (the `top_k` nearest by `global_preset` descriptors) or
                         "exhaustive" (every database image; small sets only). Default: "global"
                         when a global preset is given, else "exhaustive".
+    min_confidence:     a query whose pose has a lower `verify.confidence` is logged as rejected
+                        and left out of poses.txt.
     """
     from supergf.features.extract import extract_features
 
@@ -176,7 +182,7 @@ def run_pipeline(
     poses_path = localize_retrieved(model_dir, queries_path, out / "features-query.h5", query_pairs,
                                     out / "matches-query.h5", out / "poses.txt", matcher=matcher,
                                     features_db_path=out / "features-db.h5", estimate_focal=estimate_focal,
-                                    progress=progress)
+                                    min_confidence=min_confidence, progress=progress)
     return append_results([unreadable_query(n, r) for n, r in query_failed.items()], poses_path)
 
 

@@ -1,0 +1,56 @@
+"""Signals that tell a right pose from a wrong one, and the confidence made of them.
+
+A PnP pose can pass the inlier minimum and still be wrong: a retrieved image of a similar facade
+elsewhere gives a small set of consistent 2D-3D matches. The signals, all from the pose's own
+correspondences (no extra matching or RANSAC):
+
+- num_inliers:  PnP inliers;
+- inlier_ratio: PnP inliers / 2D-3D matches;
+- spread:       how much of the image the inliers cover, sqrt(std_x / W * std_y / H) * sqrt(12):
+                1 for inliers spread uniformly over the image, 0 for a single point.
+
+`confidence` is a logistic function of them, fitted on the demo town (docs/localization.md gives the
+fit, its check and the command that reproduces it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from supergf.localization import colmap
+
+# A pose below this confidence is rejected (docs/localization.md: the precision it gives).
+DEFAULT_MIN_CONFIDENCE = 0.7
+# confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `_features`
+INTERCEPT = -14.61
+WEIGHTS = {"log_num_inliers": 2.88, "inlier_ratio": 10.24, "spread": 3.14}
+
+
+def pose_signals(pose: colmap.AbsolutePose, keypoints: np.ndarray) -> dict[str, float]:
+    """The signals of `pose`, estimated from the (C, 2) query keypoints of its C correspondences."""
+    inliers = keypoints[pose.inliers]
+    return {
+        "num_inliers": float(pose.num_inliers),
+        "inlier_ratio": pose.num_inliers / max(len(keypoints), 1),
+        "spread": inlier_spread(inliers, (pose.camera.width, pose.camera.height)),
+    }
+
+
+def inlier_spread(keypoints: np.ndarray, image_size: tuple[int, int]) -> float:
+    """sqrt(std_x / W * std_y / H) * sqrt(12) of (N, 2) keypoints: 1 for a uniform cover of the image."""
+    if len(keypoints) < 2:
+        return 0.0
+    std = keypoints.std(axis=0) / np.asarray(image_size, dtype=np.float64)
+    return float(np.sqrt(std[0] * std[1] * 12.0))
+
+
+def confidence(signals: dict[str, float]) -> float:
+    """Estimated probability that the pose is within 5 m / 10 deg of the truth, in [0, 1];
+    increasing in every signal."""
+    features = {
+        "log_num_inliers": np.log(max(signals["num_inliers"], 1.0)),
+        "inlier_ratio": signals["inlier_ratio"],
+        "spread": signals["spread"],
+    }
+    score = INTERCEPT + sum(weight * features[name] for name, weight in WEIGHTS.items())
+    return float(1.0 / (1.0 + np.exp(-score)))
