@@ -1,4 +1,5 @@
-"""The localize stage on a generated scene: exact poses back, failures reported and never written."""
+"""The localize stage on a generated scene: exact poses back, failures and low-confidence poses
+reported and never written."""
 
 from __future__ import annotations
 
@@ -6,15 +7,17 @@ import json
 
 import numpy as np
 import pytest
-from _localization_scene import CAMERA, features_entry, make_scene
+from _localization_scene import CAMERA, features_entry, look_at, make_scene
 
-from supergf.geometry import pose_error
+from supergf.geometry import pose_error, project, qvec_to_rotmat
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_poses, write_cameras, write_pairs
+from supergf.localization import verify
 from supergf.localization.inputs import LocalizationError
 from supergf.matching.match import names_to_pair
 from supergf.localization.localize import localize, log_path_for
 from supergf.localization.mapping import build_map
+from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
 
 DB = [f"img{i:02d}.jpg" for i in (0, 1, 3, 4, 6, 7)]
 QUERIES = ["img02.jpg", "img05.jpg"]
@@ -131,3 +134,78 @@ def test_matches_from_other_query_features_are_refused(mapped, tmp_path, rng):
     write_pairs(paths["query_pairs"], [("few.jpg", DB[0])])
     with pytest.raises(LocalizationError, match="few.jpg: a match refers to query keypoint"):
         _localize(paths, tmp_path / "poses.txt")
+
+
+def _add_query(paths, name, keypoints, matches0_per_db):
+    """A query with its keypoints (N, 2) and matches0 (N,) to each database image given."""
+    write_cameras(paths["queries"], {name: CAMERA})
+    with H5Writer(paths["features"]) as writer:
+        writer.add(name, features_entry(keypoints))
+    with H5Writer(paths["matches"]) as writer:
+        for db, matches0 in matches0_per_db.items():
+            writer.add(names_to_pair(name, db), {"matches0": matches0, "matching_scores0": np.ones(len(matches0))})
+    write_pairs(paths["query_pairs"], [(name, db) for db in matches0_per_db])
+
+
+def test_wrong_place_with_many_inliers_is_rejected(mapped, tmp_path, rng):
+    """A repeated facade: 60 matches agree on a pose 20 m behind the true one, bunched in a corner of
+    the image, among 340 wrong matches. PnP accepts it with 60 inliers; the confidence does not."""
+    scene, paths = mapped
+    wrong_pose = look_at(np.array([0.0, 0.0, -10.0]), np.array([0.0, 0.0, 10.0]))
+    uv, _ = project(CAMERA.K(), *wrong_pose, scene.points)
+    keypoints = rng.uniform(0, [CAMERA.width, CAMERA.height], (len(uv), 2))
+    keypoints[:60] = uv[:60] - 0.5
+    matches0 = rng.integers(0, len(uv), len(uv))
+    matches0[:60] = np.arange(60)
+    _add_query(paths, "facade.jpg", keypoints, {DB[0]: matches0})
+    poses = read_poses(_localize(paths, tmp_path / "poses.txt"))
+    record = _log(tmp_path / "poses.txt")["facade.jpg"]
+    assert record["signals"]["num_inliers"] >= 55 and record["status"] == "rejected"
+    assert record["confidence"] < DEFAULT_MIN_CONFIDENCE and record["reason"].startswith("confidence ")
+    assert "facade.jpg" not in poses
+    R, t = qvec_to_rotmat(np.array(record["pose"][:4])), np.array(record["pose"][4:])
+    assert pose_error(R, t, *wrong_pose)[0] < 0.5  # the log keeps the pose PnP found, for eval-loc's curve
+
+
+def test_right_pose_with_few_inliers_from_consistent_retrievals_is_kept(mapped, tmp_path, rng):
+    """40 true matches spread over the image, the same in every retrieved image, and 5 wrong ones."""
+    scene, paths = mapped
+    n = len(scene.points)
+    chosen = rng.choice(n, 45, replace=False)
+    matches0 = np.full(n, -1)
+    matches0[chosen] = chosen
+    matches0[chosen[40:]] = rng.integers(0, n, 5)
+    _add_query(paths, "sparse.jpg", scene.keypoints["img05.jpg"], {db: matches0 for db in DB})
+    poses = read_poses(_localize(paths, tmp_path / "poses.txt"))
+    record = _log(tmp_path / "poses.txt")["sparse.jpg"]
+    assert record["status"] == "ok" and record["num_inliers"] <= 41 and record["confidence"] >= DEFAULT_MIN_CONFIDENCE
+    dist, angle = pose_error(*poses["sparse.jpg"], *scene.poses["img05.jpg"])
+    assert dist < 0.05 and angle < 0.5
+
+
+def test_min_confidence_one_rejects_every_pose_and_writes_none(mapped, tmp_path):
+    scene, paths = mapped
+    out = localize(model_dir=paths["model"], queries_path=paths["queries"], features_path=paths["features"],
+                   pairs_path=paths["query_pairs"], matches_path=paths["matches"], out_path=tmp_path / "poses.txt",
+                   min_confidence=1.0)
+    assert read_poses(out) == {}
+    assert all(r["status"] == "rejected" and len(r["pose"]) == 7 for r in _log(out).values())
+    with pytest.raises(LocalizationError, match="in \\[0, 1\\]"):
+        localize(model_dir=paths["model"], queries_path=paths["queries"], features_path=paths["features"],
+                 pairs_path=paths["query_pairs"], matches_path=paths["matches"], out_path=out, min_confidence=70)
+
+
+def test_no_query_gets_a_database_or_another_query_pose(mapped, tmp_path):
+    scene, paths = mapped
+    poses = read_poses(_localize(paths, tmp_path / "poses.txt"))
+    for name, pose in poses.items():
+        for other in DB + [q for q in QUERIES if q != name]:
+            assert pose_error(*pose, *scene.poses[other])[0] > 0.5
+
+
+@pytest.mark.parametrize("signal", ["num_inliers", "inlier_ratio", "spread"])
+def test_confidence_increases_with_every_signal(signal):
+    base = {"num_inliers": 30.0, "inlier_ratio": 0.3, "spread": 0.4}
+    values = np.linspace(base[signal] * 0.5, base[signal] * 2.0, 20)
+    scores = [verify.confidence({**base, signal: v}) for v in values]
+    assert all(0.0 <= s <= 1.0 for s in scores) and np.all(np.diff(scores) > 0)
