@@ -26,10 +26,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained --global preset run")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--checkpoint-every", type=int, default=64, help="images between crash-safe checkpoints")
+    parser.add_argument("--shard", metavar="K/N",
+                        help="only the images of shard K of N (K = 0..N-1) into OUT.shard-K-of-N.h5; "
+                             "`supergf merge` joins the N files")
 
 
 def run(args: argparse.Namespace) -> int:
     from supergf.features.extract import extract_features
+    from supergf.io.shards import parse_shard
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     if args.global_preset and not args.global_out:
@@ -50,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         allow_untrained=args.allow_untrained,
         batch_size=args.batch_size,
         checkpoint_every=args.checkpoint_every,
+        shard=parse_shard(args.shard) if args.shard else None,
     )
     print(f"{result.extracted} extracted, {result.skipped} already done, {len(result.failed)} failed -> {result.path}")
     if result.failed:

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "retrieve": ("retrieve", "global-descriptor retrieval into an hloc pairs file"),
     "fit-vlad": ("fit_vlad", "fit a VLAD vocabulary to your database images (label-free)"),
     "match": ("match", "match local features of image pairs into hloc matches HDF5"),
+    "merge": ("merge", "join the OUT.shard-K-of-N.h5 files of extract/match --shard into one hloc file"),
     "rerank": ("rerank", "re-rank retrieved pairs by homography-RANSAC inliers"),
     "map": ("map", "build a reference SfM model from known or unknown database poses"),
     "localize": ("localize", "6-DoF poses of query images against a reference model"),

@@ -21,9 +21,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", help="explicit LightGlue checkpoint (default: looked up by name)")
     parser.add_argument("--device", default="cpu", help="torch device of the LightGlue matchers")
     parser.add_argument("--out", required=True, help="hloc matches HDF5 to write or resume")
+    parser.add_argument("--shard", metavar="K/N",
+                        help="only the pairs of shard K of N (K = 0..N-1) into OUT.shard-K-of-N.h5; "
+                             "`supergf merge` joins the N files")
 
 
 def run(args: argparse.Namespace) -> int:
+    from supergf.io.shards import parse_shard
     from supergf.matching.match import match_features
 
     out = match_features(
@@ -35,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
         ratio=args.ratio,
         weights=args.weights,
         device=args.device,
+        shard=parse_shard(args.shard) if args.shard else None,
     )
     print(f"matches -> {out}")
     return 0

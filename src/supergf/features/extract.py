@@ -18,6 +18,7 @@ from supergf.errors import SupergfError
 from supergf.features import get_frontend
 from supergf.io.h5 import H5Writer
 from supergf.io.images import IMAGE_SUFFIXES, ImageReadError, list_images, read_image, resize_max
+from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ def extract_features(
     batch_size: int = 4,
     checkpoint_every: int = 64,
     frontend_options: dict | None = None,
+    shard: Shard | None = None,
     progress: bool = True,
 ) -> ExtractResult:
     """Extract features of every image under `images_dir` (or those in `image_list`) into `out_path`.
@@ -79,7 +81,8 @@ def extract_features(
     `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
     640x480; the training cache resizes the same way). `global_weights` replaces the preset's own file.
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
-    (default: the preset's budget, `supergf models`; <= 0: all of them).
+    (default: the preset's budget, `supergf models`; <= 0: all of them). `shard` K/N: only the images
+    of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
     """
     _check_settings(max_keypoints=max_keypoints, resize_max=resize_max, batch_size=batch_size,
                     checkpoint_every=checkpoint_every)
@@ -88,6 +91,10 @@ def extract_features(
     if not names:
         where = image_list or f"{images_dir} (and its subfolders)"
         raise SupergfError(f"{where}: no images (suffixes {' '.join(sorted(IMAGE_SUFFIXES))}); check the path")
+    if shard is not None:
+        names = shard.select(names)
+        out_path = shard.path(out_path)
+        global_out = shard.path(global_out) if global_out is not None else None
     global_model = (_load_global(global_preset, frontend, global_weights, global_keypoints, allow_untrained)
                     if global_preset else None)
     if global_model is not None and global_out is None:
@@ -125,6 +132,10 @@ def extract_features(
                         global_writer.add(item.name, {"global_descriptor": desc.astype(np.float16 if fp16 else np.float32)})
                 bar.update(len(batch))
             bar.update(len(todo) - bar.n)
+    if shard is not None:  # a shard with no image still leaves its file, so that the merge finds every shard
+        write_empty(out_path, local_producer)
+        if global_writer is not None:
+            write_empty(global_out, global_writer.producer)
     for name, reason in failed.items():
         log.error("%s: %s", name, reason)
     return ExtractResult(

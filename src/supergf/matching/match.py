@@ -23,6 +23,7 @@ from tqdm import tqdm
 from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader, H5Writer
 from supergf.io.hloc import descriptors_of, names_to_pair
+from supergf.io.shards import Shard, write_empty
 from supergf.io.text import read_pairs
 from supergf.matching.nn import nn_match
 from supergf.matching.workers import pair_workers
@@ -60,13 +61,15 @@ def match_features(
     ratio: float = 0.8,
     weights: str | os.PathLike | None = None,
     device: str = "cpu",
+    shard: Shard | None = None,
     progress: bool = True,
 ) -> Path:
     """Match every pair of `pairs_path` into `out_path`.
 
     features_path: hloc features of the first image of each pair (and of the second, unless
     features_db_path holds those). ratio: Lowe's ratio for "nn-ratio". weights: an explicit
-    LightGlue checkpoint. Returns the output path.
+    LightGlue checkpoint. shard K/N: only the pairs of shard K (a pair and its reverse fall in the
+    same shard), into `out_path` renamed by `Shard.path` (see supergf.io.shards). Returns the output path.
     """
     if not 0 < ratio <= 1:
         raise MatchError(f"ratio must be in (0, 1], got {ratio}; fix --ratio (Lowe's ratio, e.g. 0.8)")
@@ -74,6 +77,9 @@ def match_features(
     pairs = read_pairs(pairs_path)
     if not pairs:
         raise MatchError(f"{pairs_path}: no pairs; write one `name0 name1` per line (e.g. with `supergf retrieve`)")
+    if shard is not None:
+        pairs = shard.select(pairs, key=lambda pair: " ".join(sorted(pair)))
+        out_path = shard.path(out_path)
     with H5Reader(features_path) as features0, _db_reader(features_path, features_db_path) as features1:
         load0, load1 = _cached_loader(features0), _cached_loader(features1)
         producer = matches_producer(matcher, ratio, weights, features0, features1)
@@ -98,6 +104,8 @@ def match_features(
                     names_to_pair(name0, name1),
                     {"matches0": matches0.astype(np.int32), "matching_scores0": scores0.astype(np.float32)},
                 )
+    if shard is not None:  # a shard with no pair still leaves its file, so that the merge finds every shard
+        write_empty(out_path, producer)
     return Path(out_path)
 
 
