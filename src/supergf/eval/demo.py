@@ -51,12 +51,11 @@ def pick_frontend() -> tuple[str, str]:
 
 
 def textures_dir() -> Path | None:
-    """Real photo textures when ../shared/textures (or $SUPERGF_SHARED_DIR/textures) is there."""
+    """Real photo textures in $SUPERGF_SHARED_DIR/textures (`make demo` sets it to ../shared when
+    that exists), else None: procedural textures."""
     shared = os.environ.get("SUPERGF_SHARED_DIR")
-    for candidate in ([Path(shared) / "textures"] if shared else []) + [Path.cwd().parent / "shared" / "textures"]:
-        if (candidate / "index.csv").is_file():
-            return candidate
-    return None
+    candidate = Path(shared) / "textures" if shared else None
+    return candidate if candidate is not None and (candidate / "index.csv").is_file() else None
 
 
 def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", seed: int = 0,
