@@ -38,7 +38,7 @@ AGGREGATORS = [
     "gem-xfeat", "netvlad-xfeat",
 ]
 FRONTENDS = ["xfeat", "superpoint", "aliked", "sift", "dsift"]
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+SHARED = Path(os.environ.get("SUPERGF_SHARED_DIR", Path(__file__).resolve().parents[2] / "shared"))
 
 
 # ---- full baseline networks, written here for timing only (random weights) ----
