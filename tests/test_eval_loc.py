@@ -1,4 +1,4 @@
-"""Pose recall and median errors, on poses with known errors."""
+"""Pose recall, precision, median errors and the confidence curve, on poses with known errors."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from supergf.cli.main import main
-from supergf.eval.localization import evaluate_pose_files, evaluate_poses, read_strecha_cameras
-from supergf.geometry import qvec_to_rotmat
+from supergf.eval.localization import confidence_curves, evaluate_pose_files, evaluate_poses, read_log, read_strecha_cameras
+from supergf.geometry import qvec_to_rotmat, rotmat_to_qvec
 from supergf.io.text import write_poses
 
 
@@ -39,6 +39,7 @@ def test_recall_and_medians(gt):
     }  # q3 missing: a miss everywhere
     result = evaluate_poses(estimates, gt)
     assert result["recall"] == {"0.25m,2deg": 0.25, "0.5m,5deg": 0.5, "5m,10deg": 0.5}
+    assert result["precision"] == pytest.approx({"0.25m,2deg": 1 / 3, "0.5m,5deg": 2 / 3, "5m,10deg": 2 / 3})
     assert result["num_queries"] == 4 and result["num_localized"] == 3
     assert result["median_position_error"] == pytest.approx(0.1)
     assert result["median_rotation_error_deg"] == pytest.approx(1.0)
@@ -76,3 +77,47 @@ def test_strecha_cameras_follow_the_readme(strecha_dir):
     assert camera.params[0] == pytest.approx(2759.48 / 3, rel=1e-6)
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) == pytest.approx(1.0)
     assert np.allclose(-R.T @ t, [-7.28137, -7.57667, 0.204446], atol=1e-5)  # the centre C of the file
+
+
+def _record(name, status, confidence, pose=None):
+    record = {"name": name, "status": status, "confidence": confidence}
+    if pose is not None:
+        record["pose"] = [*rotmat_to_qvec(pose[0]), *pose[1]]
+    return json.dumps(record) + "\n"
+
+
+@pytest.fixture
+def logged(gt, tmp_path):
+    """q0 right (confidence 0.9), q1 6 m off (0.8), q2 right but rejected (0.3), q3 failed."""
+    write_poses(tmp_path / "gt.txt", gt)
+    write_poses(tmp_path / "poses.txt", {"q0": gt["q0"], "q1": _shifted(*gt["q1"], 6.0, 1.0)})
+    (tmp_path / "poses.log.jsonl").write_text(
+        _record("q0", "ok", 0.9) + _record("q1", "ok", 0.8) + _record("q2", "rejected", 0.3, gt["q2"])
+        + _record("q3", "failed", 0.0)
+    )
+    return tmp_path
+
+
+def test_rejected_queries_counted_and_the_curve_drawn(logged, capsys):
+    assert main(["eval-loc", "--poses", str(logged / "poses.txt"), "--gt", str(logged / "gt.txt"),
+                 "--curve", str(logged / "curve.png"), "--out", str(logged / "eval.json")]) == 0
+    assert "localized 2/4 (1 rejected below the minimum confidence)" in capsys.readouterr().out
+    saved = json.loads((logged / "eval.json").read_text())
+    assert saved["num_rejected"] == 1 and saved["precision"]["5m,10deg"] == 0.5
+    assert (logged / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_confidence_curve_over_written_and_rejected_poses(logged, gt):
+    from supergf.io.text import read_poses
+
+    curve = confidence_curves(read_log(logged / "poses.log.jsonl"), read_poses(logged / "poses.txt"), gt)["5m,10deg"]
+    assert curve["confidence"].tolist() == [0.9, 0.8, 0.3]
+    assert curve["precision"] == pytest.approx([1.0, 0.5, 2 / 3])
+    assert curve["recall"] == pytest.approx([0.25, 0.25, 0.5])
+
+
+def test_curve_without_a_log_names_the_missing_file(gt, tmp_path):
+    write_poses(tmp_path / "gt.txt", gt)
+    write_poses(tmp_path / "poses.txt", {"q0": gt["q0"]})
+    with pytest.raises(FileNotFoundError, match="poses.log.jsonl: no localize log"):
+        evaluate_pose_files(tmp_path / "poses.txt", tmp_path / "gt.txt", curve_path=tmp_path / "curve.png")

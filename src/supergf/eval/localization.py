@@ -1,7 +1,10 @@
-"""Pose evaluation: recall at (position, rotation) thresholds and median errors.
+"""Pose evaluation: recall and precision at (position, rotation) thresholds and median errors.
 
-Failed or missing queries count as misses at every threshold and are left out of the medians (the
-number of evaluated queries is reported next to them).
+Recall: of the ground-truth queries, the share localized within a threshold (failed, rejected or
+missing queries count as misses). Precision: of the poses written, the share within it. Medians are
+over the written poses (their number is reported next to them). With the localize log next to the
+poses file, the rejected queries are counted and a precision-recall curve over the confidence can
+be drawn.
 """
 
 from __future__ import annotations
@@ -14,7 +17,10 @@ import numpy as np
 
 from supergf.data.readers.strecha import read_strecha_camera
 from supergf.geometry import pose_error
+from supergf.geometry import qvec_to_rotmat
 from supergf.io.text import Camera, read_poses
+from supergf.localization.localize import log_path_for
+from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
 
 DEFAULT_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 
@@ -24,22 +30,22 @@ Poses = dict[str, tuple[np.ndarray, np.ndarray]]
 def evaluate_poses(
     poses: Poses, ground_truth: Poses, thresholds: tuple[tuple[float, float], ...] = DEFAULT_THRESHOLDS
 ) -> dict:
-    """Recall of the ground-truth queries at each (metres, degrees) threshold, and median errors.
+    """Recall of the ground-truth queries and precision of the poses at each (metres, degrees)
+    threshold, and median errors.
 
     poses, ground_truth: {name: (R, t)} world-to-camera. Returns a JSON-ready dict with
-    `recall` {"0.25m,2deg": fraction}, `median_position_error`, `median_rotation_error_deg` (NaN
-    when nothing was localized), `num_queries`, `num_localized` and per-query `errors`.
+    `recall` {"0.25m,2deg": fraction}, `precision` (same keys; NaN when nothing was localized),
+    `median_position_error`, `median_rotation_error_deg` (NaN when nothing was localized),
+    `num_queries`, `num_localized` and per-query `errors`.
     """
     if not ground_truth:
         raise ValueError("evaluate_poses: the ground truth has no queries")
     errors = {name: pose_error(*poses[name], *gt) for name, gt in ground_truth.items() if name in poses}
     table = np.array(list(errors.values()), dtype=np.float64).reshape(-1, 2)
-    recall = {
-        f"{dist:g}m,{angle:g}deg": float(np.sum((table[:, 0] <= dist) & (table[:, 1] <= angle)) / len(ground_truth))
-        for dist, angle in thresholds
-    }
+    within = {threshold_key(dist, angle): int(np.sum(_within(table, dist, angle))) for dist, angle in thresholds}
     return {
-        "recall": recall,
+        "recall": {key: count / len(ground_truth) for key, count in within.items()},
+        "precision": {key: count / len(table) if len(table) else float("nan") for key, count in within.items()},
         "median_position_error": float(np.median(table[:, 0])) if len(table) else float("nan"),
         "median_rotation_error_deg": float(np.median(table[:, 1])) if len(table) else float("nan"),
         "num_queries": len(ground_truth),
@@ -48,25 +54,110 @@ def evaluate_poses(
     }
 
 
+def threshold_key(metres: float, degrees: float) -> str:
+    return f"{metres:g}m,{degrees:g}deg"
+
+
+def _within(errors: np.ndarray, metres: float, degrees: float) -> np.ndarray:
+    """(N,) bool: the rows of (N, 2) (position, rotation) errors within the threshold."""
+    return (errors[:, 0] <= metres) & (errors[:, 1] <= degrees)
+
+
 def evaluate_pose_files(
     poses_path: str | os.PathLike,
     gt_path: str | os.PathLike,
     *,
     thresholds: tuple[tuple[float, float], ...] = DEFAULT_THRESHOLDS,
     out_path: str | os.PathLike | None = None,
+    curve_path: str | os.PathLike | None = None,
 ) -> dict:
-    """`evaluate_poses` on two poses files; the result is also written as JSON to out_path if given."""
-    result = evaluate_poses(read_poses(poses_path), read_poses(gt_path), thresholds)
+    """`evaluate_poses` on two poses files. With the localize log next to the poses file
+    (`poses.log.jsonl`), `num_rejected` counts the ground-truth queries rejected below the minimum
+    confidence and `curve_path` (a PNG) gets the precision-recall curve over the confidence. The
+    result is also written as JSON to out_path if given."""
+    ground_truth = read_poses(gt_path)
+    result = evaluate_poses(read_poses(poses_path), ground_truth, thresholds)
+    log_path = log_path_for(poses_path)
+    if log_path.is_file():
+        records = [record for record in read_log(log_path) if record["name"] in ground_truth]
+        result["num_rejected"] = sum(record["status"] == "rejected" for record in records)
+        if curve_path is not None:
+            curves = confidence_curves(records, read_poses(poses_path), ground_truth, thresholds)
+            plot_confidence_curves(curves, curve_path)
+    elif curve_path is not None:
+        raise FileNotFoundError(f"{log_path}: no localize log next to {poses_path}; the curve needs its confidences")
     if out_path is not None:
         Path(out_path).write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 
+def read_log(log_path: str | os.PathLike) -> list[dict]:
+    """The records of a localize log (one JSON object per line)."""
+    with open(log_path) as lines:
+        return [json.loads(line) for line in lines if line.strip()]
+
+
+def confidence_curves(records: list[dict], poses: Poses, ground_truth: Poses,
+                      thresholds: tuple[tuple[float, float], ...] = DEFAULT_THRESHOLDS) -> dict[str, dict[str, np.ndarray]]:
+    """Precision and recall against the ground truth if only the poses of at least each confidence
+    were written, for every query with a pose (written or rejected; a rejected one's pose is in its
+    log record). Returns {threshold key: {"confidence", "precision", "recall"}}, each (K,) with
+    the confidences in decreasing order."""
+    posed = [(r["confidence"], r["name"], pose) for r in records if (pose := _pose_of(r, poses)) is not None]
+    posed.sort(key=lambda item: -item[0])
+    errors = np.array([pose_error(*pose, *ground_truth[name]) for _, name, pose in posed], dtype=np.float64).reshape(-1, 2)
+    confidence = np.array([c for c, _, _ in posed], dtype=np.float64)
+    written = np.arange(1, len(posed) + 1)
+    curves = {}
+    for dist, angle in thresholds:
+        right = np.cumsum(_within(errors, dist, angle))
+        curves[threshold_key(dist, angle)] = {"confidence": confidence, "precision": right / written,
+                                              "recall": right / len(ground_truth)}
+    return curves
+
+
+def _pose_of(record: dict, poses: Poses) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pose of a log record: from the poses file when written, from the record when rejected."""
+    if record["status"] != "rejected":
+        return poses.get(record["name"])
+    q, t = np.asarray(record["pose"][:4], dtype=np.float64), np.asarray(record["pose"][4:], dtype=np.float64)
+    return qvec_to_rotmat(q), t
+
+
+def plot_confidence_curves(curves: dict[str, dict[str, np.ndarray]], path: str | os.PathLike) -> Path:
+    """Precision against recall over the confidence, one line per threshold, the default minimum
+    confidence marked; written as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, ax = plt.subplots(figsize=(5, 4))
+    for key, curve in curves.items():
+        (line,) = ax.plot(curve["recall"], curve["precision"], label=key)
+        at_default = np.flatnonzero(curve["confidence"] >= DEFAULT_MIN_CONFIDENCE)
+        if len(at_default):
+            ax.plot(curve["recall"][at_default[-1]], curve["precision"][at_default[-1]], "o", color=line.get_color())
+    ax.set_xlabel("recall (share of queries within the threshold)")
+    ax.set_ylabel("precision (share of written poses within it)")
+    ax.set_title(f"over the confidence; dots: default minimum {DEFAULT_MIN_CONFIDENCE:g}", fontsize=9)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return Path(path)
+
+
 def format_table(result: dict) -> str:
-    """The recall and the medians as a plain-text table."""
-    lines = [f"{'threshold':>16}  recall", *(f"{key:>16}  {value:6.1%}" for key, value in result["recall"].items())]
+    """The recall, the precision and the medians as a plain-text table."""
+    lines = [f"{'threshold':>16}  recall  precision"]
+    lines += [f"{key:>16}  {value:6.1%}  {result['precision'][key]:9.1%}" for key, value in result["recall"].items()]
+    rejected = f" ({result['num_rejected']} rejected below the minimum confidence)" if "num_rejected" in result else ""
     lines.append(
-        f"localized {result['num_localized']}/{result['num_queries']}; median error "
+        f"localized {result['num_localized']}/{result['num_queries']}{rejected}; median error "
         f"{result['median_position_error']:.3f} (map units), {result['median_rotation_error_deg']:.2f} deg"
     )
     return "\n".join(lines)
