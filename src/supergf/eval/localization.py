@@ -103,10 +103,10 @@ def confidence_curves(records: list[dict], poses: Poses, ground_truth: Poses,
     were written, for every query with a pose (written or rejected; a rejected one's pose is in its
     log record). Returns {threshold key: {"confidence", "precision", "recall"}}, each (K,) with
     the confidences in decreasing order."""
-    posed = [(r["confidence"], r["name"], pose) for r in records if (pose := _pose_of(r, poses)) is not None]
-    posed.sort(key=lambda item: -item[0])
-    errors = np.array([pose_error(*pose, *ground_truth[name]) for _, name, pose in posed], dtype=np.float64).reshape(-1, 2)
-    confidence = np.array([c for c, _, _ in posed], dtype=np.float64)
+    posed, errors = posed_records(records, poses, ground_truth)
+    order = np.argsort([-r["confidence"] for r in posed], kind="stable")
+    confidence = np.array([posed[i]["confidence"] for i in order], dtype=np.float64)
+    errors = errors[order]
     written = np.arange(1, len(posed) + 1)
     curves = {}
     for dist, angle in thresholds:
@@ -114,6 +114,14 @@ def confidence_curves(records: list[dict], poses: Poses, ground_truth: Poses,
         curves[threshold_key(dist, angle)] = {"confidence": confidence, "precision": right / written,
                                               "recall": right / len(ground_truth)}
     return curves
+
+
+def posed_records(records: list[dict], poses: Poses, ground_truth: Poses) -> tuple[list[dict], np.ndarray]:
+    """The log records of the ground-truth queries that have a pose (written, or rejected with the
+    pose in the record) and their (N, 2) position and rotation errors."""
+    posed = [(r, pose) for r in records if r["name"] in ground_truth and (pose := _pose_of(r, poses)) is not None]
+    errors = [pose_error(*pose, *ground_truth[r["name"]]) for r, pose in posed]
+    return [r for r, _ in posed], np.array(errors, dtype=np.float64).reshape(-1, 2)
 
 
 def _pose_of(record: dict, poses: Poses) -> tuple[np.ndarray, np.ndarray] | None:

@@ -1,0 +1,88 @@
+"""How well each pose signal of the localize log separates right poses (within 5 m / 10 deg) from
+wrong ones, the logistic fit behind `supergf.localization.verify.confidence`, and the precision and
+recall the shipped confidence gives at several minimum confidences.
+
+Reads localize logs (`poses.log.jsonl`, next to their poses files; a rejected pose is in its log
+record, so a log written at any --min-confidence serves) and the ground-truth poses. Queries are
+grouped by the folder part of their name (query_dusk/..., query_night/...).
+
+Run (the demo town's numbers in docs/localization.md):
+  supergf demo --out demo-output
+  python benchmarks/confidence.py --log demo-output/work/SuperGF-sparse_xfeat_-*/poses.log.jsonl \
+      --gt demo-output/town/query_poses.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import supergf  # noqa: F401, I001  (first: it sets OpenMP's wait policy before torch loads OpenMP)
+import numpy as np
+
+from supergf.eval.localization import posed_records, read_log
+from supergf.io.text import read_poses
+from supergf.localization.verify import WEIGHTS, confidence
+
+SIGNALS = ("num_inliers", "inlier_ratio", "spread")
+MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def auc(score: np.ndarray, right: np.ndarray) -> float:
+    """Probability that a right pose scores above a wrong one (ties count half)."""
+    pos, neg = score[right][:, None], score[~right][None]
+    if not pos.size or not neg.size:
+        return float("nan")
+    return float(((pos > neg).sum() + 0.5 * (pos == neg).sum()) / (pos.size * neg.size))
+
+
+def features(records: list[dict]) -> np.ndarray:
+    """(N, 3) log num_inliers, inlier_ratio, spread: the inputs of the confidence, in WEIGHTS' order."""
+    s = [r["signals"] for r in records]
+    return np.array([[np.log(x["num_inliers"]), x["inlier_ratio"], x["spread"]] for x in s], dtype=np.float64)
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2) -> np.ndarray:
+    """Intercept and weights of a logistic regression (Newton's method, a small ridge)."""
+    X1 = np.c_[np.ones(len(X)), X]
+    w = np.zeros(X1.shape[1])
+    for _ in range(100):
+        p = 1.0 / (1.0 + np.exp(-X1 @ w))
+        hessian = X1.T @ (X1 * (p * (1 - p))[:, None]) + l2 * np.eye(len(w))
+        w -= np.linalg.solve(hessian, X1.T @ (p - y) + l2 * w)
+    return w
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--log", nargs="+", required=True, help="localize logs (poses.log.jsonl)")
+    parser.add_argument("--gt", required=True, help="ground-truth poses of their queries")
+    args = parser.parse_args()
+    gt = read_poses(args.gt)
+    records, errors = [], []
+    for log in args.log:
+        posed, err = posed_records(read_log(log), read_poses(log.removesuffix(".log.jsonl") + ".txt"), gt)
+        records += posed
+        errors.append(err)
+    right = np.concatenate([(e[:, 0] <= 5.0) & (e[:, 1] <= 10.0) for e in errors])
+    groups = sorted({r["name"].rpartition("/")[0] for r in records})
+    for group in groups:
+        sel = np.array([r["name"].rpartition("/")[0] == group for r in records])
+        total = sum(name.rpartition("/")[0] == group for name in gt)
+        print(f"{group or '(no folder)'}: {total} queries, {sel.sum()} posed, {right[sel].sum()} right")
+        for signal in SIGNALS:
+            score = np.array([r["signals"][signal] for r, s in zip(records, sel) if s])
+            print(f"  AUC {signal:13s} {auc(score, right[sel]):.3f}")
+        conf = np.array([confidence(r["signals"]) for r, s in zip(records, sel) if s])
+        print(f"  AUC confidence    {auc(conf, right[sel]):.3f}")
+        for minimum in MIN_CONFIDENCES:
+            kept = conf >= minimum
+            hits = int((kept & right[sel]).sum())
+            print(f"  min {minimum:.1f}: written {kept.sum():3d}, precision {hits / max(kept.sum(), 1):6.1%}, "
+                  f"recall {hits / total:6.1%}")
+    w = fit_logistic(features(records), right.astype(np.float64))
+    print(f"logistic fit on all posed queries: intercept {w[0]:.2f}, "
+          + ", ".join(f"{name} {v:.2f}" for name, v in zip(WEIGHTS, w[1:])))
+
+
+if __name__ == "__main__":
+    main()
