@@ -7,7 +7,9 @@ import pytest
 
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_pairs
-from supergf.retrieval.index import DescriptorIndex, l2_normalise
+from supergf.cli.main import main
+from supergf.retrieval import retrieve as retrieve_module
+from supergf.retrieval.index import AUTO_FLAT_MAX, DescriptorIndex, auto_kind, l2_normalise
 from supergf.retrieval.retrieve import RetrievalError, retrieve
 
 
@@ -53,8 +55,10 @@ def test_chunked_equals_unchunked(query_db):
     assert len(whole) == 40 * 7
 
 
-@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
-def test_approximate_index_recall_vs_flat(rng, kind):
+# ivf-pq's shortlist comes from codes of 16-d sub-vectors (6 for these 96-d ones): a few true
+# neighbours fall out of it before the exact re-ranking
+@pytest.mark.parametrize("kind, at_1, in_10", [("hnsw", 0.95, 0.98), ("ivf", 0.95, 0.98), ("ivf-pq", 0.93, 0.93)])
+def test_approximate_index_recall_vs_flat(rng, kind, at_1, in_10):
     db = clustered(rng, 20_000, 96, clusters=200)
     queries = db[rng.choice(len(db), 300, replace=False)] + 0.3 * rng.normal(size=(300, 96))
     exact, approximate = DescriptorIndex(96, kind="flat"), DescriptorIndex(96, kind=kind, size=len(db))
@@ -65,8 +69,8 @@ def test_approximate_index_recall_vs_flat(rng, kind):
     _, found = approximate.search(queries, 10)
     recall_at_1 = np.mean(found[:, 0] == truth[:, 0])
     recall_in_10 = np.mean((found == truth).any(axis=1))
-    assert recall_at_1 >= 0.95, f"{kind} recall@1 vs flat {recall_at_1:.3f}"
-    assert recall_in_10 >= 0.98, f"{kind} recall@10 vs flat {recall_in_10:.3f}"
+    assert recall_at_1 >= at_1, f"{kind} recall@1 vs flat {recall_at_1:.3f}"
+    assert recall_in_10 >= in_10, f"{kind} recall@10 vs flat {recall_in_10:.3f}"
 
 
 @pytest.mark.parametrize("kind", ["hnsw", "ivf"])
@@ -138,3 +142,42 @@ def test_cli(query_db, capsys):
     assert status == 0
     assert len(read_pairs(root / "cli.txt")) == 40 * 3
     assert "120 pairs" in capsys.readouterr().out
+
+
+def test_auto_picks_flat_for_small_databases_and_ivf_above():
+    assert auto_kind(1000) == auto_kind(AUTO_FLAT_MAX) == "flat"
+    assert auto_kind(AUTO_FLAT_MAX + 1) == auto_kind(2_000_000) == "ivf"
+    assert DescriptorIndex(8, kind="auto", size=10).kind == "flat"
+    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX + 1).kind == "ivf"
+
+
+def test_cli_says_which_index_auto_picked(query_db, caplog):
+    root = query_db[0]
+    caplog.set_level("INFO")
+    assert main(["retrieve", "--query", str(root / "q.h5"), "--db", str(root / "db.h5"), "--index", "auto",
+                 "--out", str(root / "p.txt")]) == 0
+    assert "index flat (auto for 300 database images)" in caplog.messages
+
+
+def test_approximate_index_is_saved_and_reloaded_until_the_database_changes(tmp_path, rng, monkeypatch):
+    db = clustered(rng, 3000, 32, clusters=30)
+    write_globals(tmp_path / "db.h5", db, "db")
+    write_globals(tmp_path / "q.h5", db[:20] + 0.1 * rng.normal(size=(20, 32)), "q")
+    first = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "a.txt", index="ivf"))
+    saved = list((tmp_path / "db.h5.index").glob("ivf-*.faiss"))
+    assert len(saved) == 1
+
+    def no_rebuild(*args, **kwargs):
+        raise AssertionError("the saved index was rebuilt")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(retrieve_module, "build_index", no_rebuild)
+        again = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "b.txt", index="ivf"))
+    assert again == first
+
+    db[0] += 1.0  # other descriptors: another key, and the stale index is replaced
+    (tmp_path / "db.h5").unlink()
+    write_globals(tmp_path / "db.h5", db, "db")
+    retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "c.txt", index="ivf")
+    (replaced,) = (tmp_path / "db.h5.index").glob("ivf-*.faiss")
+    assert replaced != saved[0]

@@ -13,15 +13,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--query-list", help="text file naming the query images to use, one per line")
     parser.add_argument("--db-list", help="text file naming the database images to use, one per line")
     parser.add_argument("--top-k", type=int, default=20, help="pairs per query, best first")
-    parser.add_argument("--index", default="flat", choices=INDEX_KINDS, help="flat is exact; hnsw/ivf for huge databases")
+    parser.add_argument("--index", default="auto", choices=INDEX_KINDS,
+                        help="auto: the measured best for the database size (flat, exact, up to 300k; then ivf); "
+                             "approximate indexes are saved beside --db and reloaded")
     parser.add_argument("--chunk-size", type=int, default=4096, help="descriptors searched or indexed at a time")
     parser.add_argument("--out", required=True, help="pairs file to write")
 
 
 def run(args: argparse.Namespace) -> int:
+    import logging
+
     from supergf.io.text import read_pairs
     from supergf.retrieval.retrieve import retrieve
 
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     out = retrieve(
         args.query,
         args.db,

@@ -78,13 +78,11 @@ class Localizer:
 
     def _load_retrieval(self, preset: str, descriptors_path: Path, allow_untrained: bool) -> None:
         from supergf.models.global_model import load_global_model
-        from supergf.retrieval.index import DescriptorIndex
+        from supergf.retrieval.retrieve import database_index
 
         self.global_model = load_global_model(preset, allow_untrained=allow_untrained)
-        with H5Reader(descriptors_path) as reader:
-            descriptors = np.stack([reader.get(n, "global_descriptor") for n in self.db_names]).astype(np.float32)
-        self.index = DescriptorIndex(descriptors.shape[1])
-        self.index.add(descriptors)
+        with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
+            self.index = database_index(reader, self.db_names, kind="auto")
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None

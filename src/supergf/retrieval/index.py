@@ -1,16 +1,31 @@
 """The project's one adapter around faiss: nearest neighbours of global descriptors by inner product.
 
 Descriptors are L2-normalised here, so inner product is cosine similarity and ranks like L2 distance.
+Kinds: "flat" (exact), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
+product-quantised codes, its shortlist re-ranked exactly on the full vectors), "hnsw" (graph), and
+"auto", the kind `auto_kind` picks for the database size from the measurements of
+benchmarks/retrieval.py (docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 
 import faiss
 import numpy as np
 
-INDEX_KINDS = ("flat", "hnsw", "ivf")
+INDEX_KINDS = ("auto", "flat", "ivf", "ivf-pq", "hnsw")
+# Up to this many database vectors exact search stays under 5 ms per query on 2 cores (flat
+# measured 0.97 ms at 100k and 11 ms at 1M, linear in the size); above it IVF-Flat keeps >= 99 %
+# of flat's recall@1 at a fraction of its time (docs/benchmarks.md).
+AUTO_FLAT_MAX = 300_000
+
+
+def auto_kind(size: int) -> str:
+    """The kind "auto" means for a database of `size` vectors."""
+    return "flat" if size <= AUTO_FLAT_MAX else "ivf"
 
 
 def l2_normalise(descriptors: np.ndarray) -> np.ndarray:
@@ -23,9 +38,10 @@ def l2_normalise(descriptors: np.ndarray) -> np.ndarray:
 class DescriptorIndex:
     """A faiss inner-product index over L2-normalised descriptors of dimension `dim`.
 
-    kind:  "flat" (exact), "hnsw" (graph, approximate, no training) or "ivf" (inverted lists,
-           approximate; `train` it on a sample before `add`).
-    size:  the number of database vectors it will hold, used to size the IVF lists.
+    kind:  one of INDEX_KINDS; the IVF kinds need `train` on a sample before `add`.
+    size:  the number of database vectors it will hold: sizes the IVF lists and resolves "auto".
+    ivf_probes: lists searched per query; refine_factor: ivf-pq re-ranks this many times k
+    candidates exactly.
     """
 
     def __init__(
@@ -37,22 +53,50 @@ class DescriptorIndex:
         hnsw_neighbours: int = 32,
         hnsw_ef_construction: int = 80,
         hnsw_ef_search: int = 128,
-        ivf_probes: int = 16,
+        ivf_probes: int = 32,
+        refine_factor: int = 8,
     ):
         if kind not in INDEX_KINDS:
             raise ValueError(f"unknown index kind {kind!r}; choose one of {INDEX_KINDS}")
         self.dim = dim
-        self.kind = kind
-        if kind == "flat":
+        self.kind = auto_kind(size) if kind == "auto" else kind
+        if self.kind == "flat":
             self.index = faiss.IndexFlatIP(dim)
-        elif kind == "hnsw":
+        elif self.kind == "hnsw":
             self.index = faiss.IndexHNSWFlat(dim, hnsw_neighbours, faiss.METRIC_INNER_PRODUCT)
             self.index.hnsw.efConstruction = hnsw_ef_construction
             self.index.hnsw.efSearch = hnsw_ef_search
         else:
             self.quantizer = faiss.IndexFlatIP(dim)
-            self.index = faiss.IndexIVFFlat(self.quantizer, dim, ivf_list_count(size), faiss.METRIC_INNER_PRODUCT)
-            self.index.nprobe = min(ivf_probes, self.index.nlist)
+            lists = ivf_list_count(size)
+            if self.kind == "ivf":
+                self.index = faiss.IndexIVFFlat(self.quantizer, dim, lists, faiss.METRIC_INNER_PRODUCT)
+                self.ivf = self.index
+            else:
+                self.ivf = faiss.IndexIVFPQ(self.quantizer, dim, lists, pq_subquantizers(dim), 8,
+                                            faiss.METRIC_INNER_PRODUCT)
+                self.index = faiss.IndexRefineFlat(self.ivf)
+                self.index.k_factor = refine_factor
+            self.ivf.nprobe = min(ivf_probes, lists)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, kind: str) -> DescriptorIndex:
+        """An index `save` wrote, with the search settings it was saved with."""
+        self = cls.__new__(cls)
+        self.index = faiss.read_index(str(path))
+        self.dim, self.kind = int(self.index.d), kind
+        if kind in ("ivf", "ivf-pq"):
+            self.ivf = faiss.extract_index_ivf(self.index)
+        return self
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the index to `path` atomically (a temporary file renamed over it)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        faiss.write_index(self.index, str(tmp))
+        os.replace(tmp, path)
+        return path
 
     @property
     def needs_training(self) -> bool:
@@ -60,11 +104,13 @@ class DescriptorIndex:
 
     @property
     def training_size(self) -> int:
-        """How many sample vectors `train` should get (faiss warns below 39 per list)."""
-        return 64 * self.index.nlist if self.kind == "ivf" else 0
+        """How many sample vectors `train` should get (faiss warns below 39 per list or PQ centroid)."""
+        if self.kind not in ("ivf", "ivf-pq"):
+            return 0
+        return max(64 * self.ivf.nlist, 40 * 256 if self.kind == "ivf-pq" else 0)
 
     def train(self, sample: np.ndarray) -> None:
-        """Fit the IVF coarse quantizer on `sample` (M, D); a no-op for flat and HNSW."""
+        """Fit the IVF coarse quantizer (and ivf-pq's codebooks) on `sample` (M, D); a no-op otherwise."""
         if self.needs_training:
             self.index.train(self._checked(sample))
 
@@ -93,5 +139,10 @@ class DescriptorIndex:
 
 
 def ivf_list_count(size: int) -> int:
-    """About 4 sqrt(N) inverted lists, with at least 64 training vectors per list."""
-    return max(1, min(int(4 * math.sqrt(max(size, 1))), size // 64))
+    """About sqrt(N) inverted lists (1000 at 1M), with at least 64 training vectors per list."""
+    return max(1, min(round(math.sqrt(max(size, 1))), size // 64))
+
+
+def pq_subquantizers(dim: int) -> int:
+    """Sub-vectors of about 16 dimensions (64 for 1024-d), a divisor of dim."""
+    return next(m for m in range(max(1, dim // 16), 0, -1) if dim % m == 0)

@@ -2,10 +2,14 @@
 
 Memory stays bounded for any database size: database descriptors stream into the faiss index in
 chunks, and queries are searched a chunk at a time, so no (queries x database) matrix is built.
+An approximate index is saved beside the database file (`DB.index/KIND-KEY.faiss`, KEY a hash of
+the names and descriptor checksums) and reloaded while those are unchanged.
 """
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
 import random
 from pathlib import Path
@@ -17,7 +21,9 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import write_pairs
-from supergf.retrieval.index import DescriptorIndex
+from supergf.retrieval.index import DescriptorIndex, auto_kind
+
+log = logging.getLogger(__name__)
 
 DESCRIPTOR_KEY = "global_descriptor"
 
@@ -32,7 +38,7 @@ def retrieve(
     out_path: str | os.PathLike,
     *,
     top_k: int = 20,
-    index: str = "flat",
+    index: str = "auto",
     query_list: str | os.PathLike | None = None,
     db_list: str | os.PathLike | None = None,
     chunk_size: int = 4096,
@@ -41,7 +47,7 @@ def retrieve(
 
     query_path, db_path: global-descriptor HDF5 files (a group per image with `global_descriptor` (D,)).
     query_list, db_list: optional files naming the images to use, one per line (default: all).
-    index: "flat" (exact), "hnsw" or "ivf" (approximate, for large databases).
+    index: one of supergf.retrieval.index.INDEX_KINDS; "auto" picks by the database size.
     When query_path and db_path are the same file, an image is never paired with itself.
     """
     if top_k < 1 or chunk_size < 1:
@@ -50,7 +56,7 @@ def retrieve(
         query_names = _names(queries, query_list)
         db_names = _names(database, db_list)
         _check_dims(queries, query_names, database, db_names)
-        db_index = build_index(database, db_names, kind=index, chunk_size=chunk_size)
+        db_index = database_index(database, db_names, kind=index, chunk_size=chunk_size)
         same_file = Path(query_path).resolve() == Path(db_path).resolve()
         db_position = {name: i for i, name in enumerate(db_names)} if same_file else {}
         pairs: list[tuple[str, str]] = []
@@ -78,6 +84,38 @@ def search_excluding(index: DescriptorIndex, queries: np.ndarray, k: int, exclud
     ids = np.where(valid, ids, -1)
     ranked = np.take_along_axis(ids, order, axis=1)[:, :k]
     return np.pad(ranked, ((0, 0), (0, k - ranked.shape[1])), constant_values=-1)
+
+
+def database_index(
+    database: H5Reader, names: list[str], *, kind: str = "auto", chunk_size: int = 4096
+) -> DescriptorIndex:
+    """`build_index`, or the saved index of these names and descriptors when there is one ("flat"
+    has nothing to build and is not saved); logs which kind it picked and where it came from."""
+    picked = auto_kind(len(names)) if kind == "auto" else kind
+    how = f"index {picked}" + (f" (auto for {len(names)} database images)" if kind == "auto" else "")
+    if picked == "flat":
+        log.info("%s", how)
+        return build_index(database, names, kind=picked, chunk_size=chunk_size)
+    path = saved_index_path(database, names, picked)
+    if path.exists():
+        log.info("%s, loaded from %s", how, path)
+        return DescriptorIndex.load(path, picked)
+    index = build_index(database, names, kind=picked, chunk_size=chunk_size)
+    for stale in path.parent.glob(f"{picked}-*.faiss"):  # of descriptors since changed
+        stale.unlink()
+    log.info("%s, built and saved to %s", how, index.save(path))
+    return index
+
+
+def saved_index_path(database: H5Reader, names: list[str], kind: str) -> Path:
+    """DB.index/KIND-KEY.faiss; KEY hashes the names and their descriptors' checksums (or bytes)."""
+    digest = hashlib.sha256()
+    for name in names:
+        dataset = database.file[name][DESCRIPTOR_KEY]
+        checksum = dataset.attrs.get("crc32")
+        digest.update(name.encode() + b"\0" + (str(int(checksum)).encode() if checksum is not None
+                                               else dataset[()].tobytes()) + b"\0")
+    return database.path.with_name(database.path.name + ".index") / f"{kind}-{digest.hexdigest()[:16]}.faiss"
 
 
 def build_index(
