@@ -120,8 +120,12 @@ def test_map_and_localize_commands(tmp_path, rng, capsys):
     assert main(["localize", "--model", str(tmp_path / "model"), "--queries", str(paths["queries"]),
                  "--features", str(paths["features"]), "--pairs", str(paths["query_pairs"]),
                  "--matches", str(paths["matches"]), "--out", str(tmp_path / "poses.txt")]) == 0
-    assert "localized 2/2 queries" in capsys.readouterr().out
+    assert "localized 2/2 queries (0 rejected" in capsys.readouterr().out
     assert sorted(read_poses(tmp_path / "poses.txt")) == sorted(QUERIES)
+    assert main(["localize", "--model", str(tmp_path / "model"), "--queries", str(paths["queries"]),
+                 "--features", str(paths["features"]), "--pairs", str(paths["query_pairs"]),
+                 "--matches", str(paths["matches"]), "--out", str(tmp_path / "strict.txt"), "--min-confidence", "1"]) == 0
+    assert "localized 0/2 queries (2 rejected" in capsys.readouterr().out
 
 
 def test_matches_from_other_query_features_are_refused(mapped, tmp_path, rng):

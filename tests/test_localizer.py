@@ -57,3 +57,15 @@ def test_localizer_refuses_half_a_retrieval_setup(mapped_town):
     _, out = mapped_town
     with pytest.raises(LocalizationError, match="global_preset and global_descriptors_path"):
         Localizer(out / "model", out / "features-db.h5", frontend="sift", global_preset="supergf-sparse-sift")
+
+
+def test_localizer_below_its_min_confidence_rejects_and_gives_no_pose(mapped_town):
+    town, out = mapped_town
+    staged = read_poses(out / "poses.txt")
+    name = next(iter(staged))
+    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                          min_confidence=1.0, **SETTINGS)
+    cameras = read_cameras(out / "query-day-cameras.txt")
+    result = localizer.localize(read_image(town / "images" / "query_day" / name), cameras[name])
+    assert result.status == "rejected" and result.R is None and result.t is None
+    assert 0.0 < result.confidence < 1.0 and result.reason.startswith("confidence ")
