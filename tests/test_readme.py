@@ -41,7 +41,8 @@ def run_tour(folder: Path, substitutions: dict[str, str]) -> list[str]:
 
 def test_the_tour_has_every_stage():
     commands = re.findall(r"^supergf (\S+)", "\n".join(tour_blocks(README.read_text())), flags=re.M)
-    for stage in ("synth", "pipeline", "extract", "pairs", "match", "map", "rerank", "localize", "eval-loc", "eval-vpr"):
+    for stage in ("synth", "pipeline", "extract", "pairs", "match", "map", "rerank", "localize", "eval-loc", "eval-vpr",
+                  "fit-vlad"):
         assert stage in commands
 
 
@@ -49,7 +50,8 @@ def _check_results(folder: Path, outputs: list[str]) -> None:
     one_call = (folder / "out" / "poses.txt").read_text().splitlines()
     staged = (folder / "poses.txt").read_text().splitlines()
     assert len(one_call) >= 2 and len(staged) >= 5  # of 3 night queries and 10 queries
-    assert "localized" in outputs[-1] and (folder / "vpr" / "recall.json").is_file()
+    assert any("localized" in output for output in outputs) and (folder / "vpr" / "recall.json").is_file()
+    assert (folder / "vlad-db.safetensors").is_file() and (folder / "global-vlad.h5").is_file()
 
 
 @pytest.mark.shared
