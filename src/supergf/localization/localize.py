@@ -1,8 +1,10 @@
 """The localize stage: query features matched to retrieved database images -> 6-DoF query poses.
 
 Each query keypoint matched to a database keypoint that has a 3D point gives a 2D-3D
-correspondence; pycolmap's absolute-pose LO-RANSAC with refinement turns them into a pose. A query
-that fails is logged as failed and left out of the poses file: it never borrows a database pose.
+correspondence; pycolmap's absolute-pose LO-RANSAC with refinement turns them into a pose, and
+`verify.confidence` says how far to trust it. A query that fails is logged as failed and left out of
+the poses file: it never borrows a database pose. A pose below the minimum confidence is logged as
+rejected and left out too.
 """
 
 from __future__ import annotations
