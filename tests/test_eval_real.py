@@ -111,3 +111,17 @@ def test_eval_real_without_shared_is_one_line(tmp_path, monkeypatch, capsys):
 def test_missing_corridor_names_the_folder(tmp_path):
     with pytest.raises(RealCheckError, match="corridor set is missing"):
         build_check("corridor", tmp_path / "nowhere", tmp_path / "out")
+
+
+@pytest.mark.shared
+def test_a_query_without_a_global_descriptor_counts_as_a_miss(tmp_path, small_shared, weights_dir):
+    """A black query has no keypoint, so a sparse head gives it no descriptor: a miss, not a failed run."""
+    from PIL import Image
+
+    for i in (0, 1):
+        Image.new("RGB", (160, 120)).save(small_shared / "data" / "corridor" / "query" / f"{i:07d}.jpg")
+    path = evaluate_real(tmp_path / "out", shared_dir=small_shared, checks=("corridor",), presets=("vlad-xfeat",))
+    recall = json.loads(path.read_text())["recall"]["vlad-xfeat"]["corridor"]
+    run = json.loads((tmp_path / "out" / "runs" / "corridor" / "vlad-xfeat" / "recall.json").read_text())
+    assert run["without_global_descriptor"] == {"queries": 2, "database": 0}
+    assert recall["R@10"] <= 100 * 10 / 12 + 1e-9  # the two black queries are misses

@@ -16,6 +16,7 @@ import numpy as np
 
 from supergf.data.readers import FORMAT_ALIASES, VPRDataset, open_dataset
 from supergf.errors import SupergfError
+from supergf.io.h5 import list_entries
 from supergf.io.text import read_pairs
 
 KS = (1, 5, 10, 20)
@@ -130,8 +131,6 @@ def evaluate_vpr(
     if not query_names or not db_names:
         raise VPREvalError(f"{dataset.root}: {len(query_names)} queries and {len(db_names)} database images")
     positives = dataset.all_positives(dist=positive_dist)
-    query_list = _write_list(out_dir / "queries.txt", query_names)
-    db_list = _write_list(out_dir / "db.txt", db_names)
     preset = get_preset(global_preset)
     seconds: dict[str, float] = {}
 
@@ -151,6 +150,13 @@ def evaluate_vpr(
     )
     seconds["extract"] = time.perf_counter() - start
 
+    # an image without a global descriptor (no keypoint for a sparse head, unreadable) is never
+    # retrieved; as a query it counts as a miss
+    described = set(list_entries(global_path))
+    described_queries = [n for n in query_names if n in described]
+    described_db = [n for n in db_names if n in described]
+    query_list = _write_list(out_dir / "queries.txt", described_queries)
+    db_list = _write_list(out_dir / "db.txt", described_db)
     depth = max(max(ks), rerank_top or 0)
     start = time.perf_counter()
     pairs_path = retrieve(
@@ -173,6 +179,8 @@ def evaluate_vpr(
         "matcher": matcher if rerank_top else None,
         "rerank_top": rerank_top,
         "positive_dist": positive_dist,
+        "without_global_descriptor": {"queries": len(query_names) - len(described_queries),
+                                      "database": len(db_names) - len(described_db)},
         "seconds": seconds,
     }
     return _write_results(out_dir, results, dataset=dataset, positives=positives, info=info)
