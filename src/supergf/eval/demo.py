@@ -112,13 +112,13 @@ def _figures(town: Path, out: Path, method: Method, result, max_keypoints: int) 
 def _best_night_pair(dataset, pairs_path: Path, matches_path: Path) -> tuple[str, str] | None:
     """The night query/database pair (any query when there is no night) with the most matches."""
     from supergf.io.h5 import H5Reader
+    from supergf.io.hloc import read_pair_matches
     from supergf.io.text import read_pairs
-    from supergf.matching.match import names_to_pair
 
     night = {q.name for q in dataset.queries if q.flags["condition"] == "night"} or {q.name for q in dataset.queries}
     pairs = [p for p in read_pairs(pairs_path) if p[0] in night]
     if not pairs:
         return None
     with H5Reader(matches_path) as matches:
-        counts = [int((matches.get(names_to_pair(q, d), "matches0") >= 0).sum()) for q, d in pairs]
+        counts = [len(read_pair_matches(matches, q, d)) for q, d in pairs]
     return pairs[int(np.argmax(counts))]
