@@ -6,8 +6,9 @@ Scenes:
 - Strecha fountain-P11: 8 database images with their GT poses, 3 queries; the map is built by
   `run_pipeline` (untimed setup).
 - a rendered town (`--town DIR --town-work DIR`): the map, database features and global
-  descriptors of a `supergf eval-town` run with the same frontend, preset and matcher (for the
-  validation town: `docs/results.md`), and `--town-queries` of its queries, evenly spread.
+  descriptors of a `supergf eval-town` run of the method `--town-method` with the same frontend,
+  preset and matcher (for the validation town: `docs/results.md`), and `--town-queries` of its
+  queries, evenly spread.
 Each query is localized end to end by `supergf.Localizer` (local features, global descriptor,
 retrieval, matching of the top-k, PnP) and timed.
 
@@ -155,7 +156,7 @@ def town_scene(args: argparse.Namespace) -> Scene:
     from supergf.eval.town import Method, extraction_size, local_dir, method_dir
 
     dataset = open_dataset(args.town, format="synthetic")
-    method = Method("bench", args.frontend, args.preset, args.matcher)
+    method = Method(args.town_method, args.frontend, args.preset, args.matcher)
     local, own = local_dir(Path(args.town_work), method, args.max_keypoints), method_dir(Path(args.town_work), method)
     picked = np.linspace(0, len(dataset.queries) - 1, args.town_queries).round().astype(int)
     queries = {q.name: (q.path, q.camera, q.pose) for q in (dataset.queries[i] for i in picked)}
@@ -210,6 +211,7 @@ def main() -> int:
     parser.add_argument("--town", help="a rendered town (supergf synth); also give --town-work")
     parser.add_argument("--town-work", help="the town's `supergf eval-town --work` folder")
     parser.add_argument("--town-queries", type=int, default=20)
+    parser.add_argument("--town-method", default="SuperGF-sparse-XFeat", help="the method's name in that eval-town run")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()
     if args.town is None and not STRECHA.is_dir():
