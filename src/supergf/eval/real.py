@@ -143,6 +143,7 @@ def evaluate_real(
     database images (`supergf fit-vlad`, no labels used).
     """
     from supergf.data.readers import open_dataset
+    from supergf.models.registry import get_preset
 
     out_dir, shared = Path(out_dir), Path(shared_dir)
     results: dict[str, dict[str, dict[str, float]]] = {}
@@ -151,7 +152,7 @@ def evaluate_real(
         for row in presets:
             preset, _, weights = row.partition("=")
             run_dir = out_dir / "runs" / check / _slug(row)
-            if preset.startswith("vlad-") and not weights:
+            if not weights and get_preset(preset).head == "VLAD":
                 weights = _vlad_weights(dataset, preset, run_dir)
             recall = evaluate_vpr(dataset, run_dir, global_preset=preset, global_weights=weights or None, ks=KS)
             results.setdefault(row, {})[check] = json.loads(recall.read_text())["recall"]["single-pass"]
