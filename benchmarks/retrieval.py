@@ -1,96 +1,173 @@
-"""Retrieval speed: faiss flat (exact) vs HNSW on random 1024-d float32 descriptors; prints a table.
+"""Retrieval at scale: faiss flat (exact), IVF-Flat, IVF-PQ re-ranked exactly, and HNSW on
+descriptors shaped like a shipped head's; prints a table.
 
-For each database size: build time, search time per query (queries searched as one batch, as the
-retrieve stage does) and HNSW's recall@1 against the exact answer. The database is generated a
-chunk at a time and streamed into each index, so the raw array never exists beside the index.
-Queries are database vectors plus noise (cosine ~0.7 to their source), so each has a clear
-nearest neighbour; the loss is measured against flat's answer, not against the source vector.
+The database is the real database descriptors of the given global-descriptor files (`supergf
+extract --global ...`; entries whose name contains "query" are the queries) plus generated ones up
+to each size, drawn from a Gaussian mixture fitted to the real descriptors: PCA to --pca
+dimensions, k-means into --components clusters, each a diagonal Gaussian there, plus isotropic
+noise of the residual variance outside it, then L2-normalised. The queries are the real queries,
+so their nearest neighbours compete with a million look-alikes. For each index: build time
+(training and adding), search time per query (all queries as one batch, as the retrieve stage
+does), recall@1 against flat's answer, and the growth of the process's resident memory.
 
-Run: .venv/bin/python benchmarks/retrieval.py [--sizes 100000 1000000] [--queries 200]
+Run: .venv/bin/python benchmarks/retrieval.py --real corridor_global.h5 town_global.h5 --sizes 100000
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
+import os
 import time
 
 import faiss
+import h5py
 import numpy as np
 
-from supergf.retrieval.index import DescriptorIndex
+from supergf.retrieval.index import DescriptorIndex, l2_normalise
 
 CHUNK = 50_000
 
 
-def database_chunks(size: int, dim: int, seed: int):
-    """The database, CHUNK rows at a time, each chunk reproducible from (seed, chunk index)."""
-    for start in range(0, size, CHUNK):
-        rows = min(CHUNK, size - start)
-        yield np.random.default_rng([seed, start]).standard_normal((rows, dim), dtype=np.float32)
+def read_real(paths: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(database, queries) descriptors of the files; an entry named *query* is a query."""
+    db, queries = [], []
+    for path in paths:
+        with h5py.File(path) as f:
+            def visit(name, obj):
+                if isinstance(obj, h5py.Dataset) and name.endswith("/global_descriptor"):
+                    (queries if "query" in name else db).append(obj[()].astype(np.float32))
+            f.visititems(visit)
+    return l2_normalise(np.stack(db)), l2_normalise(np.stack(queries))
 
 
-def make_queries(size: int, dim: int, count: int, seed: int, noise: float) -> np.ndarray:
-    """`count` database rows, each plus Gaussian noise of `noise` times its norm."""
-    rng = np.random.default_rng(seed + 1)
-    picks = np.sort(rng.choice(size, count, replace=False))
-    rows = []
-    for start, chunk in zip(range(0, size, CHUNK), database_chunks(size, dim, seed)):
-        inside = picks[(picks >= start) & (picks < start + len(chunk))] - start
-        rows.append(chunk[inside])
-    source = np.concatenate(rows)
-    return source + noise * rng.standard_normal(source.shape, dtype=np.float32)
+class Mixture:
+    """A diagonal Gaussian mixture in a PCA space of the real descriptors, plus residual noise."""
+
+    def __init__(self, real: np.ndarray, dims: int, components: int, seed: int = 0):
+        self.mean = real.mean(0)
+        _, _, vt = np.linalg.svd(real - self.mean, full_matrices=False)
+        self.basis = vt[:dims]  # (p, D)
+        z = (real - self.mean) @ self.basis.T
+        kmeans = faiss.Kmeans(dims, components, niter=20, seed=seed, min_points_per_centroid=1)
+        kmeans.train(np.ascontiguousarray(z, dtype=np.float32))
+        labels = kmeans.index.search(np.ascontiguousarray(z, dtype=np.float32), 1)[1][:, 0]
+        used = np.unique(labels)
+        self.centres = np.stack([z[labels == c].mean(0) for c in used])
+        self.spreads = np.stack([z[labels == c].std(0) if (labels == c).sum() > 1 else z.std(0) for c in used])
+        self.weights = np.bincount(labels)[used] / len(labels)
+        residual = real - self.mean - z @ self.basis
+        self.residual_std = float(np.sqrt((residual ** 2).sum(1).mean() / (real.shape[1] - dims)))
+
+    def sample(self, count: int, seed) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        comp = rng.choice(len(self.weights), count, p=self.weights)
+        z = self.centres[comp] + self.spreads[comp] * rng.standard_normal((count, len(self.basis)), dtype=np.float32)
+        noise = self.residual_std * rng.standard_normal((count, len(self.mean)), dtype=np.float32)
+        return l2_normalise(self.mean + z @ self.basis + noise)
 
 
-def timed_build(kind: str, size: int, dim: int, seed: int, **options) -> tuple[DescriptorIndex, float]:
-    index = DescriptorIndex(dim, kind=kind, size=size, **options)
+def database_chunks(real_db: np.ndarray, mixture: Mixture, size: int):
+    """The real database first, then generated rows up to `size`, CHUNK at a time, reproducibly."""
+    yield real_db
+    for start in range(len(real_db), size, CHUNK):
+        yield mixture.sample(min(CHUNK, size - start), seed=[size, start])
+
+
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def timed_build(kind: str, size: int, chunks, **options) -> tuple[DescriptorIndex, float, float]:
+    gc.collect()
+    before = rss_mb()
     start = time.perf_counter()
-    for chunk in database_chunks(size, dim, seed):
+    index = DescriptorIndex(chunks.dim, kind=kind, size=size, **options)
+    sample, stream = [], chunks.make()
+    if index.needs_training:  # the real rows and the first generated chunks: an i.i.d. sample
+        buffered = 0
+        while buffered < index.training_size:
+            sample.append(next(stream))
+            buffered += len(sample[-1])
+        index.train(np.concatenate(sample)[: index.training_size])
+    for chunk in [*sample, *stream]:
         index.add(chunk)
-    return index, time.perf_counter() - start
+    del sample
+    gc.collect()
+    return index, time.perf_counter() - start, rss_mb() - before
 
 
 def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int) -> tuple[np.ndarray, float]:
+    index.search(queries[:8], k)  # warm-up
     start = time.perf_counter()
     _, ids = index.search(queries, k)
     return ids, (time.perf_counter() - start) / len(queries)
 
 
+class Chunks:
+    def __init__(self, real_db, mixture, size):
+        self.real_db, self.mixture, self.size, self.dim = real_db, mixture, size, real_db.shape[1]
+
+    def make(self):
+        return database_chunks(self.real_db, self.mixture, self.size)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
-    parser.add_argument("--dim", type=int, default=1024)
-    parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument("--real", nargs="+", required=True, help="global-descriptor HDF5 files")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100_000])
+    parser.add_argument("--kinds", nargs="+", default=["ivf", "ivf-pq", "hnsw"])
     parser.add_argument("--top-k", type=int, default=20)
-    # defaults: the adapter's, so the table shows what `supergf retrieve --index hnsw` does
-    parser.add_argument("--hnsw-neighbours", type=int, default=32)
-    parser.add_argument("--hnsw-ef-construction", type=int, default=80)
-    parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[64, 128, 256])
-    parser.add_argument("--noise", type=float, default=1.0)
+    parser.add_argument("--pca", type=int, default=64)
+    parser.add_argument("--components", type=int, default=32)
+    parser.add_argument("--ivf-probes", type=int, nargs="+", default=[16, 32, 64])
+    parser.add_argument("--refine-factors", type=int, nargs="+", default=[4, 8])
+    parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[128, 256])
     args = parser.parse_args()
 
-    print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, dim {args.dim}, "
-          f"{args.queries} queries, top-{args.top_k}, HNSW M={args.hnsw_neighbours} "
-          f"efConstruction={args.hnsw_ef_construction}")
-    header = f"{'database':>10} {'index':<18} {'build s':>9} {'ms/query':>9} {'recall@1 vs flat':>17}"
+    real_db, queries = read_real(args.real)
+    mixture = Mixture(np.concatenate([real_db, queries]), args.pca, args.components)
+    print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, dim {real_db.shape[1]}, "
+          f"{len(queries)} real queries, {len(real_db)} real database rows, mixture of {len(mixture.weights)} "
+          f"components in {args.pca}-d PCA, top-{args.top_k}")
+    fake = mixture.sample(len(real_db), seed=1)
+    print(f"median best cosine of a query: {np.median((queries @ real_db.T).max(1)):.3f} among the real database, "
+          f"{np.median((queries @ fake.T).max(1)):.3f} among as many generated rows")
+    header = f"{'database':>10} {'index':<28} {'build s':>8} {'ms/query':>9} {'recall@1 vs flat':>17} {'memory MB':>10}"
     print(header)
     print("-" * len(header))
     for size in args.sizes:
-        queries = make_queries(size, args.dim, args.queries, seed=size, noise=args.noise)
-        flat, build = timed_build("flat", size, args.dim, seed=size)
+        chunks = Chunks(real_db, mixture, size)
+        flat, build, memory = timed_build("flat", size, chunks)
         truth, per_query = timed_search(flat, queries, args.top_k)
-        print(f"{size:>10} {'flat':<18} {build:>9.1f} {1e3 * per_query:>9.2f} {'(exact)':>17}", flush=True)
+        print(f"{size:>10} {'flat':<28} {build:>8.1f} {1e3 * per_query:>9.2f} {'(exact)':>17} {memory:>10.0f}", flush=True)
         del flat
-        hnsw, build = timed_build(
-            "hnsw", size, args.dim, seed=size,
-            hnsw_neighbours=args.hnsw_neighbours, hnsw_ef_construction=args.hnsw_ef_construction,
-        )
+        for kind in args.kinds:
+            index, build, memory = timed_build(kind, size, chunks)
+            for label in sweep(index, args):
+                found, per_query = timed_search(index, queries, args.top_k)
+                recall = np.mean(found[:, 0] == truth[:, 0])
+                print(f"{size:>10} {label:<28} {build:>8.1f} {1e3 * per_query:>9.2f} {100 * recall:>16.1f}% "
+                      f"{memory:>10.0f}", flush=True)
+            del index
+
+
+def sweep(index: DescriptorIndex, args):
+    """Set each search setting in turn; yields its label."""
+    if index.kind == "hnsw":
         for ef in args.hnsw_ef_search:
-            hnsw.index.hnsw.efSearch = ef
-            found, per_query = timed_search(hnsw, queries, args.top_k)
-            recall = np.mean(found[:, 0] == truth[:, 0])
-            print(f"{size:>10} {'hnsw efSearch=' + str(ef):<18} {build:>9.1f} {1e3 * per_query:>9.2f} "
-                  f"{100 * recall:>16.1f}%", flush=True)
-        del hnsw
+            index.index.hnsw.efSearch = ef
+            yield f"hnsw M=32 efSearch={ef}"
+        return
+    for probes in args.ivf_probes:
+        index.ivf.nprobe = probes
+        if index.kind == "ivf":
+            yield f"ivf nlist={index.ivf.nlist} nprobe={probes}"
+            continue
+        for factor in args.refine_factors:
+            index.index.k_factor = factor
+            yield f"ivf-pq nprobe={probes} rerank x{factor}"
 
 
 if __name__ == "__main__":
