@@ -17,10 +17,11 @@ import faiss
 import numpy as np
 
 INDEX_KINDS = ("auto", "flat", "ivf", "ivf-pq", "hnsw")
-# Up to this many database vectors exact search stays under 5 ms per query on 2 cores (flat
-# measured 0.97 ms at 100k and 11 ms at 1M, linear in the size); above it IVF-Flat keeps >= 99 %
-# of flat's recall@1 at a fraction of its time (docs/benchmarks.md).
-AUTO_FLAT_MAX = 300_000
+# On descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md) no
+# approximate index kept 99 % of flat's recall@1 at 100k or 1M: IVF-Flat with 64 probes reached
+# 96.8 % at 1M in 77 % of flat's time. So "auto" is exact search up to the largest size measured
+# (1M: 11 ms per query on the quiet 2-core machine), and IVF-Flat only beyond it.
+AUTO_FLAT_MAX = 1_000_000
 
 
 def auto_kind(size: int) -> str:
@@ -53,7 +54,7 @@ class DescriptorIndex:
         hnsw_neighbours: int = 32,
         hnsw_ef_construction: int = 80,
         hnsw_ef_search: int = 128,
-        ivf_probes: int = 32,
+        ivf_probes: int = 64,
         refine_factor: int = 8,
     ):
         if kind not in INDEX_KINDS:
