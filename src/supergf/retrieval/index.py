@@ -18,7 +18,7 @@ import numpy as np
 
 INDEX_KINDS = ("auto", "flat", "ivf", "ivf-pq", "hnsw")
 # On descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md) no
-# approximate index kept 99 % of flat's recall@1 at 100k or 1M: IVF-Flat with 64 probes reached
+# approximate index kept 99 % of flat's recall@1 faster than flat at 100k or 1M: IVF-Flat with 64 probes reached
 # 96.8 % at 1M in 77 % of flat's time. So "auto" is exact search up to the largest size measured
 # (1M: 11 ms per query on the quiet 2-core machine), and IVF-Flat only beyond it.
 AUTO_FLAT_MAX = 1_000_000
