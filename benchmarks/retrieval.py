@@ -11,6 +11,7 @@ so their nearest neighbours compete with a million look-alikes. For each index: 
 does), recall@1 against flat's answer, and the growth of the process's resident memory.
 
 Run: .venv/bin/python benchmarks/retrieval.py --real corridor_global.h5 town_global.h5 --sizes 100000
+Without --real, the corridor of $SUPERGF_SHARED_DIR (default ../shared) is extracted first.
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ from __future__ import annotations
 import argparse
 import gc
 import os
+import tempfile
 import time
+from pathlib import Path
 
 import faiss
 import h5py
@@ -27,6 +30,17 @@ import numpy as np
 from supergf.retrieval.index import DescriptorIndex, l2_normalise
 
 CHUNK = 50_000
+
+
+def corridor_descriptors(out_dir: str) -> list[str]:
+    """Global descriptors of the shared corridor by supergf-sparse-xfeat, extracted into out_dir."""
+    from supergf.features.extract import extract_features
+
+    shared = Path(os.environ.get("SUPERGF_SHARED_DIR", Path(__file__).resolve().parents[2] / "shared"))
+    result = extract_features(shared / "data" / "corridor", Path(out_dir) / "feats.h5", frontend="xfeat",
+                              global_preset="supergf-sparse-xfeat", global_out=Path(out_dir) / "global.h5",
+                              progress=False)
+    return [str(result.global_path)]
 
 
 def read_real(paths: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +129,7 @@ class Chunks:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--real", nargs="+", required=True, help="global-descriptor HDF5 files")
+    parser.add_argument("--real", nargs="+", help="global-descriptor HDF5 files (default: the shared corridor's)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000])
     parser.add_argument("--kinds", nargs="+", default=["ivf", "ivf-pq", "hnsw"])
     parser.add_argument("--top-k", type=int, default=20)
@@ -126,7 +140,8 @@ def main() -> None:
     parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[128, 256])
     args = parser.parse_args()
 
-    real_db, queries = read_real(args.real)
+    with tempfile.TemporaryDirectory() as tmp:
+        real_db, queries = read_real(args.real or corridor_descriptors(tmp))
     mixture = Mixture(np.concatenate([real_db, queries]), args.pca, args.components)
     print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, dim {real_db.shape[1]}, "
           f"{len(queries)} real queries, {len(real_db)} real database rows, mixture of {len(mixture.weights)} "
