@@ -41,9 +41,14 @@ def extract_args(images, out, *extra) -> list[str]:
                    "--out", str(out), *extra)
 
 
+# Every run is a fresh process with one OpenCV thread: float results can depend on a process's
+# thread settings, which other tests in this process may have changed.
+ENV = {**os.environ, "OPENCV_FOR_THREADS_NUM": "1"}
+
+
 def run_all(commands: list[list[str]]) -> None:
     """Start every command at once, then wait for all of them."""
-    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.STDOUT) for c in commands]
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=ENV) for c in commands]
     for proc in procs:
         out, _ = proc.communicate()
         assert proc.returncode == 0, out.decode()
@@ -59,7 +64,7 @@ def scene(tmp_path_factory):
         cv2.imwrite(str(images / name), scene_image(i))
     (root / "pairs.txt").write_text("".join(f"{a} {b}\n" for a in NAMES for b in NAMES if a < b)
                                     + f"{NAMES[1]} {NAMES[0]}\n")  # listed both ways: matched once
-    subprocess.run(extract_args(images, root / "single.h5"), check=True, capture_output=True)
+    run_all([extract_args(images, root / "single.h5")])
     return root
 
 
@@ -85,7 +90,8 @@ def test_two_shard_processes_at_once_merge_to_the_single_process_content(scene):
     assert contents(out) == contents(scene / "single.h5")
 
     pairs, features = str(scene / "pairs.txt"), str(scene / "single.h5")
-    single = match_features(pairs, features, scene / "matches.h5", progress=False)
+    single = scene / "matches.h5"
+    run_all([supergf("match", "--pairs", pairs, "--features", features, "--out", str(single))])
     run_all([supergf("match", "--pairs", pairs, "--features", features, "--out", str(scene / "m.h5"),
                      "--shard", f"{k}/2") for k in range(2)])
     merged = merge_shards(scene / "m.h5", [scene / f"m.shard-{k}-of-2.h5" for k in range(2)])
@@ -98,7 +104,8 @@ def test_a_killed_shard_resumes_alone(scene):
     shard0 = Shard(0, 2).path(out)
     parts = shard0.with_name(shard0.name + ".parts")
     proc = subprocess.Popen(extract_args(scene / "images", out, "--shard", "0/2", "--checkpoint-every", "1",
-                                         "--batch-size", "1"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                         "--batch-size", "1"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=ENV)
     deadline = time.monotonic() + 120
     while not list(parts.glob("*.h5")) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
