@@ -55,9 +55,9 @@ def test_chunked_equals_unchunked(query_db):
     assert len(whole) == 40 * 7
 
 
-# ivf-pq's shortlist comes from codes of 16-d sub-vectors (6 for these 96-d ones): a few true
-# neighbours fall out of it before the exact re-ranking
-@pytest.mark.parametrize("kind, at_1, in_10", [("hnsw", 0.95, 0.98), ("ivf", 0.95, 0.98), ("ivf-pq", 0.93, 0.93)])
+# ivf-pq's shortlist comes from codes of 8-d sub-vectors (12 for these 96-d ones): a few true
+# neighbours fall out of it before the exact re-ranking (98.3 to 99.0 % kept over 3 seeds)
+@pytest.mark.parametrize("kind, at_1, in_10", [("hnsw", 0.95, 0.98), ("ivf", 0.95, 0.98), ("ivf-pq", 0.97, 0.97)])
 def test_approximate_index_recall_vs_flat(rng, kind, at_1, in_10):
     db = clustered(rng, 20_000, 96, clusters=200)
     queries = db[rng.choice(len(db), 300, replace=False)] + 0.3 * rng.normal(size=(300, 96))

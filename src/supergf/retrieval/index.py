@@ -145,5 +145,6 @@ def ivf_list_count(size: int) -> int:
 
 
 def pq_subquantizers(dim: int) -> int:
-    """Sub-vectors of about 16 dimensions (64 for 1024-d), a divisor of dim."""
-    return next(m for m in range(max(1, dim // 16), 0, -1) if dim % m == 0)
+    """Sub-vectors of about 8 dimensions (128 bytes a code for 1024-d), a divisor of dim; 16-d ones
+    kept 84.7 % of flat's recall@1 at 100k where these kept 97.8 % (docs/benchmarks.md)."""
+    return next(m for m in range(max(1, dim // 8), 0, -1) if dim % m == 0)
