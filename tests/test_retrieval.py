@@ -144,11 +144,11 @@ def test_cli(query_db, capsys):
     assert "120 pairs" in capsys.readouterr().out
 
 
-def test_auto_picks_flat_for_small_databases_and_ivf_above():
+def test_auto_picks_flat_up_to_a_million_and_ivf_pq_above():
     assert auto_kind(1000) == auto_kind(AUTO_FLAT_MAX) == "flat"
-    assert auto_kind(AUTO_FLAT_MAX + 1) == auto_kind(2_000_000) == "ivf"
+    assert auto_kind(AUTO_FLAT_MAX + 1) == auto_kind(2_000_000) == "ivf-pq"
     assert DescriptorIndex(8, kind="auto", size=10).kind == "flat"
-    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX + 1).kind == "ivf"
+    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX + 1).kind == "ivf-pq"
 
 
 def test_cli_says_which_index_auto_picked(query_db, caplog):

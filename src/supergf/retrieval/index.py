@@ -18,15 +18,16 @@ import numpy as np
 
 INDEX_KINDS = ("auto", "flat", "ivf", "ivf-pq", "hnsw")
 # On descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md) no
-# approximate index kept 99 % of flat's recall@1 faster than flat at 100k or 1M: IVF-Flat with 64 probes reached
-# 96.8 % at 1M in 77 % of flat's time. So "auto" is exact search up to the largest size measured
-# (1M: 11 ms per query on the quiet 2-core machine), and IVF-Flat only beyond it.
+# approximate index kept 99 % of flat's recall@1 at 1M: IVF-PQ re-ranked came closest (98.5 % in
+# 40 % of flat's time with 128 probes; 95.9 % in 26 % with 64), IVF-Flat reached 96.8 % in 77 %.
+# So "auto" is exact search up to the largest size measured (1M: 11 ms per query on the quiet
+# 2-core machine), and IVF-PQ re-ranked beyond it.
 AUTO_FLAT_MAX = 1_000_000
 
 
 def auto_kind(size: int) -> str:
     """The kind "auto" means for a database of `size` vectors."""
-    return "flat" if size <= AUTO_FLAT_MAX else "ivf"
+    return "flat" if size <= AUTO_FLAT_MAX else "ivf-pq"
 
 
 def l2_normalise(descriptors: np.ndarray) -> np.ndarray:
@@ -55,7 +56,7 @@ class DescriptorIndex:
         hnsw_ef_construction: int = 80,
         hnsw_ef_search: int = 128,
         ivf_probes: int = 64,
-        refine_factor: int = 8,
+        refine_factor: int = 32,
     ):
         if kind not in INDEX_KINDS:
             raise ValueError(f"unknown index kind {kind!r}; choose one of {INDEX_KINDS}")
