@@ -57,3 +57,27 @@ def test_fit_vlad_refuses_a_head_that_is_not_vlad(tmp_path):
 def test_too_few_descriptors_for_the_vocabulary(tmp_path, db_images, weights_dir):
     with pytest.raises(VocabularyError, match="fewer than the 64 centres"):
         fit_vlad(db_images, tmp_path / "v.safetensors", preset="vlad-xfeat", max_keypoints=4, progress=False)
+
+
+class _Features:
+    """Just enough of H5Reader: each image's scores and descriptors (D x N, as hloc stores them)."""
+
+    def __init__(self, descriptors: dict[str, np.ndarray]):
+        self.descriptors = descriptors
+
+    def get(self, name, key=None):
+        group = {"descriptors": self.descriptors[name].T, "scores": np.ones(len(self.descriptors[name]))}
+        return group if key is None else group[key]
+
+
+@pytest.mark.parametrize("cap", [7, 1000])
+def test_descriptor_sample_is_one_uniform_draw_read_image_by_image(monkeypatch, cap):
+    from supergf.retrieval import vocabulary
+
+    rng = np.random.default_rng(3)
+    per_image = {f"{i}.jpg": rng.normal(size=(n, 4)).astype(np.float32) for i, n in enumerate([5, 0, 9, 3])}
+    monkeypatch.setattr(vocabulary, "MAX_DESCRIPTORS", cap)
+    sample = vocabulary._sample_descriptors(_Features(per_image), list(per_image), np.random.default_rng(0))
+    everything = np.concatenate(list(per_image.values()))
+    expected = everything[np.random.default_rng(0).choice(17, cap, replace=False)] if cap < 17 else everything
+    assert np.array_equal(sample, expected)

@@ -41,7 +41,6 @@ def fit_vlad(
     """
     from supergf.features.extract import extract_features
     from supergf.io.h5 import H5Reader
-    from supergf.io.hloc import descriptors_of
     from supergf.io.images import list_images
     from supergf.models.base import head_class
     from supergf.models.registry import get_preset
@@ -55,14 +54,31 @@ def fit_vlad(
                                 resize_max=max(spec.resolution), progress=progress)
     names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
     with H5Reader(features) as reader:
-        descriptors = np.concatenate([descriptors_of(reader.get(name)) for name in names])
+        descriptors = _sample_descriptors(reader, names, np.random.default_rng(seed))
     clusters = spec.head_kwargs["clusters"]
     if len(descriptors) < clusters:
         raise VocabularyError(f"{images_dir}: {len(descriptors)} local descriptors, fewer than the {clusters} "
                               "centres of the vocabulary; give more database images")
-    rng = np.random.default_rng(seed)
-    if len(descriptors) > MAX_DESCRIPTORS:
-        descriptors = descriptors[rng.choice(len(descriptors), MAX_DESCRIPTORS, replace=False)]
     head = head_class(spec.head)(**spec.head_kwargs)
     head.fit(torch.from_numpy(descriptors.astype(np.float32)), seed=seed)
     return head.save_pretrained(out_path)
+
+
+def _sample_descriptors(reader, names: list[str], rng: np.random.Generator) -> np.ndarray:
+    """At most MAX_DESCRIPTORS (M, D) of the images' descriptors, drawn uniformly over all of them,
+    reading one image at a time (a city-sized database never sits in memory whole)."""
+    from supergf.io.hloc import descriptors_of
+
+    counts = np.array([len(reader.get(name, "scores")) for name in names], dtype=np.int64)
+    total = int(counts.sum())
+    picked = rng.choice(total, MAX_DESCRIPTORS, replace=False) if total > MAX_DESCRIPTORS else np.arange(total)
+    order = np.argsort(picked)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    # the picked indices in increasing order, split by the image they fall in
+    per_image = np.split(picked[order], np.searchsorted(picked[order], starts[1:-1]))
+    parts = [descriptors_of(reader.get(name))[wanted - start]
+             for name, start, wanted in zip(names, starts, per_image) if len(wanted)]
+    gathered = np.concatenate(parts) if parts else np.zeros((0, 0), dtype=np.float32)
+    ranks = np.empty_like(order)
+    ranks[order] = np.arange(len(order))
+    return gathered[ranks]  # in the order drawn, as if indexed into all descriptors at once
