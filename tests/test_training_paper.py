@@ -32,6 +32,11 @@ def test_every_shipped_config_trains_at_its_preset_resolution():
             assert config.resolution == get_preset(config.preset).resolution, name
 
 
+def test_a_fractional_keypoint_budget_is_refused():
+    with pytest.raises(ConfigError, match="max_keypoints"):
+        load_config("supergf-sparse-xfeat-paper.yaml", ["max_keypoints=2.5"])
+
+
 def test_another_resolution_is_refused_for_the_preset_architecture():
     with pytest.raises(ConfigError, match="reads images at 640x480"):
         load_config("supergf-dense-xfeat-paper.yaml", ["resolution=[320, 240]"])

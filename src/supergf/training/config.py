@@ -93,8 +93,8 @@ class TrainConfig:
         except KeyError as err:
             raise ConfigError(str(err)) from None
         self.resolution = tuple(int(v) for v in (self.resolution or preset.resolution))
-        if self.max_keypoints is None:
-            self.max_keypoints = preset.train_keypoints
+        keypoints = preset.train_keypoints if self.max_keypoints is None else self.max_keypoints
+        self.max_keypoints = _coerce("max_keypoints", keypoints, int)
         if self.resolution != preset.resolution and not self.head_overrides:
             w, h = preset.resolution
             raise ConfigError(
