@@ -282,10 +282,14 @@ def test_retrieve_refuses_a_query_file_without_global_descriptors(tmp_path, rng,
     assert not (tmp_path / "pairs.txt").exists()
 
 
-def test_retrieve_to_an_unwritable_out_is_one_line(tmp_path, capsys):
-    with H5Writer(tmp_path / "g.h5") as writer:
+def _two_image_globals(path):
+    with H5Writer(path) as writer:
         writer.add("a.jpg", {"global_descriptor": np.ones(8, np.float32)})
         writer.add("b.jpg", {"global_descriptor": np.full(8, 2.0, np.float32)})
+
+
+def test_retrieve_to_an_unwritable_out_is_one_line(tmp_path, capsys):
+    _two_image_globals(tmp_path / "g.h5")
     (tmp_path / "notes").write_text("a file")
     _one_line_error(["retrieve", "--query", str(tmp_path / "g.h5"), "--db", str(tmp_path / "g.h5"),
                      "--out", str(tmp_path / "notes" / "pairs.txt")], capsys, "notes", "check that the path")
@@ -438,9 +442,7 @@ def test_a_second_map_into_the_same_folder_is_refused(tmp_path, rng, capsys):
 
 
 def test_retrieve_refuses_an_empty_query_list(tmp_path, capsys):
-    with H5Writer(tmp_path / "g.h5") as writer:
-        writer.add("a.jpg", {"global_descriptor": np.ones(8, np.float32)})
-        writer.add("b.jpg", {"global_descriptor": np.full(8, 2.0, np.float32)})
+    _two_image_globals(tmp_path / "g.h5")
     (tmp_path / "list.txt").write_text("# nothing here\n")
     _one_line_error(["retrieve", "--query", str(tmp_path / "g.h5"), "--db", str(tmp_path / "g.h5"),
                      "--query-list", str(tmp_path / "list.txt"), "--out", str(tmp_path / "pairs.txt")], capsys,
