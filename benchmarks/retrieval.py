@@ -93,11 +93,11 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def timed_build(kind: str, size: int, chunks, **options) -> tuple[DescriptorIndex, float, float]:
+def timed_build(kind: str, size: int, chunks) -> tuple[DescriptorIndex, float, float]:
     gc.collect()
     before = rss_mb()
     start = time.perf_counter()
-    index = DescriptorIndex(chunks.dim, kind=kind, size=size, **options)
+    index = DescriptorIndex(chunks.dim, kind=kind, size=size)
     sample, stream = [], chunks.make()
     if index.needs_training:  # the real rows and the first generated chunks: an i.i.d. sample
         buffered = 0

@@ -36,3 +36,43 @@ def test_bench_runs_the_benchmarks_of_the_folder_it_is_given(tmp_path, capsys):
     assert main(["bench", "--dir", str(tmp_path)]) == 0
     assert "== benchmarks/hello.py" in capsys.readouterr().out
     assert main(["bench", "--dir", str(tmp_path / "none")]) == 2
+
+
+def registry_options() -> dict[tuple[str, str], list]:
+    """(command, option) -> the option's choices, for every option named after a registry."""
+    found = {}
+    for name, (module, _) in COMMANDS.items():
+        parser = argparse.ArgumentParser()
+        import_module(f"supergf.cli.{module}").add_arguments(parser)
+        for action in parser._actions:
+            if action.dest in ("frontend", "matcher", "index"):
+                found[name, action.dest] = action.choices
+    return found
+
+
+def test_cli_choices_are_the_registry_keys():
+    from supergf.features import FRONTENDS
+    from supergf.matching import MATCHERS
+    from supergf.retrieval import INDEX_KINDS
+
+    registries = {"frontend": FRONTENDS, "matcher": MATCHERS, "index": INDEX_KINDS}
+    options = registry_options()
+    assert {("extract", "frontend"), ("pipeline", "frontend"), ("match", "matcher"), ("pipeline", "matcher"),
+            ("eval-vpr", "matcher"), ("retrieve", "index"), ("pairs", "index"), ("eval-vpr", "index")} <= set(options)
+    # the demo offers the two frontends whose towns it knows how to match
+    assert set(options.pop(("demo", "frontend"))) < set(FRONTENDS)
+    for (command, dest), choices in options.items():
+        assert set(choices) == set(registries[dest]), f"supergf {command} --{dest}"
+
+
+def test_every_registered_matcher_builds():
+    from supergf.matching import MATCHERS
+    from supergf.matching.match import MatchError, PairMatcher, glue_matcher, make_matcher, nn_matcher
+    from supergf.plugins import load_entry
+
+    factories = {name: load_entry(entry) for name, entry in MATCHERS.items()}
+    assert factories == {"nn-mutual": nn_matcher, "nn-ratio": nn_matcher, "lightglue": glue_matcher,
+                         "lighterglue": glue_matcher}
+    assert isinstance(make_matcher("nn-ratio"), PairMatcher)
+    with pytest.raises(MatchError, match="choose one of"):
+        make_matcher("superglue")

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 import pytest
 
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_pairs
 from supergf.cli.main import main
+from supergf.retrieval import INDEX_KINDS
 from supergf.retrieval import retrieve as retrieve_module
 from supergf.retrieval.index import AUTO_FLAT_MAX, DescriptorIndex, auto_kind, l2_normalise
 from supergf.retrieval.retrieve import RetrievalError, retrieve
@@ -149,6 +151,18 @@ def test_auto_picks_flat_up_to_a_million_and_ivf_pq_above():
     assert auto_kind(AUTO_FLAT_MAX + 1) == auto_kind(2_000_000) == "ivf-pq"
     assert DescriptorIndex(8, kind="auto", size=10).kind == "flat"
     assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX + 1).kind == "ivf-pq"
+
+
+def test_every_registered_index_kind_builds_its_faiss_index():
+    built = {kind: DescriptorIndex(16, kind=kind, size=5000) for kind in INDEX_KINDS}
+    assert {kind: type(index.index) for kind, index in built.items()} == {
+        "auto": faiss.IndexFlatIP, "flat": faiss.IndexFlatIP, "ivf": faiss.IndexIVFFlat,
+        "ivf-pq": faiss.IndexRefineFlat, "hnsw": faiss.IndexHNSWFlat,
+    }
+    assert type(faiss.downcast_index(built["ivf-pq"].ivf)) is faiss.IndexIVFPQ and built["ivf-pq"].index.k_factor == 32
+    assert built["ivf"].ivf.nprobe == 64 and built["hnsw"].index.hnsw.efSearch == 128
+    with pytest.raises(ValueError, match="choose one of"):
+        DescriptorIndex(16, kind="lsh")
 
 
 def test_cli_says_which_index_auto_picked(query_db, caplog):

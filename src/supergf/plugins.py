@@ -1,6 +1,6 @@
 """The one registry style of supergf: a registry is a dict from a name to `"module:attribute"`,
-loaded only when that name is used (frontends, dataset readers, global heads), so listing the
-choices (for the CLI) imports nothing heavy."""
+loaded only when that name is used (frontends, dataset readers, global heads, matchers, faiss index
+kinds), so listing the choices (for the CLI) imports nothing heavy."""
 
 from __future__ import annotations
 

@@ -8,8 +8,8 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from supergf.data.readers import FORMAT_ALIASES, READERS
-    from supergf.matching.match import MATCHERS
-    from supergf.retrieval.index import INDEX_KINDS
+    from supergf.matching import MATCHERS
+    from supergf.retrieval import INDEX_KINDS
 
     parser.add_argument("--dataset", help="dataset root (any format); or give --database and --queries")
     parser.add_argument("--database", help="folder of database images (vpr-folder, nordland)")
@@ -19,10 +19,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--global-weights", help="a .safetensors file for --global (default: its trained weights)")
     parser.add_argument("--positive-dist", type=float, help="metres within which a database image is correct")
     parser.add_argument("--rerank", type=int, help="also re-rank each query's top N by homography inliers")
-    parser.add_argument("--matcher", default="nn-mutual", choices=MATCHERS, help="matcher of the re-ranking")
+    parser.add_argument("--matcher", default="nn-mutual", choices=sorted(MATCHERS), help="matcher of the re-ranking")
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--resize-max", type=int, help="longer image side (default: the preset's resolution)")
-    parser.add_argument("--index", default="flat", choices=INDEX_KINDS)
+    parser.add_argument("--index", default="flat", choices=sorted(INDEX_KINDS))
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained preset run (timing only)")
     parser.add_argument("--out", required=True, help="folder for the artifacts and recall.txt / recall.json")
 

@@ -6,7 +6,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from supergf.matching.match import MATCHERS
+    from supergf.matching import MATCHERS
 
     parser.add_argument("--pairs", required=True, help="pairs file (`name0 name1` per line)")
     parser.add_argument("--features", required=True, help="hloc features HDF5 of the first image of each pair")
@@ -14,7 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--matcher",
         default="nn-mutual",
-        choices=MATCHERS,
+        choices=sorted(MATCHERS),
         help="nn-mutual / nn-ratio: any features; lightglue: ALIKED; lighterglue: XFeat",
     )
     parser.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio of nn-ratio")

@@ -8,7 +8,7 @@ import logging
 from supergf.features import FRONTENDS
 from supergf.localization.pipeline import RETRIEVAL_MODES
 from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
-from supergf.matching.match import MATCHERS
+from supergf.matching import MATCHERS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--global", dest="global_preset", help="global-descriptor preset for retrieval (`supergf models`)")
     parser.add_argument("--retrieval", choices=RETRIEVAL_MODES,
                         help="default: global with --global, else exhaustive (small sets only)")
-    parser.add_argument("--matcher", default="lighterglue", choices=MATCHERS)
+    parser.add_argument("--matcher", default="lighterglue", choices=sorted(MATCHERS))
     parser.add_argument("--top-k", type=int, default=10, help="database images retrieved per query")
     parser.add_argument("--map-neighbours", type=int, default=10, help="pose neighbours matched per database image")
     parser.add_argument("--max-keypoints", type=int, default=2048)

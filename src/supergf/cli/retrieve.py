@@ -6,14 +6,14 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from supergf.retrieval.index import INDEX_KINDS
+    from supergf.retrieval import INDEX_KINDS
 
     parser.add_argument("--query", required=True, help="global-descriptor HDF5 of the queries")
     parser.add_argument("--db", required=True, help="global-descriptor HDF5 of the database (may be the same file)")
     parser.add_argument("--query-list", help="text file naming the query images to use, one per line")
     parser.add_argument("--db-list", help="text file naming the database images to use, one per line")
     parser.add_argument("--top-k", type=int, default=20, help="pairs per query, best first")
-    parser.add_argument("--index", default="auto", choices=INDEX_KINDS,
+    parser.add_argument("--index", default="auto", choices=sorted(INDEX_KINDS),
                         help="auto: the measured best for the database size (flat, exact, up to 1M; then ivf-pq); "
                              "approximate indexes are saved beside --db and reloaded")
     parser.add_argument("--chunk-size", type=int, default=4096, help="descriptors searched or indexed at a time")

@@ -25,13 +25,14 @@ from supergf.io.h5 import H5Reader, H5Writer
 from supergf.io.hloc import descriptors_of, names_to_pair
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import read_pairs
+from supergf.matching import MATCHERS
 from supergf.matching.nn import nn_match
 from supergf.matching.workers import pair_workers
+from supergf.plugins import load_entry
 from supergf.weights import sha256_of
 
 # A kill loses at most this many seconds of matching (or 64 pairs, whichever is less).
 CHECKPOINT_SECONDS = 2.0
-MATCHERS = ("nn-mutual", "nn-ratio", "lightglue", "lighterglue")
 
 
 @dataclass(frozen=True)
@@ -121,17 +122,24 @@ def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -
 
 
 def make_matcher(name: str, *, ratio: float = 0.8, weights=None, device: str = "cpu") -> PairMatcher:
-    """The pair matcher `name`, one of MATCHERS."""
-    if name in ("nn-mutual", "nn-ratio"):
-        return PairMatcher(_unit_descriptors, partial(_nn, ratio=ratio if name == "nn-ratio" else None))
-    if name in ("lightglue", "lighterglue"):
-        from supergf.matching.lightglue import LightGlueMatcher
+    """The pair matcher `name`, a key of supergf.matching.MATCHERS."""
+    if name not in MATCHERS:
+        raise MatchError(f"unknown matcher {name!r}; choose one of {sorted(MATCHERS)}")
+    return load_entry(MATCHERS[name])(name, ratio=ratio, weights=weights, device=device)
 
-        glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device)
-        return PairMatcher(
-            lambda f: glue.prepare(f["keypoints"], descriptors_of(f), tuple(f["image_size"])), glue.match_prepared
-        )
-    raise ValueError(f"unknown matcher {name!r}; choose one of {MATCHERS}")
+
+def nn_matcher(name: str, *, ratio: float, weights, device: str) -> PairMatcher:
+    """Mutual nearest neighbours of unit descriptors; "nn-ratio" adds Lowe's ratio test."""
+    return PairMatcher(_unit_descriptors, partial(_nn, ratio=ratio if name == "nn-ratio" else None))
+
+
+def glue_matcher(name: str, *, ratio: float, weights, device: str) -> PairMatcher:
+    """The LightGlue preset `name` (supergf.matching.lightglue), `weights` an explicit checkpoint."""
+    from supergf.matching.lightglue import LightGlueMatcher
+
+    glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device)
+    return PairMatcher(lambda f: glue.prepare(f["keypoints"], descriptors_of(f), tuple(f["image_size"])),
+                       glue.match_prepared)
 
 
 def _unit_descriptors(feats: dict) -> torch.Tensor:

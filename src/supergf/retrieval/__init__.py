@@ -1,1 +1,16 @@
-"""Global-descriptor retrieval (faiss) and its geometric re-ranking."""
+"""Global-descriptor retrieval (faiss) and its geometric re-ranking.
+
+INDEX_KINDS is the registry of faiss index kinds (the style of `supergf.plugins`): each name maps
+to the builder `(dim, size, settings) -> faiss index` in `retrieval/index.py`, imported only when
+an index of that kind is built, so listing the kinds imports no faiss.
+"""
+
+INDEX_KINDS = {
+    "auto": "supergf.retrieval.index:auto_index",
+    "flat": "supergf.retrieval.index:flat_index",
+    "ivf": "supergf.retrieval.index:ivf_flat_index",
+    "ivf-pq": "supergf.retrieval.index:ivf_pq_index",
+    "hnsw": "supergf.retrieval.index:hnsw_index",
+}
+
+__all__ = ["INDEX_KINDS"]

@@ -11,12 +11,15 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import faiss
 import numpy as np
 
-INDEX_KINDS = ("auto", "flat", "ivf", "ivf-pq", "hnsw")
+from supergf.plugins import load_entry
+from supergf.retrieval import INDEX_KINDS
+
 # On descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md) no
 # approximate index kept 99 % of flat's recall@1 at 1M: IVF-PQ re-ranked came closest (98.5 % in
 # 40 % of flat's time with 128 probes; 95.9 % in 26 % with 64), IVF-Flat reached 96.8 % in 77 %.
@@ -30,6 +33,54 @@ def auto_kind(size: int) -> str:
     return "flat" if size <= AUTO_FLAT_MAX else "ivf-pq"
 
 
+@dataclass(frozen=True)
+class IndexSettings:
+    """The build and search settings of the approximate kinds (each kind reads its own)."""
+
+    hnsw_neighbours: int = 32
+    hnsw_ef_construction: int = 80
+    hnsw_ef_search: int = 128
+    ivf_probes: int = 64
+    refine_factor: int = 32
+
+
+def auto_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
+    """The index of kind `auto_kind(size)`."""
+    return load_entry(INDEX_KINDS[auto_kind(size)])(dim, size, settings)
+
+
+def flat_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
+    """Exact search."""
+    return faiss.IndexFlatIP(dim)
+
+
+def hnsw_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
+    """An HNSW graph of `hnsw_neighbours` links per vector."""
+    index = faiss.IndexHNSWFlat(dim, settings.hnsw_neighbours, faiss.METRIC_INNER_PRODUCT)
+    index.hnsw.efConstruction = settings.hnsw_ef_construction
+    index.hnsw.efSearch = settings.hnsw_ef_search
+    return index
+
+
+def ivf_flat_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
+    """IVF-Flat: `ivf_list_count(size)` inverted lists of full vectors."""
+    lists = ivf_list_count(size)
+    index = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, lists, faiss.METRIC_INNER_PRODUCT)
+    index.nprobe = min(settings.ivf_probes, lists)
+    return index
+
+
+def ivf_pq_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
+    """IVF with 8-bit product-quantised codes (`pq_subquantizers(dim)` of them), its shortlist of
+    `refine_factor` x k re-ranked exactly on the full vectors."""
+    lists = ivf_list_count(size)
+    ivf = faiss.IndexIVFPQ(faiss.IndexFlatIP(dim), dim, lists, pq_subquantizers(dim), 8, faiss.METRIC_INNER_PRODUCT)
+    ivf.nprobe = min(settings.ivf_probes, lists)
+    index = faiss.IndexRefineFlat(ivf)
+    index.k_factor = settings.refine_factor
+    return index
+
+
 def l2_normalise(descriptors: np.ndarray) -> np.ndarray:
     """(N, D) -> (N, D) float32 rows of unit length; all-zero rows stay zero."""
     descriptors = np.ascontiguousarray(descriptors, dtype=np.float32)
@@ -40,56 +91,32 @@ def l2_normalise(descriptors: np.ndarray) -> np.ndarray:
 class DescriptorIndex:
     """A faiss inner-product index over L2-normalised descriptors of dimension `dim`.
 
-    kind:  one of INDEX_KINDS; the IVF kinds need `train` on a sample before `add`.
+    kind:  a key of supergf.retrieval.INDEX_KINDS; the IVF kinds need `train` on a sample before `add`.
     size:  the number of database vectors it will hold: sizes the IVF lists and resolves "auto".
-    ivf_probes: lists searched per query; refine_factor: ivf-pq re-ranks this many times k
-    candidates exactly.
+    settings: `IndexSettings`; ivf_probes are the lists searched per query, and ivf-pq re-ranks
+    refine_factor times k candidates exactly.
     """
 
-    def __init__(
-        self,
-        dim: int,
-        *,
-        kind: str = "flat",
-        size: int = 0,
-        hnsw_neighbours: int = 32,
-        hnsw_ef_construction: int = 80,
-        hnsw_ef_search: int = 128,
-        ivf_probes: int = 64,
-        refine_factor: int = 32,
-    ):
+    def __init__(self, dim: int, *, kind: str = "flat", size: int = 0, settings: IndexSettings = IndexSettings()):
         if kind not in INDEX_KINDS:
-            raise ValueError(f"unknown index kind {kind!r}; choose one of {INDEX_KINDS}")
+            raise ValueError(f"unknown index kind {kind!r}; choose one of {sorted(INDEX_KINDS)}")
         self.dim = dim
         self.kind = auto_kind(size) if kind == "auto" else kind
-        if self.kind == "flat":
-            self.index = faiss.IndexFlatIP(dim)
-        elif self.kind == "hnsw":
-            self.index = faiss.IndexHNSWFlat(dim, hnsw_neighbours, faiss.METRIC_INNER_PRODUCT)
-            self.index.hnsw.efConstruction = hnsw_ef_construction
-            self.index.hnsw.efSearch = hnsw_ef_search
-        else:
-            self.quantizer = faiss.IndexFlatIP(dim)
-            lists = ivf_list_count(size)
-            if self.kind == "ivf":
-                self.index = faiss.IndexIVFFlat(self.quantizer, dim, lists, faiss.METRIC_INNER_PRODUCT)
-                self.ivf = self.index
-            else:
-                self.ivf = faiss.IndexIVFPQ(self.quantizer, dim, lists, pq_subquantizers(dim), 8,
-                                            faiss.METRIC_INNER_PRODUCT)
-                self.index = faiss.IndexRefineFlat(self.ivf)
-                self.index.k_factor = refine_factor
-            self.ivf.nprobe = min(ivf_probes, lists)
+        self._wrap(load_entry(INDEX_KINDS[kind])(dim, size, settings))
 
     @classmethod
     def load(cls, path: str | os.PathLike, kind: str) -> DescriptorIndex:
         """An index `save` wrote, with the search settings it was saved with."""
         self = cls.__new__(cls)
-        self.index = faiss.read_index(str(path))
-        self.dim, self.kind = int(self.index.d), kind
-        if kind in ("ivf", "ivf-pq"):
-            self.ivf = faiss.extract_index_ivf(self.index)
+        self.kind = kind
+        self._wrap(faiss.read_index(str(path)))
+        self.dim = int(self.index.d)
         return self
+
+    def _wrap(self, index: faiss.Index) -> None:
+        """Hold `index`, and its inverted lists as `ivf` (None for the kinds without)."""
+        self.index = index
+        self.ivf = faiss.extract_index_ivf(index) if self.kind in ("ivf", "ivf-pq") else None
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the index to `path` atomically (a temporary file renamed over it)."""
@@ -107,7 +134,7 @@ class DescriptorIndex:
     @property
     def training_size(self) -> int:
         """How many sample vectors `train` should get (faiss warns below 39 per list or PQ centroid)."""
-        if self.kind not in ("ivf", "ivf-pq"):
+        if self.ivf is None:
             return 0
         return max(64 * self.ivf.nlist, 40 * 256 if self.kind == "ivf-pq" else 0)
 

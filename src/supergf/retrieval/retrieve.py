@@ -47,7 +47,7 @@ def retrieve(
 
     query_path, db_path: global-descriptor HDF5 files (a group per image with `global_descriptor` (D,)).
     query_list, db_list: optional files naming the images to use, one per line (default: all).
-    index: one of supergf.retrieval.index.INDEX_KINDS; "auto" picks by the database size.
+    index: a key of supergf.retrieval.INDEX_KINDS; "auto" picks by the database size.
     When query_path and db_path are the same file, an image is never paired with itself.
     """
     if top_k < 1 or chunk_size < 1:
