@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from supergf.io.images import ImageReadError, list_images, read_image, resize_max
+from supergf.io.images import ImageReadError, list_images, read_image, resize_max, write_image_list
 
 
 @pytest.fixture
@@ -75,3 +75,6 @@ def test_list_images_recurses_and_reads_lists(tmp_path, photo):
     assert list_images(tmp_path) == ["a.jpg", "sub/b.png"]
     (tmp_path / "list.txt").write_text("sub/b.png PINHOLE 64 48 50 50 32 24\n\n# comment\n")
     assert list_images(tmp_path, tmp_path / "list.txt") == ["sub/b.png"]
+    # a written list reads back as the names it was given, in their order
+    assert list_images(tmp_path, write_image_list(tmp_path / "w.txt", ["sub/b.png", "a.jpg"])) == ["sub/b.png", "a.jpg"]
+    assert (tmp_path / "w.txt").read_text() == "sub/b.png\na.jpg\n"

@@ -25,6 +25,7 @@ from supergf.eval.localization import evaluate_poses
 from supergf.eval.vpr import KS, ranked_indices, recall_at_k
 from supergf.features.extract import extract_features
 from supergf.io.h5 import ProducerMismatchError
+from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
 from supergf.localization.pipeline import localize_retrieved, map_from_poses, two_stage
 from supergf.matching.match import match_features
@@ -103,10 +104,9 @@ class _Lists:
 def _image_lists(dataset, work: Path) -> _Lists:
     db_names = [d.name for d in dataset.database]
     query_names = [q.name for q in dataset.queries]
-    for path, names in [(work / "images-all.txt", db_names + query_names), (work / "images-db.txt", db_names),
-                        (work / "images-query.txt", query_names)]:
-        path.write_text("".join(n + "\n" for n in names))
-    return _Lists(work / "images-all.txt", work / "images-db.txt", work / "images-query.txt")
+    return _Lists(write_image_list(work / "images-all.txt", db_names + query_names),
+                  write_image_list(work / "images-db.txt", db_names),
+                  write_image_list(work / "images-query.txt", query_names))
 
 
 def extraction_size(method: Method) -> int:

@@ -17,6 +17,7 @@ import numpy as np
 from supergf.data.readers import FORMAT_ALIASES, VPRDataset, open_dataset
 from supergf.errors import SupergfError
 from supergf.io.h5 import list_entries
+from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs
 
 KS = (1, 5, 10, 20)
@@ -140,7 +141,7 @@ def evaluate_vpr(
         dataset.image_dir,
         features,
         frontend=preset.frontend,
-        image_list=_write_list(out_dir / "images.txt", query_names + db_names),
+        image_list=write_image_list(out_dir / "images.txt", query_names + db_names),
         max_keypoints=max_keypoints,
         resize_max=resize_max,
         global_preset=global_preset,
@@ -155,8 +156,8 @@ def evaluate_vpr(
     described = set(list_entries(global_path))
     described_queries = [n for n in query_names if n in described]
     described_db = [n for n in db_names if n in described]
-    query_list = _write_list(out_dir / "queries.txt", described_queries)
-    db_list = _write_list(out_dir / "db.txt", described_db)
+    query_list = write_image_list(out_dir / "queries.txt", described_queries)
+    db_list = write_image_list(out_dir / "db.txt", described_db)
     depth = max(max(ks), rerank_top or 0)
     start = time.perf_counter()
     pairs_path = retrieve(
@@ -211,9 +212,4 @@ def _write_results(
     }
     path = out_dir / "recall.json"
     path.write_text(json.dumps(record, indent=2) + "\n")
-    return path
-
-
-def _write_list(path: Path, names: list[str]) -> Path:
-    path.write_text("".join(name + "\n" for name in names))
     return path

@@ -105,3 +105,10 @@ def list_images(root: str | os.PathLike, image_list: str | os.PathLike | None = 
     return sorted(
         str(p.relative_to(root)) for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
     )
+
+
+def write_image_list(path: str | os.PathLike, names: list[str]) -> Path:
+    """An image list for `list_images`: one name per line."""
+    path = Path(path)
+    path.write_text("".join(name + "\n" for name in names))
+    return path

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from supergf.io.h5 import H5Reader
+from supergf.io.hloc import match_indices
 from supergf.io.images import resize_max
 from supergf.io.text import Camera
 from supergf.localization import colmap, verify
@@ -100,16 +101,12 @@ class Localizer:
         db_names = self.retrieve(small, features)
         with pair_workers() as map_:
             matched = list(map_(lambda name: self.pair_matcher.pair(query_input, self._db_input(name))[0], db_names))
-        db_matches = {}
-        for db_name, matches0 in zip(db_names, matched):
-            kept = np.flatnonzero(matches0 >= 0)
-            db_matches[db_name] = np.stack([kept, matches0[kept]], axis=1).astype(np.int64)
         result = localize_query(
             name,
             model=self.model,
             keypoints=query["keypoints"].astype(np.float64),
             camera=camera if camera is not None else guess_camera((width, height)),
-            db_matches=db_matches,
+            db_matches={db_name: match_indices(matches0) for db_name, matches0 in zip(db_names, matched)},
             max_error_px=self.max_error_px,
             min_inliers=self.min_inliers,
             estimate_focal=camera is None,
@@ -123,5 +120,7 @@ class Localizer:
         array given to the frontend. Override to plug in another retrieval."""
         if self.index is None:
             return self.db_names
-        _, ids = self.index.search(self.global_model.describe(features), min(self.top_k, len(self.db_names)))
+        from supergf.retrieval.retrieve import search_excluding
+
+        ids = search_excluding(self.index, self.global_model.describe(features), self.top_k, np.full(1, -1))
         return [self.db_names[i] for i in ids[0] if i >= 0]

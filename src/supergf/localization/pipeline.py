@@ -2,8 +2,13 @@
 runs (`run_pipeline` here, `eval.town`, `eval.vpr`):
 
 - `map_from_poses`: database pairs from the known poses -> match -> triangulate the map;
-- `two_stage`: match each query's first retrieved candidates -> re-rank them by homography inliers;
-- `localize_retrieved`: match each query's first retrieved candidates -> PnP against the map.
+- `match_first`: each query's first retrieved candidates -> match (the first step of the next two);
+- `two_stage`: `match_first` -> re-rank the candidates by homography inliers;
+- `localize_retrieved`: `match_first` -> PnP against the map.
+
+`supergf.Localizer` keeps every input in memory instead of files; it runs the same steps through
+the functions beneath these files (`search_excluding`, the `make_matcher` matchers,
+`match_indices`, `localize_query`).
 
 `run_pipeline` is the whole job in one call: a mapped area (database images with known poses) and
 new photos -> the photos' 6-DoF poses. Stages, each writing its artifact under `out_dir` (a rerun
@@ -19,7 +24,7 @@ import os
 from pathlib import Path
 
 from supergf.io.h5 import H5Reader
-from supergf.io.images import list_images
+from supergf.io.images import list_images, write_image_list
 from supergf.io.text import SPACE_IN_NAME, has_space, read_cameras, read_pairs, read_poses, write_cameras, write_pairs
 from supergf.localization import verify
 from supergf.localization.inputs import LocalizationError
@@ -27,7 +32,7 @@ from supergf.localization.localize import append_results, guess_camera, localize
 from supergf.localization.mapping import build_map
 from supergf.localization.rerank import rerank
 from supergf.matching.match import match_features
-from supergf.retrieval.pairs import covisible_pairs, exhaustive_pairs, top_pairs_per_query
+from supergf.retrieval.pairs import exhaustive_pairs, pairs_from_poses, top_pairs_per_query
 
 log = logging.getLogger(__name__)
 
@@ -50,13 +55,35 @@ def map_from_poses(
     match=match_features,
     progress: bool = False,
 ) -> Path:
-    """The reference map of the database images of `db_poses_path`: pairs from the poses
-    (`covisible_pairs`) to `pairs_path`, matched into `matches_path` by `match` (a
+    """The reference map of the database images of `db_poses_path`: the pairs stage's
+    `pairs_from_poses` to `pairs_path`, matched into `matches_path` by `match` (a
     `match_features`-like callable), triangulated into `model_dir`, which is returned."""
-    pairs = write_pairs(pairs_path, covisible_pairs(read_poses(db_poses_path), num_neighbours=neighbours))
+    pairs = pairs_from_poses(db_poses_path, pairs_path, num_neighbours=neighbours)
     matches = match(pairs, features_path, matches_path, matcher=matcher, features_db_path=None, progress=progress)
     return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
                      db_poses_path=db_poses_path, out_dir=model_dir, image_dir=image_dir)
+
+
+def match_first(
+    pairs_path: str | os.PathLike,
+    top: int | None,
+    head_path: str | os.PathLike,
+    features_path: str | os.PathLike,
+    matches_path: str | os.PathLike,
+    *,
+    matcher: str,
+    features_db_path: str | os.PathLike | None = None,
+    match=match_features,
+    progress: bool = False,
+) -> tuple[Path, Path]:
+    """Each query's first `top` pairs of `pairs_path` (written to `head_path`; all of them, in
+    place, when `top` is None) matched into `matches_path` by `match`; returns both paths."""
+    head = Path(pairs_path)
+    if top is not None:
+        head = write_pairs(head_path, top_pairs_per_query(read_pairs(pairs_path), top))
+    matches = match(head, features_path, matches_path, matcher=matcher, features_db_path=features_db_path,
+                    progress=progress)
+    return head, matches
 
 
 def two_stage(
@@ -74,8 +101,8 @@ def two_stage(
     `<out_path stem>-top<top>.txt`) matched into `matches_path` by `match`, then every query's list
     re-ranked by homography inliers into `out_path`."""
     out_path = Path(out_path)
-    head = write_pairs(out_path.with_name(f"{out_path.stem}-top{top}.txt"), top_pairs_per_query(read_pairs(pairs_path), top))
-    matches = match(head, features_path, matches_path, matcher=matcher, features_db_path=None, progress=progress)
+    _, matches = match_first(pairs_path, top, out_path.with_name(f"{out_path.stem}-top{top}.txt"), features_path,
+                             matches_path, matcher=matcher, match=match, progress=progress)
     return rerank(pairs_path, features_path, matches, out_path, top=top, progress=progress)
 
 
@@ -98,11 +125,9 @@ def localize_retrieved(
     """The pairs of `pairs_path` (with `top_k`: each query's first `top_k`, written to
     `pairs-localize.txt` beside `out_path`) matched into `matches_path` by `match`, then localized
     against the map; returns the poses file `out_path`."""
-    head = Path(pairs_path)
-    if top_k is not None:
-        head = write_pairs(Path(out_path).with_name("pairs-localize.txt"), top_pairs_per_query(read_pairs(pairs_path), top_k))
-    matches = match(head, features_path, matches_path, matcher=matcher, features_db_path=features_db_path,
-                    progress=progress)
+    head, matches = match_first(pairs_path, top_k, Path(out_path).with_name("pairs-localize.txt"), features_path,
+                                matches_path, matcher=matcher, features_db_path=features_db_path, match=match,
+                                progress=progress)
     return localize(model_dir=model_dir, queries_path=queries_path, features_path=features_path, pairs_path=head,
                     matches_path=matches, out_path=out_path, estimate_focal=estimate_focal,
                     min_confidence=min_confidence)
@@ -159,8 +184,8 @@ def run_pipeline(
         )
     unlisted = {n: SPACE_IN_NAME for n in query_names if has_space(n)}  # an image list cannot hold them
     query_names = [n for n in query_names if n not in unlisted]
-    _write_list(out / "db-images.txt", db_names)
-    _write_list(out / "query-images.txt", query_names)
+    write_image_list(out / "db-images.txt", db_names)
+    write_image_list(out / "query-images.txt", query_names)
     extract = dict(
         frontend=frontend, max_keypoints=max_keypoints, resize_max=resize_max, allow_untrained=allow_untrained,
         global_preset=global_preset if retrieval == "global" else None, progress=progress,
@@ -186,12 +211,6 @@ def run_pipeline(
     return append_results([unreadable_query(n, r) for n, r in query_failed.items()], poses_path)
 
 
-def _write_list(path: Path, names: list[str]) -> Path:
-    """An image list, one name per line (as `list_images` reads it)."""
-    path.write_text("".join(name + "\n" for name in names))
-    return path
-
-
 def _check_retrieval(retrieval: str, global_preset: str | None) -> None:
     if retrieval not in RETRIEVAL_MODES:
         raise LocalizationError(f"unknown retrieval {retrieval!r}; choose one of {RETRIEVAL_MODES}")
@@ -215,7 +234,7 @@ def _query_pairs(retrieval: str, out: Path, query_names: list[str], db_names: li
         return write_pairs(path, exhaustive_pairs(query_names, db_names))
     from supergf.retrieval.retrieve import retrieve
 
-    query_list = _write_list(out / "query-images-extracted.txt", query_names)
+    query_list = write_image_list(out / "query-images-extracted.txt", query_names)
     return retrieve(out / "global-query.h5", out / "global-db.h5", path, top_k=top_k, query_list=query_list)
 
 
