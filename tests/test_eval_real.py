@@ -10,13 +10,22 @@ import pytest
 
 from supergf.cli.main import main
 from supergf.data.readers import open_dataset
-from supergf.eval.real import TINY_SIZE, RealCheckError, build_check, evaluate_real, night_photometric, random_view
+from supergf.eval.real import (
+    TINY_SIZE,
+    RealCheckError,
+    build_check,
+    check_photos,
+    evaluate_real,
+    night_photometric,
+    training_photos,
+)
 from supergf.io.images import read_image
 
 
 @pytest.fixture
 def small_shared(tmp_path, corridor_dir, textures_dir):
-    """A shared/ folder with the first 12 corridor places and 6 facade photographs."""
+    """A shared/ folder with the first 12 corridor places and 8 facade photographs: 6 of a check
+    package (photos-night's), 2 of another (training's)."""
     shared = tmp_path / "shared"
     corridor = shared / "data" / "corridor"
     for folder in ("query", "ref"):
@@ -27,8 +36,11 @@ def small_shared(tmp_path, corridor_dir, textures_dir):
     rows += [f"{i},query/{i:07d}.jpg," + " ".join(str(j) for j in range(max(0, i - 2), min(12, i + 3))) for i in range(12)]
     (corridor / "ground_truth.csv").write_text("\n".join(rows) + "\n")
     (shared / "textures" / "facade").mkdir(parents=True)
-    for path in sorted((textures_dir / "facade").glob("*.jpg"))[:6]:
+    index = ["file,category,source_package"]
+    for i, path in enumerate(sorted((textures_dir / "facade").glob("*.jpg"))[:8]):
         shutil.copy2(path, shared / "textures" / "facade" / path.name)
+        index.append(f"facade/{path.name},facade,{'ufoai-textures' if i < 6 else 'flightgear-data-base'}")
+    (shared / "textures" / "index.csv").write_text("\n".join(index) + "\n")
     return shared
 
 
@@ -42,12 +54,11 @@ def test_night_photometric_darkens_deterministically():
     assert first[..., 0].mean() > first[..., 2].mean()  # the warm cast: more red than blue
 
 
-def test_random_view_keeps_the_photo_within_its_jitter():
-    photo = np.zeros((100, 200, 3), dtype=np.uint8)
-    photo[:, :100] = 255  # left half white
-    view = random_view(photo, np.random.default_rng(0), (80, 60), jitter=0.05)
-    assert view.shape == (60, 80, 3)
-    assert view[:, :30].mean() > 200 and view[:, 50:].mean() < 50
+def test_training_photos_exclude_every_check_photo(small_shared):
+    textures = small_shared / "textures"
+    held_out, training = check_photos(textures), training_photos(textures)
+    assert len(held_out) == 6 and len(training) == 2
+    assert not set(held_out) & set(training)
 
 
 def test_checks_are_built_with_their_ground_truth(tmp_path, small_shared):

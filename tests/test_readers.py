@@ -410,6 +410,9 @@ def test_corridor_real_ground_truth_is_index_plus_minus_two(corridor_dir):
         assert positives.tolist() == list(range(max(0, i - 2), min(110, i + 2) + 1))
     with pytest.raises(ValueError, match="fixed lists"):
         dataset.positives(0, dist=3)
+    labels = dataset.soft_labels()  # what training reads: 1 for a listed positive, 0 elsewhere
+    assert labels.shape == (111, 111) and labels.nnz == sum(len(p) for p in dataset.all_positives())
+    assert labels[5].toarray().ravel().nonzero()[0].tolist() == [3, 4, 5, 6, 7] and labels.max() == 1.0
 
 
 def test_vpr_bench_npy_matches_csv(corridor_dir, tmp_path):

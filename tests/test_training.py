@@ -17,7 +17,8 @@ import torch
 from safetensors.torch import load_file
 
 from supergf.data.synthetic import render_town
-from supergf.models.base import GlobalHead
+from supergf.data.synthetic.photo_views import render_photo_views
+from supergf.models.base import GlobalHead, ModelFileError
 from supergf.training import trainer
 from supergf.training.config import load_config
 from supergf.training.data import open_training_data
@@ -100,6 +101,31 @@ def test_closed_form_whitening_trains_centred_and_exports_the_fit(town, cache_di
         a, b = exported(images), refitted(images)
     torch.testing.assert_close(a @ a.T, b @ b.T, atol=0.05, rtol=0)
     assert not torch.allclose(exported.whitening.linear.weight, torch.eye(dim))
+
+
+def test_a_run_starts_from_init_weights_on_two_datasets_side_by_side(uninterrupted, town, cache_dir, tmp_path,
+                                                                      textures_dir):
+    result, _ = uninterrupted
+    photos = sorted((textures_dir / "facade").glob("*.jpg"))[:4]
+    views = render_photo_views(photos, tmp_path / "views", query_views=3, size=(160, 120), thumbnail_share=0.0)
+    overrides = tiny_overrides(town, tmp_path / "run", cache_dir, epochs=1, lr=0, lr_min=0,
+                               init_weights=result.model_path) + [f"dataset=[{town}, {views}]"]
+    config = load_config("tiny.yaml", overrides)
+    data = open_training_data(config)
+    town_only = open_training_data(load_config("tiny.yaml", tiny_overrides(town, tmp_path, cache_dir)))
+    num_town_db, num_town_q = town_only.num_db, town_only.num_queries
+    assert (data.num_db, data.num_queries) == (num_town_db + 4, num_town_q + 12)
+    labels = data.labels.toarray()
+    assert np.array_equal(labels[:num_town_q, :num_town_db], town_only.labels.toarray())
+    assert labels[:num_town_q, num_town_db:].sum() == 0 and labels[num_town_q:, :num_town_db].sum() == 0
+    assert np.array_equal(labels[num_town_q:, num_town_db:], np.repeat(np.eye(4), 3, axis=0))
+    trainer.train(config, progress=False)
+    start = load_file(str(result.model_path))
+    assert all(torch.equal(t.half(), start[k.removeprefix("model.")]) for k, t in model_tensors(tmp_path / "run").items())
+    other = load_config("tiny.yaml", overrides + ["head_overrides={dim: 32, heads: 2, mlp_dim: 64, out_dim: 32}",
+                                                  f"out_dir={tmp_path / 'other'}"])
+    with pytest.raises(ModelFileError, match="init_weights"):
+        trainer.train(other, progress=False)
 
 
 def test_resume_under_another_config_is_refused(uninterrupted, town, cache_dir):

@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-town": ("eval_town", "the paper's three tables on a rendered town"),
     "train": ("train", "train a SuperGF aggregator"),
     "synth": ("synth", "render a synthetic town with exact ground truth"),
+    "synth-views": ("synth_views", "place-recognition training views of real photographs"),
     "bench": ("bench", "run the speed benchmarks"),
     "demo": ("demo", "the whole pipeline on a built-in synthetic scene"),
 }

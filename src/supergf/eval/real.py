@@ -6,9 +6,11 @@ shared/data (docs/results.md, "Real-image checks"):
 - corridor: the corridor set as it is (111 queries, a second traversal with a lateral shift);
 - corridor-night: the same queries through `night_photometric` (day database, night queries);
 - corridor-tiny: both sides downscaled to 64x48, the size of the smallest benchmark frames;
-- photos-night: one database view per real building photograph of the texture pack (facades,
-  shopfronts, doors, windows, signs), queries are other perspective views of the same photographs
-  at night. The ground truth is the source photograph, so it is exact.
+- photos-night: one database view per real building photograph (facades, shopfronts, doors,
+  windows, signs) of two source packages of the texture pack, queries are other perspective views
+  of the same photographs at night. The ground truth is the source photograph, so it is exact.
+  The pack's other photographs are the ones `training_photos` gives to training (`supergf
+  synth-views`), so no check photograph, nor one by the same artists, is trained on.
 
 The photometric and perspective changes are synthetic, the images and what they show are real.
 Every preset is run through `evaluate_vpr`, the code path of `supergf eval-vpr`, with its defaults.
@@ -26,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from supergf.data.synthetic.photo_views import perspective_view
 from supergf.errors import SupergfError
 from supergf.eval.vpr import evaluate_vpr
 from supergf.io.images import read_image
@@ -33,6 +36,7 @@ from supergf.io.images import read_image
 CORRIDOR = Path("data/corridor")
 TEXTURES = Path("textures")
 PHOTO_CATEGORIES = ("facade", "shopfront", "door", "window", "sign")
+CHECK_PACKAGES = ("ufoai-textures", "torcs-data")  # the source packages of photos-night's photographs
 TINY_SIZE = (64, 48)
 PHOTO_SIZE = (320, 240)
 DEFAULT_PRESETS = ("supergf-sparse-xfeat", "supergf-dense-xfeat", "netvlad-xfeat", "gem-xfeat", "vlad-xfeat")
@@ -54,16 +58,6 @@ def night_photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray
     shot = rng.normal(0.0, 1.0, linear.shape).astype(np.float32) * np.sqrt(linear / 400.0)
     linear = np.clip(linear + shot + rng.normal(0.0, 0.004, linear.shape).astype(np.float32), 0.0, 1.0)
     return np.round(255.0 * linear ** (1 / 2.2)).astype(np.uint8)
-
-
-def random_view(image: np.ndarray, rng: np.random.Generator, size: tuple[int, int], jitter: float) -> np.ndarray:
-    """A perspective view (size W x H) of the photo: its corners moved by up to `jitter` of its size."""
-    h, w = image.shape[:2]
-    corners = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
-    moved = (corners + rng.uniform(-jitter, jitter, (4, 2)) * [w, h]).astype(np.float32)
-    target = np.float32([[0, 0], [size[0], 0], [size[0], size[1]], [0, size[1]]])
-    warp = cv2.getPerspectiveTransform(moved, target)
-    return cv2.warpPerspective(image, warp, size, flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REFLECT)
 
 
 def _copy_corridor(shared: Path, root: Path, query_transform: Transform | None = None,
@@ -88,18 +82,42 @@ def _tiny(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return cv2.resize(image, TINY_SIZE, interpolation=cv2.INTER_AREA)
 
 
+def check_photos(textures: Path) -> list[Path]:
+    """The building photographs of photos-night: those of CHECK_PACKAGES in PHOTO_CATEGORIES."""
+    return [path for path, category, package in _pack(textures)
+            if category in PHOTO_CATEGORIES and package in CHECK_PACKAGES]
+
+
+def training_photos(textures: Path) -> list[Path]:
+    """Every photograph of the texture pack that no real check uses."""
+    held_out = set(check_photos(textures))
+    return [path for path, _, _ in _pack(textures) if path not in held_out]
+
+
+def _pack(textures: Path) -> list[tuple[Path, str, str]]:
+    """(file, category, source package) of every photograph in the pack's index.csv, sorted."""
+    from supergf.data.readers.base import read_csv_columns
+
+    index = textures / "index.csv"
+    if not index.is_file():
+        raise RealCheckError(f"{index}: the texture pack's index is missing; pass --shared, the folder holding textures/")
+    table = read_csv_columns(index, ("file", "category", "source_package"))
+    rows = zip(table["file"], table["category"], table["source_package"])
+    return sorted((textures / file, category, package) for file, category, package in rows)
+
+
 def _photos_night(shared: Path, root: Path) -> Path:
-    photos = sorted(p for c in PHOTO_CATEGORIES for p in (shared / TEXTURES / c).glob("*.jpg"))
+    photos = check_photos(shared / TEXTURES)
     if not photos:
-        raise RealCheckError(f"{shared / TEXTURES}: no photographs in {PHOTO_CATEGORIES}; pass --shared")
+        raise RealCheckError(f"{shared / TEXTURES}: no photographs of {CHECK_PACKAGES} in {PHOTO_CATEGORIES}")
     rng = np.random.default_rng(0)
     (root / "ref").mkdir(parents=True, exist_ok=True)
     (root / "query").mkdir(parents=True, exist_ok=True)
     rows = ["query_index,query_file,positive_ref_indices"]
     for i, path in enumerate(photos):
         image = read_image(path)
-        _write_jpeg(root / "ref" / f"{i:07d}.jpg", random_view(image, rng, PHOTO_SIZE, jitter=0.05))
-        query = night_photometric(random_view(image, rng, PHOTO_SIZE, jitter=0.15), rng)
+        _write_jpeg(root / "ref" / f"{i:07d}.jpg", perspective_view(image, rng, PHOTO_SIZE, jitter=0.05))
+        query = night_photometric(perspective_view(image, rng, PHOTO_SIZE, jitter=0.15), rng)
         _write_jpeg(root / "query" / f"{i:07d}.jpg", query)
         rows.append(f"{i},query/{i:07d}.jpg,{i}")
     (root / "ground_truth.csv").write_text("\n".join(rows) + "\n")

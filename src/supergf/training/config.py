@@ -28,7 +28,8 @@ class TrainConfig:
     """Everything a training run depends on; stored in every checkpoint."""
 
     preset: str = "supergf-dense-xfeat"  # a name from supergf.models.registry
-    dataset: str = ""  # a folder: synthetic town output, MSLS, VPR folder, ...
+    # a folder (synthetic town output, MSLS, VPR folder, ...) or a list of them, trained on side by side
+    dataset: str | list[str] = ""
     dataset_format: str = "auto"
     out_dir: str = "runs/train"
     cache_dir: str = ""  # default: <out_dir>/cache
@@ -39,6 +40,9 @@ class TrainConfig:
     # (Preset.train_keypoints); dense heads ignore the keypoints
     max_keypoints: int | None = None
     head_overrides: dict[str, Any] = field(default_factory=dict)  # e.g. {"dim": 128}
+    # a weights file of the preset's architecture to start from instead of the k-means starts
+    # (fine-tuning a shipped head); "" starts fresh
+    init_weights: str = ""
     epochs: int = 10
     steps_per_epoch: int = 100
     queries_per_step: int = 4  # paper: 4
@@ -79,6 +83,9 @@ class TrainConfig:
             raise ConfigError(f"whitening={self.whitening!r}: choose one of {WHITENING_MODES}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision={self.precision!r}: choose one of {PRECISIONS}")
+        if not isinstance(self.dataset, str) and not (
+                isinstance(self.dataset, (list, tuple)) and all(isinstance(d, str) for d in self.dataset)):
+            raise ConfigError(f"dataset={self.dataset!r}: expected a folder or a list of folders")
         if self.device not in DEVICES:
             raise ConfigError(f"device={self.device!r}: choose one of {DEVICES}")
         for f in dataclasses.fields(self):

@@ -42,27 +42,36 @@ class TrainingData:
 
 
 def open_training_data(config: TrainConfig) -> TrainingData:
+    """The config's dataset, or its datasets side by side: databases first, then queries, each
+    query's labels over its own database (0 against the others', which show other places)."""
     from supergf.data.readers import open_dataset
 
-    if not config.dataset:
-        raise SupergfError("the config names no dataset: set dataset=<folder>")
-    dataset = open_dataset(config.dataset, format=None if config.dataset_format == "auto" else config.dataset_format)
-    labels = sparse.csr_matrix(dataset.soft_labels(), dtype=np.float32)
-    if labels.shape != (len(dataset.queries), len(dataset.database)):
-        raise SupergfError(
-            f"{config.dataset}: soft labels are {labels.shape}, expected (queries, database) = "
-            f"({len(dataset.queries)}, {len(dataset.database)})"
-        )
+    folders = [config.dataset] if isinstance(config.dataset, str) else list(config.dataset)
+    if not all(folders):
+        raise SupergfError("the config names no dataset: set dataset=<folder> or dataset=[<folder>, ...]")
+    reader = None if config.dataset_format == "auto" else config.dataset_format
+    datasets = [open_dataset(folder, format=reader) for folder in folders]
+    blocks = [_soft_labels(folder, dataset) for folder, dataset in zip(folders, datasets)]
     data = split_queries(
-        paths=[item.path for item in dataset.database + dataset.queries],
-        num_db=len(dataset.database),
-        labels=labels,
+        paths=[item.path for d in datasets for item in d.database] + [item.path for d in datasets for item in d.queries],
+        num_db=sum(len(d.database) for d in datasets),
+        labels=sparse.block_diag(blocks, format="csr", dtype=np.float32),
         val_fraction=config.val_fraction,
         positive_threshold=config.positive_threshold,
         seed=config.seed,
     )
-    data.train_probabilities = query_probabilities(data, config.query_weights, source=config.dataset)
+    data.train_probabilities = query_probabilities(data, config.query_weights, source=", ".join(folders))
     return data
+
+
+def _soft_labels(folder: str, dataset) -> sparse.csr_matrix:
+    labels = sparse.csr_matrix(dataset.soft_labels(), dtype=np.float32)
+    if labels.shape != (len(dataset.queries), len(dataset.database)):
+        raise SupergfError(
+            f"{folder}: soft labels are {labels.shape}, expected (queries, database) = "
+            f"({len(dataset.queries)}, {len(dataset.database)})"
+        )
+    return labels
 
 
 def query_probabilities(data: TrainingData, weights: dict[str, float], *, source: str) -> np.ndarray | None:

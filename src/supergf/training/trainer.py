@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from supergf.eval.vpr import recall_at_k
 from supergf.losses import ap_loss, attention_decorrelation_loss
-from supergf.models.base import GlobalHead, head_class
+from supergf.models.base import GlobalHead, ModelFileError, head_class, load_tensors_into, read_header
 from supergf.models.registry import get_preset
 from supergf.training import distributed
 from supergf.training.cache import CachedFeatures, build_cache
@@ -67,14 +67,16 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = open_training_data(config)
-    features = _cached_features(config, data, rank, world, progress)
     head = build_head(config)
     closed_form = _closed_form(config, head)
     fresh = not (resume and (out_dir / CHECKPOINT).exists())
-    if fresh and hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md), on the CPU
+    if fresh and config.init_weights:
+        load_start(head, Path(config.init_weights))
+    features = _cached_features(config, data, rank, world, progress)
+    if fresh and not config.init_weights and hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md), on the CPU
         initialise_vocabulary(head, features, config.seed)
     head.to(device)
-    if fresh:
+    if fresh and (closed_form or not config.init_weights):  # a learned whitening of init_weights is kept
         fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, centre_only=closed_form)
     if closed_form:
         head.whitening.requires_grad_(False)
@@ -232,6 +234,18 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: 
         head.whitening.centre(pooled)
     else:
         head.whitening.fit(pooled, shrink=shrink)
+
+
+def load_start(head: GlobalHead, path: Path) -> None:
+    """Start from a trained file of the same architecture (strict: class, config, names and shapes)."""
+    class_name, file_config = read_header(path)
+    # a file written before a constructor argument existed lacks it: compare the built configs
+    if class_name != type(head).__name__ or head_class(class_name)(**file_config).config != head.config:
+        raise ModelFileError(
+            f"init_weights={path} holds {class_name}({file_config}), but the run trains "
+            f"{type(head).__name__}({head.config}); give a file of this preset's architecture"
+        )
+    load_tensors_into(head, path)
 
 
 @torch.no_grad()

@@ -87,6 +87,13 @@ class ListGroundTruth:
             raise ValueError(f"the positives of this dataset are fixed lists from {self.source}; dist does not apply")
         return [self.lists[i] for i in np.asarray(query_indices, dtype=np.int64)]
 
+    def binary_labels(self, num_database: int) -> sparse.csr_matrix:
+        """(Nq, Nd) float32: 1 for each query's listed positives, 0 elsewhere."""
+        rows = np.repeat(np.arange(len(self.lists)), [len(p) for p in self.lists])
+        columns = np.concatenate(self.lists) if self.lists else np.zeros(0, dtype=np.int64)
+        return sparse.csr_matrix((np.ones(len(rows), dtype=np.float32), (rows, columns)),
+                                 shape=(len(self.lists), num_database))
+
 
 @dataclass(eq=False)
 class VPRDataset:

@@ -4,6 +4,7 @@
     root/ground_truth.csv     query_index,query_file,positive_ref_indices (space-separated)   preferred
     root/ground_truth_new.npy pickled object array (Nq, 2): rows [query_index, [ref indices]]
 
+Training reads the lists as labels: S = 1 for a listed positive, 0 for every other reference.
 The CSV is read when present, so no pickle is loaded; the .npy needs allow_pickle, so only open
 files you trust.
 """
@@ -39,7 +40,9 @@ def read_vpr_bench(root: str | os.PathLike) -> VPRDataset:
     bad = [i for i, p in enumerate(lists) if len(p) and (p.min() < 0 or p.max() >= len(database))]
     if bad:
         raise DatasetFormatError(f"{source}: query {bad[0]} lists ref indices outside [0, {len(database)})")
-    return VPRDataset("vpr-bench", root, root, database, queries, ListGroundTruth(lists, source=source))
+    ground_truth = ListGroundTruth(lists, source=source)
+    return VPRDataset("vpr-bench", root, root, database, queries, ground_truth,
+                      soft_label_source=lambda: ground_truth.binary_labels(len(database)))
 
 
 def _ground_truth(root: Path, query_names: list[str]) -> tuple[Path, list[np.ndarray]]:
