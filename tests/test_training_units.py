@@ -315,3 +315,13 @@ def test_dense_cache_of_mixed_aspects_stacks_the_most_common_size(mixed_aspect_i
                             max_keypoints=64, input_kind="dense", progress=False)
     assert cache.dense.shape[0] == 4 and cache.dense.shape[2:] == (30, 40)  # 320x240 at stride 8
     assert "2 of 4 images are not 320x240" in caplog.text
+
+
+def test_second_stage_configs_start_from_their_first_stage():
+    second = [name for name in shipped_configs() if load_config(name).init_weights]
+    assert {"supergf-sparse-xfeat-photos.yaml", "supergf-dense-xfeat-photos.yaml", "netvlad-xfeat-photos.yaml"} <= set(second)
+    for name in second:
+        config, first = load_config(name), load_config(name.replace("-photos", ""))
+        assert config.preset == first.preset
+        assert Path(config.init_weights) == Path(first.out_dir) / "best.safetensors", name
+        assert first.dataset in config.dataset, name

@@ -17,11 +17,11 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
-    "supergf-dense-xfeat": "859f94b3d72a4ff6334957676817030c9a1e3c793ff189d11ddeeb306a7d6192",
+    "supergf-dense-xfeat": "a01ca938938f21a64b64d79d623dfc29a4bd7dc9531cfbbb8874b55aedd54dea",
     "netvlad-xfeat": "03a33330aa058c4870d373289200d3b77d3c59e5e8d00807d77a6cc54cac2049",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
-    "supergf-sparse-xfeat": "2097d2bbeb6ae76a59386e218f11447962d52aa482373fd6bb276e47ff0fd0ed",
+    "supergf-sparse-xfeat": "8c159ebd8f00b4e5f3872b6fd837857acc18f7f389e297bb3cc1bb6bf3ccb938",
     "supergf-dense-sift": "1e6742fc3a2630385e693beefc26c08d5c12fdecff8ed3cd10c1b35e0ea78614",
 }
 
