@@ -59,6 +59,14 @@ def test_localizer_refuses_half_a_retrieval_setup(mapped_town):
         Localizer(out / "model", out / "features-db.h5", frontend="sift", global_preset="supergf-sparse-sift")
 
 
+def test_localizer_refuses_a_frontend_of_another_descriptor_size(mapped_town, weights_dir):
+    from supergf.localization.inputs import LocalizationError
+
+    _, out = mapped_town  # the map's features are SIFT's, 128-d
+    with pytest.raises(LocalizationError, match=r"\[128\]-d, but frontend 'xfeat' gives 64-d"):
+        Localizer(out / "model", out / "features-db.h5", frontend="xfeat", matcher="nn-ratio")
+
+
 def test_localizer_below_its_min_confidence_rejects_and_gives_no_pose(mapped_town):
     town, out = mapped_town
     staged = read_poses(out / "poses.txt")

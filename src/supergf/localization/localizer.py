@@ -64,6 +64,7 @@ class Localizer:
                                         "pass the features the model was built from")
             self.db_features = {n: features.get(n) for n in self.db_names}
         self.frontend = get_frontend(frontend)
+        _check_descriptor_size(self.frontend, self.db_features, Path(features_path))
         self.pair_matcher = make_matcher(matcher)
         # each database image's matcher input, kept for the next queries that retrieve it
         self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
@@ -124,3 +125,13 @@ class Localizer:
 
         ids = search_excluding(self.index, self.global_model.describe(features), self.top_k, np.full(1, -1))
         return [self.db_names[i] for i in ids[0] if i >= 0]
+
+
+def _check_descriptor_size(frontend, db_features: dict[str, dict], features_path: Path) -> None:
+    """The query frontend's descriptors must have the size of the database's, or no pair matches."""
+    sizes = {feats["descriptors"].shape[0] for feats in db_features.values()}
+    if sizes - {frontend.descriptor_dim}:
+        raise LocalizationError(
+            f"{features_path}: database descriptors are {sorted(sizes)}-d, but frontend {frontend.name!r} gives "
+            f"{frontend.descriptor_dim}-d ones; pass the frontend the database was extracted with"
+        )
