@@ -31,7 +31,7 @@ import numpy as np
 from supergf.data.synthetic.photo_views import perspective_view
 from supergf.errors import SupergfError
 from supergf.eval.vpr import evaluate_vpr
-from supergf.io.images import read_image
+from supergf.io.images import read_image, write_jpeg
 
 CORRIDOR = Path("data/corridor")
 TEXTURES = Path("textures")
@@ -73,7 +73,7 @@ def _copy_corridor(shared: Path, root: Path, query_transform: Transform | None =
             if transform is None:
                 shutil.copy2(path, root / folder / path.name)
             else:
-                _write_jpeg(root / folder / path.name, transform(read_image(path), rng))
+                write_jpeg(root / folder / path.name, transform(read_image(path), rng))
     shutil.copy2(source / "ground_truth.csv", root / "ground_truth.csv")
     return root
 
@@ -116,9 +116,9 @@ def _photos_night(shared: Path, root: Path) -> Path:
     rows = ["query_index,query_file,positive_ref_indices"]
     for i, path in enumerate(photos):
         image = read_image(path)
-        _write_jpeg(root / "ref" / f"{i:07d}.jpg", perspective_view(image, rng, PHOTO_SIZE, jitter=0.05))
+        write_jpeg(root / "ref" / f"{i:07d}.jpg", perspective_view(image, rng, PHOTO_SIZE, jitter=0.05))
         query = night_photometric(perspective_view(image, rng, PHOTO_SIZE, jitter=0.15), rng)
-        _write_jpeg(root / "query" / f"{i:07d}.jpg", query)
+        write_jpeg(root / "query" / f"{i:07d}.jpg", query)
         rows.append(f"{i},query/{i:07d}.jpg,{i}")
     (root / "ground_truth.csv").write_text("\n".join(rows) + "\n")
     return root
@@ -207,7 +207,3 @@ def _slug(row: str) -> str:
     """A folder name for a preset row (`NAME` or `NAME=FILE`)."""
     preset, _, weights = row.partition("=")
     return preset if not weights else f"{preset}-{hashlib.sha1(weights.encode()).hexdigest()[:8]}"
-
-
-def _write_jpeg(path: Path, image: np.ndarray) -> None:
-    cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])

@@ -1,4 +1,4 @@
-"""Reading images of any common kind into RGB uint8, with errors that say what is wrong."""
+"""Reading images of any common kind into RGB uint8, with errors that say what is wrong; writing JPEGs."""
 
 from __future__ import annotations
 
@@ -63,6 +63,12 @@ def _to_rgb8(im: Image.Image) -> np.ndarray:
         gray = ((array - array.min()) / span * 255.0 + 0.5).astype(np.uint8)
         return np.repeat(gray[..., None], 3, axis=-1)
     return np.array(im.convert("RGB"))  # a writable copy: torch.from_numpy needs one
+
+
+def write_jpeg(path: str | os.PathLike, image: np.ndarray, quality: int = 95) -> None:
+    """Write an RGB uint8 (H, W, 3) image as a JPEG; a failed write raises SupergfError naming the file."""
+    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]):
+        raise SupergfError(f"{path}: could not write the image (disk full or read-only?)")
 
 
 def resize_max(image: np.ndarray, max_side: int | None) -> np.ndarray:

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from supergf.errors import SupergfError
-from supergf.io.images import read_image
+from supergf.io.images import read_image, resize_max, write_jpeg
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png")
 CONDITIONS = ("day", "overcast", "dusk", "night", "winter")
@@ -140,15 +140,15 @@ def render_photo_views(
         image = read_image(path)
         refs = [i * db_views + v for v in range(db_views)]
         for ref in refs:
-            _write(building / "ref" / f"{ref:07d}.jpg", perspective_view(image, rng, size, jitter=0.05,
+            write_jpeg(building / "ref" / f"{ref:07d}.jpg", perspective_view(image, rng, size, jitter=0.05,
                                                                         zoom=rng.uniform(0.85, 1.0)))
         for j in range(query_views):
             query = i * query_views + j
             view = perspective_view(image, rng, size, jitter=rng.uniform(0.05, 0.2), zoom=rng.uniform(0.55, 1.0))
             view = random_appearance(view, rng, CONDITIONS[j % len(CONDITIONS)])
             if rng.random() < thumbnail_share:
-                view = _thumbnail(view, int(rng.integers(*THUMBNAIL_SIDES)))
-            _write(building / "query" / f"{query:07d}.jpg", view)
+                view = resize_max(view, int(rng.integers(*THUMBNAIL_SIDES)))
+            write_jpeg(building / "query" / f"{query:07d}.jpg", view)
             rows.append(f"{query},query/{query:07d}.jpg,{' '.join(map(str, refs))}")
     (building / "ground_truth.csv").write_text("\n".join(rows) + "\n")
     (building / "settings.json").write_text(json.dumps(settings, indent=1) + "\n")
@@ -166,13 +166,3 @@ def _reusable(out: Path, settings: dict, overwrite: bool) -> bool:
     if not overwrite:
         raise PhotoViewsError(f"{out}: holds views rendered with other settings; pass --overwrite or another --out")
     return False
-
-
-def _thumbnail(image: np.ndarray, longer_side: int) -> np.ndarray:
-    h, w = image.shape[:2]
-    scale = longer_side / max(h, w)
-    return cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
-
-
-def _write(path: Path, image: np.ndarray) -> None:
-    cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])

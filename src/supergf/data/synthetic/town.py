@@ -11,7 +11,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -24,6 +23,7 @@ from supergf.data.synthetic.scene import TownLayout, build_town, parked_cars
 from supergf.data.synthetic.textures import load_textures
 from supergf.data.synthetic.trajectories import CAR_LANE, QUERY_CAR, WALKER, intrinsics, random_route, sample_poses
 from supergf.errors import SupergfError
+from supergf.io.images import write_jpeg
 from supergf.io.text import Camera, write_cameras, write_poses
 
 logger = logging.getLogger(__name__)
@@ -227,8 +227,7 @@ def _save_view(out_dir: Path, name: str, image: np.ndarray, depth: np.ndarray) -
     depth_path = (out_dir / "depth" / name).with_suffix(".npz")
     for path in (image_path, depth_path):
         path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(image_path), image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92]):
-        raise SynthError(f"{image_path}: could not write the image (disk full or read-only?)")
+    write_jpeg(image_path, image, quality=92)
     np.savez_compressed(depth_path, depth=depth)
 
 
