@@ -10,7 +10,7 @@ Implementations, interleaved round by round so that a busy machine slows them al
   pair on torch's threads, or the nn matcher called on each pair's two feature sets, as the match
   stage ran before; the `vs first` column divides its time by each row's.
 - `supergf`: what the match stage does now: each image prepared once (`PairMatcher.prepare`), the
-  pairs in single-threaded workers, one per core (`pair_workers`).
+  pairs in single-threaded workers, one per core (`match_pairs` on `pair_workers`).
 - `supergf depth`: the same with LightGlue's early stopping (depth_confidence 0.95), which the
   LighterGlue preset turns off; it changes the matches (docs/benchmarks.md says by how much).
 ms/pair is the wall time of a set of pairs divided by its size (the median over rounds), pairs/s its
@@ -35,8 +35,7 @@ import torch
 
 from supergf.features import get_frontend
 from supergf.io.images import read_image, resize_max
-from supergf.matching.match import make_matcher
-from supergf.matching.workers import pair_workers
+from supergf.matching.match import make_matcher, match_pairs
 
 SHARED = Path(os.environ.get("SUPERGF_SHARED_DIR", Path(__file__).resolve().parents[2] / "shared"))
 FOUNTAIN = SHARED / "data" / "strecha_fountain-P11" / "images"
@@ -87,16 +86,14 @@ def stage_pairs(matcher):
     def run(pairs):
         prepared = {}
 
-        def one(pair):
-            inputs = []
+        def inputs(pair):
             for f in pair:
                 if id(f) not in prepared:
                     prepared[id(f)] = matcher.prepare(f)
-                inputs.append(prepared[id(f)])
-            return matcher.pair(*inputs)[0]
+            return tuple(prepared[id(f)] for f in pair)
 
-        with pair_workers() as map_:
-            return list(map_(one, pairs))
+        with match_pairs(matcher, pairs, inputs) as results:
+            return [matches0 for matches0, _ in results]
 
     return run
 

@@ -27,11 +27,10 @@ from supergf.features.extract import extract_features
 from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
-from supergf.localization.pipeline import localize_retrieved, map_from_poses, two_stage
+from supergf.localization.pipeline import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
 from supergf.matching.match import match_features
 from supergf.models.registry import get_preset
 from supergf.retrieval.pairs import covisible_pairs
-from supergf.retrieval.retrieve import retrieve
 
 log = logging.getLogger(__name__)
 POSE_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # RobotCar Seasons' (m, deg), as in Table 3
@@ -82,31 +81,16 @@ def evaluate_town(
     dataset = open_dataset(town, format="synthetic")
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
-    lists = _image_lists(dataset, work)
+    image_list = write_image_list(work / "images-all.txt", [d.name for d in dataset.database + dataset.queries])
     results = []
     for method in methods:
         log.info("evaluating %s", method.name)
-        results.append(_evaluate_method(method, dataset, town, work, lists, top_k=top_k, rerank_top=rerank_top,
+        results.append(_evaluate_method(method, dataset, town, work, image_list, top_k=top_k, rerank_top=rerank_top,
                                         max_keypoints=max_keypoints, positive_dist=positive_dist,
                                         allow_untrained=allow_untrained, map_neighbours=map_neighbours,
                                         progress=progress))
     (work / "results.json").write_text(json.dumps([asdict(r) for r in results], indent=2))
     return results
-
-
-@dataclass
-class _Lists:
-    all_images: Path
-    db: Path
-    queries: Path
-
-
-def _image_lists(dataset, work: Path) -> _Lists:
-    db_names = [d.name for d in dataset.database]
-    query_names = [q.name for q in dataset.queries]
-    return _Lists(write_image_list(work / "images-all.txt", db_names + query_names),
-                  write_image_list(work / "images-db.txt", db_names),
-                  write_image_list(work / "images-query.txt", query_names))
 
 
 def extraction_size(method: Method) -> int:
@@ -128,22 +112,23 @@ def method_dir(work: Path, method: Method) -> Path:
     return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}"
 
 
-def _evaluate_method(method, dataset, town, work, lists, *, top_k, rerank_top, max_keypoints, positive_dist,
+def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_top, max_keypoints, positive_dist,
                      allow_untrained, map_neighbours, progress) -> MethodResult:
     local = local_dir(work, method, max_keypoints)
     own = method_dir(work, method)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"
     extraction = replacing_stale_artifacts(lambda: extract_features(
-        town / "images", features, frontend=method.frontend, image_list=lists.all_images, max_keypoints=max_keypoints,
+        town / "images", features, frontend=method.frontend, image_list=image_list, max_keypoints=max_keypoints,
         resize_max=extraction_size(method), global_preset=method.global_preset, global_out=own / "global.h5",
         global_weights=method.global_weights, allow_untrained=allow_untrained, progress=progress,
     ), {features: local, own / "global.h5": own})
     if extraction.failed:
         raise RuntimeError(f"{town / 'images'}: could not read {sorted(extraction.failed)[:3]}")
     depth = max(top_k, rerank_top)
-    pairs = retrieve(own / "global.h5", own / "global.h5", own / "pairs-retrieved.txt",
-                     top_k=depth, query_list=lists.queries, db_list=lists.db)
+    pairs = retrieve_pairs(own / "global.h5", own / "global.h5", own / "pairs-retrieved.txt",
+                           query_names=[q.name for q in dataset.queries], db_names=[d.name for d in dataset.database],
+                           top_k=depth)
     matches = local / f"matches-{method.matcher}.h5"
     reranked = two_stage(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top, matcher=method.matcher,
                          match=match_replacing_stale, progress=progress)

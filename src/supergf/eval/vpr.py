@@ -123,8 +123,8 @@ def evaluate_vpr(
     resize_max: longer image side for the frontend (default: the preset's resolution).
     """
     from supergf.features.extract import extract_features
+    from supergf.localization.pipeline import retrieve_pairs, two_stage
     from supergf.models.registry import get_preset
-    from supergf.retrieval.retrieve import retrieve
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -156,19 +156,14 @@ def evaluate_vpr(
     described = set(list_entries(global_path))
     described_queries = [n for n in query_names if n in described]
     described_db = [n for n in db_names if n in described]
-    query_list = write_image_list(out_dir / "queries.txt", described_queries)
-    db_list = write_image_list(out_dir / "db.txt", described_db)
     depth = max(max(ks), rerank_top or 0)
     start = time.perf_counter()
-    pairs_path = retrieve(
-        global_path, global_path, out_dir / "pairs.txt", top_k=depth, index=index, query_list=query_list, db_list=db_list
-    )
+    pairs_path = retrieve_pairs(global_path, global_path, out_dir / "pairs.txt", query_names=described_queries,
+                                db_names=described_db, top_k=depth, index=index)
     seconds["retrieve"] = time.perf_counter() - start
     pairs = read_pairs(pairs_path)
     results = {"single-pass": recall_at_k(ranked_indices(pairs, query_names, db_names, depth), positives, ks)}
     if rerank_top:
-        from supergf.localization.pipeline import two_stage
-
         start = time.perf_counter()
         reranked = read_pairs(two_stage(pairs_path, features, out_dir / f"matches-{matcher}.h5",
                                         out_dir / f"reranked-{matcher}.txt", top=rerank_top, matcher=matcher))

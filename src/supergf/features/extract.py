@@ -20,6 +20,7 @@ from supergf.io.h5 import H5Writer
 from supergf.io.images import IMAGE_SUFFIXES, ImageReadError, list_images, read_image, resize_max
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
+from supergf.local_features import LocalFeatures
 
 log = logging.getLogger(__name__)
 
@@ -120,9 +121,11 @@ def extract_features(
         with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
                 dense = bool(global_model and global_model.uses_dense)
-                features = extractor.extract([item.image for item in batch], max_keypoints=max_keypoints, dense=dense)
-                for item, feats in zip(batch, features):
-                    local_writer.add(item.name, feats.rescaled_to(item.original_size).to_hloc(fp16=fp16))
+                features, local = extract_arrays(extractor, [item.image for item in batch],
+                                                 [item.original_size for item in batch], max_keypoints=max_keypoints,
+                                                 dense=dense, fp16=fp16)
+                for item, feats in zip(batch, local):
+                    local_writer.add(item.name, feats)
                 if global_model is not None:
                     descriptors = global_model.describe(features)
                     for item, feats, desc in zip(batch, features, descriptors):
@@ -145,6 +148,17 @@ def extract_features(
         skipped=len(names) - len(todo),
         failed=failed,
     )
+
+
+def extract_arrays(
+    extractor, images: list[np.ndarray], original_sizes: list[tuple[int, int]], *, max_keypoints: int,
+    dense: bool = False, fp16: bool = False,
+) -> tuple[list[LocalFeatures], list[dict]]:
+    """One frontend pass over in-memory images (RGB arrays as given to the frontend, resized):
+    the frontend's `LocalFeatures` (the input of a global model's `describe`) and each image's hloc
+    features, keypoints in the pixels of its original size (W, H)."""
+    features = extractor.extract(images, max_keypoints=max_keypoints, dense=dense)
+    return features, [feats.rescaled_to(size).to_hloc(fp16=fp16) for feats, size in zip(features, original_sizes)]
 
 
 def _check_settings(**values: int | None) -> None:

@@ -90,18 +90,19 @@ class Localizer:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None
         guesses them (`guess_camera`) and estimates the focal length with the pose. The result's
         time_s covers the whole call: features, retrieval, matching and pose."""
+        from supergf.features.extract import extract_arrays
+        from supergf.matching.match import match_pairs
+
         start = time.perf_counter()
         height, width = image.shape[:2]
         small = resize_max(image, self.resize_max)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
-        features = self.frontend.extract([small], max_keypoints=self.max_keypoints, dense=dense)
-        query = features[0].rescaled_to((width, height)).to_hloc()
-        from supergf.matching.workers import pair_workers
-
+        features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
+                                            dense=dense)
         query_input = self.pair_matcher.prepare(query)
         db_names = self.retrieve(small, features)
-        with pair_workers() as map_:
-            matched = list(map_(lambda name: self.pair_matcher.pair(query_input, self._db_input(name))[0], db_names))
+        with match_pairs(self.pair_matcher, db_names, lambda name: (query_input, self._db_input(name))) as results:
+            matched = [matches0 for matches0, _ in results]
         result = localize_query(
             name,
             model=self.model,

@@ -1,19 +1,21 @@
 """The pipeline layer: the stage functions composed, once, into the steps every orchestrator
 runs (`run_pipeline` here, `eval.town`, `eval.vpr`):
 
+- `retrieve_pairs`: the query and database names -> image lists beside the pairs file -> the
+  retrieve stage's pairs, best first;
 - `map_from_poses`: database pairs from the known poses -> match -> triangulate the map;
 - `match_first`: each query's first retrieved candidates -> match (the first step of the next two);
 - `two_stage`: `match_first` -> re-rank the candidates by homography inliers;
 - `localize_retrieved`: `match_first` -> PnP against the map.
 
 `supergf.Localizer` keeps every input in memory instead of files; it runs the same steps through
-the functions beneath these files (`search_excluding`, the `make_matcher` matchers,
-`match_indices`, `localize_query`).
+the functions beneath these files (`extract_arrays`, `search_excluding`, `match_pairs` with the
+`make_matcher` matchers, `match_indices`, `localize_query`).
 
 `run_pipeline` is the whole job in one call: a mapped area (database images with known poses) and
 new photos -> the photos' 6-DoF poses. Stages, each writing its artifact under `out_dir` (a rerun
 resumes the extract and match stages): extract database and queries (local features, and global
-descriptors with a global preset) -> `map_from_poses` -> query-database pairs (global retrieval,
+descriptors with a global preset) -> `map_from_poses` -> query-database pairs (`retrieve_pairs`,
 or exhaustive) -> `localize_retrieved` -> `out_dir/poses.txt`.
 """
 
@@ -39,6 +41,31 @@ log = logging.getLogger(__name__)
 RETRIEVAL_MODES = ("global", "exhaustive")
 # Exhaustive query-database matching costs queries x database pairs; beyond this it is a mistake.
 MAX_EXHAUSTIVE_PAIRS = 5000
+
+
+def retrieve_pairs(
+    query_global: str | os.PathLike,
+    db_global: str | os.PathLike,
+    pairs_path: str | os.PathLike,
+    *,
+    query_names: list[str],
+    db_names: list[str] | None = None,
+    top_k: int,
+    index: str = "auto",
+) -> Path:
+    """The `top_k` nearest database images of each of `query_names` by the global descriptors of
+    `query_global` and `db_global`, written to `pairs_path` by the retrieve stage (`index`: its
+    index kind). The names are the image lists `<pairs stem>-queries.txt` and
+    `<pairs stem>-database.txt` beside `pairs_path`; without `db_names`, every image of
+    `db_global` with a global descriptor is a candidate (and no database list is written)."""
+    from supergf.retrieval.retrieve import retrieve
+
+    pairs_path = Path(pairs_path)
+    query_list = write_image_list(pairs_path.with_name(f"{pairs_path.stem}-queries.txt"), query_names)
+    db_list = (write_image_list(pairs_path.with_name(f"{pairs_path.stem}-database.txt"), db_names)
+               if db_names is not None else None)
+    return retrieve(query_global, db_global, pairs_path, top_k=top_k, index=index, query_list=query_list,
+                    db_list=db_list)
 
 
 def map_from_poses(
@@ -232,10 +259,7 @@ def _query_pairs(retrieval: str, out: Path, query_names: list[str], db_names: li
     path = out / "pairs-query.txt"
     if retrieval == "exhaustive":
         return write_pairs(path, exhaustive_pairs(query_names, db_names))
-    from supergf.retrieval.retrieve import retrieve
-
-    query_list = write_image_list(out / "query-images-extracted.txt", query_names)
-    return retrieve(out / "global-query.h5", out / "global-db.h5", path, top_k=top_k, query_list=query_list)
+    return retrieve_pairs(out / "global-query.h5", out / "global-db.h5", path, query_names=query_names, top_k=top_k)
 
 
 def _query_cameras(query_cameras_path, out: Path, query_names: list[str]) -> tuple[Path, bool]:

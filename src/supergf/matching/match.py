@@ -11,10 +11,12 @@ features were extracted another way is refused instead of mixing indices of two 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache, partial
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 import torch
@@ -33,6 +35,8 @@ from supergf.weights import sha256_of
 
 # A kill loses at most this many seconds of matching (or 64 pairs, whichever is less).
 CHECKPOINT_SECONDS = 2.0
+
+P = TypeVar("P")
 
 
 @dataclass(frozen=True)
@@ -87,27 +91,38 @@ def match_features(
         prepared0, prepared1 = (lru_cache(maxsize=64)(lambda name, load=load: pair_matcher.prepare(load(name)))
                                 for load in (load0, load1))
 
-        def match_pair(pair: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
+        def pair_inputs(pair: tuple[str, str]) -> tuple[Any, Any]:
             name0, name1 = pair
             _check_dims(load0(name0), load1(name1), name0, name1, features0.path, features1.path)
             try:
-                return pair_matcher.pair(prepared0(name0), prepared1(name1))
+                return prepared0(name0), prepared1(name1)
             except SupergfError as err:
                 raise MatchError(f"{features0.path}, pair ({name0}, {name1}): {err}") from err
 
-        with H5Writer(out_path, producer=producer, flush_seconds=CHECKPOINT_SECONDS) as writer, pair_workers() as map_:
+        with H5Writer(out_path, producer=producer, flush_seconds=CHECKPOINT_SECONDS) as writer:
             todo = _todo(pairs, writer.done)
-            results = map_(match_pair, todo)
-            for (name0, name1), (matches0, scores0) in tqdm(
-                zip(todo, results), total=len(todo), desc=f"match {matcher}", disable=not progress
-            ):
-                writer.add(
-                    names_to_pair(name0, name1),
-                    {"matches0": matches0.astype(np.int32), "matching_scores0": scores0.astype(np.float32)},
-                )
+            with match_pairs(pair_matcher, todo, pair_inputs) as results:
+                for (name0, name1), (matches0, scores0) in tqdm(
+                    zip(todo, results), total=len(todo), desc=f"match {matcher}", disable=not progress
+                ):
+                    writer.add(
+                        names_to_pair(name0, name1),
+                        {"matches0": matches0.astype(np.int32), "matching_scores0": scores0.astype(np.float32)},
+                    )
     if shard is not None:  # a shard with no pair still leaves its file, so that the merge finds every shard
         write_empty(out_path, producer)
     return Path(out_path)
+
+
+@contextmanager
+def match_pairs(
+    pair_matcher: PairMatcher, pairs: Iterable[P], inputs: Callable[[P], tuple[Any, Any]]
+) -> Iterator[Iterator[tuple[np.ndarray, np.ndarray]]]:
+    """The (matches0, scores0) of each pair, in order, matched on `pair_workers` while open.
+    inputs: a pair's two prepared images (`pair_matcher.prepare`'s outputs); it runs on the
+    workers too, so preparing an image not yet cached is parallel like the matching."""
+    with pair_workers() as map_:
+        yield map_(lambda pair: pair_matcher.pair(*inputs(pair)), pairs)
 
 
 def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -> str:
