@@ -1,14 +1,15 @@
-"""Retrieval at scale: faiss flat (exact), IVF-Flat, IVF-PQ re-ranked exactly, and HNSW on
-descriptors shaped like a shipped head's; prints a table.
+"""Retrieval at scale: faiss flat (exact), PCA-reduced search re-ranked exactly, IVF-Flat, IVF-PQ
+re-ranked exactly, and HNSW on descriptors shaped like a shipped head's; prints a table.
 
 The database is the real database descriptors of the given global-descriptor files (`supergf
 extract --global ...`; entries whose name contains "query" are the queries) plus generated ones up
 to each size, drawn from a Gaussian mixture fitted to the real descriptors: PCA to --pca
-dimensions, k-means into --components clusters, each a diagonal Gaussian there, plus isotropic
-noise of the residual variance outside it, then L2-normalised. The queries are the real queries,
-so their nearest neighbours compete with a million look-alikes. For each index: build time
-(training and adding), search time per query (all queries as one batch, as the retrieve stage
-does), recall@1 against flat's answer, and the growth of the process's resident memory.
+dimensions, k-means into --components clusters, each a diagonal Gaussian there; outside them, each
+remaining principal direction of the real descriptors with its own measured variance; then
+L2-normalised. The queries are the real queries, so their nearest neighbours compete with a
+million look-alikes. For each index: build time (training and adding), search time per query (all
+queries as one batch, as the retrieve stage does, and --single queries one at a time, as
+`Localizer` does), recall@1 against flat's answer, and the growth of the process's resident memory.
 
 Run: .venv/bin/python benchmarks/retrieval.py --real corridor_global.h5 town_global.h5 --sizes 100000
 Without --real, the corridor of $SUPERGF_SHARED_DIR (default ../shared) is extracted first.
@@ -27,7 +28,8 @@ import faiss
 import h5py
 import numpy as np
 
-from supergf.retrieval.index import DescriptorIndex, l2_normalise
+from matching import matmul_gflops
+from supergf.retrieval.index import DescriptorIndex, l2_normalise, pca_dims
 
 CHUNK = 50_000
 
@@ -56,12 +58,15 @@ def read_real(paths: list[str]) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Mixture:
-    """A diagonal Gaussian mixture in a PCA space of the real descriptors, plus residual noise."""
+    """A diagonal Gaussian mixture in a PCA space of the real descriptors; outside it, Gaussian
+    noise along the remaining principal directions with the real descriptors' variances."""
 
     def __init__(self, real: np.ndarray, dims: int, components: int, seed: int = 0):
         self.mean = real.mean(0)
-        _, _, vt = np.linalg.svd(real - self.mean, full_matrices=False)
+        _, singular, vt = np.linalg.svd(real - self.mean, full_matrices=False)
         self.basis = vt[:dims]  # (p, D)
+        self.residual_basis = vt[dims:]  # (r, D)
+        self.residual_std = (singular[dims:] / np.sqrt(len(real))).astype(np.float32)  # (r,)
         z = (real - self.mean) @ self.basis.T
         kmeans = faiss.Kmeans(dims, components, niter=20, seed=seed, min_points_per_centroid=1)
         kmeans.train(np.ascontiguousarray(z, dtype=np.float32))
@@ -70,15 +75,13 @@ class Mixture:
         self.centres = np.stack([z[labels == c].mean(0) for c in used])
         self.spreads = np.stack([z[labels == c].std(0) if (labels == c).sum() > 1 else z.std(0) for c in used])
         self.weights = np.bincount(labels)[used] / len(labels)
-        residual = real - self.mean - z @ self.basis
-        self.residual_std = float(np.sqrt((residual ** 2).sum(1).mean() / (real.shape[1] - dims)))
 
     def sample(self, count: int, seed) -> np.ndarray:
         rng = np.random.default_rng(seed)
         comp = rng.choice(len(self.weights), count, p=self.weights)
         z = self.centres[comp] + self.spreads[comp] * rng.standard_normal((count, len(self.basis)), dtype=np.float32)
-        noise = self.residual_std * rng.standard_normal((count, len(self.mean)), dtype=np.float32)
-        return l2_normalise(self.mean + z @ self.basis + noise)
+        residual = self.residual_std * rng.standard_normal((count, len(self.residual_std)), dtype=np.float32)
+        return l2_normalise(self.mean + z @ self.basis + residual @ self.residual_basis)
 
 
 def database_chunks(real_db: np.ndarray, mixture: Mixture, size: int):
@@ -112,11 +115,17 @@ def timed_build(kind: str, size: int, chunks) -> tuple[DescriptorIndex, float, f
     return index, time.perf_counter() - start, rss_mb() - before
 
 
-def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int) -> tuple[np.ndarray, float]:
+def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int, single: int) -> tuple[np.ndarray, float, float]:
+    """Ids of all queries searched as one batch, the batch's seconds per query, and the mean
+    seconds of the first `single` queries searched one at a time."""
     index.search(queries[:8], k)  # warm-up
     start = time.perf_counter()
     _, ids = index.search(queries, k)
-    return ids, (time.perf_counter() - start) / len(queries)
+    batched = (time.perf_counter() - start) / len(queries)
+    start = time.perf_counter()
+    for query in queries[:single]:
+        index.search(query[None], k)
+    return ids, batched, (time.perf_counter() - start) / max(single, 1)
 
 
 class Chunks:
@@ -131,45 +140,56 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--real", nargs="+", help="global-descriptor HDF5 files (default: the shared corridor's)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000])
-    parser.add_argument("--kinds", nargs="+", default=["ivf", "ivf-pq", "hnsw"])
+    parser.add_argument("--kinds", nargs="+", default=["pca", "ivf", "ivf-pq", "hnsw"])
     parser.add_argument("--top-k", type=int, default=20)
     parser.add_argument("--pca", type=int, default=64)
     parser.add_argument("--components", type=int, default=32)
     parser.add_argument("--ivf-probes", type=int, nargs="+", default=[16, 32, 64])
-    parser.add_argument("--refine-factors", type=int, nargs="+", default=[4, 8])
+    parser.add_argument("--refine-factors", type=int, nargs="+", default=[4, 8], help="ivf-pq's shortlists")
+    parser.add_argument("--pca-refine-factors", type=int, nargs="+", default=[2, 4, 8], help="pca's shortlists")
+    parser.add_argument("--single", type=int, default=20, help="queries also searched one at a time")
     parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[128, 256])
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         real_db, queries = read_real(args.real or corridor_descriptors(tmp))
     mixture = Mixture(np.concatenate([real_db, queries]), args.pca, args.components)
+    print(f"fp32 matmul (2048^3) at start: {matmul_gflops():.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}")
     print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, dim {real_db.shape[1]}, "
           f"{len(queries)} real queries, {len(real_db)} real database rows, mixture of {len(mixture.weights)} "
           f"components in {args.pca}-d PCA, top-{args.top_k}")
     fake = mixture.sample(len(real_db), seed=1)
     print(f"median best cosine of a query: {np.median((queries @ real_db.T).max(1)):.3f} among the real database, "
           f"{np.median((queries @ fake.T).max(1)):.3f} among as many generated rows")
-    header = f"{'database':>10} {'index':<28} {'build s':>8} {'ms/query':>9} {'recall@1 vs flat':>17} {'memory MB':>10}"
+    header = (f"{'database':>10} {'index':<28} {'build s':>8} {'ms/query':>9} {'ms 1 query':>11} "
+              f"{'recall@1 vs flat':>17} {'memory MB':>10}")
     print(header)
     print("-" * len(header))
     for size in args.sizes:
         chunks = Chunks(real_db, mixture, size)
         flat, build, memory = timed_build("flat", size, chunks)
-        truth, per_query = timed_search(flat, queries, args.top_k)
-        print(f"{size:>10} {'flat':<28} {build:>8.1f} {1e3 * per_query:>9.2f} {'(exact)':>17} {memory:>10.0f}", flush=True)
+        truth, batched, single = timed_search(flat, queries, args.top_k, args.single)
+        print(f"{size:>10} {'flat':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} {'(exact)':>17} "
+              f"{memory:>10.0f}", flush=True)
         del flat
         for kind in args.kinds:
             index, build, memory = timed_build(kind, size, chunks)
             for label in sweep(index, args):
-                found, per_query = timed_search(index, queries, args.top_k)
+                found, batched, single = timed_search(index, queries, args.top_k, args.single)
                 recall = np.mean(found[:, 0] == truth[:, 0])
-                print(f"{size:>10} {label:<28} {build:>8.1f} {1e3 * per_query:>9.2f} {100 * recall:>16.1f}% "
-                      f"{memory:>10.0f}", flush=True)
+                print(f"{size:>10} {label:<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
+                      f"{100 * recall:>16.1f}% {memory:>10.0f}", flush=True)
             del index
+    print(f"fp32 matmul (2048^3) at end: {matmul_gflops():.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}")
 
 
 def sweep(index: DescriptorIndex, args):
     """Set each search setting in turn; yields its label."""
+    if index.kind == "pca":
+        for factor in args.pca_refine_factors:
+            index.index.k_factor = factor
+            yield f"pca d={pca_dims(index.dim)} rerank x{factor}"
+        return
     if index.kind == "hnsw":
         for ef in args.hnsw_ef_search:
             index.index.hnsw.efSearch = ef

@@ -77,3 +77,18 @@ def test_localizer_below_its_min_confidence_rejects_and_gives_no_pose(mapped_tow
     result = localizer.localize(read_image(town / "images" / "query_day" / name), cameras[name])
     assert result.status == "rejected" and result.R is None and result.t is None
     assert 0.0 < result.confidence < 1.0 and result.reason.startswith("confidence ")
+
+
+def test_localizer_saves_its_approximate_index_once_and_reloads_it(mapped_town, caplog):
+    _, out = mapped_town
+    caplog.set_level("INFO")
+    first = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                      index="hnsw", **SETTINGS)
+    assert first.index.kind == "hnsw" and "built and saved" in caplog.text
+    caplog.clear()
+    again = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                      index="hnsw", **SETTINGS)
+    assert "loaded from" in caplog.text and len(again.index) == len(first.index)
+    with pytest.raises(ValueError, match="choose one of"):
+        Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                  index="lsh", **SETTINGS)

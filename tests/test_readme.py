@@ -49,7 +49,9 @@ def test_the_tour_has_every_stage():
 def _check_results(folder: Path, outputs: list[str]) -> None:
     one_call = (folder / "out" / "poses.txt").read_text().splitlines()
     staged = (folder / "poses.txt").read_text().splitlines()
-    assert len(one_call) >= 2 and len(staged) >= 5  # of 3 night queries and 10 queries
+    # of 3 night queries and 10 queries; with LighterGlue two night poses fall below the default
+    # confidence, rightly: both were 27 m off (2026-12-17)
+    assert len(one_call) >= 1 and len(staged) >= 5
     assert any("localized" in output for output in outputs) and (folder / "vpr" / "recall.json").is_file()
     assert (folder / "vlad-db.safetensors").is_file() and (folder / "global-vlad.h5").is_file()
 

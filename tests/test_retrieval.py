@@ -75,6 +75,33 @@ def test_approximate_index_recall_vs_flat(rng, kind, at_1, in_10):
     assert recall_in_10 >= in_10, f"{kind} recall@10 vs flat {recall_in_10:.3f}"
 
 
+def low_rank(rng: np.random.Generator, n: int, dim: int, rank: int) -> np.ndarray:
+    """Clustered rows whose variance lies in `rank` directions, as trained global descriptors' does."""
+    basis = np.linalg.qr(rng.normal(size=(dim, rank)))[0].T
+    return clustered(rng, n, rank, clusters=200) @ basis + 0.02 * rng.normal(size=(n, dim))
+
+
+def test_pca_index_finds_flats_answers_on_low_rank_descriptors(rng, caplog):
+    db = low_rank(rng, 20_000, 96, rank=16)
+    queries = db[rng.choice(len(db), 300, replace=False)] + 0.1 * rng.normal(size=(300, 96))
+    exact, reduced = DescriptorIndex(96, kind="flat"), DescriptorIndex(96, kind="pca", size=len(db))
+    reduced.train(db[rng.choice(len(db), reduced.training_size, replace=False)])
+    for index in (exact, reduced):
+        index.add(db)
+    truth_scores, truth = exact.search(queries, 5)
+    scores, found = reduced.search(queries, 5)
+    assert np.mean(found[:, 0] == truth[:, 0]) >= 0.99
+    same = found == truth
+    np.testing.assert_allclose(scores[same], truth_scores[same], atol=1e-5)  # similarities, not distances
+    assert "variance" not in caplog.text
+
+
+def test_pca_index_warns_when_its_projection_drops_much_variance(rng, caplog):
+    index = DescriptorIndex(96, kind="pca", size=5000)
+    index.train(rng.normal(size=(index.training_size, 96)))
+    assert "keep only" in caplog.text and "--index flat" in caplog.text
+
+
 @pytest.mark.parametrize("kind", ["hnsw", "ivf"])
 def test_stage_runs_with_approximate_index(query_db, kind):
     root, queries, db, q_names, db_names = query_db
@@ -146,21 +173,23 @@ def test_cli(query_db, capsys):
     assert "120 pairs" in capsys.readouterr().out
 
 
-def test_auto_picks_flat_up_to_a_million_and_ivf_pq_above():
+def test_auto_picks_flat_up_to_100k_and_pca_above():
     assert auto_kind(1000) == auto_kind(AUTO_FLAT_MAX) == "flat"
-    assert auto_kind(AUTO_FLAT_MAX + 1) == auto_kind(2_000_000) == "ivf-pq"
+    assert auto_kind(AUTO_FLAT_MAX + 1) == auto_kind(2_000_000) == "pca"
     assert DescriptorIndex(8, kind="auto", size=10).kind == "flat"
-    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX + 1).kind == "ivf-pq"
+    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX + 1).kind == "pca"
 
 
 def test_every_registered_index_kind_builds_its_faiss_index():
-    built = {kind: DescriptorIndex(16, kind=kind, size=5000) for kind in INDEX_KINDS}
+    built = {kind: DescriptorIndex(16, kind=kind, size=50_000) for kind in INDEX_KINDS}
     assert {kind: type(index.index) for kind, index in built.items()} == {
         "auto": faiss.IndexFlatIP, "flat": faiss.IndexFlatIP, "ivf": faiss.IndexIVFFlat,
-        "ivf-pq": faiss.IndexRefineFlat, "hnsw": faiss.IndexHNSWFlat,
+        "ivf-pq": faiss.IndexRefineFlat, "hnsw": faiss.IndexHNSWFlat, "pca": faiss.IndexRefine,
     }
+    reduced = faiss.downcast_index(built["pca"].index.base_index)
+    assert faiss.downcast_VectorTransform(reduced.chain.at(0)).d_out == 4 and built["pca"].index.k_factor == 4
     assert type(faiss.downcast_index(built["ivf-pq"].ivf)) is faiss.IndexIVFPQ and built["ivf-pq"].index.k_factor == 32
-    assert built["ivf"].ivf.nprobe == 64 and built["hnsw"].index.hnsw.efSearch == 128
+    assert built["ivf"].ivf.nprobe == 128 and built["hnsw"].index.hnsw.efSearch == 128
     with pytest.raises(ValueError, match="choose one of"):
         DescriptorIndex(16, kind="lsh")
 

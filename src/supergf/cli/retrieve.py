@@ -14,7 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--db-list", help="text file naming the database images to use, one per line")
     parser.add_argument("--top-k", type=int, default=20, help="pairs per query, best first")
     parser.add_argument("--index", default="auto", choices=sorted(INDEX_KINDS),
-                        help="auto: the measured best for the database size (flat, exact, up to 1M; then ivf-pq); "
+                        help="auto: the measured best for the database size (flat, exact, up to 100k; then pca); "
                              "approximate indexes are saved beside --db and reloaded")
     parser.add_argument("--chunk-size", type=int, default=4096, help="descriptors searched or indexed at a time")
     parser.add_argument("--out", required=True, help="pairs file to write")

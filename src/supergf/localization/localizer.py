@@ -29,6 +29,10 @@ class Localizer:
     global_preset, global_descriptors_path: retrieve the `top_k` nearest database images by
                         these global descriptors (`global-db.h5` of a pipeline run); without, every
                         registered database image is matched (small maps only).
+    index:              the faiss index kind (`supergf.retrieval.INDEX_KINDS`); "auto" picks by the
+                        database size for batches of queries. One query at a time, "ivf-pq" searched
+                        a 1M database in a tenth of the time of "pca", auto's choice there, keeping
+                        99.0 % of flat's first answers (docs/benchmarks.md).
     frontend, matcher, max_keypoints, resize_max: as for the features of the map; they must match.
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
@@ -43,6 +47,7 @@ class Localizer:
         global_preset: str | None = None,
         global_descriptors_path: str | os.PathLike | None = None,
         top_k: int = 10,
+        index: str = "auto",
         max_keypoints: int = 2048,
         resize_max: int | None = 1024,
         allow_untrained: bool = False,
@@ -70,7 +75,7 @@ class Localizer:
         self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
         self.global_model, self.index = None, None
         if global_preset is not None:
-            self._load_retrieval(global_preset, Path(global_descriptors_path), allow_untrained)
+            self._load_retrieval(global_preset, Path(global_descriptors_path), index, allow_untrained)
         self.top_k = top_k
         self.max_keypoints = max_keypoints
         self.resize_max = resize_max
@@ -78,13 +83,13 @@ class Localizer:
         self.min_inliers = min_inliers
         self.min_confidence = min_confidence
 
-    def _load_retrieval(self, preset: str, descriptors_path: Path, allow_untrained: bool) -> None:
+    def _load_retrieval(self, preset: str, descriptors_path: Path, kind: str, allow_untrained: bool) -> None:
         from supergf.models.global_model import load_global_model
         from supergf.retrieval.retrieve import database_index
 
         self.global_model = load_global_model(preset, allow_untrained=allow_untrained)
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
-            self.index = database_index(reader, self.db_names, kind="auto")
+            self.index = database_index(reader, self.db_names, kind=kind)
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None

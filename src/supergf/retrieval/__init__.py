@@ -8,6 +8,7 @@ an index of that kind is built, so listing the kinds imports no faiss.
 INDEX_KINDS = {
     "auto": "supergf.retrieval.index:auto_index",
     "flat": "supergf.retrieval.index:flat_index",
+    "pca": "supergf.retrieval.index:pca_index",
     "ivf": "supergf.retrieval.index:ivf_flat_index",
     "ivf-pq": "supergf.retrieval.index:ivf_pq_index",
     "hnsw": "supergf.retrieval.index:hnsw_index",

@@ -1,14 +1,16 @@
 """The project's one adapter around faiss: nearest neighbours of global descriptors by inner product.
 
 Descriptors are L2-normalised here, so inner product is cosine similarity and ranks like L2 distance.
-Kinds: "flat" (exact), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
-product-quantised codes, its shortlist re-ranked exactly on the full vectors), "hnsw" (graph), and
-"auto", the kind `auto_kind` picks for the database size from the measurements of
-benchmarks/retrieval.py (docs/benchmarks.md).
+Kinds: "flat" (exact), "pca" (exact search over a PCA projection, its shortlist re-ranked
+exactly on the full vectors), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
+product-quantised codes, its shortlist re-ranked exactly), "hnsw" (graph), and "auto", the kind
+`auto_kind` picks for the database size from the measurements of benchmarks/retrieval.py
+(docs/benchmarks.md).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from dataclasses import dataclass
@@ -20,17 +22,21 @@ import numpy as np
 from supergf.plugins import load_entry
 from supergf.retrieval import INDEX_KINDS
 
-# On descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md) no
-# approximate index kept 99 % of flat's recall@1 at 1M: IVF-PQ re-ranked came closest (98.5 % in
-# 40 % of flat's time with 128 probes; 95.9 % in 26 % with 64), IVF-Flat reached 96.8 % in 77 %.
-# So "auto" is exact search up to the largest size measured (1M: 11 ms per query on the quiet
-# 2-core machine), and IVF-PQ re-ranked beyond it.
-AUTO_FLAT_MAX = 1_000_000
+log = logging.getLogger(__name__)
+
+# Below this share of the variance in its projection, "pca" starts to miss true nearest neighbours.
+PCA_MIN_VARIANCE_KEPT = 0.8
+
+# On descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md) "pca"
+# found flat's first answer for every query at 100k and 1M in about a third of flat's time; the
+# IVF kinds and HNSW, at the settings measured, lost 0.7 to 10 % of them. Up to 100k flat takes
+# about 2 ms a query on the shared machine.
+AUTO_FLAT_MAX = 100_000
 
 
 def auto_kind(size: int) -> str:
     """The kind "auto" means for a database of `size` vectors."""
-    return "flat" if size <= AUTO_FLAT_MAX else "ivf-pq"
+    return "flat" if size <= AUTO_FLAT_MAX else "pca"
 
 
 @dataclass(frozen=True)
@@ -40,8 +46,9 @@ class IndexSettings:
     hnsw_neighbours: int = 32
     hnsw_ef_construction: int = 80
     hnsw_ef_search: int = 128
-    ivf_probes: int = 64
+    ivf_probes: int = 128
     refine_factor: int = 32
+    pca_refine_factor: int = 4
 
 
 def auto_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
@@ -52,6 +59,16 @@ def auto_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
 def flat_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
     """Exact search."""
     return faiss.IndexFlatIP(dim)
+
+
+def pca_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
+    """Exact L2 search over the `pca_dims(dim)` leading principal components, its shortlist of
+    `pca_refine_factor` x k re-ranked exactly on the full vectors. For unit vectors L2 ranks like
+    inner product; `DescriptorIndex.search` turns the distances back into similarities."""
+    reduced = faiss.IndexPreTransform(faiss.PCAMatrix(dim, pca_dims(dim)), faiss.IndexFlatL2(pca_dims(dim)))
+    index = faiss.IndexRefine(reduced, faiss.IndexFlatL2(dim))
+    index.k_factor = settings.pca_refine_factor
+    return index
 
 
 def hnsw_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
@@ -133,15 +150,31 @@ class DescriptorIndex:
 
     @property
     def training_size(self) -> int:
-        """How many sample vectors `train` should get (faiss warns below 39 per list or PQ centroid)."""
+        """How many sample vectors `train` should get (faiss warns below 39 per list or PQ centroid;
+        the PCA's covariance is well estimated from 50 per dimension)."""
+        if self.kind == "pca":
+            return 50 * self.dim
         if self.ivf is None:
             return 0
         return max(64 * self.ivf.nlist, 40 * 256 if self.kind == "ivf-pq" else 0)
 
     def train(self, sample: np.ndarray) -> None:
-        """Fit the IVF coarse quantizer (and ivf-pq's codebooks) on `sample` (M, D); a no-op otherwise."""
+        """Fit the IVF coarse quantizer (and ivf-pq's codebooks) or the PCA on `sample` (M, D); a
+        no-op for the other kinds."""
         if self.needs_training:
             self.index.train(self._checked(sample))
+            if self.kind == "pca":
+                self._check_variance_kept()
+
+    def _check_variance_kept(self) -> None:
+        reduced = faiss.downcast_index(self.index.base_index)
+        pca = faiss.downcast_VectorTransform(reduced.chain.at(0))
+        eigenvalues = faiss.vector_to_array(pca.eigenvalues)
+        kept = float(eigenvalues[: pca.d_out].sum() / max(eigenvalues.sum(), 1e-12))
+        if kept < PCA_MIN_VARIANCE_KEPT:
+            log.warning("index pca: its %d of %d dimensions keep only %.0f %% of the descriptors' variance, so "
+                        "some nearest neighbours will be missed; use --index flat (exact) for these descriptors",
+                        pca.d_out, self.dim, 100 * kept)
 
     def add(self, descriptors: np.ndarray) -> None:
         """Append (M, D) database descriptors; their ids continue from the current size."""
@@ -158,7 +191,10 @@ class DescriptorIndex:
         """
         if k <= 0 or len(queries) == 0:
             return np.zeros((len(queries), max(k, 0)), np.float32), np.full((len(queries), max(k, 0)), -1, np.int64)
-        return self.index.search(self._checked(queries), k)
+        scores, ids = self.index.search(self._checked(queries), k)
+        if self.index.metric_type == faiss.METRIC_L2:  # squared distances of unit vectors: 2 - 2 cos
+            scores = np.where(ids >= 0, 1 - scores / 2, scores).astype(np.float32)
+        return scores, ids
 
     def _checked(self, descriptors: np.ndarray) -> np.ndarray:
         descriptors = np.asarray(descriptors)
@@ -170,6 +206,12 @@ class DescriptorIndex:
 def ivf_list_count(size: int) -> int:
     """About sqrt(N) inverted lists (1000 at 1M), with at least 64 training vectors per list."""
     return max(1, min(round(math.sqrt(max(size, 1))), size // 64))
+
+
+def pca_dims(dim: int) -> int:
+    """A quarter of the dimensions (256 of 1024): on descriptors shaped like the shipped head's they
+    hold 88 % of the variance, and a 4 k shortlist kept flat's first answer (docs/benchmarks.md)."""
+    return max(1, dim // 4)
 
 
 def pq_subquantizers(dim: int) -> int:
