@@ -19,7 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--query-list", help="retrieval: text file naming the query images to use")
     parser.add_argument("--db-list", help="retrieval: text file naming the database images to use")
     parser.add_argument("--top-k", type=int, default=20, help="retrieval: pairs per query, best first")
-    parser.add_argument("--index", default="flat", choices=sorted(INDEX_KINDS), help="retrieval: flat is exact; hnsw/ivf for huge databases")
+    parser.add_argument("--index", default="flat", choices=sorted(INDEX_KINDS),
+                        help="retrieval: flat is exact; pca for huge databases (docs/retrieval.md)")
     parser.add_argument("--neighbours", type=int, default=10, help="poses: nearest cameras paired with each image")
     parser.add_argument("--max-angle", type=float, default=60.0, help="poses: largest angle between optical axes (degrees)")
     parser.add_argument("--out", required=True, help="pairs file to write")
