@@ -96,6 +96,14 @@ def test_pca_index_finds_flats_answers_on_low_rank_descriptors(rng, caplog):
     assert "variance" not in caplog.text
 
 
+def test_pca_index_refuses_a_database_smaller_than_its_projection(tmp_path, rng):
+    write_globals(tmp_path / "db.h5", rng.normal(size=(16, 64)), "db")
+    write_globals(tmp_path / "q.h5", rng.normal(size=(3, 64)), "q")
+    with pytest.raises(RetrievalError, match=r"db\.h5: index pca fits 16 .* not 16; use --index flat"):
+        retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "pairs.txt", top_k=3, index="pca")
+    assert not (tmp_path / "pairs.txt").exists()
+
+
 def test_pca_index_warns_when_its_projection_drops_much_variance(rng, caplog):
     index = DescriptorIndex(96, kind="pca", size=5000)
     index.train(rng.normal(size=(index.training_size, 96)))

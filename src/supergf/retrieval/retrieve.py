@@ -21,7 +21,7 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import write_pairs
-from supergf.retrieval.index import DescriptorIndex, auto_kind
+from supergf.retrieval.index import DescriptorIndex, auto_kind, pca_dims
 
 log = logging.getLogger(__name__)
 
@@ -124,6 +124,11 @@ def build_index(
     """A faiss index over the descriptors of `names`, streamed from `database` a chunk at a time."""
     dim = _dim(database, names[0])
     index = DescriptorIndex(dim, kind=kind, size=len(names))
+    if index.kind == "pca" and len(names) <= pca_dims(dim):
+        raise RetrievalError(
+            f"{database.path}: index pca fits {pca_dims(dim)} principal directions and needs more database images "
+            f"than that, not {len(names)}; use --index flat (exact), which is as fast at this size"
+        )
     if index.needs_training:
         # a random sample: database files are often ordered by place, and the quantizer must cover them all
         sample = sorted(random.Random(0).sample(range(len(names)), min(index.training_size, len(names))))
