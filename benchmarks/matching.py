@@ -92,7 +92,7 @@ def stage_pairs(matcher):
                     prepared[id(f)] = matcher.prepare(f)
             return tuple(prepared[id(f)] for f in pair)
 
-        with match_pairs(matcher, pairs, inputs) as results:
+        with match_pairs(matcher, pairs, inputs, describe=lambda pair: "a benchmark pair") as results:
             return [matches0 for matches0, _ in results]
 
     return run

@@ -193,6 +193,20 @@ def test_separate_database_features_and_errors(tmp_path, rng):
         match_features(tmp_path / "missing.txt", tmp_path / "q.h5", tmp_path / "m3.h5", features_db_path=tmp_path / "db.h5")
 
 
+def test_a_matcher_failing_on_a_pair_names_the_pair(tmp_path, rng, monkeypatch):
+    from supergf.errors import SupergfError
+    from supergf.matching import match as stage
+
+    def failing_pair(first, second):
+        raise SupergfError("this matcher cannot match these two")
+
+    monkeypatch.setattr(stage, "make_matcher", lambda *a, **k: stage.PairMatcher(lambda feats: feats, failing_pair))
+    write_features(tmp_path / "f.h5", {"a.jpg": random_features(rng, 10), "b.jpg": random_features(rng, 12)})
+    write_pairs(tmp_path / "pairs.txt", [("a.jpg", "b.jpg")])
+    with pytest.raises(MatchError, match=r"f\.h5, pair \(a\.jpg, b\.jpg\): this matcher cannot match these two"):
+        match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
+
+
 def test_matches_of_features_extracted_another_way_are_refused(tmp_path, rng):
     names = ["a.jpg", "b.jpg"]
     with H5Writer(tmp_path / "f.h5", producer="sift max_keypoints=30") as writer:

@@ -106,7 +106,8 @@ class Localizer:
                                             dense=dense)
         query_input = self.pair_matcher.prepare(query)
         db_names = self.retrieve(small, features)
-        with match_pairs(self.pair_matcher, db_names, lambda name: (query_input, self._db_input(name))) as results:
+        with match_pairs(self.pair_matcher, db_names, lambda db_name: (query_input, self._db_input(db_name)),
+                         lambda db_name: f"query {name} and database image {db_name}") as results:
             matched = [matches0 for matches0, _ in results]
         result = localize_query(
             name,

@@ -91,17 +91,20 @@ def match_features(
         prepared0, prepared1 = (lru_cache(maxsize=64)(lambda name, load=load: pair_matcher.prepare(load(name)))
                                 for load in (load0, load1))
 
+        def describe(pair: tuple[str, str]) -> str:
+            return f"{features0.path}, pair ({pair[0]}, {pair[1]})"
+
         def pair_inputs(pair: tuple[str, str]) -> tuple[Any, Any]:
             name0, name1 = pair
             _check_dims(load0(name0), load1(name1), name0, name1, features0.path, features1.path)
             try:
                 return prepared0(name0), prepared1(name1)
             except SupergfError as err:
-                raise MatchError(f"{features0.path}, pair ({name0}, {name1}): {err}") from err
+                raise MatchError(f"{describe(pair)}: {err}") from err
 
         with H5Writer(out_path, producer=producer, flush_seconds=CHECKPOINT_SECONDS) as writer:
             todo = _todo(pairs, writer.done)
-            with match_pairs(pair_matcher, todo, pair_inputs) as results:
+            with match_pairs(pair_matcher, todo, pair_inputs, describe) as results:
                 for (name0, name1), (matches0, scores0) in tqdm(
                     zip(todo, results), total=len(todo), desc=f"match {matcher}", disable=not progress
                 ):
@@ -116,13 +119,23 @@ def match_features(
 
 @contextmanager
 def match_pairs(
-    pair_matcher: PairMatcher, pairs: Iterable[P], inputs: Callable[[P], tuple[Any, Any]]
+    pair_matcher: PairMatcher, pairs: Iterable[P], inputs: Callable[[P], tuple[Any, Any]],
+    describe: Callable[[P], str],
 ) -> Iterator[Iterator[tuple[np.ndarray, np.ndarray]]]:
     """The (matches0, scores0) of each pair, in order, matched on `pair_workers` while open.
     inputs: a pair's two prepared images (`pair_matcher.prepare`'s outputs); it runs on the
-    workers too, so preparing an image not yet cached is parallel like the matching."""
+    workers too, so preparing an image not yet cached is parallel like the matching.
+    describe: names a pair in the MatchError raised when its matching fails."""
+
+    def match(pair: P) -> tuple[np.ndarray, np.ndarray]:
+        prepared = inputs(pair)
+        try:
+            return pair_matcher.pair(*prepared)
+        except SupergfError as err:
+            raise MatchError(f"{describe(pair)}: {err}") from err
+
     with pair_workers() as map_:
-        yield map_(lambda pair: pair_matcher.pair(*inputs(pair)), pairs)
+        yield map_(match, pairs)
 
 
 def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -> str:
