@@ -316,6 +316,8 @@ def test_global_model_sparse_with_explicit_weights(tmp_path):
     preset = get_preset("supergf-sparse-xfeat")
     torch.manual_seed(0)
     head = SuperGFSparse(**preset.head_kwargs)
+    sample = [SparseBatch.from_features([random_features(n, dim=64, seed=n) for n in (40, 90)])]
+    head.fit_slot_readout(sample)  # the preset's "slots" readout is fitted, never random
     path = head.save_pretrained(tmp_path / "trained.safetensors")
     model = load_global_model(preset.name, weights=path)
     out = model.describe([random_features(n, dim=64, seed=n) for n in (0, 12, 300)])
@@ -468,7 +470,8 @@ def test_shipped_weights_match_the_registry_and_load_strictly():
         total += spec.weight_file.stat().st_size
         model = load_global_model(name)
         if spec.head.startswith("SuperGF"):  # exported with the closed-form whitening, not the centring
-            assert not torch.allclose(model.head.whitening.linear.weight.float(), torch.eye(spec.out_dim))
+            weight = model.head.whitening.linear.weight.float()
+            assert not torch.allclose(weight, torch.eye(*weight.shape))
         if spec.input_kind == "dense":
             inputs = torch.rand(2, spec.in_dim, 30, 40)
         else:
@@ -477,3 +480,75 @@ def test_shipped_weights_match_the_registry_and_load_strictly():
             desc = model.head(inputs)
         assert desc.shape == (2, spec.out_dim) and torch.allclose(desc.norm(dim=1), torch.ones(2), atol=1e-3)
     assert total <= 40e6  # the package budget for all shipped heads
+
+
+def small_slots_from(gem: SuperGFSparse, slot_dim: int = 8) -> SuperGFSparse:
+    """A "slots" head on gem's clustering, its readout fitted to random images."""
+    head = SuperGFSparse(**{**gem.config, "readout": "slots", "slot_dim": slot_dim, "whiten": True}).eval()
+    head.load_body_from(gem)
+    sample = (SparseBatch.from_features([random_features(n, seed=100 + i + n) for n in (20, 35, 60)]) for i in range(8))
+    head.fit_slot_readout(sample)
+    return head
+
+
+def test_slot_readout_keeps_each_slot_in_place_and_zeroes_an_image_without_keypoints():
+    head = small_slots_from(small_sparse())
+    batch = SparseBatch.from_features([random_features(30, seed=1), random_features(0, seed=2)])
+    with torch.no_grad():
+        clusters, alpha = head.clusters(batch)
+        slots = head.slot_readout(clusters, alpha).view(2, 8, 8)
+    components = head.slot_readout.components
+    torch.testing.assert_close(components @ components.T, torch.eye(8), atol=1e-5, rtol=0)
+    assert torch.equal(slots[1], torch.zeros_like(slots[1]))
+    torch.testing.assert_close(slots[0].norm(dim=-1), torch.full((8,), 8**-0.5), atol=1e-5, rtol=0)  # equal shares
+    projected = F.normalize((clusters[0] - head.slot_readout.mean) @ components.T, dim=-1) * 8**-0.5
+    torch.testing.assert_close(slots[0], projected, atol=1e-5, rtol=0)  # slot k stays in block k
+
+
+def test_slots_readout_descriptors_are_unit_and_ignore_keypoint_order():
+    head = small_slots_from(small_sparse())
+    features = random_features(40, seed=5)
+    order = torch.randperm(40, generator=torch.Generator().manual_seed(1))
+    shuffled = LocalFeatures(features.keypoints[order], features.scores[order], features.descriptors[order],
+                             features.image_size)
+    with torch.no_grad():
+        out = head(SparseBatch.from_features([features, shuffled, random_features(0, seed=6)]))
+    assert out.shape == (3, SMALL["out_dim"])
+    assert_unit_rows(out)  # no keypoint at all: the whitening's constant, still a unit row
+    torch.testing.assert_close(out[0], out[1], atol=1e-5, rtol=0)
+    assert not hasattr(head, "encoder")  # the "slots" readout builds no encoder
+
+
+def test_slots_readout_whitening_decorrelates_its_sample_down_to_out_dim():
+    head = small_slots_from(small_sparse())
+    batches = [SparseBatch.from_features([random_features(n, seed=100 + i + n) for n in (20, 35, 60)]) for i in range(8)]
+    with torch.no_grad():
+        whitened = torch.cat([head.whitened(head.pooled(b)) for b in batches])
+    assert head.whitening.linear.weight.shape == (SMALL["out_dim"], 8 * 8)
+    covariance = torch.cov(whitened.T)
+    off_diagonal = covariance - torch.diag(covariance.diagonal())
+    assert off_diagonal.abs().max() < 1e-3 and whitened.mean(dim=0).abs().max() < 1e-4
+    with pytest.raises(ValueError, match="no centring-only state"):
+        head.whitening.centre(whitened)
+
+
+def test_a_clustering_moves_only_between_readouts_of_one_body():
+    gem = small_sparse()
+    head = small_slots_from(gem)
+    for name, tensor in gem.clustering.state_dict().items():
+        assert torch.equal(head.clustering.state_dict()[name], tensor)
+    other = SuperGFSparse(**{**gem.config, "dim": 16, "readout": "slots", "whiten": True})
+    with pytest.raises(ValueError, match="differs"):
+        other.load_body_from(gem)
+    with pytest.raises(ValueError, match="readout"):
+        SuperGFSparse(desc_dim=16, readout="vlad")
+    with pytest.raises(ValueError, match="whiten=True"):
+        SuperGFSparse(desc_dim=16, readout="slots", whiten=False)
+    with pytest.raises(ValueError, match="raise slot_dim"):
+        SuperGFSparse(desc_dim=16, slots=8, slot_dim=4, out_dim=48, readout="slots", whiten=True)
+
+
+def test_the_sparse_xfeat_preset_reads_slots_and_the_others_the_papers_gem():
+    assert get_preset("supergf-sparse-xfeat").head_kwargs["readout"] == "slots"
+    for name in ("supergf-sparse-sift", "supergf-sparse-xfeat-paper"):
+        assert get_preset(name).head_kwargs.get("readout", "gem") == "gem"

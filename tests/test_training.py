@@ -230,3 +230,27 @@ def test_torchrun_two_processes_match_one(uninterrupted, town, cache_dir, tmp_pa
     expected, distributed = model_tensors(reference), model_tensors(out_dir)
     for key in expected:
         torch.testing.assert_close(distributed[key], expected[key], atol=2e-3, rtol=0)
+
+
+def test_a_slots_readout_is_fitted_on_a_trained_clustering_without_a_step(town, cache_dir, tmp_path):
+    body = "{dim: 64, heads: 2, mlp_dim: 128, out_dim: 64, slots: 16}"
+    gem = load_config("tiny.yaml", tiny_overrides(town, tmp_path / "gem", cache_dir, preset="supergf-sparse-sift",
+                                                  epochs=0) + [f"head_overrides={body}"])
+    gem_result = trainer.train(gem, progress=False)
+    slots_overrides = tiny_overrides(town, tmp_path / "slots", cache_dir, preset="supergf-sparse-sift", epochs=0,
+                                     whitening="closed-form", init_weights=gem_result.best_path)
+    slots_head = "{dim: 64, heads: 2, mlp_dim: 128, out_dim: 64, slots: 16, readout: slots, slot_dim: 8}"
+    result = trainer.train(load_config("tiny.yaml", slots_overrides + [f"head_overrides={slots_head}"]), progress=False)
+    head, start = GlobalHead.from_pretrained(result.best_path), GlobalHead.from_pretrained(gem_result.best_path)
+    assert head.config["readout"] == "slots" and not hasattr(head, "encoder")
+    for name, tensor in start.clustering.state_dict().items():
+        assert torch.equal(head.clustering.state_dict()[name], tensor)
+    weight = head.whitening.linear.weight
+    assert weight.shape == (64, 16 * 8) and not torch.allclose(weight, torch.eye(64, 128))
+    with pytest.raises(ValueError, match="epochs: 0"):
+        trainer.train(load_config("tiny.yaml", slots_overrides + [f"head_overrides={slots_head}", "epochs=1",
+                                                                  f"out_dir={tmp_path / 'refused'}"]), progress=False)
+    other = "{dim: 32, heads: 2, mlp_dim: 128, out_dim: 64, slots: 16, readout: slots}"
+    with pytest.raises(ModelFileError, match="init_weights"):
+        trainer.train(load_config("tiny.yaml", slots_overrides + [f"head_overrides={other}",
+                                                                  f"out_dir={tmp_path / 'other'}"]), progress=False)

@@ -307,6 +307,13 @@ def test_sparse_cache_holds_what_extract_gives_a_global_head(mixed_aspect_images
         torch.testing.assert_close(cache.descriptors[i, :n].float(), expected.descriptors[0], atol=2e-3, rtol=0)
 
 
+def test_the_slots_readout_stage_fits_on_the_second_stage_without_a_step():
+    slots, photos = load_config("supergf-sparse-xfeat-slots.yaml"), load_config("supergf-sparse-xfeat-photos.yaml")
+    assert Path(slots.init_weights) == Path(photos.out_dir) / "best.safetensors"
+    assert slots.dataset == photos.dataset and slots.epochs == 0
+    assert photos.head_overrides == {"readout": "gem"} == load_config("supergf-sparse-xfeat.yaml").head_overrides
+
+
 def test_dense_cache_of_mixed_aspects_stacks_the_most_common_size(mixed_aspect_images, tmp_path, caplog):
     from supergf.training.cache import build_cache
 
@@ -321,6 +328,8 @@ def test_second_stage_configs_start_from_their_first_stage():
     second = [name for name in shipped_configs() if load_config(name).init_weights]
     assert {"supergf-sparse-xfeat-photos.yaml", "supergf-dense-xfeat-photos.yaml", "netvlad-xfeat-photos.yaml"} <= set(second)
     for name in second:
+        if name.endswith("-slots.yaml"):  # the readout stage, fitted on the second stage (below)
+            continue
         config, first = load_config(name), load_config(name.replace("-photos", ""))
         assert config.preset == first.preset
         assert Path(config.init_weights) == Path(first.out_dir) / "best.safetensors", name

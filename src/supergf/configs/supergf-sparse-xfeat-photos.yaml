@@ -4,6 +4,7 @@
 # place with 6 query views under random perspective, light and sensor; docs/training.md).
 # Otherwise the supergf-sparse-xfeat recipe, at a lower learning rate.
 preset: supergf-sparse-xfeat
+head_overrides: {readout: gem}
 dataset: [runs/town-train, runs/photo-views]
 init_weights: runs/train-supergf-sparse-xfeat/best.safetensors
 out_dir: runs/train-supergf-sparse-xfeat-photos

@@ -3,8 +3,10 @@
 # NetVLAD starts, docs/model.md), plus the attention decorrelation loss (eq. 10, weight 0.1).
 # Training queries are drawn by condition (query_weights: 3x night, 2x dusk, the rest 1x), and
 # validation runs every 50 steps.
-# The shipped file is best.safetensors (docs/models.md has the step and the run).
+# It trains the paper's readout (encoder and GeM); the shipped file's readout is fitted on it by
+# supergf-sparse-xfeat-slots.yaml after the second stage (docs/training.md).
 preset: supergf-sparse-xfeat
+head_overrides: {readout: gem}
 dataset: runs/town-train
 out_dir: runs/train-supergf-sparse-xfeat
 resolution: [320, 240]

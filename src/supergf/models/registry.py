@@ -21,7 +21,7 @@ TRAINED_SHA256: dict[str, str] = {
     "netvlad-xfeat": "03a33330aa058c4870d373289200d3b77d3c59e5e8d00807d77a6cc54cac2049",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
-    "supergf-sparse-xfeat": "8c159ebd8f00b4e5f3872b6fd837857acc18f7f389e297bb3cc1bb6bf3ccb938",
+    "supergf-sparse-xfeat": "d513711b147253e197755f6b66cf8afbadcde6b593451675faf6efdffe75d8bc",
     "supergf-dense-sift": "1e6742fc3a2630385e693beefc26c08d5c12fdecff8ed3cd10c1b35e0ea78614",
 }
 
@@ -115,6 +115,9 @@ SPARSE_KEYPOINTS = {"": 512, "-paper": None}
 # extract's default budget, the ones it reads at inference.
 TRAIN_KEYPOINTS = {"": 512, "-paper": 2048}
 MEASURED_KEYPOINTS = {"supergf-sparse-xfeat": 1024}
+# The sparse XFeat head reads its trained clusters out slot by slot (SuperGFSparse readout "slots")
+# instead of the paper's encoder and GeM: measured better on every real-image check (docs/models.md).
+READOUT = {"supergf-sparse-xfeat": {"readout": "slots", "slot_dim": 32}}
 
 
 def _supergf_presets() -> list[Preset]:
@@ -129,7 +132,7 @@ def _supergf_presets() -> list[Preset]:
             name = f"supergf-sparse-{key}{suffix}"
             presets.append(Preset(
                 name, "SuperGFSparse",
-                {"desc_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix]},
+                {"desc_dim": source.sparse_dim, **config, **SPARSE_EXTRA[suffix], **READOUT.get(name, {})},
                 source.sparse_frontend, "sparse", CONFIG_RESOLUTION[suffix], source.license,
                 keypoints=MEASURED_KEYPOINTS.get(name, SPARSE_KEYPOINTS[suffix]),
                 train_keypoints=TRAIN_KEYPOINTS[suffix],

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -30,8 +32,40 @@ class PositionalEncoding(nn.Module):
         return self.mlp(torch.cat([keypoints, scores.unsqueeze(-1)], dim=-1))
 
 
+READOUTS = ("gem", "slots")
+
+
+class SlotReadout(nn.Module):
+    """The clusters kept in template order, as VLAD keeps its words: each slot's vector projected
+    onto the slot_dim principal directions of all slots' vectors, L2-normalised, the slots
+    concatenated and L2-normalised. A slot no keypoint attends to (every slot of an image without
+    keypoints) gives zeros. Fitted in closed form."""
+
+    def __init__(self, *, dim: int, slot_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("components", torch.eye(slot_dim, dim))
+
+    def forward(self, clusters: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        """clusters (B, slots, dim), alpha (B, slots, M) -> (B, slots * slot_dim), unit L2 norm."""
+        occupied = (alpha.sum(dim=-1) > 0).unsqueeze(-1).to(clusters.dtype)
+        projected = F.normalize((clusters - self.mean) @ self.components.T, dim=-1) * occupied
+        return F.normalize(projected.flatten(1), dim=-1)
+
+    @torch.no_grad()
+    def fit(self, clusters: torch.Tensor, alpha: torch.Tensor) -> None:
+        """PCA of the attended slots' vectors of a sample: clusters (N, slots, dim), alpha (N, slots, M)."""
+        vectors = clusters[alpha.sum(dim=-1) > 0].double()
+        mean = vectors.mean(dim=0)
+        _, _, directions = torch.linalg.svd(vectors - mean, full_matrices=False)
+        self.mean.copy_(mean.float())
+        self.components.copy_(directions[: self.components.shape[0]].float())
+
+
 class SuperGFSparse(GlobalHead):
-    """Positional encoding, slot-attention clustering, skip-connected ViT encoder, MLP, GeM, L2.
+    """Positional encoding, slot-attention clustering, then a readout: "gem" (the paper's eqs.
+    6-7: skip-connected ViT encoder, MLP, GeM over the clusters) or "slots" (SlotReadout, then
+    the whitening reduces to out_dim); L2 last.
 
     desc_dim:   local descriptor length d (xfeat 64, SIFT / ALIKED 128, SuperPoint 256); the K and V
                 projections of the clustering lift it to `dim`.
@@ -40,7 +74,13 @@ class SuperGFSparse(GlobalHead):
     depth, heads, mlp_dim, out_dim: as in SuperGFDense.
     enc_hidden: hidden width of the positional-encoding MLP.
     attention_norm: the axis of eq. 5's L1 normalisation, "slot" or "image" (SlotClustering).
+    readout:    "gem" or "slots"; "slots" builds no encoder and needs whiten=True (its whitening
+                reduces slots * slot_dim to out_dim), and is fitted in closed form on a trained
+                clustering (docs/model.md has both measured).
+    slot_dim:   the length each slot is projected to by the "slots" readout.
     """
+
+    READOUT_KEYS = ("readout", "slot_dim", "whiten")  # what a trained clustering may be loaded under (load_body_from)
 
     input_kind: InputKind = "sparse"
 
@@ -59,15 +99,28 @@ class SuperGFSparse(GlobalHead):
         gem_p: float = 3.0,
         whiten: bool = False,
         attention_norm: str = "slot",
+        readout: str = "gem",
+        slot_dim: int = 32,
     ) -> None:
         super().__init__()
+        if readout not in READOUTS:
+            raise ValueError(f"readout={readout!r}: choose one of {READOUTS}")
+        if readout == "slots" and not whiten:
+            raise ValueError("readout='slots' needs whiten=True: its whitening reduces the slots to out_dim")
+        if readout == "slots" and slots * slot_dim < out_dim:
+            raise ValueError(f"readout='slots' reduces slots * slot_dim = {slots * slot_dim} to out_dim={out_dim}: "
+                             "raise slot_dim or lower out_dim")
         self.config = config_of(locals())
         self.positional = PositionalEncoding(in_dim=desc_dim, hidden=enc_hidden)
         self.clustering = SlotClustering(in_dim=desc_dim, dim=dim, slots=slots, iterations=iterations, mlp_dim=mlp_dim,
                                          attention_norm=attention_norm)
-        self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
-        self.gem = GeM(p=gem_p)
-        self.whitening = Whitening(out_dim) if whiten else None
+        if readout == "gem":
+            self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
+            self.gem = GeM(p=gem_p)
+            self.whitening = Whitening(out_dim) if whiten else None
+        else:
+            self.slot_readout = SlotReadout(dim=dim, slot_dim=slot_dim)
+            self.whitening = Whitening(slots * slot_dim, out_dim)
 
     @property
     def in_dim(self) -> int:
@@ -82,6 +135,33 @@ class SuperGFSparse(GlobalHead):
         self.clustering.initialise(descriptors)
         return self
 
+    @torch.no_grad()
+    def load_body_from(self, other: SuperGFSparse) -> SuperGFSparse:
+        """Take the positional encoding and the clustering of `other`, a head that differs from
+        this one at most in READOUT_KEYS; this head's readout is left to be fitted."""
+        if {k: v for k, v in other.config.items() if k not in self.READOUT_KEYS} != \
+                {k: v for k, v in self.config.items() if k not in self.READOUT_KEYS}:
+            raise ValueError(f"SuperGFSparse({other.config}) differs from SuperGFSparse({self.config}) "
+                             f"in more than {self.READOUT_KEYS}")
+        self.positional.load_state_dict(other.positional.state_dict())
+        self.clustering.load_state_dict(other.clustering.state_dict())
+        return self
+
+    def clusters(self, batch: SparseBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """zeta^L (B, slots, dim) and alpha (B, slots, M) of eqs. 2-5."""
+        self.check_dim(batch.descriptor_dim)
+        return self.clustering(batch.descriptors + self.positional(batch.keypoints, batch.scores), batch.mask)
+
+    @torch.no_grad()
+    def fit_slot_readout(self, batches: Iterable[SparseBatch], shrink: float = 0.1) -> None:
+        """Fit the "slots" readout and its whitening in closed form to the images of `batches`."""
+        clusters, alpha = zip(*(self.clusters(batch) for batch in batches))
+        width = max(a.shape[-1] for a in alpha)  # the batches' keypoint paddings differ
+        clusters = torch.cat(clusters)
+        alpha = torch.cat([F.pad(a, (0, width - a.shape[-1])) for a in alpha])
+        self.slot_readout.fit(clusters, alpha)
+        self.whitening.fit(self.slot_readout(clusters, alpha), shrink=shrink)
+
     def forward_with_attention(self, batch: SparseBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """batch of M (padded) keypoints -> descriptors (B, out_dim), attention alpha (B, slots, M).
 
@@ -91,10 +171,11 @@ class SuperGFSparse(GlobalHead):
         return F.normalize(self.whitened(pooled), dim=-1), alpha
 
     def pooled_with_attention(self, batch: SparseBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """GeM of T_out before the L2 normalisation (B, out_dim), and alpha (B, slots, M)."""
-        self.check_dim(batch.descriptor_dim)
-        tokens = batch.descriptors + self.positional(batch.keypoints, batch.scores)
-        clusters, alpha = self.clustering(tokens, batch.mask)
+        """The readout before the whitening and the L2 normalisation (B, out_dim for "gem", B,
+        slots * slot_dim for "slots"), and alpha (B, slots, M)."""
+        clusters, alpha = self.clusters(batch)
+        if self.config["readout"] == "slots":
+            return self.slot_readout(clusters, alpha), alpha
         return self.gem(self.encoder(clusters)), alpha
 
     def pooled(self, batch: SparseBatch) -> torch.Tensor:

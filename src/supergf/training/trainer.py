@@ -68,6 +68,9 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     out_dir.mkdir(parents=True, exist_ok=True)
     data = open_training_data(config)
     head = build_head(config)
+    if _slot_readout(head) and config.epochs * config.steps_per_epoch:
+        raise ValueError(f"{config.preset} reads its clusters out with readout 'slots', fitted in closed form on a "
+                         "trained clustering (init_weights): set epochs: 0, or train with head_overrides: {readout: gem}")
     closed_form = _closed_form(config, head)
     fresh = not (resume and (out_dir / CHECKPOINT).exists())
     if fresh and config.init_weights:
@@ -76,7 +79,9 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     if fresh and not config.init_weights and hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md), on the CPU
         initialise_vocabulary(head, features, config.seed)
     head.to(device)
-    if fresh and (closed_form or not config.init_weights):  # a learned whitening of init_weights is kept
+    if fresh and _slot_readout(head):
+        fit_slot_readout(head, features, config.seed, shrink=config.whitening_shrink)
+    elif fresh and (closed_form or not config.init_weights):  # a learned whitening of init_weights is kept
         fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, centre_only=closed_form)
     if closed_form:
         head.whitening.requires_grad_(False)
@@ -236,16 +241,40 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: 
         head.whitening.fit(pooled, shrink=shrink)
 
 
+def _slot_readout(head: GlobalHead) -> bool:
+    return getattr(head, "config", {}).get("readout") == "slots"
+
+
+@torch.no_grad()
+def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1) -> None:
+    """Fit a SuperGF-sparse "slots" readout and its whitening to the whitening's image sample."""
+    head.eval()
+    picked = whitening_sample(len(features), seed)
+    device = device_of(head)
+    head.fit_slot_readout((features.batch(picked[i : i + chunk], device) for i in range(0, len(picked), chunk)),
+                          shrink=shrink)
+
+
 def load_start(head: GlobalHead, path: Path) -> None:
-    """Start from a trained file of the same architecture (strict: class, config, names and shapes)."""
+    """Start from a trained file of the same architecture (strict: class, config, names and shapes),
+    or, for a SuperGF-sparse head, of another readout: then only its body is taken (load_body_from)."""
     class_name, file_config = read_header(path)
+    mismatch = ModelFileError(f"init_weights={path} holds {class_name}({file_config}), but the run trains "
+                              f"{type(head).__name__}({head.config}); give a file of this preset's architecture")
+    if class_name != type(head).__name__:
+        raise mismatch
     # a file written before a constructor argument existed lacks it: compare the built configs
-    if class_name != type(head).__name__ or head_class(class_name)(**file_config).config != head.config:
-        raise ModelFileError(
-            f"init_weights={path} holds {class_name}({file_config}), but the run trains "
-            f"{type(head).__name__}({head.config}); give a file of this preset's architecture"
-        )
-    load_tensors_into(head, path)
+    start = head_class(class_name)(**file_config)
+    if start.config == head.config:
+        load_tensors_into(head, path)
+        return
+    if not hasattr(head, "load_body_from"):
+        raise mismatch
+    load_tensors_into(start, path)
+    try:
+        head.load_body_from(start)
+    except ValueError as error:
+        raise mismatch from error
 
 
 @torch.no_grad()
