@@ -20,7 +20,7 @@ from supergf.data.synthetic import render_town
 from supergf.data.synthetic.photo_views import render_photo_views
 from supergf.models.base import GlobalHead, ModelFileError
 from supergf.training import trainer
-from supergf.training.config import load_config
+from supergf.training.config import ConfigError, load_config
 from supergf.training.data import open_training_data
 
 PRESET = "supergf-dense-sift"
@@ -247,9 +247,8 @@ def test_a_slots_readout_is_fitted_on_a_trained_clustering_without_a_step(town, 
         assert torch.equal(head.clustering.state_dict()[name], tensor)
     weight = head.whitening.linear.weight
     assert weight.shape == (64, 16 * 8) and not torch.allclose(weight, torch.eye(64, 128))
-    with pytest.raises(ValueError, match="epochs: 0"):
-        trainer.train(load_config("tiny.yaml", slots_overrides + [f"head_overrides={slots_head}", "epochs=1",
-                                                                  f"out_dir={tmp_path / 'refused'}"]), progress=False)
+    with pytest.raises(ConfigError, match="epochs: 0"):
+        load_config("tiny.yaml", slots_overrides + [f"head_overrides={slots_head}", "epochs=1"])
     other = "{dim: 32, heads: 2, mlp_dim: 128, out_dim: 64, slots: 16, readout: slots}"
     with pytest.raises(ModelFileError, match="init_weights"):
         trainer.train(load_config("tiny.yaml", slots_overrides + [f"head_overrides={other}",

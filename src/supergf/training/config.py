@@ -91,6 +91,16 @@ class TrainConfig:
         for f in dataclasses.fields(self):
             if f.type in _SCALARS:
                 setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))
+        self._check_readout()
+
+    def _check_readout(self) -> None:
+        from supergf.models.registry import get_preset
+
+        readout = {**get_preset(self.preset).head_kwargs, **self.head_overrides}.get("readout")
+        if readout == "slots" and self.epochs * self.steps_per_epoch:
+            raise ConfigError(f"{self.preset} reads its clusters out with readout 'slots', fitted in closed form on a "
+                              "trained clustering (init_weights) with no step: set epochs: 0, or train with "
+                              "head_overrides: {readout: gem}")
 
     def _fill_from_preset(self) -> None:
         from supergf.models.registry import get_preset

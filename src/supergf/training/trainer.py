@@ -68,9 +68,6 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     out_dir.mkdir(parents=True, exist_ok=True)
     data = open_training_data(config)
     head = build_head(config)
-    if _slot_readout(head) and config.epochs * config.steps_per_epoch:
-        raise ValueError(f"{config.preset} reads its clusters out with readout 'slots', fitted in closed form on a "
-                         "trained clustering (init_weights): set epochs: 0, or train with head_overrides: {readout: gem}")
     closed_form = _closed_form(config, head)
     fresh = not (resume and (out_dir / CHECKPOINT).exists())
     if fresh and config.init_weights:
