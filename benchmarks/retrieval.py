@@ -8,7 +8,7 @@ dimensions, k-means into --components clusters, each a diagonal Gaussian there; 
 remaining principal direction of the real descriptors with its own measured variance; then
 L2-normalised. The queries are the real queries, so their nearest neighbours compete with a
 million look-alikes. For each index: build time (training and adding), search time per query (all
-queries as one batch, as the retrieve stage does, and --single queries one at a time, as
+queries as one batch, as the retrieve stage does, the median of --repeats batches; and --single queries one at a time, as
 `Localizer` does), recall@1 against flat's answer, and the growth of the process's resident memory.
 
 Run: .venv/bin/python benchmarks/retrieval.py --real corridor_global.h5 town_global.h5 --sizes 100000
@@ -104,9 +104,11 @@ def timed_build(kind: str, size: int, chunks) -> tuple[DescriptorIndex, float, f
     sample, stream = [], chunks.make()
     if index.needs_training:  # the real rows and the first generated chunks: an i.i.d. sample
         buffered = 0
-        while buffered < index.training_size:
-            sample.append(next(stream))
-            buffered += len(sample[-1])
+        for chunk in stream:  # a database smaller than the training size is all sample
+            sample.append(chunk)
+            buffered += len(chunk)
+            if buffered >= index.training_size:
+                break
         index.train(np.concatenate(sample)[: index.training_size])
     for chunk in [*sample, *stream]:
         index.add(chunk)
@@ -115,13 +117,17 @@ def timed_build(kind: str, size: int, chunks) -> tuple[DescriptorIndex, float, f
     return index, time.perf_counter() - start, rss_mb() - before
 
 
-def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int, single: int) -> tuple[np.ndarray, float, float]:
-    """Ids of all queries searched as one batch, the batch's seconds per query, and the mean
-    seconds of the first `single` queries searched one at a time."""
+def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int, single: int,
+                 repeats: int) -> tuple[np.ndarray, float, float]:
+    """Ids of all queries searched as one batch, the median over `repeats` batches of the seconds
+    per query, and the mean seconds of the first `single` queries searched one at a time."""
     index.search(queries[:8], k)  # warm-up
-    start = time.perf_counter()
-    _, ids = index.search(queries, k)
-    batched = (time.perf_counter() - start) / len(queries)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        _, ids = index.search(queries, k)
+        times.append(time.perf_counter() - start)
+    batched = float(np.median(times)) / len(queries)
     start = time.perf_counter()
     for query in queries[:single]:
         index.search(query[None], k)
@@ -140,13 +146,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--real", nargs="+", help="global-descriptor HDF5 files (default: the shared corridor's)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000])
-    parser.add_argument("--kinds", nargs="+", default=["pca", "ivf", "ivf-pq", "hnsw"])
+    approximate = ["pca", "ivf", "ivf-pq", "hnsw"]
+    parser.add_argument("--kinds", nargs="+", default=approximate, choices=approximate,
+                        help="indexes measured against flat, which always runs first as the reference")
     parser.add_argument("--top-k", type=int, default=20)
     parser.add_argument("--pca", type=int, default=64)
     parser.add_argument("--components", type=int, default=32)
     parser.add_argument("--ivf-probes", type=int, nargs="+", default=[16, 32, 64])
     parser.add_argument("--refine-factors", type=int, nargs="+", default=[4, 8], help="ivf-pq's shortlists")
     parser.add_argument("--pca-refine-factors", type=int, nargs="+", default=[2, 4, 8], help="pca's shortlists")
+    parser.add_argument("--repeats", type=int, default=3, help="batched searches timed; the median is printed")
     parser.add_argument("--single", type=int, default=20, help="queries also searched one at a time")
     parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[128, 256])
     args = parser.parse_args()
@@ -168,14 +177,14 @@ def main() -> None:
     for size in args.sizes:
         chunks = Chunks(real_db, mixture, size)
         flat, build, memory = timed_build("flat", size, chunks)
-        truth, batched, single = timed_search(flat, queries, args.top_k, args.single)
+        truth, batched, single = timed_search(flat, queries, args.top_k, args.single, args.repeats)
         print(f"{size:>10} {'flat':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} {'(exact)':>17} "
               f"{memory:>10.0f}", flush=True)
         del flat
         for kind in args.kinds:
             index, build, memory = timed_build(kind, size, chunks)
             for label in sweep(index, args):
-                found, batched, single = timed_search(index, queries, args.top_k, args.single)
+                found, batched, single = timed_search(index, queries, args.top_k, args.single, args.repeats)
                 recall = np.mean(found[:, 0] == truth[:, 0])
                 print(f"{size:>10} {label:<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
                       f"{100 * recall:>16.1f}% {memory:>10.0f}", flush=True)
