@@ -216,8 +216,11 @@ def _closed_form(config: TrainConfig, head: GlobalHead) -> bool:
     return config.whitening == "closed-form" and getattr(head, "whitening", None) is not None
 
 
-def whitening_sample(images: int, seed: int, samples: int = 1024) -> torch.Tensor:
-    """The indices of the images a whitening is fitted to: a seeded random sample of `samples`."""
+def whitening_sample(images: int, seed: int, head: GlobalHead) -> torch.Tensor:
+    """The indices of the images a whitening is fitted to: a seeded random sample of 1024, or, for a
+    whitening that also reduces, of twice its input length (a 4096-d PCA needs more than 4096 images)."""
+    whitening = head.whitening.linear
+    samples = 1024 if whitening.in_features == whitening.out_features else 2 * whitening.in_features
     return torch.from_numpy(np.random.default_rng([seed, 7]).permutation(images)[:samples])
 
 
@@ -228,7 +231,7 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: 
     if getattr(head, "whitening", None) is None:
         return
     head.eval()
-    picked = whitening_sample(len(features), seed)
+    picked = whitening_sample(len(features), seed, head)
     device = device_of(head)
     pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk], device))
                         for i in range(0, len(picked), chunk)])
@@ -246,7 +249,7 @@ def _slot_readout(head: GlobalHead) -> bool:
 def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1) -> None:
     """Fit a SuperGF-sparse "slots" readout and its whitening to the whitening's image sample."""
     head.eval()
-    picked = whitening_sample(len(features), seed)
+    picked = whitening_sample(len(features), seed, head)
     device = device_of(head)
     head.fit_slot_readout((features.batch(picked[i : i + chunk], device) for i in range(0, len(picked), chunk)),
                           shrink=shrink)
@@ -359,7 +362,7 @@ def _refresh_and_validate(config, data, head, features, state, best, metrics_pat
         return descriptors, _record(config, data, head, state, descriptors, best, metrics_path, rank)
     pooled = pool_all(head, features, rank, world)
     descriptors = F.normalize(head.whitened(pooled), dim=-1).cpu()
-    with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed)], config.whitening_shrink):
+    with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed, head)], config.whitening_shrink):
         validated = F.normalize(head.whitened(pooled), dim=-1).cpu()
         best = _record(config, data, head, state, validated, best, metrics_path, rank)
     return descriptors, best
