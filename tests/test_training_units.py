@@ -334,3 +334,15 @@ def test_second_stage_configs_start_from_their_first_stage():
         assert config.preset == first.preset
         assert Path(config.init_weights) == Path(first.out_dir) / "best.safetensors", name
         assert first.dataset in config.dataset, name
+
+
+def test_a_reducing_whitening_is_fitted_to_twice_its_input_length_in_images():
+    from supergf.models.supergf_sparse import SuperGFSparse
+    from supergf.training.trainer import whitening_sample
+
+    square = SuperGFSparse(desc_dim=16, dim=32, slots=8, out_dim=32, whiten=True)
+    slots = SuperGFSparse(desc_dim=16, dim=32, slots=8, slot_dim=8, out_dim=32, whiten=True, readout="slots")
+    assert len(whitening_sample(5000, 0, square)) == 1024
+    assert len(whitening_sample(5000, 0, slots)) == 2 * 8 * 8
+    picked = whitening_sample(100, 0, slots)
+    assert sorted(picked.tolist()) == list(range(100))  # fewer images than that: every one
