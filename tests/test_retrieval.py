@@ -195,7 +195,7 @@ def test_every_registered_index_kind_builds_its_faiss_index():
         "ivf-pq": faiss.IndexRefineFlat, "hnsw": faiss.IndexHNSWFlat, "pca": faiss.IndexRefine,
     }
     reduced = faiss.downcast_index(built["pca"].index.base_index)
-    assert faiss.downcast_VectorTransform(reduced.chain.at(0)).d_out == 4 and built["pca"].index.k_factor == 4
+    assert faiss.downcast_VectorTransform(reduced.chain.at(0)).d_out == 4 and built["pca"].index.k_factor == 8
     assert type(faiss.downcast_index(built["ivf-pq"].ivf)) is faiss.IndexIVFPQ and built["ivf-pq"].index.k_factor == 32
     assert built["ivf"].ivf.nprobe == 128 and built["hnsw"].index.hnsw.efSearch == 128
     with pytest.raises(ValueError, match="choose one of"):

@@ -48,7 +48,7 @@ class IndexSettings:
     hnsw_ef_search: int = 128
     ivf_probes: int = 128
     refine_factor: int = 32
-    pca_refine_factor: int = 4
+    pca_refine_factor: int = 8
 
 
 def auto_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
@@ -210,7 +210,8 @@ def ivf_list_count(size: int) -> int:
 
 def pca_dims(dim: int) -> int:
     """A quarter of the dimensions (256 of 1024): on descriptors shaped like the shipped head's they
-    hold 88 % of the variance, and a 4 k shortlist kept flat's first answer (docs/benchmarks.md)."""
+    hold 84 % of the variance, and an 8 k shortlist kept flat's first answer at 1M, where 4 k kept
+    99.3 % (docs/benchmarks.md)."""
     return max(1, dim // 4)
 
 
