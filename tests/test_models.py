@@ -496,7 +496,7 @@ def test_slot_readout_keeps_each_slot_in_place_and_zeroes_an_image_without_keypo
     batch = SparseBatch.from_features([random_features(30, seed=1), random_features(0, seed=2)])
     with torch.no_grad():
         clusters, alpha = head.clusters(batch)
-        slots = head.slot_readout(clusters, alpha).view(2, 8, 8)
+        slots = head.slot_readout(clusters, alpha.sum(dim=-1) > 0).view(2, 8, 8)
     components = head.slot_readout.components
     torch.testing.assert_close(components @ components.T, torch.eye(8), atol=1e-5, rtol=0)
     assert torch.equal(slots[1], torch.zeros_like(slots[1]))

@@ -46,16 +46,15 @@ class SlotReadout(nn.Module):
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("components", torch.eye(slot_dim, dim))
 
-    def forward(self, clusters: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-        """clusters (B, slots, dim), alpha (B, slots, M) -> (B, slots * slot_dim), unit L2 norm."""
-        occupied = (alpha.sum(dim=-1) > 0).unsqueeze(-1).to(clusters.dtype)
-        projected = F.normalize((clusters - self.mean) @ self.components.T, dim=-1) * occupied
-        return F.normalize(projected.flatten(1), dim=-1)
+    def forward(self, clusters: torch.Tensor, attended: torch.Tensor) -> torch.Tensor:
+        """clusters (B, slots, dim), attended (B, slots) bool -> (B, slots * slot_dim), unit L2 norm."""
+        projected = F.normalize((clusters - self.mean) @ self.components.T, dim=-1)
+        return F.normalize((projected * attended.unsqueeze(-1).to(projected.dtype)).flatten(1), dim=-1)
 
     @torch.no_grad()
-    def fit(self, clusters: torch.Tensor, alpha: torch.Tensor) -> None:
-        """PCA of the attended slots' vectors of a sample: clusters (N, slots, dim), alpha (N, slots, M)."""
-        vectors = clusters[alpha.sum(dim=-1) > 0].double()
+    def fit(self, clusters: torch.Tensor, attended: torch.Tensor) -> None:
+        """PCA of the attended slots' vectors of a sample: clusters (N, slots, dim), attended (N, slots)."""
+        vectors = clusters[attended].double()
         mean = vectors.mean(dim=0)
         _, _, directions = torch.linalg.svd(vectors - mean, full_matrices=False)
         self.mean.copy_(mean.float())
@@ -155,12 +154,10 @@ class SuperGFSparse(GlobalHead):
     @torch.no_grad()
     def fit_slot_readout(self, batches: Iterable[SparseBatch], shrink: float = 0.1) -> None:
         """Fit the "slots" readout and its whitening in closed form to the images of `batches`."""
-        clusters, alpha = zip(*(self.clusters(batch) for batch in batches))
-        width = max(a.shape[-1] for a in alpha)  # the batches' keypoint paddings differ
-        clusters = torch.cat(clusters)
-        alpha = torch.cat([F.pad(a, (0, width - a.shape[-1])) for a in alpha])
-        self.slot_readout.fit(clusters, alpha)
-        self.whitening.fit(self.slot_readout(clusters, alpha), shrink=shrink)
+        clusters, attended = zip(*((zeta, alpha.sum(dim=-1) > 0) for zeta, alpha in map(self.clusters, batches)))
+        clusters, attended = torch.cat(clusters), torch.cat(attended)
+        self.slot_readout.fit(clusters, attended)
+        self.whitening.fit(self.slot_readout(clusters, attended), shrink=shrink)
 
     def forward_with_attention(self, batch: SparseBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """batch of M (padded) keypoints -> descriptors (B, out_dim), attention alpha (B, slots, M).
@@ -175,7 +172,7 @@ class SuperGFSparse(GlobalHead):
         slots * slot_dim for "slots"), and alpha (B, slots, M)."""
         clusters, alpha = self.clusters(batch)
         if self.config["readout"] == "slots":
-            return self.slot_readout(clusters, alpha), alpha
+            return self.slot_readout(clusters, alpha.sum(dim=-1) > 0), alpha
         return self.gem(self.encoder(clusters)), alpha
 
     def pooled(self, batch: SparseBatch) -> torch.Tensor:
