@@ -24,6 +24,10 @@ class Whitening(nn.Module):
         nn.init.eye_(self.linear.weight)
         nn.init.zeros_(self.linear.bias)
 
+    @property
+    def reduces(self) -> bool:
+        return self.linear.out_features != self.linear.in_features
+
     def forward(self, pooled: torch.Tensor) -> torch.Tensor:
         """pooled (B, dim) -> (B, out_dim), before the L2 normalisation; fp32 under autocast too (see GeM)."""
         with torch.autocast(pooled.device.type, enabled=False):
@@ -32,7 +36,7 @@ class Whitening(nn.Module):
     @torch.no_grad()
     def centre(self, pooled: torch.Tensor) -> None:
         """x -> x - mean(pooled): only the centring, the state a closed-form whitening trains in."""
-        if self.linear.out_features != self.linear.in_features:
+        if self.reduces:
             raise ValueError(f"a whitening from {self.linear.in_features} to {self.linear.out_features} dimensions "
                              "reduces as well: fit it, it has no centring-only state")
         self.linear.weight.copy_(torch.eye(self.linear.in_features))

@@ -219,8 +219,7 @@ def _closed_form(config: TrainConfig, head: GlobalHead) -> bool:
 def whitening_sample(images: int, seed: int, head: GlobalHead) -> torch.Tensor:
     """The indices of the images a whitening is fitted to: a seeded random sample of 1024, or, for a
     whitening that also reduces, of twice its input length (a 4096-d PCA needs more than 4096 images)."""
-    whitening = head.whitening.linear
-    samples = 1024 if whitening.in_features == whitening.out_features else 2 * whitening.in_features
+    samples = 2 * head.whitening.linear.in_features if head.whitening.reduces else 1024
     return torch.from_numpy(np.random.default_rng([seed, 7]).permutation(images)[:samples])
 
 
@@ -230,11 +229,7 @@ def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: 
     """Fit a head's whitening (or only its centring) to the pooled descriptors of a random image sample."""
     if getattr(head, "whitening", None) is None:
         return
-    head.eval()
-    picked = whitening_sample(len(features), seed, head)
-    device = device_of(head)
-    pooled = torch.cat([head.pooled(features.batch(picked[i : i + chunk], device))
-                        for i in range(0, len(picked), chunk)])
+    pooled = torch.cat([head.pooled(batch) for batch in _whitening_batches(head, features, seed, chunk)])
     if centre_only:
         head.whitening.centre(pooled)
     else:
@@ -248,11 +243,15 @@ def _slot_readout(head: GlobalHead) -> bool:
 @torch.no_grad()
 def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1) -> None:
     """Fit a SuperGF-sparse "slots" readout and its whitening to the whitening's image sample."""
+    head.fit_slot_readout(_whitening_batches(head, features, seed, chunk), shrink=shrink)
+
+
+def _whitening_batches(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int):
+    """The head (put in eval mode) inputs of the whitening's image sample, `chunk` images at a time."""
     head.eval()
     picked = whitening_sample(len(features), seed, head)
     device = device_of(head)
-    head.fit_slot_readout((features.batch(picked[i : i + chunk], device) for i in range(0, len(picked), chunk)),
-                          shrink=shrink)
+    return (features.batch(picked[i : i + chunk], device) for i in range(0, len(picked), chunk))
 
 
 def load_start(head: GlobalHead, path: Path) -> None:
