@@ -67,6 +67,16 @@ def test_resize_max_bounds_the_longer_side_only_downwards(photo):
     assert resize_max(photo, 1000) is photo
 
 
+def test_resize_max_upscales_to_min_side_and_never_past_max_side(photo):
+    h, w = photo.shape[:2]
+    up = resize_max(photo, 4 * w, min_side=2 * w)
+    assert up.shape == (2 * h, 2 * w, 3)
+    assert np.abs(up[::2, ::2].astype(int) - photo).mean() < 40  # the same picture, resampled
+    assert resize_max(photo, w + 8, min_side=4 * w).shape[1] == w + 8
+    assert resize_max(photo, None, min_side=w) is photo
+    assert resize_max(photo, w // 2, min_side=2 * w).shape[1] == w // 2
+
+
 def test_list_images_recurses_and_reads_lists(tmp_path, photo):
     (tmp_path / "sub").mkdir()
     Image.fromarray(photo).save(tmp_path / "sub" / "b.png")

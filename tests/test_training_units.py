@@ -298,11 +298,11 @@ def test_sparse_cache_holds_what_extract_gives_a_global_head(mixed_aspect_images
                         max_keypoints=64, input_kind="sparse", progress=False)
     sift = get_frontend("sift")
     for i, path in enumerate(mixed_aspect_images):
-        features = sift.extract([resize_max(read_image(path), 320)], max_keypoints=64)[0]
+        features = sift.extract([resize_max(read_image(path), 320, min_side=320)], max_keypoints=64)[0]
         expected = SparseBatch.from_features([features])
         n = features.num_keypoints
         assert n > 0 and int(cache.mask[i].sum()) == n
-        # the 16:9 image keeps its aspect, and the small one is not upscaled
+        # the 16:9 image keeps its aspect, and the 120x90 one is upscaled as extract upscales it
         torch.testing.assert_close(cache.keypoints[i, :n].float(), expected.keypoints[0], atol=2e-3, rtol=0)
         torch.testing.assert_close(cache.descriptors[i, :n].float(), expected.descriptors[0], atol=2e-3, rtol=0)
 
@@ -321,7 +321,7 @@ def test_dense_cache_of_mixed_aspects_stacks_the_most_common_size(mixed_aspect_i
         cache = build_cache(mixed_aspect_images, tmp_path / "cache", frontend="sift", resolution=(320, 240),
                             max_keypoints=64, input_kind="dense", progress=False)
     assert cache.dense.shape[0] == 4 and cache.dense.shape[2:] == (30, 40)  # 320x240 at stride 8
-    assert "2 of 4 images are not 320x240" in caplog.text
+    assert "1 of 4 images are not 320x240" in caplog.text  # 120x90 is upscaled to it
 
 
 def test_second_stage_configs_start_from_their_first_stage():

@@ -15,6 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frontend", default="xfeat", choices=sorted(FRONTENDS))
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--resize-max", type=int, help="downscale so the longer side is at most this")
+    add_upscale_argument(parser)
     parser.add_argument("--fp16", action="store_true", help="store descriptors and scores as float16")
     parser.add_argument("--out", required=True, help="hloc features HDF5 to write or resume")
     parser.add_argument("--global", dest="global_preset", help="also write global descriptors of this preset")
@@ -29,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shard", metavar="K/N",
                         help="only the images of shard K of N (K = 0..N-1) into OUT.shard-K-of-N.h5; "
                              "`supergf merge` joins the N files")
+
+
+def add_upscale_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--upscale-to", type=int,
+                        help="images whose longer side is shorter are upscaled to it (default: the --global preset's "
+                             "resolution, the scale its head was trained at; 0: never)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
         image_list=args.image_list,
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,
+        upscale_to=args.upscale_to,
         fp16=args.fp16,
         global_preset=args.global_preset,
         global_out=args.global_out,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from supergf.cli.extract import add_upscale_argument
 from supergf.features import FRONTENDS
 from supergf.localization.pipeline import RETRIEVAL_MODES
 from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
@@ -27,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-neighbours", type=int, default=10, help="pose neighbours matched per database image")
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--resize-max", type=int, default=1024, help="longer image side given to the frontend")
+    add_upscale_argument(parser)
     parser.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
                         help="a pose of lower confidence (estimated probability of being within 5 m / 10 deg) "
                              "is rejected: logged with the reason, not written (default %(default)s; 0 keeps every pose)")
@@ -54,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
         map_neighbours=args.map_neighbours,
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,
+        upscale_to=args.upscale_to,
         allow_untrained=args.allow_untrained,
         min_confidence=args.min_confidence,
         progress=True,

@@ -111,6 +111,7 @@ def evaluate_vpr(
     matcher: str = "nn-mutual",
     max_keypoints: int = 2048,
     resize_max: int | None = None,
+    upscale_to: int | None = None,
     index: str = "flat",
     ks: Sequence[int] = KS,
     allow_untrained: bool = False,
@@ -120,7 +121,8 @@ def evaluate_vpr(
     Writes into out_dir: features.h5, global.h5, pairs.txt (and matches.h5, reranked.txt),
     recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
     global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
-    resize_max: longer image side for the frontend (default: the preset's resolution).
+    resize_max, upscale_to: image sizes for the frontend (default: the preset's resolution; see
+    `extract_features`).
     """
     from supergf.features.extract import extract_features
     from supergf.localization.pipeline import retrieve_pairs, two_stage
@@ -144,6 +146,7 @@ def evaluate_vpr(
         image_list=write_image_list(out_dir / "images.txt", query_names + db_names),
         max_keypoints=max_keypoints,
         resize_max=resize_max,
+        upscale_to=upscale_to,
         global_preset=global_preset,
         global_out=global_path,
         global_weights=global_weights,

@@ -59,6 +59,7 @@ def extract_features(
     image_list: str | os.PathLike | None = None,
     max_keypoints: int = 2048,
     resize_max: int | None = None,
+    upscale_to: int | None = None,
     fp16: bool = False,
     global_preset: str | None = None,
     global_out: str | os.PathLike | None = None,
@@ -80,13 +81,16 @@ def extract_features(
     raise SupergfError. With `global_preset`
     the frontend runs once per image and feeds the global model too, written to `global_out`;
     `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
-    640x480; the training cache resizes the same way). `global_weights` replaces the preset's own file.
+    640x480; the training cache resizes the same way), and so does `upscale_to`: an image whose longer
+    side is shorter is upscaled to it (bicubic), because the heads were trained at that scale
+    (docs/results.md has what it gives on 160x120 and 64x48 images); `upscale_to=0` leaves small
+    images as they are. `global_weights` replaces the preset's own file.
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them). `shard` K/N: only the images
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
     """
-    _check_settings(max_keypoints=max_keypoints, resize_max=resize_max, batch_size=batch_size,
-                    checkpoint_every=checkpoint_every)
+    _check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
+                    batch_size=batch_size, checkpoint_every=checkpoint_every)
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
     if not names:
@@ -102,8 +106,10 @@ def extract_features(
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
     if global_model is not None and resize_max is None:
         resize_max = max(global_model.resolution)
-    local_producer = local_identity(frontend, max_keypoints=max_keypoints, resize_max=resize_max, fp16=fp16,
-                                    options=frontend_options)
+    if global_model is not None and upscale_to is None:
+        upscale_to = max(global_model.resolution)
+    local_producer = local_identity(frontend, max_keypoints=max_keypoints, resize_max=resize_max,
+                                    upscale_to=upscale_to or None, fp16=fp16, options=frontend_options)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
@@ -117,7 +123,7 @@ def extract_features(
     failed: dict[str, str] = {}
     with local_writer, (global_writer or nullcontext()):
         extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
-        batches = _batches(_load_all(images_dir, todo, resize_max, failed), batch_size)
+        batches = _batches(_load_all(images_dir, todo, resize_max, upscale_to, failed), batch_size)
         with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
                 dense = bool(global_model and global_model.uses_dense)
@@ -162,17 +168,18 @@ def extract_arrays(
 
 
 def _check_settings(**values: int | None) -> None:
-    """Every count must be at least 1 (resize_max: at least MIN_IMAGE_SIDE, or None for no resizing)."""
+    """Every count must be at least 1 (resize_max, upscale_to: at least MIN_IMAGE_SIDE, or None)."""
     for key, value in values.items():
-        low = MIN_IMAGE_SIDE if key == "resize_max" else 1
+        low = MIN_IMAGE_SIDE if key in ("resize_max", "upscale_to") else 1
         if value is not None and value < low:
             raise SupergfError(f"{key} must be at least {low}, got {value}; fix --{key.replace('_', '-')}")
 
 
-def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, fp16: bool,
-                   options: dict | None) -> str:
+def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, upscale_to: int | None,
+                   fp16: bool, options: dict | None) -> str:
     """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
-    return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max} fp16={fp16} "
+    upscale = f" upscale_to={upscale_to}" if upscale_to else ""
+    return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max}{upscale} fp16={fp16} "
             f"options={json.dumps(options or {}, sort_keys=True)}")
 
 
@@ -188,7 +195,8 @@ def _load_global(preset: str, frontend: str, weights, keypoints: int | None, all
     return model
 
 
-def _load_all(root: Path, names: list[str], max_side: int | None, failed: dict[str, str]) -> Iterator[_Loaded]:
+def _load_all(root: Path, names: list[str], max_side: int | None, min_side: int | None,
+              failed: dict[str, str]) -> Iterator[_Loaded]:
     """Decode images in a background thread, a few ahead of the network."""
 
     def load(name: str) -> _Loaded | None:
@@ -202,10 +210,11 @@ def _load_all(root: Path, names: list[str], max_side: int | None, failed: dict[s
             return None
         original = (image.shape[1], image.shape[0])
         image = resize_max(image, max_side)
-        if min(image.shape[:2]) < MIN_IMAGE_SIDE:
-            failed[name] = (f"too small ({image.shape[1]}x{image.shape[0]} px as given to the frontend); "
+        if min(image.shape[:2]) < MIN_IMAGE_SIDE:  # upscaling does not make up for it
+            failed[name] = (f"too small ({image.shape[1]}x{image.shape[0]} px after resizing to --resize-max); "
                             f"features need at least {MIN_IMAGE_SIDE} px a side")
             return None
+        image = resize_max(image, max_side, min_side=min_side)
         return _Loaded(name, image, original)
 
     with ThreadPoolExecutor(max_workers=1) as pool:

@@ -71,19 +71,27 @@ def write_jpeg(path: str | os.PathLike, image: np.ndarray, quality: int = 95) ->
         raise SupergfError(f"{path}: could not write the image (disk full or read-only?)")
 
 
-def resize_max(image: np.ndarray, max_side: int | None) -> np.ndarray:
-    """Downscale so that the longer side is at most `max_side` (never upscales)."""
+def resize_max(image: np.ndarray, max_side: int | None, *, min_side: int | None = None) -> np.ndarray:
+    """Downscale so that the longer side is at most `max_side` (area interpolation); with `min_side`,
+    upscale an image whose longer side is shorter than that to it (bicubic)."""
     h, w = image.shape[:2]
-    size = resized_size((w, h), max_side)
-    return image if size == (w, h) else cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    size = resized_size((w, h), max_side, min_side=min_side)
+    if size == (w, h):
+        return image
+    interpolation = cv2.INTER_AREA if size[0] < w else cv2.INTER_CUBIC
+    return cv2.resize(image, size, interpolation=interpolation)
 
 
-def resized_size(size: tuple[int, int], max_side: int | None) -> tuple[int, int]:
+def resized_size(size: tuple[int, int], max_side: int | None, *, min_side: int | None = None) -> tuple[int, int]:
     """(W, H) of an image of `size` (W, H) after resize_max."""
     w, h = size
-    if not max_side or max(h, w) <= max_side:
+    if max_side and max(h, w) > max_side:
+        target = max_side
+    elif min_side and max(h, w) < min_side:
+        target = min(min_side, max_side or min_side)
+    else:
         return (w, h)
-    scale = max_side / max(h, w)
+    scale = target / max(h, w)
     return (max(1, round(w * scale)), max(1, round(h * scale)))
 
 

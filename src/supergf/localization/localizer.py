@@ -33,7 +33,8 @@ class Localizer:
                         database size for batches of queries. One query at a time, "ivf-pq" searched
                         a 1M database in an eighth of the time of "pca", auto's choice there, keeping
                         98.3 % of flat's first answers (docs/benchmarks.md).
-    frontend, matcher, max_keypoints, resize_max: as for the features of the map; they must match.
+    frontend, matcher, max_keypoints, resize_max, upscale_to: as for the features of the map; they
+    must match (upscale_to defaults to the global preset's resolution, as in `extract_features`).
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
@@ -50,6 +51,7 @@ class Localizer:
         index: str = "auto",
         max_keypoints: int = 2048,
         resize_max: int | None = 1024,
+        upscale_to: int | None = None,
         allow_untrained: bool = False,
         max_error_px: float = 12.0,
         min_inliers: int = 12,
@@ -79,6 +81,9 @@ class Localizer:
         self.top_k = top_k
         self.max_keypoints = max_keypoints
         self.resize_max = resize_max
+        if upscale_to is None and self.global_model is not None:
+            upscale_to = max(self.global_model.resolution)
+        self.upscale_to = upscale_to or None
         self.max_error_px = max_error_px
         self.min_inliers = min_inliers
         self.min_confidence = min_confidence
@@ -100,7 +105,7 @@ class Localizer:
 
         start = time.perf_counter()
         height, width = image.shape[:2]
-        small = resize_max(image, self.resize_max)
+        small = resize_max(image, self.resize_max, min_side=self.upscale_to)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
                                             dense=dense)

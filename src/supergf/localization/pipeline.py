@@ -176,6 +176,7 @@ def run_pipeline(
     map_neighbours: int = 10,
     max_keypoints: int = 2048,
     resize_max: int | None = 1024,
+    upscale_to: int | None = None,
     allow_untrained: bool = False,
     min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     progress: bool = False,
@@ -191,6 +192,8 @@ def run_pipeline(
     retrieval:          "global" (the `top_k` nearest by `global_preset` descriptors) or
                         "exhaustive" (every database image; small sets only). Default: "global"
                         when a global preset is given, else "exhaustive".
+    upscale_to:         images with a shorter longer side are upscaled to it (default: the global
+                        preset's resolution; see `extract_features`).
     min_confidence:     a query whose pose has a lower `verify.confidence` is logged as rejected
                         and left out of poses.txt.
     """
@@ -214,7 +217,8 @@ def run_pipeline(
     write_image_list(out / "db-images.txt", db_names)
     write_image_list(out / "query-images.txt", query_names)
     extract = dict(
-        frontend=frontend, max_keypoints=max_keypoints, resize_max=resize_max, allow_untrained=allow_untrained,
+        frontend=frontend, max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to,
+        allow_untrained=allow_untrained,
         global_preset=global_preset if retrieval == "global" else None, progress=progress,
     )
     db_extract = extract_features(db_dir, out / "features-db.h5", image_list=out / "db-images.txt",

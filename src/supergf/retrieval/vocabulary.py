@@ -51,7 +51,7 @@ def fit_vlad(
     out_path = Path(out_path)
     features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"),
                                 frontend=spec.frontend, image_list=image_list, max_keypoints=max_keypoints,
-                                resize_max=max(spec.resolution), progress=progress)
+                                resize_max=max(spec.resolution), upscale_to=max(spec.resolution), progress=progress)
     names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
     with H5Reader(features) as reader:
         descriptors = _sample_descriptors(reader, names, np.random.default_rng(seed))

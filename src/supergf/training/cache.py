@@ -5,8 +5,9 @@ key over everything that changes them: frontend, resolution, keypoint budget, in
 image files (names, sizes, modification times). A change of any of these makes a new cache.
 In memory the cache is one padded fp16 tensor set, indexed by image number.
 
-Images are resized as `extract` resizes them for a global head (longer side at most
-max(resolution), aspect kept, never upscaled), so a head trains on the maps it will read. Dense
+Images are resized as `extract` resizes them for a global head (longer side max(resolution),
+aspect kept: larger images downscaled, smaller ones upscaled), so a head trains on the maps it
+will read. Dense
 maps are stacked, so a dense cache of images of several aspects gives every image the most common
 size, and says how many it stretched.
 """
@@ -32,7 +33,8 @@ from supergf.io.images import image_size, read_image, resize_max, resized_size
 from supergf.models.inputs import SparseBatch, normalise_keypoints
 
 log = logging.getLogger(__name__)
-RESIZE = "longer side, aspect kept"  # in the cache key: caches of the earlier exact resize are not reused
+# in the cache key: caches of the earlier resizes (exact size; then never upscaled) are not reused
+RESIZE = "longer side, aspect kept, small images upscaled"
 
 
 @dataclass
@@ -99,18 +101,17 @@ def build_cache(
 
 
 def _frontend_input(image: np.ndarray, max_side: int, size: tuple[int, int] | None) -> np.ndarray:
-    """The image as extract gives it to the frontend or, for a dense cache, resized once to exactly
-    `size` (W, H): the same pixels for images of the common size, one resampling for the others."""
-    if size is None:
-        return resize_max(image, max_side)
-    if (image.shape[1], image.shape[0]) == size:
+    """The image as extract gives it to the frontend or, for a dense cache, then stretched to
+    `size` (W, H): the same pixels for images of the common size."""
+    image = resize_max(image, max_side, min_side=max_side)
+    if size is None or (image.shape[1], image.shape[0]) == size:
         return image
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
 def _common_size(paths: list[Path], max_side: int) -> tuple[int, int]:
     """The most common (W, H) of the images after resize_max; logs how many differ from it."""
-    sizes = Counter(resized_size(image_size(p), max_side) for p in paths)
+    sizes = Counter(resized_size(image_size(p), max_side, min_side=max_side) for p in paths)
     size, count = sizes.most_common(1)[0]
     if count < len(paths):
         log.warning("%d of %d images are not %dx%d after resizing: the dense cache stretches them to it "
