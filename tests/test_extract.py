@@ -168,8 +168,9 @@ def test_one_pass_writes_local_and_global_features(image_dir, tmp_path, monkeypa
     assert not np.allclose(desc, other)
 
 
-def test_images_smaller_than_the_global_preset_are_upscaled_to_its_resolution(tmp_path, monkeypatch):
+def test_small_images_are_upscaled_to_an_xfeat_heads_resolution_and_kept_for_sift(tmp_path, monkeypatch, weights_dir):
     from supergf.features.sift import SIFT
+    from supergf.features.xfeat import XFeat
 
     root = tmp_path / "small"
     root.mkdir()
@@ -177,22 +178,30 @@ def test_images_smaller_than_the_global_preset_are_upscaled_to_its_resolution(tm
         cv2.imwrite(str(root / f"{i}.png"), cv2.resize(scene_image(i), (160, 120), interpolation=cv2.INTER_AREA))
     cv2.imwrite(str(root / "dot.png"), np.zeros((1, 1, 3), np.uint8))
     shapes = []
-    original = SIFT.extract
-    monkeypatch.setattr(SIFT, "extract",
-                        lambda self, images, **kw: shapes.extend(im.shape[:2] for im in images) or original(self, images, **kw))
-    kwargs = dict(frontend="sift", global_preset="gem-sift", progress=False)
-    upscaled = extract_features(root, tmp_path / "a.h5", global_out=tmp_path / "ga.h5", **kwargs)
-    assert shapes == [(240, 320)] * 2  # gem-sift's resolution is 320x240
+    for frontend in (SIFT, XFeat):
+        original = frontend.extract
+        monkeypatch.setattr(frontend, "extract", lambda self, images, _original=original, **kw:
+                            shapes.extend(im.shape[:2] for im in images) or _original(self, images, **kw))
+
+    def extract(name, preset, **kwargs):
+        shapes.clear()
+        return extract_features(root, tmp_path / f"{name}.h5", frontend=preset.split("-")[1], global_preset=preset,
+                                global_out=tmp_path / f"{name}-global.h5", progress=False, **kwargs)
+
+    upscaled = extract("xfeat", "gem-xfeat")
+    assert shapes == [(240, 320)] * 2  # gem-xfeat's resolution is 320x240
     assert "too small (1x1 px" in upscaled.failed["dot.png"]  # upscaling does not rescue a degenerate image
     group = read_entry(upscaled, "0.png")
     assert tuple(group["image_size"]) == (160, 120)  # keypoints stay in the original pixels
     assert group["keypoints"].max(0)[0] < 160 and group["keypoints"].max(0)[1] < 120
-    shapes.clear()
-    kept = extract_features(root, tmp_path / "b.h5", global_out=tmp_path / "gb.h5", upscale_to=0, **kwargs)
+    extract("xfeat-kept", "gem-xfeat", upscale_to=0)
     assert shapes == [(120, 160)] * 2
-    assert len(read_entry(upscaled, "0.png")["keypoints"]) > len(read_entry(kept, "0.png")["keypoints"])
     with pytest.raises(ArtifactError, match="upscale_to"):  # a resume never mixes the two settings
-        extract_features(root, tmp_path / "a.h5", global_out=tmp_path / "ga.h5", upscale_to=0, **kwargs)
+        extract("xfeat", "gem-xfeat", upscale_to=0)
+    extract("sift", "gem-sift")
+    assert shapes == [(120, 160)] * 2  # SIFT keeps small images by default (docs/results.md)
+    extract("sift-upscaled", "gem-sift", upscale_to=320)
+    assert shapes == [(240, 320)] * 2
 
 
 def test_untrained_preset_refuses_without_allow_untrained(image_dir, tmp_path, capsys):

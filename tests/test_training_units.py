@@ -298,13 +298,35 @@ def test_sparse_cache_holds_what_extract_gives_a_global_head(mixed_aspect_images
                         max_keypoints=64, input_kind="sparse", progress=False)
     sift = get_frontend("sift")
     for i, path in enumerate(mixed_aspect_images):
-        features = sift.extract([resize_max(read_image(path), 320, min_side=320)], max_keypoints=64)[0]
+        features = sift.extract([resize_max(read_image(path), 320)], max_keypoints=64)[0]
         expected = SparseBatch.from_features([features])
         n = features.num_keypoints
         assert n > 0 and int(cache.mask[i].sum()) == n
-        # the 16:9 image keeps its aspect, and the 120x90 one is upscaled as extract upscales it
+        # the 16:9 image keeps its aspect, and the small one is not upscaled (SIFT, as in extract)
         torch.testing.assert_close(cache.keypoints[i, :n].float(), expected.keypoints[0], atol=2e-3, rtol=0)
         torch.testing.assert_close(cache.descriptors[i, :n].float(), expected.descriptors[0], atol=2e-3, rtol=0)
+
+
+def test_an_xfeat_cache_upscales_small_images_as_extract_does_and_a_sift_cache_keeps_them(tmp_path, monkeypatch):
+    from PIL import Image
+
+    from supergf.features import upscale_side
+    from supergf.training import cache
+    from supergf.training.cache import _frontend_input, cache_key
+
+    small = _textured_image(120, 90, seed=0)
+    xfeat_side, sift_side = upscale_side("xfeat", (320, 240)), upscale_side("sift", (320, 240))
+    assert _frontend_input(small, 320, xfeat_side, None).shape == (240, 320, 3)
+    assert _frontend_input(small, 320, sift_side, None) is small
+    assert _frontend_input(small, 320, xfeat_side, (320, 180)).shape == (180, 320, 3)  # a dense cache's size
+    path = tmp_path / "a.png"
+    Image.fromarray(small).save(path)
+    def key():
+        return cache_key(frontend="xfeat", resolution=(320, 240), max_keypoints=64, input_kind="sparse", paths=[path])
+
+    upscaled = key()
+    monkeypatch.setattr(cache, "upscale_side", lambda frontend, resolution: None)
+    assert key() != upscaled  # a cache of the other resize rule is never reused
 
 
 def test_the_slots_readout_stage_fits_on_the_second_stage_without_a_step():
@@ -321,7 +343,7 @@ def test_dense_cache_of_mixed_aspects_stacks_the_most_common_size(mixed_aspect_i
         cache = build_cache(mixed_aspect_images, tmp_path / "cache", frontend="sift", resolution=(320, 240),
                             max_keypoints=64, input_kind="dense", progress=False)
     assert cache.dense.shape[0] == 4 and cache.dense.shape[2:] == (30, 40)  # 320x240 at stride 8
-    assert "1 of 4 images are not 320x240" in caplog.text  # 120x90 is upscaled to it
+    assert "2 of 4 images are not 320x240" in caplog.text
 
 
 def test_second_stage_configs_start_from_their_first_stage():

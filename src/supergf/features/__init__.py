@@ -14,6 +14,17 @@ FRONTENDS = {
     "superpoint": "supergf.features.superpoint:SuperPoint",
 }
 
+# Frontends whose small images are upscaled to a global head's resolution: measured on XFeat
+# (docs/results.md); on SIFT it lowered netvlad-sift and supergf-dense-sift, and ALIKED and
+# SuperPoint have no trained head to measure it with.
+UPSCALED_FRONTENDS = frozenset({"xfeat"})
+
+
+def upscale_side(frontend: str, resolution: tuple[int, int]) -> int | None:
+    """The longer side that images of `frontend` are upscaled to for a head trained at `resolution`
+    (None: never upscaled)."""
+    return max(resolution) if frontend in UPSCALED_FRONTENDS else None
+
 
 def get_frontend(name: str, **kwargs) -> Frontend:
     """Build the frontend `name` (one of FRONTENDS) with its keyword arguments."""
@@ -22,4 +33,4 @@ def get_frontend(name: str, **kwargs) -> Frontend:
     return load_entry(FRONTENDS[name])(**kwargs)
 
 
-__all__ = ["FRONTENDS", "Frontend", "LocalFeatures", "get_frontend"]
+__all__ = ["FRONTENDS", "UPSCALED_FRONTENDS", "Frontend", "LocalFeatures", "get_frontend", "upscale_side"]

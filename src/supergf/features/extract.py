@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from supergf.errors import SupergfError
-from supergf.features import get_frontend
+from supergf.features import get_frontend, upscale_side
 from supergf.io.h5 import H5Writer
 from supergf.io.images import IMAGE_SUFFIXES, ImageReadError, list_images, read_image, resize_max
 from supergf.io.shards import Shard, write_empty
@@ -81,10 +81,10 @@ def extract_features(
     raise SupergfError. With `global_preset`
     the frontend runs once per image and feeds the global model too, written to `global_out`;
     `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
-    640x480; the training cache resizes the same way), and so does `upscale_to`: an image whose longer
-    side is shorter is upscaled to it (bicubic), because the heads were trained at that scale
-    (docs/results.md has what it gives on 160x120 and 64x48 images); `upscale_to=0` leaves small
-    images as they are. `global_weights` replaces the preset's own file.
+    640x480; the training cache resizes the same way), and for XFeat so does `upscale_to`: an image
+    whose longer side is shorter is upscaled to it (bicubic), the scale the heads were trained at
+    (`supergf.features.upscale_side`; docs/results.md has what it gives on 160x120 and 64x48
+    images); `upscale_to=0` leaves small images as they are. `global_weights` replaces the preset's own file.
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them). `shard` K/N: only the images
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
@@ -107,7 +107,7 @@ def extract_features(
     if global_model is not None and resize_max is None:
         resize_max = max(global_model.resolution)
     if global_model is not None and upscale_to is None:
-        upscale_to = max(global_model.resolution)
+        upscale_to = upscale_side(frontend, global_model.resolution)
     local_producer = local_identity(frontend, max_keypoints=max_keypoints, resize_max=resize_max,
                                     upscale_to=upscale_to or None, fp16=fp16, options=frontend_options)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)

@@ -34,7 +34,7 @@ class Localizer:
                         a 1M database in an eighth of the time of "pca", auto's choice there, keeping
                         98.3 % of flat's first answers (docs/benchmarks.md).
     frontend, matcher, max_keypoints, resize_max, upscale_to: as for the features of the map; they
-    must match (upscale_to defaults to the global preset's resolution, as in `extract_features`).
+    must match (upscale_to defaults as in `extract_features`).
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
@@ -57,7 +57,7 @@ class Localizer:
         min_inliers: int = 12,
         min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
-        from supergf.features import get_frontend
+        from supergf.features import get_frontend, upscale_side
         from supergf.matching.match import make_matcher
 
         if (global_preset is None) != (global_descriptors_path is None):
@@ -82,7 +82,7 @@ class Localizer:
         self.max_keypoints = max_keypoints
         self.resize_max = resize_max
         if upscale_to is None and self.global_model is not None:
-            upscale_to = max(self.global_model.resolution)
+            upscale_to = upscale_side(frontend, self.global_model.resolution)
         self.upscale_to = upscale_to or None
         self.max_error_px = max_error_px
         self.min_inliers = min_inliers

@@ -39,6 +39,7 @@ def fit_vlad(
     MAX_DESCRIPTORS of their descriptors, drawn with `seed`, feed k-means. Returns `out_path`, a
     .safetensors file for `--global-weights` with `--global preset`.
     """
+    from supergf.features import upscale_side
     from supergf.features.extract import extract_features
     from supergf.io.h5 import H5Reader
     from supergf.io.images import list_images
@@ -51,7 +52,8 @@ def fit_vlad(
     out_path = Path(out_path)
     features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"),
                                 frontend=spec.frontend, image_list=image_list, max_keypoints=max_keypoints,
-                                resize_max=max(spec.resolution), upscale_to=max(spec.resolution), progress=progress)
+                                resize_max=max(spec.resolution),
+                                upscale_to=upscale_side(spec.frontend, spec.resolution), progress=progress)
     names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
     with H5Reader(features) as reader:
         descriptors = _sample_descriptors(reader, names, np.random.default_rng(seed))

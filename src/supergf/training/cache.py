@@ -5,9 +5,9 @@ key over everything that changes them: frontend, resolution, keypoint budget, in
 image files (names, sizes, modification times). A change of any of these makes a new cache.
 In memory the cache is one padded fp16 tensor set, indexed by image number.
 
-Images are resized as `extract` resizes them for a global head (longer side max(resolution),
-aspect kept: larger images downscaled, smaller ones upscaled), so a head trains on the maps it
-will read. Dense
+Images are resized as `extract` resizes them for a global head (longer side at most
+max(resolution), aspect kept; for the frontends of `supergf.features.UPSCALED_FRONTENDS` smaller
+images upscaled to it), so a head trains on the maps it will read. Dense
 maps are stacked, so a dense cache of images of several aspects gives every image the most common
 size, and says how many it stretched.
 """
@@ -26,15 +26,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from supergf.features import get_frontend
+from supergf.features import get_frontend, upscale_side
 from supergf.io.h5 import H5Reader, H5Writer
 from supergf.io.hloc import descriptors_of
 from supergf.io.images import image_size, read_image, resize_max, resized_size
 from supergf.models.inputs import SparseBatch, normalise_keypoints
 
 log = logging.getLogger(__name__)
-# in the cache key: caches of the earlier resizes (exact size; then never upscaled) are not reused
-RESIZE = "longer side, aspect kept, small images upscaled"
+# in the cache key: caches of an earlier resize (exact size) are not reused
+RESIZE = "longer side, aspect kept"
+UPSCALE = ", small images upscaled"
 
 
 @dataclass
@@ -66,7 +67,8 @@ class CachedFeatures:
 
 def cache_key(*, frontend: str, resolution: tuple[int, int], max_keypoints: int, input_kind: str, paths: list[Path]) -> str:
     files = [(str(p.resolve()), p.stat().st_size, int(p.stat().st_mtime)) for p in paths]
-    blob = json.dumps([frontend, list(resolution), max_keypoints, input_kind, RESIZE, files])
+    resize = RESIZE + (UPSCALE if upscale_side(frontend, resolution) else "")
+    blob = json.dumps([frontend, list(resolution), max_keypoints, input_kind, resize, files])
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
@@ -89,9 +91,10 @@ def build_cache(
     with H5Writer(cache_file) as writer:
         todo = [i for i, name in enumerate(names) if name not in writer.done]
         extractor = get_frontend(frontend) if todo else None
-        dense_size = _common_size(paths, max(resolution)) if todo and input_kind == "dense" else None
+        min_side = upscale_side(frontend, resolution)
+        dense_size = _common_size(paths, max(resolution), min_side) if todo and input_kind == "dense" else None
         for i in tqdm(todo, desc=f"cache {frontend} features", unit="img", disable=not progress):
-            image = _frontend_input(read_image(paths[i]), max(resolution), dense_size)
+            image = _frontend_input(read_image(paths[i]), max(resolution), min_side, dense_size)
             feats = extractor.extract([image], max_keypoints=max_keypoints, dense=input_kind == "dense")[0]
             if input_kind == "dense":
                 writer.add(names[i], {"dense": feats.dense.numpy().astype(np.float16)})
@@ -100,18 +103,19 @@ def build_cache(
     return _load(cache_file, len(paths), input_kind)
 
 
-def _frontend_input(image: np.ndarray, max_side: int, size: tuple[int, int] | None) -> np.ndarray:
+def _frontend_input(image: np.ndarray, max_side: int, min_side: int | None,
+                    size: tuple[int, int] | None) -> np.ndarray:
     """The image as extract gives it to the frontend or, for a dense cache, then stretched to
     `size` (W, H): the same pixels for images of the common size."""
-    image = resize_max(image, max_side, min_side=max_side)
+    image = resize_max(image, max_side, min_side=min_side)
     if size is None or (image.shape[1], image.shape[0]) == size:
         return image
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
-def _common_size(paths: list[Path], max_side: int) -> tuple[int, int]:
+def _common_size(paths: list[Path], max_side: int, min_side: int | None) -> tuple[int, int]:
     """The most common (W, H) of the images after resize_max; logs how many differ from it."""
-    sizes = Counter(resized_size(image_size(p), max_side, min_side=max_side) for p in paths)
+    sizes = Counter(resized_size(image_size(p), max_side, min_side=min_side) for p in paths)
     size, count = sizes.most_common(1)[0]
     if count < len(paths):
         log.warning("%d of %d images are not %dx%d after resizing: the dense cache stretches them to it "
