@@ -34,8 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_upscale_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--upscale-to", type=int,
-                        help="images whose longer side is shorter are upscaled to it (default: the --global preset's "
-                             "resolution, the scale its head was trained at; 0: never)")
+                        help="images whose longer side is shorter are upscaled to it (default for XFeat: the --global "
+                             "preset's resolution, the scale its head was trained at; 0: never)")
 
 
 def run(args: argparse.Namespace) -> int:

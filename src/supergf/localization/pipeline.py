@@ -192,8 +192,8 @@ def run_pipeline(
     retrieval:          "global" (the `top_k` nearest by `global_preset` descriptors) or
                         "exhaustive" (every database image; small sets only). Default: "global"
                         when a global preset is given, else "exhaustive".
-    upscale_to:         images with a shorter longer side are upscaled to it (default: the global
-                        preset's resolution; see `extract_features`).
+    upscale_to:         images with a shorter longer side are upscaled to it (default for XFeat:
+                        the global preset's resolution; see `extract_features`).
     min_confidence:     a query whose pose has a lower `verify.confidence` is logged as rejected
                         and left out of poses.txt.
     """
