@@ -31,8 +31,8 @@ class Localizer:
                         registered database image is matched (small maps only).
     index:              the faiss index kind (`supergf.retrieval.INDEX_KINDS`); "auto" picks by the
                         database size for batches of queries. One query at a time, "ivf-pq" searched
-                        a 1M database in an eighth of the time of "pca", auto's choice there, keeping
-                        98.3 % of flat's first answers (docs/benchmarks.md).
+                        a 1M database in a tenth of the time of "pca", auto's choice there, keeping
+                        97.8 % of flat's first answers (docs/benchmarks.md).
     frontend, matcher, max_keypoints, resize_max, upscale_to: as for the features of the map; they
     must match (upscale_to defaults as in `extract_features`).
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
