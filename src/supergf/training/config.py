@@ -93,11 +93,15 @@ class TrainConfig:
                 setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))
         self._check_readout()
 
-    def _check_readout(self) -> None:
+    @property
+    def head_kwargs(self) -> dict[str, Any]:
+        """The trained head's keyword arguments: the preset's, with head_overrides on top."""
         from supergf.models.registry import get_preset
 
-        readout = {**get_preset(self.preset).head_kwargs, **self.head_overrides}.get("readout")
-        if readout == "slots" and self.epochs * self.steps_per_epoch:
+        return {**get_preset(self.preset).head_kwargs, **self.head_overrides}
+
+    def _check_readout(self) -> None:
+        if self.head_kwargs.get("readout") == "slots" and self.epochs * self.steps_per_epoch:
             raise ConfigError(f"{self.preset} reads its clusters out with readout 'slots', fitted in closed form on a "
                               "trained clustering (init_weights) with no step: set epochs: 0, or train with "
                               "head_overrides: {readout: gem}")

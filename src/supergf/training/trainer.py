@@ -47,7 +47,7 @@ class TrainResult:
 def build_head(config: TrainConfig) -> GlobalHead:
     preset = get_preset(config.preset)
     torch.manual_seed(config.seed)
-    return head_class(preset.head)(**{**preset.head_kwargs, **config.head_overrides})
+    return head_class(preset.head)(**config.head_kwargs)
 
 
 def learning_rate(config: TrainConfig, step: int) -> float:
