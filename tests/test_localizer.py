@@ -59,6 +59,16 @@ def test_localizer_refuses_half_a_retrieval_setup(mapped_town):
         Localizer(out / "model", out / "features-db.h5", frontend="sift", global_preset="supergf-sparse-sift")
 
 
+@pytest.mark.parametrize("setting", [{"upscale_to": 16}, {"resize_max": 8}, {"max_keypoints": 0}])
+def test_localizer_refuses_the_image_settings_extract_refuses(mapped_town, setting):
+    from supergf.errors import SupergfError
+
+    _, out = mapped_town
+    key = next(iter(setting))
+    with pytest.raises(SupergfError, match=f"{key} must be at least"):
+        Localizer(out / "model", out / "features-db.h5", frontend="sift", **setting)
+
+
 def test_localizer_refuses_a_frontend_of_another_descriptor_size(mapped_town, weights_dir):
     from supergf.localization.inputs import LocalizationError
 

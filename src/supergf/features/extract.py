@@ -89,8 +89,8 @@ def extract_features(
     (default: the preset's budget, `supergf models`; <= 0: all of them). `shard` K/N: only the images
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
     """
-    _check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
-                    batch_size=batch_size, checkpoint_every=checkpoint_every)
+    check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
+                   batch_size=batch_size, checkpoint_every=checkpoint_every)
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
     if not names:
@@ -167,7 +167,7 @@ def extract_arrays(
     return features, [feats.rescaled_to(size).to_hloc(fp16=fp16) for feats, size in zip(features, original_sizes)]
 
 
-def _check_settings(**values: int | None) -> None:
+def check_settings(**values: int | None) -> None:
     """Every count must be at least 1 (resize_max, upscale_to: at least MIN_IMAGE_SIDE, or None)."""
     for key, value in values.items():
         low = MIN_IMAGE_SIDE if key in ("resize_max", "upscale_to") else 1

@@ -58,8 +58,10 @@ class Localizer:
         min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
         from supergf.features import get_frontend, upscale_side
+        from supergf.features.extract import check_settings
         from supergf.matching.match import make_matcher
 
+        check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None)
         if (global_preset is None) != (global_descriptors_path is None):
             raise LocalizationError("give both global_preset and global_descriptors_path, or neither (exhaustive)")
         self.model = colmap.load_model(Path(model_dir))
