@@ -17,7 +17,7 @@ from supergf.models.inputs import SparseBatch
 from supergf.models.netvlad import NetVLAD
 from supergf.models.registry import PRESETS, get_preset
 from supergf.models.supergf_dense import SuperGFDense
-from supergf.models.supergf_sparse import SuperGFSparse
+from supergf.models.supergf_sparse import SlotReadout, SuperGFSparse, slot_means
 from supergf.models.vlad import VLAD
 
 SMALL = {"dim": 32, "depth": 2, "heads": 4, "mlp_dim": 64, "out_dim": 48}
@@ -501,8 +501,29 @@ def test_slot_readout_keeps_each_slot_in_place_and_zeroes_an_image_without_keypo
     torch.testing.assert_close(components @ components.T, torch.eye(8), atol=1e-5, rtol=0)
     assert torch.equal(slots[1], torch.zeros_like(slots[1]))
     torch.testing.assert_close(slots[0].norm(dim=-1), torch.full((8,), 8**-0.5), atol=1e-5, rtol=0)  # equal shares
-    projected = F.normalize((clusters[0] - head.slot_readout.mean) @ components.T, dim=-1) * 8**-0.5
+    projected = F.normalize(clusters[0] @ components.T - head.slot_readout.offsets, dim=-1) * 8**-0.5
     torch.testing.assert_close(slots[0], projected, atol=1e-5, rtol=0)  # slot k stays in block k
+
+
+def test_slot_readout_centres_each_slot_on_its_own_mean_over_the_images_that_attend_to_it():
+    generator = torch.Generator().manual_seed(3)
+    offsets = torch.randn(3, 6, generator=generator) * 10  # each slot's vectors far from the others'
+    clusters = offsets + torch.randn(40, 3, 6, generator=generator)
+    attended = torch.ones(40, 3, dtype=torch.bool)
+    attended[:25, 1] = False  # slot 1: only the last 15 images attend to it
+    attended[:, 2] = False  # slot 2: no image does
+    means = slot_means(clusters, attended).float()
+    torch.testing.assert_close(means[0], clusters[:, 0].mean(dim=0))
+    torch.testing.assert_close(means[1], clusters[25:, 1].mean(dim=0))
+    torch.testing.assert_close(means[2], clusters[attended].mean(dim=0))  # no image: the overall mean
+    readout = SlotReadout(slots=3, dim=6, slot_dim=2)
+    readout.fit(clusters, attended)
+    torch.testing.assert_close(readout.offsets, means @ readout.components.T, atol=1e-4, rtol=0)
+    residuals = (clusters - means)[attended]
+    principal = torch.linalg.svd(residuals, full_matrices=False)[2][:2]
+    torch.testing.assert_close((readout.components @ principal.T).abs(), torch.eye(2), atol=1e-4, rtol=0)
+    # the slots' offsets are gone (variance ~1, the noise's): a shared mean would leave them (~100)
+    assert (residuals @ readout.components.T).var(dim=0).max() < 3
 
 
 def test_slots_readout_descriptors_are_unit_and_ignore_keypoint_order():

@@ -21,7 +21,7 @@ TRAINED_SHA256: dict[str, str] = {
     "netvlad-xfeat": "03a33330aa058c4870d373289200d3b77d3c59e5e8d00807d77a6cc54cac2049",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
-    "supergf-sparse-xfeat": "d1610dbd436a5879b8a0d5be40a15753e920c36239b9bb79a5a227ee0a491063",
+    "supergf-sparse-xfeat": "695e2c1931826e6e1a05990395f0d4c9f06a428c7f31bc36c42ac670440cfcbc",
     "supergf-dense-sift": "1e6742fc3a2630385e693beefc26c08d5c12fdecff8ed3cd10c1b35e0ea78614",
 }
 

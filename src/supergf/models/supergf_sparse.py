@@ -36,29 +36,41 @@ READOUTS = ("gem", "slots")
 
 
 class SlotReadout(nn.Module):
-    """The clusters kept in template order, as VLAD keeps its words: each slot's vector projected
-    onto the slot_dim principal directions of all slots' vectors, L2-normalised, the slots
-    concatenated and L2-normalised. A slot no keypoint attends to (every slot of an image without
-    keypoints) gives zeros. Fitted in closed form."""
+    """The clusters kept in template order, as VLAD keeps its words: each slot's vector minus that
+    slot's mean (its residual, as VLAD's residual to its centre), projected onto the slot_dim
+    principal directions of all slots' residuals, L2-normalised, the slots concatenated and
+    L2-normalised. A slot no keypoint attends to (every slot of an image without keypoints) gives
+    zeros. Fitted in closed form."""
 
-    def __init__(self, *, dim: int, slot_dim: int) -> None:
+    def __init__(self, *, slots: int, dim: int, slot_dim: int) -> None:
         super().__init__()
-        self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("components", torch.eye(slot_dim, dim))
+        self.register_buffer("offsets", torch.zeros(slots, slot_dim))  # each slot's mean, projected
 
     def forward(self, clusters: torch.Tensor, attended: torch.Tensor) -> torch.Tensor:
         """clusters (B, slots, dim), attended (B, slots) bool -> (B, slots * slot_dim), unit L2 norm."""
-        projected = F.normalize((clusters - self.mean) @ self.components.T, dim=-1)
+        projected = F.normalize(clusters @ self.components.T - self.offsets, dim=-1)
         return F.normalize((projected * attended.unsqueeze(-1).to(projected.dtype)).flatten(1), dim=-1)
 
     @torch.no_grad()
     def fit(self, clusters: torch.Tensor, attended: torch.Tensor) -> None:
-        """PCA of the attended slots' vectors of a sample: clusters (N, slots, dim), attended (N, slots)."""
-        vectors = clusters[attended].double()
-        mean = vectors.mean(dim=0)
-        _, _, directions = torch.linalg.svd(vectors - mean, full_matrices=False)
-        self.mean.copy_(mean.float())
-        self.components.copy_(directions[: self.components.shape[0]].float())
+        """The PCA of every attended slot's residual to its slot's mean (`slot_means`) over a
+        sample: clusters (N, slots, dim), attended (N, slots)."""
+        means = slot_means(clusters, attended)
+        _, _, directions = torch.linalg.svd((clusters.double() - means)[attended], full_matrices=False)
+        components = directions[: self.components.shape[0]]
+        self.components.copy_(components.float())
+        self.offsets.copy_((means @ components.T).float())
+
+
+def slot_means(clusters: torch.Tensor, attended: torch.Tensor) -> torch.Tensor:
+    """(slots, dim) float64: each slot's mean over the images that attend to it; the mean of every
+    attended vector for a slot no image attends to. clusters (N, slots, dim), attended (N, slots)."""
+    weights = attended.double()
+    sums = torch.einsum("ns,nsd->sd", weights, clusters.double())
+    counts = weights.sum(dim=0)
+    overall = sums.sum(dim=0) / counts.sum().clamp(min=1)
+    return torch.where(counts[:, None] > 0, sums / counts.clamp(min=1)[:, None], overall)
 
 
 class SuperGFSparse(GlobalHead):
@@ -118,7 +130,7 @@ class SuperGFSparse(GlobalHead):
             self.gem = GeM(p=gem_p)
             self.whitening = Whitening(out_dim) if whiten else None
         else:
-            self.slot_readout = SlotReadout(dim=dim, slot_dim=slot_dim)
+            self.slot_readout = SlotReadout(slots=slots, dim=dim, slot_dim=slot_dim)
             self.whitening = Whitening(slots * slot_dim, out_dim)
 
     @property
