@@ -103,6 +103,11 @@ def test_unknown_whitening_mode_is_refused():
         load_config("tiny.yaml", ["whitening=pca"])
 
 
+def test_a_negative_whitening_sample_is_refused():
+    with pytest.raises(ConfigError, match="whitening_images=-5"):
+        load_config("tiny.yaml", ["whitening_images=-5"])
+
+
 def test_unknown_precision_is_refused():
     with pytest.raises(ConfigError, match="bf16"):
         load_config("tiny.yaml", ["precision=fp16"])
@@ -368,3 +373,5 @@ def test_a_reducing_whitening_is_fitted_to_twice_its_input_length_in_images():
     assert len(whitening_sample(5000, 0, slots)) == 2 * 8 * 8
     picked = whitening_sample(100, 0, slots)
     assert sorted(picked.tolist()) == list(range(100))  # fewer images than that: every one
+    assert len(whitening_sample(5000, 0, square, count=3000)) == 3000  # TrainConfig.whitening_images
+    assert torch.equal(whitening_sample(5000, 0, square, count=1024), whitening_sample(5000, 0, square))

@@ -63,6 +63,9 @@ class TrainConfig:
     whitening: str = "learned"
     # PCA-whitening regulariser: directions are scaled by 1/sqrt(lambda + shrink * mean(lambda))
     whitening_shrink: float = 0.1
+    # images a closed-form whitening is fitted to (a seeded random sample; all of them when fewer);
+    # 0: 1024, or twice its input length for a whitening that also reduces
+    whitening_images: int = 0
     in_batch_lists: bool = False  # rank each query against all of the step's candidates (exact labels)
     ap_adaptive_range: bool = False  # quantise over each list's own range (see losses.ap.quantised_ap)
     decorrelation_weight: float = 0.1  # sparse heads only (eq. 10)
@@ -91,6 +94,8 @@ class TrainConfig:
         for f in dataclasses.fields(self):
             if f.type in _SCALARS:
                 setattr(self, f.name, _coerce(f.name, getattr(self, f.name), _SCALARS[f.type]))
+        if self.whitening_images < 0:
+            raise ConfigError(f"whitening_images={self.whitening_images}: give a number of images, or 0 for the default")
         self._check_readout()
 
     @property

@@ -77,9 +77,10 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
         initialise_vocabulary(head, features, config.seed)
     head.to(device)
     if fresh and _slot_readout(head):
-        fit_slot_readout(head, features, config.seed, shrink=config.whitening_shrink)
+        fit_slot_readout(head, features, config.seed, shrink=config.whitening_shrink, images=config.whitening_images)
     elif fresh and (closed_form or not config.init_weights):  # a learned whitening of init_weights is kept
-        fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, centre_only=closed_form)
+        fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, centre_only=closed_form,
+                      images=config.whitening_images)
     if closed_form:
         head.whitening.requires_grad_(False)
     model = TrainingView(head)
@@ -216,20 +217,21 @@ def _closed_form(config: TrainConfig, head: GlobalHead) -> bool:
     return config.whitening == "closed-form" and getattr(head, "whitening", None) is not None
 
 
-def whitening_sample(images: int, seed: int, head: GlobalHead) -> torch.Tensor:
-    """The indices of the images a whitening is fitted to: a seeded random sample of 1024, or, for a
-    whitening that also reduces, of twice its input length (a 4096-d PCA needs more than 4096 images)."""
-    samples = 2 * head.whitening.linear.in_features if head.whitening.reduces else 1024
+def whitening_sample(images: int, seed: int, head: GlobalHead, count: int = 0) -> torch.Tensor:
+    """The indices of the images a whitening is fitted to: a seeded random sample of `count`, or
+    by default of 1024, or, for a whitening that also reduces, of twice its input length (a 4096-d
+    PCA needs more than 4096 images)."""
+    samples = count or (2 * head.whitening.linear.in_features if head.whitening.reduces else 1024)
     return torch.from_numpy(np.random.default_rng([seed, 7]).permutation(images)[:samples])
 
 
 @torch.no_grad()
 def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1,
-                  centre_only: bool = False) -> None:
+                  centre_only: bool = False, images: int = 0) -> None:
     """Fit a head's whitening (or only its centring) to the pooled descriptors of a random image sample."""
     if getattr(head, "whitening", None) is None:
         return
-    pooled = torch.cat([head.pooled(batch) for batch in _whitening_batches(head, features, seed, chunk)])
+    pooled = torch.cat([head.pooled(batch) for batch in _whitening_batches(head, features, seed, chunk, images)])
     if centre_only:
         head.whitening.centre(pooled)
     else:
@@ -241,15 +243,16 @@ def _slot_readout(head: GlobalHead) -> bool:
 
 
 @torch.no_grad()
-def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1) -> None:
+def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1,
+                     images: int = 0) -> None:
     """Fit a SuperGF-sparse "slots" readout and its whitening to the whitening's image sample."""
-    head.fit_slot_readout(_whitening_batches(head, features, seed, chunk), shrink=shrink)
+    head.fit_slot_readout(_whitening_batches(head, features, seed, chunk, images), shrink=shrink)
 
 
-def _whitening_batches(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int):
+def _whitening_batches(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int, images: int = 0):
     """The head (put in eval mode) inputs of the whitening's image sample, `chunk` images at a time."""
     head.eval()
-    picked = whitening_sample(len(features), seed, head)
+    picked = whitening_sample(len(features), seed, head, images)
     device = device_of(head)
     return (features.batch(picked[i : i + chunk], device) for i in range(0, len(picked), chunk))
 
@@ -361,7 +364,8 @@ def _refresh_and_validate(config, data, head, features, state, best, metrics_pat
         return descriptors, _record(config, data, head, state, descriptors, best, metrics_path, rank)
     pooled = pool_all(head, features, rank, world)
     descriptors = F.normalize(head.whitened(pooled), dim=-1).cpu()
-    with _closed_form_whitening(head, pooled[whitening_sample(len(features), config.seed, head)], config.whitening_shrink):
+    sample = pooled[whitening_sample(len(features), config.seed, head, config.whitening_images)]
+    with _closed_form_whitening(head, sample, config.whitening_shrink):
         validated = F.normalize(head.whitened(pooled), dim=-1).cpu()
         best = _record(config, data, head, state, validated, best, metrics_path, rank)
     return descriptors, best
