@@ -341,6 +341,13 @@ def test_the_slots_readout_stage_fits_on_the_second_stage_without_a_step():
     assert photos.head_overrides == {"readout": "gem"} == load_config("supergf-sparse-xfeat.yaml").head_overrides
 
 
+def test_the_dense_whitening_stage_refits_the_second_stage_on_every_image_without_a_step():
+    whiten, photos = load_config("supergf-dense-xfeat-whiten.yaml"), load_config("supergf-dense-xfeat-photos.yaml")
+    assert Path(whiten.init_weights) == Path(photos.out_dir) / "best.safetensors"
+    assert whiten.dataset == photos.dataset and whiten.epochs == 0
+    assert whiten.whitening == "closed-form" and whiten.whitening_images >= 5585  # every image of the two datasets
+
+
 def test_dense_cache_of_mixed_aspects_stacks_the_most_common_size(mixed_aspect_images, tmp_path, caplog):
     from supergf.training.cache import build_cache
 
@@ -355,7 +362,7 @@ def test_second_stage_configs_start_from_their_first_stage():
     second = [name for name in shipped_configs() if load_config(name).init_weights]
     assert {"supergf-sparse-xfeat-photos.yaml", "supergf-dense-xfeat-photos.yaml", "netvlad-xfeat-photos.yaml"} <= set(second)
     for name in second:
-        if name.endswith("-slots.yaml"):  # the readout stage, fitted on the second stage (below)
+        if name.endswith(("-slots.yaml", "-whiten.yaml")):  # the closed-form third stages (below)
             continue
         config, first = load_config(name), load_config(name.replace("-photos", ""))
         assert config.preset == first.preset

@@ -17,7 +17,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
-    "supergf-dense-xfeat": "a01ca938938f21a64b64d79d623dfc29a4bd7dc9531cfbbb8874b55aedd54dea",
+    "supergf-dense-xfeat": "e370c0eb381879999534df241dd07123087e180b00e6915648b2838982d25676",
     "netvlad-xfeat": "03a33330aa058c4870d373289200d3b77d3c59e5e8d00807d77a6cc54cac2049",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
