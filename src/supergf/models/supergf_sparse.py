@@ -56,8 +56,9 @@ class SlotReadout(nn.Module):
     def fit(self, clusters: torch.Tensor, attended: torch.Tensor) -> None:
         """The PCA of every attended slot's residual to its slot's mean (`slot_means`) over a
         sample: clusters (N, slots, dim), attended (N, slots)."""
+        clusters = clusters.double()
         means = slot_means(clusters, attended)
-        _, _, directions = torch.linalg.svd((clusters.double() - means)[attended], full_matrices=False)
+        _, _, directions = torch.linalg.svd((clusters - means)[attended], full_matrices=False)
         components = directions[: self.components.shape[0]]
         self.components.copy_(components.float())
         self.offsets.copy_((means @ components.T).float())
