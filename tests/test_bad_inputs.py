@@ -424,11 +424,15 @@ def test_a_bug_is_not_hidden(monkeypatch):
         main(["models"])
 
 
-def test_a_blank_image_gets_no_global_descriptor_from_a_sparse_head(images, tmp_path, capsys):
+@pytest.mark.parametrize("frontend, preset", [("sift", "supergf-sparse-sift"), ("xfeat", "supergf-pair-xfeat")])
+def test_a_blank_image_gets_no_global_descriptor_from_a_head_that_reads_keypoints(images, tmp_path, capsys, request,
+                                                                                  frontend, preset):
+    if frontend == "xfeat":
+        request.getfixturevalue("weights_dir")
     Image.fromarray(np.full((48, 64, 3), 128, np.uint8)).save(images / "blank.png")
     out, global_out = tmp_path / "f.h5", tmp_path / "g.h5"
-    status, err = _run(["extract", "--images", str(images), "--frontend", "sift", "--out", str(out),
-                        "--global", "supergf-sparse-sift", "--global-out", str(global_out)], capsys)
+    status, err = _run(["extract", "--images", str(images), "--frontend", frontend, "--out", str(out),
+                        "--global", preset, "--global-out", str(global_out)], capsys)
     assert status == 1 and "blank.png: no keypoints found" in err
     assert sorted(list_entries(out)) == ["0.png", "1.png", "2.png", "blank.png"]
     assert sorted(list_entries(global_out)) == ["0.png", "1.png", "2.png"]

@@ -17,6 +17,7 @@ from supergf.models.inputs import SparseBatch
 from supergf.models.netvlad import NetVLAD
 from supergf.models.registry import PRESETS, get_preset
 from supergf.models.supergf_dense import SuperGFDense
+from supergf.models.supergf_pair import SuperGFPair
 from supergf.models.supergf_sparse import SlotReadout, SuperGFSparse, slot_means
 from supergf.models.vlad import VLAD
 
@@ -365,6 +366,8 @@ def test_models_command_lists_presets(capsys):
     table = capsys.readouterr().out
     for name in ("supergf-dense-xfeat", "supergf-sparse-superpoint", "netvlad-xfeat", "vlad-aliked"):
         assert name in table
+    pair_row = next(line.split() for line in table.splitlines() if line.startswith("supergf-pair-xfeat "))
+    assert pair_row[1:9] == ["SuperGFPair", "xfeat", "both", "64", "2048", "320x240", "1024", "yes"]
 
 
 @pytest.mark.shared
@@ -480,6 +483,32 @@ def test_shipped_weights_match_the_registry_and_load_strictly():
             desc = model.head(inputs)
         assert desc.shape == (2, spec.out_dim) and torch.allclose(desc.norm(dim=1), torch.ones(2), atol=1e-3)
     assert total <= 40e6  # the package budget for all shipped heads
+
+
+def test_the_pair_preset_averages_the_shipped_sparse_and_dense_heads_cosines():
+    pair, sparse, dense = (load_global_model(f"supergf-{kind}-xfeat") for kind in ("pair", "sparse", "dense"))
+    assert (pair.dim, get_preset(pair.preset.name).out_dim, pair.keypoints) == (2048, 2048, sparse.keypoints)
+    assert pair.uses_dense and pair.reads_keypoints and get_preset("supergf-pair-xfeat").trained
+    assert pair.identity.endswith(f"weights={sparse.weights}+{dense.weights} keypoints=1024")
+    features = [random_features(n, dim=64, size=(320, 240), seed=n) for n in (1500, 300, 40)]
+    for i, f in enumerate(features):
+        f.dense = torch.randn(64, 30, 40, generator=torch.Generator().manual_seed(i))
+    joined, alone_sparse, alone_dense = pair.describe(features), sparse.describe(features), dense.describe(features)
+    assert_unit_rows(torch.from_numpy(joined))
+    np.testing.assert_allclose(joined @ joined.T, (alone_sparse @ alone_sparse.T + alone_dense @ alone_dense.T) / 2,
+                               atol=1e-5)
+
+
+def test_the_pair_preset_has_no_file_and_no_training_of_its_own(tmp_path):
+    path = small_dense().save_pretrained(tmp_path / "head.safetensors")
+    with pytest.raises(ModelFileError, match="joins the heads of supergf-sparse-xfeat and supergf-dense-xfeat.*drop weights="):
+        load_global_model("supergf-pair-xfeat", weights=path)
+    from supergf.training.config import ConfigError, TrainConfig
+
+    with pytest.raises(ConfigError, match="supergf-pair-xfeat joins the trained heads .* train those presets"):
+        TrainConfig(preset="supergf-pair-xfeat")
+    with pytest.raises(ValueError, match="joins a sparse and a dense head"):
+        SuperGFPair(sparse=small_dense(), dense=small_dense())
 
 
 def small_slots_from(gem: SuperGFSparse, slot_dim: int = 8) -> SuperGFSparse:

@@ -39,7 +39,8 @@ PHOTO_CATEGORIES = ("facade", "shopfront", "door", "window", "sign")
 CHECK_PACKAGES = ("ufoai-textures", "torcs-data")  # the source packages of photos-night's photographs
 TINY_SIZE = (64, 48)
 PHOTO_SIZE = (320, 240)
-DEFAULT_PRESETS = ("supergf-sparse-xfeat", "supergf-dense-xfeat", "netvlad-xfeat", "gem-xfeat", "vlad-xfeat")
+DEFAULT_PRESETS = ("supergf-sparse-xfeat", "supergf-dense-xfeat", "supergf-pair-xfeat", "netvlad-xfeat", "gem-xfeat",
+                   "vlad-xfeat")
 KS = (1, 5, 10)
 # (image (H, W, 3) uint8, generator) -> image: how a check changes one side of a set
 Transform = Callable[[np.ndarray, np.random.Generator], np.ndarray]

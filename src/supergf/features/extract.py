@@ -135,7 +135,7 @@ def extract_features(
                 if global_model is not None:
                     descriptors = global_model.describe(features)
                     for item, feats, desc in zip(batch, features, descriptors):
-                        if not dense and feats.num_keypoints == 0:
+                        if global_model.reads_keypoints and feats.num_keypoints == 0:
                             failed[item.name] = NO_KEYPOINTS
                             continue
                         global_writer.add(item.name, {"global_descriptor": desc.astype(np.float16 if fp16 else np.float32)})

@@ -1,4 +1,4 @@
-"""Global-descriptor heads over local features: SuperGF (dense, sparse) and baselines.
+"""Global-descriptor heads over local features: SuperGF (dense, sparse, the pair) and baselines.
 
 `from supergf.models import SuperGFDense` works; each name is imported on first use. Presets live
 in supergf.models.registry, one-pass extraction in supergf.models.global_model.
@@ -11,6 +11,7 @@ from importlib import import_module
 _EXPORTS = {
     "SuperGFDense": "supergf.models.supergf_dense",
     "SuperGFSparse": "supergf.models.supergf_sparse",
+    "SuperGFPair": "supergf.models.supergf_pair",
     "GeMHead": "supergf.models.gem_head",
     "NetVLAD": "supergf.models.netvlad",
     "VLAD": "supergf.models.vlad",

@@ -19,7 +19,7 @@ from torch import nn
 from supergf.errors import SupergfError
 from supergf.plugins import load_entry
 
-InputKind = Literal["dense", "sparse"]
+InputKind = Literal["dense", "sparse", "both"]
 
 CLASS_KEY = "supergf_class"
 CONFIG_KEY = "supergf_config"
@@ -48,8 +48,9 @@ class GlobalHead(nn.Module):
     """A module that turns one image's local features into one L2-normalised global descriptor.
 
     Subclasses set `input_kind` ("dense": forward takes a (B, D, h, w) map; "sparse": forward
-    takes a `SparseBatch`), store their constructor arguments in `self.config` and define
-    `out_dim` (the descriptor length) and `in_dim` (the local descriptor length they expect).
+    takes a `SparseBatch`; "both": a `PairBatch`), store their constructor arguments in
+    `self.config` and define `out_dim` (the descriptor length) and `in_dim` (the local descriptor
+    length they expect).
     """
 
     input_kind: InputKind

@@ -13,7 +13,7 @@ import torch
 from supergf.errors import SupergfError
 from supergf.local_features import LocalFeatures
 from supergf.models.base import GlobalHead, ModelFileError, config_of, head_class, read_header
-from supergf.models.inputs import SparseBatch
+from supergf.models.inputs import PairBatch, SparseBatch
 from supergf.models.registry import Preset, get_preset
 from supergf.weights import sha256_of
 
@@ -37,7 +37,7 @@ class GlobalModel:
         self.weights = weights
         self.batch_size = batch_size
         self.keypoints = None
-        if not self.uses_dense:
+        if self.reads_keypoints:
             chosen = preset.keypoints if keypoints is None else keypoints
             self.keypoints = chosen if chosen and chosen > 0 else None
 
@@ -53,7 +53,12 @@ class GlobalModel:
 
     @property
     def uses_dense(self) -> bool:
-        return self.preset.input_kind == "dense"
+        return self.preset.input_kind in ("dense", "both")
+
+    @property
+    def reads_keypoints(self) -> bool:
+        """False for a dense head: an image without keypoints still gets a descriptor."""
+        return self.preset.input_kind in ("sparse", "both")
 
     @property
     def dim(self) -> int:
@@ -74,12 +79,22 @@ class GlobalModel:
         return out.numpy()
 
     def _batches(self, features: list[LocalFeatures]):
-        """(indices, head input) per batch: dense maps grouped by shape, sparse sets padded."""
+        """(indices, head input) per batch: sparse sets padded, dense maps grouped by shape (with
+        their sparse sets for a pair)."""
         if not self.uses_dense:
             for start in range(0, len(features), self.batch_size):
-                part = [f.strongest(self.keypoints) for f in features[start : start + self.batch_size]]
-                yield list(range(start, start + len(part))), SparseBatch.from_features(part)
+                part = list(range(start, min(start + self.batch_size, len(features))))
+                yield part, self._sparse_batch(features, part)
             return
+        for part in self._dense_groups(features):
+            dense = torch.stack([features[i].dense.float() for i in part])
+            yield part, PairBatch(self._sparse_batch(features, part), dense) if self.reads_keypoints else dense
+
+    def _sparse_batch(self, features: list[LocalFeatures], indices: list[int]) -> SparseBatch:
+        return SparseBatch.from_features([features[i].strongest(self.keypoints) for i in indices])
+
+    def _dense_groups(self, features: list[LocalFeatures]):
+        """Batches of indices of `features` whose dense maps share a shape."""
         groups: dict[tuple[int, ...], list[int]] = {}
         for i, f in enumerate(features):
             if f.dense is None:
@@ -89,8 +104,7 @@ class GlobalModel:
             groups.setdefault(tuple(f.dense.shape), []).append(i)
         for indices in groups.values():
             for start in range(0, len(indices), self.batch_size):
-                part = indices[start : start + self.batch_size]
-                yield part, torch.stack([features[i].dense.float() for i in part])
+                yield indices[start : start + self.batch_size]
 
 
 def load_global_model(
@@ -111,6 +125,8 @@ def load_global_model(
 
 def _head_and_weights(spec: Preset, weights: str | os.PathLike | None, allow_untrained: bool) -> tuple[GlobalHead, str]:
     """The head of `spec` and what its parameters are (see GlobalModel)."""
+    if spec.parts:
+        return _pair_head(spec, weights, allow_untrained)
     if weights is not None:
         path = Path(weights)
         return _load_checked(spec, path), f"sha256:{sha256_of(path)}"
@@ -126,6 +142,19 @@ def _head_and_weights(spec: Preset, weights: str | os.PathLike | None, allow_unt
         )
     warnings.warn(f"preset {spec.name!r} runs with RANDOM weights: its global descriptors are meaningless", stacklevel=3)
     return head_class(spec.head)(**spec.head_kwargs), "random"
+
+
+def _pair_head(spec: Preset, weights: str | os.PathLike | None, allow_untrained: bool) -> tuple[GlobalHead, str]:
+    """A SuperGFPair of its parts' heads, each loaded as its own preset."""
+    from supergf.models.supergf_pair import SuperGFPair
+
+    names = " and ".join(part.name for part in spec.parts)
+    if weights is not None:
+        raise ModelFileError(f"preset {spec.name} joins the heads of {names}, each from its own file: "
+                             "drop weights=, or pass it with one of those presets")
+    (sparse, sparse_source), (dense, dense_source) = (
+        _head_and_weights(part, None, allow_untrained) for part in spec.parts)
+    return SuperGFPair(sparse=sparse, dense=dense), f"{sparse_source}+{dense_source}"
 
 
 def _verified_package_file(spec: Preset) -> Path:

@@ -1,4 +1,4 @@
-"""Batched inputs of the heads: padded sparse sets, and dense maps flattened to token sets."""
+"""Batched inputs of the heads: padded sparse sets, dense maps flattened to token sets, and both together."""
 
 from __future__ import annotations
 
@@ -63,6 +63,14 @@ class SparseBatch:
     @property
     def descriptor_dim(self) -> int:
         return int(self.descriptors.shape[-1])
+
+
+@dataclass
+class PairBatch:
+    """B images' keypoints (sparse) and dense maps (dense, (B, D, h, w)), for heads that read both."""
+
+    sparse: SparseBatch
+    dense: torch.Tensor
 
 
 def normalise_keypoints(keypoints: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:

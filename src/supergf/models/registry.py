@@ -25,14 +25,16 @@ TRAINED_SHA256: dict[str, str] = {
     "supergf-dense-sift": "1e6742fc3a2630385e693beefc26c08d5c12fdecff8ed3cd10c1b35e0ea78614",
 }
 
+PAIR_HEAD = "SuperGFPair"
 PAPER_RESOLUTION = (640, 480)
 CPU_RESOLUTION = (320, 240)
 
 
 @dataclass(frozen=True)
 class Preset:
-    """name; head (a class in supergf.models.base.HEAD_CLASSES) and its keyword arguments;
-    frontend (a key of supergf.features.FRONTENDS) and whether the head reads its dense map;
+    """name; head (a class in supergf.models.base.HEAD_CLASSES, or SuperGFPair) and its keyword
+    arguments (a SuperGFPair's name the sparse and the dense preset it joins); frontend (a key of
+    supergf.features.FRONTENDS) and what the head reads of it (input_kind: keypoints, dense map, both);
     resolution (W, H) the frontend's input is resized to; licence of the preset's pieces."""
 
     name: str
@@ -51,13 +53,25 @@ class Preset:
     train_keypoints: int = 2048
 
     @property
+    def parts(self) -> tuple[Preset, ...]:
+        """The presets whose trained heads a SuperGFPair joins (sparse, dense); () for any other head."""
+        if self.head != PAIR_HEAD:
+            return ()
+        return get_preset(self.head_kwargs["sparse"]), get_preset(self.head_kwargs["dense"])
+
+    @property
     def in_dim(self) -> int:
         """Length of the local descriptors the head reads (SuperGFSparse names it desc_dim)."""
+        if self.parts:
+            return self.parts[0].in_dim
         return int(self.head_kwargs.get("in_dim", self.head_kwargs.get("desc_dim")))
 
     @property
     def out_dim(self) -> int:
-        """Length of the global descriptor (SuperGF: out_dim; (Net)VLAD: clusters * in_dim; GeM: in_dim)."""
+        """Length of the global descriptor (SuperGF: out_dim; (Net)VLAD: clusters * in_dim; GeM: in_dim;
+        a pair: the sum of its parts')."""
+        if self.parts:
+            return sum(part.out_dim for part in self.parts)
         if "out_dim" in self.head_kwargs:
             return int(self.head_kwargs["out_dim"])
         return self.in_dim * int(self.head_kwargs.get("clusters", 1))
@@ -72,6 +86,8 @@ class Preset:
 
     @property
     def trained(self) -> bool:
+        if self.parts:
+            return all(part.trained for part in self.parts)
         return self.sha256 is not None
 
 
@@ -140,6 +156,15 @@ def _supergf_presets() -> list[Preset]:
     return presets
 
 
+def _pair_presets() -> list[Preset]:
+    """The sparse and dense XFeat heads together: measured ahead of either alone on every real-image
+    check (docs/models.md)."""
+    sparse, dense = (next(p for p in _supergf_presets() if p.name == name)
+                     for name in ("supergf-sparse-xfeat", "supergf-dense-xfeat"))
+    return [Preset("supergf-pair-xfeat", PAIR_HEAD, {"sparse": sparse.name, "dense": dense.name},
+                   sparse.frontend, "both", sparse.resolution, sparse.license, keypoints=sparse.keypoints)]
+
+
 def _baseline_presets() -> list[Preset]:
     presets = []
     for key, source in FRONTEND_INPUTS.items():
@@ -156,7 +181,7 @@ def _baseline_presets() -> list[Preset]:
     return presets
 
 
-PRESETS: dict[str, Preset] = {p.name: p for p in _supergf_presets() + _baseline_presets()}
+PRESETS: dict[str, Preset] = {p.name: p for p in _supergf_presets() + _pair_presets() + _baseline_presets()}
 
 
 class UnknownPresetError(SupergfError, KeyError):

@@ -118,6 +118,10 @@ class TrainConfig:
             preset = get_preset(self.preset)
         except KeyError as err:
             raise ConfigError(str(err)) from None
+        if preset.parts:
+            names = " and ".join(part.name for part in preset.parts)
+            raise ConfigError(f"{self.preset} joins the trained heads of {names} and has no training of its own; "
+                              "train those presets")
         self.resolution = tuple(int(v) for v in (self.resolution or preset.resolution))
         keypoints = preset.train_keypoints if self.max_keypoints is None else self.max_keypoints
         self.max_keypoints = _coerce("max_keypoints", keypoints, int)
