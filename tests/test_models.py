@@ -78,6 +78,42 @@ def test_dense_batch_equals_one_by_one_and_is_deterministic():
         torch.testing.assert_close(model(maps), batched, atol=0, rtol=0)
 
 
+def centred_dense(token_centring: float) -> SuperGFDense:
+    return SuperGFDense(in_dim=16, **SMALL, token_centring=token_centring).load_body_from(small_dense()).eval()
+
+
+def test_token_centring_leaves_an_image_of_the_training_mean_response_alone_and_removes_offsets():
+    image = torch.randn(1, 16, 12, 16)
+    centred = centred_dense(1.0)
+    centred.fit_token_means([image])  # the training mean response is this image's own
+    with torch.no_grad():
+        torch.testing.assert_close(centred.tokens(image), small_dense().tokens(image))
+        before = centred.tokens(image)
+        offset = torch.randn(SMALL["dim"])  # a shift of every response of a channel, as a change of light gives
+        centred.tokenizer.bias += offset
+        torch.testing.assert_close(centred.tokens(image), before, atol=1e-5, rtol=1e-5)
+        half = centred_dense(0.5)
+        half.fit_token_means([image])
+        half.tokenizer.bias += offset
+        shifted = small_dense()
+        shifted.tokenizer.bias += offset / 2
+        torch.testing.assert_close(half.tokens(image), shifted.tokens(image), atol=1e-5, rtol=1e-5)
+
+
+def test_token_means_are_the_mean_over_images_of_each_image_s_mean_response_and_save_with_the_head(tmp_path):
+    head = centred_dense(0.5)
+    batches = [torch.randn(3, 16, 12, 16), torch.randn(1, 16, 6, 8)]
+    head.fit_token_means(iter(batches))
+    with torch.no_grad():
+        per_image = torch.cat([small_dense().tokenizer(b).mean(dim=(2, 3)) for b in batches])
+    torch.testing.assert_close(head.token_means, per_image.mean(dim=0))
+    loaded = SuperGFDense.from_pretrained(head.save_pretrained(tmp_path / "centred.safetensors"))
+    torch.testing.assert_close(loaded.token_means.float(), head.token_means, atol=1e-2, rtol=1e-3)
+    assert "token_means" not in small_dense().state_dict()  # files of heads without centring are unchanged
+    with pytest.raises(ValueError, match="more than token_centring"):
+        head.load_body_from(SuperGFDense(in_dim=16, **{**SMALL, "dim": 64}))
+
+
 def test_dense_rejects_wrong_channels():
     with pytest.raises(ValueError, match="16-d local descriptors, got 8-d"):
         small_dense()(torch.randn(1, 8, 10, 10))
@@ -602,3 +638,11 @@ def test_the_sparse_xfeat_preset_reads_slots_and_the_others_the_papers_gem():
     assert get_preset("supergf-sparse-xfeat").head_kwargs["readout"] == "slots"
     for name in ("supergf-sparse-sift", "supergf-sparse-xfeat-paper"):
         assert get_preset(name).head_kwargs.get("readout", "gem") == "gem"
+
+
+def test_only_the_dense_xfeat_preset_centres_its_tokens_and_its_file_holds_fitted_means():
+    assert get_preset("supergf-dense-xfeat").head_kwargs["token_centring"] == 0.5
+    for name in ("supergf-dense-sift", "supergf-dense-xfeat-paper"):
+        assert "token_centring" not in get_preset(name).head_kwargs
+    means = load_global_model("supergf-dense-xfeat").head.token_means
+    assert torch.isfinite(means).all() and means.abs().max() > 0

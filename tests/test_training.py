@@ -232,6 +232,23 @@ def test_torchrun_two_processes_match_one(uninterrupted, town, cache_dir, tmp_pa
         torch.testing.assert_close(distributed[key], expected[key], atol=2e-3, rtol=0)
 
 
+def test_a_token_centring_head_takes_a_plain_file_and_fits_its_means_without_a_step(town, cache_dir, tmp_path):
+    body = "{dim: 64, heads: 2, mlp_dim: 128, out_dim: 64, token_centring: 0}"
+    plain = trainer.train(load_config("tiny.yaml", tiny_overrides(town, tmp_path / "plain", cache_dir, epochs=0)
+                                      + [f"head_overrides={body}"]), progress=False)
+    centred_head = body.replace("token_centring: 0", "token_centring: 0.5")
+    config = load_config("tiny.yaml", tiny_overrides(town, tmp_path / "centred", cache_dir, epochs=0,
+                                                     whitening="closed-form", init_weights=plain.best_path)
+                         + [f"head_overrides={centred_head}"])
+    result = trainer.train(config, progress=False)
+    head, start = GlobalHead.from_pretrained(result.best_path), GlobalHead.from_pretrained(plain.best_path)
+    assert torch.equal(head.tokenizer.weight, start.tokenizer.weight)
+    features = trainer._cached_features(config, open_training_data(config), 0, 1, False)
+    sample = trainer._whitening_batches(start, features, config.seed, 64, config.whitening_images)
+    responses = torch.cat([start.tokenizer(batch).mean(dim=(2, 3)) for batch in sample])
+    torch.testing.assert_close(head.token_means.float(), responses.mean(dim=0), atol=2e-3, rtol=2e-3)  # fp16 file
+
+
 def test_a_slots_readout_is_fitted_on_a_trained_clustering_without_a_step(town, cache_dir, tmp_path):
     body = "{dim: 64, heads: 2, mlp_dim: 128, out_dim: 64, slots: 16}"
     gem = load_config("tiny.yaml", tiny_overrides(town, tmp_path / "gem", cache_dir, preset="supergf-sparse-sift",

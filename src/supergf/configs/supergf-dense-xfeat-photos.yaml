@@ -4,6 +4,7 @@
 # place with 6 query views under random perspective, light and sensor; docs/training.md).
 # Otherwise the supergf-dense-xfeat recipe, at a lower learning rate.
 preset: supergf-dense-xfeat
+head_overrides: {token_centring: 0}
 dataset: [runs/town-train, runs/photo-views]
 init_weights: runs/train-supergf-dense-xfeat/best.safetensors
 out_dir: runs/train-supergf-dense-xfeat-photos

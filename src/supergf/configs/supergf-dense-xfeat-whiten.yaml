@@ -1,5 +1,6 @@
 # Last stage of supergf-dense-xfeat: the second stage's file (supergf-dense-xfeat-photos.yaml) with
-# its closed-form whitening refitted on every image of both datasets (up to 8192; 5585 here)
+# the preset's token centring (its tokenizer's mean responses fitted on the training images) and
+# then its closed-form whitening refitted on every image of both datasets (up to 8192; 5585 here)
 # instead of the 1024 a validation samples, no gradient step (docs/models.md).
 # best.safetensors (step 0) is the shipped file (docs/training.md).
 preset: supergf-dense-xfeat

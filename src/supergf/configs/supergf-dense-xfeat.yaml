@@ -1,6 +1,6 @@
-# The shipped supergf-dense-xfeat model (src/supergf/weights/): trained on the synthetic town-train
-# (supergf synth --preset town-train --seed 1 --size 320x240); best.safetensors (step 150 of 200,
-# picked on the held-out 20 % of the training town's queries) is what ships (docs/models.md).
+# First stage of supergf-dense-xfeat: trained on the synthetic town-train (supergf synth --preset
+# town-train --seed 1 --size 320x240); best.safetensors (step 150 of 200, picked on the held-out
+# 20 % of the training town's queries) starts the second stage (docs/models.md).
 # Deviations from the paper's recipe (Sec. 3.4), all measured in docs/training.md:
 # - the tokenizer starts from a k-means of the training cells (docs/model.md);
 # - the whitening is only a centring while training and is refitted in closed form for every
@@ -9,7 +9,10 @@
 #   step, 3 random S = 0 negatives and 2 soft ones per query instead of 100 mined negatives;
 # - 200 steps, validated every 50 (the paper: 350 epochs of 10k queries);
 # - training queries drawn by condition: 3x night, 2x dusk, the rest 1x (query_weights).
+# It trains without the token centring, which supergf-dense-xfeat-whiten.yaml fits after the
+# second stage (docs/training.md).
 preset: supergf-dense-xfeat
+head_overrides: {token_centring: 0}
 dataset: runs/town-train
 out_dir: runs/train-supergf-dense-xfeat
 resolution: [320, 240]

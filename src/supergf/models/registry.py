@@ -17,7 +17,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
-    "supergf-dense-xfeat": "e370c0eb381879999534df241dd07123087e180b00e6915648b2838982d25676",
+    "supergf-dense-xfeat": "0d3c3c4171d4a9d0ad73c92bcbfd4a9cc65851f2ead873913bebf8549111170b",
     "netvlad-xfeat": "03a33330aa058c4870d373289200d3b77d3c59e5e8d00807d77a6cc54cac2049",
     "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
@@ -134,15 +134,20 @@ MEASURED_KEYPOINTS = {"supergf-sparse-xfeat": 1024}
 # The sparse XFeat head reads its trained clusters out slot by slot (SuperGFSparse readout "slots")
 # instead of the paper's encoder and GeM: measured better on every real-image check (docs/models.md).
 READOUT = {"supergf-sparse-xfeat": {"readout": "slots", "slot_dim": 32}}
+# The dense XFeat head moves each image's mean tokenizer response half-way to the training images'
+# (SuperGFDense token_centring): measured better at night on the real checks and the validation town
+# (docs/models.md).
+TOKEN_CENTRING = {"supergf-dense-xfeat": {"token_centring": 0.5}}
 
 
 def _supergf_presets() -> list[Preset]:
     presets = []
     for key, source in FRONTEND_INPUTS.items():
         for suffix, config in SUPERGF_CONFIGS.items():
+            name = f"supergf-dense-{key}{suffix}"
             presets.append(Preset(
-                f"supergf-dense-{key}{suffix}", "SuperGFDense",
-                {"in_dim": source.dense_dim, **config},
+                name, "SuperGFDense",
+                {"in_dim": source.dense_dim, **config, **TOKEN_CENTRING.get(name, {})},
                 source.dense_frontend, "dense", CONFIG_RESOLUTION[suffix], source.license,
             ))
             name = f"supergf-sparse-{key}{suffix}"

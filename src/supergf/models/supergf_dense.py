@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -25,6 +27,9 @@ class SuperGFDense(GlobalHead):
     train_size:       (W, H) of the images the position embedding is learned at; other sizes get
                       it bilinearly resized to their token grid.
     dense_stride:     image pixels per dense cell of the frontend (8).
+    token_centring:   share of the way each image's mean tokenizer response, per channel, is moved
+                      to the training images' (`fit_token_means`) before the ReLU; 0: none
+                      (the paper). Not in the paper: docs/model.md.
     """
 
     input_kind: InputKind = "dense"
@@ -43,6 +48,7 @@ class SuperGFDense(GlobalHead):
         dense_stride: int = 8,
         gem_p: float = 3.0,
         whiten: bool = False,
+        token_centring: float = 0.0,
     ) -> None:
         super().__init__()
         self.config = config_of(locals())
@@ -52,6 +58,8 @@ class SuperGFDense(GlobalHead):
         self.encoder = SkipEncoder(dim=dim, depth=depth, heads=heads, mlp_dim=mlp_dim, out_dim=out_dim)
         self.gem = GeM(p=gem_p)
         self.whitening = Whitening(out_dim) if whiten else None
+        if token_centring:
+            self.register_buffer("token_means", torch.zeros(dim))
 
     @property
     def out_dim(self) -> int:
@@ -80,6 +88,23 @@ class SuperGFDense(GlobalHead):
         self.tokenizer.bias.copy_(-beta * tau)
         return self
 
+    @torch.no_grad()
+    def fit_token_means(self, maps: Iterable[torch.Tensor]) -> None:
+        """token_means: the tokenizer's response per channel, averaged over the cells of each image
+        and then over the images of `maps` ((B, in_dim, h, w) batches)."""
+        per_image = torch.cat([self.tokenizer(batch.float()).mean(dim=(2, 3)) for batch in maps])
+        self.token_means.copy_(per_image.mean(dim=0))
+
+    def load_body_from(self, other: SuperGFDense) -> SuperGFDense:
+        """Every tensor of `other`, a head that differs from this one at most in token_centring;
+        this head's token means are left to be fitted (fit_token_means)."""
+        if {**other.config, "token_centring": 0.0} != {**self.config, "token_centring": 0.0}:
+            raise ValueError(f"SuperGFDense({other.config}) differs from SuperGFDense({self.config}) "
+                             "in more than token_centring")
+        body = {k: v for k, v in other.state_dict().items() if k != "token_means"}
+        self.load_state_dict({**self.state_dict(), **body})
+        return self
+
     def tokens(self, dense: torch.Tensor) -> torch.Tensor:
         """T_raw of eq. 1: dense (B, in_dim, h, w) -> tokens (B, ceil(h/s) * ceil(w/s), dim).
 
@@ -88,7 +113,11 @@ class SuperGFDense(GlobalHead):
         ReLU (descriptor cosine to fp32 fell to 0.91 on the tiny town; 0.998 with this guard).
         """
         with torch.autocast(dense.device.type, enabled=False):
-            raw = F.relu(self.tokenizer(dense.float()))
+            response = self.tokenizer(dense.float())
+            if self.config["token_centring"]:
+                shift = self.token_means - response.mean(dim=(2, 3))
+                response = response + self.config["token_centring"] * shift[..., None, None]
+            raw = F.relu(response)
         position = self.position
         if position.shape[-2:] != raw.shape[-2:]:
             position = F.interpolate(position, size=raw.shape[-2:], mode="bilinear", align_corners=False)

@@ -76,6 +76,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     if fresh and not config.init_weights and hasattr(head, "initialise"):  # the heads with a k-means start (docs/model.md), on the CPU
         initialise_vocabulary(head, features, config.seed)
     head.to(device)
+    if fresh and _token_centring(head):
+        head.fit_token_means(_whitening_batches(head, features, config.seed, 64, config.whitening_images))
     if fresh and _slot_readout(head):
         fit_slot_readout(head, features, config.seed, shrink=config.whitening_shrink, images=config.whitening_images)
     elif fresh and (closed_form or not config.init_weights):  # a learned whitening of init_weights is kept
@@ -243,6 +245,12 @@ def _slot_readout(head: GlobalHead) -> bool:
 
 
 @torch.no_grad()
+def _token_centring(head: GlobalHead) -> bool:
+    """A SuperGF-dense head that centres its tokenizer's responses: their means are fitted once, on the
+    start weights, before the whitening, and kept through any steps."""
+    return bool(head.config.get("token_centring"))
+
+
 def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1,
                      images: int = 0) -> None:
     """Fit a SuperGF-sparse "slots" readout and its whitening to the whitening's image sample."""
