@@ -33,7 +33,7 @@ CPU_RESOLUTION = (320, 240)
 @dataclass(frozen=True)
 class Preset:
     """name; head (a class in supergf.models.base.HEAD_CLASSES, or SuperGFPair) and its keyword
-    arguments (a SuperGFPair's name the sparse and the dense preset it joins); frontend (a key of
+    arguments (a SuperGFPair's arguments name the sparse and the dense preset it joins); frontend (a key of
     supergf.features.FRONTENDS) and what the head reads of it (input_kind: keypoints, dense map, both);
     resolution (W, H) the frontend's input is resized to; licence of the preset's pieces."""
 
@@ -162,8 +162,8 @@ def _supergf_presets() -> list[Preset]:
 
 
 def _pair_presets() -> list[Preset]:
-    """The sparse and dense XFeat heads together: measured ahead of either alone on every real-image
-    check (docs/models.md)."""
+    """The sparse and dense XFeat heads together: measured ahead of NetVLAD on every real-image check
+    and of either head alone at night (docs/models.md)."""
     sparse, dense = (next(p for p in _supergf_presets() if p.name == name)
                      for name in ("supergf-sparse-xfeat", "supergf-dense-xfeat"))
     return [Preset("supergf-pair-xfeat", PAIR_HEAD, {"sparse": sparse.name, "dense": dense.name},

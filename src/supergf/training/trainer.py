@@ -244,13 +244,13 @@ def _slot_readout(head: GlobalHead) -> bool:
     return getattr(head, "config", {}).get("readout") == "slots"
 
 
-@torch.no_grad()
 def _token_centring(head: GlobalHead) -> bool:
     """A SuperGF-dense head that centres its tokenizer's responses: their means are fitted once, on the
     start weights, before the whitening, and kept through any steps."""
     return bool(head.config.get("token_centring"))
 
 
+@torch.no_grad()
 def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1,
                      images: int = 0) -> None:
     """Fit a SuperGF-sparse "slots" readout and its whitening to the whitening's image sample."""
