@@ -244,7 +244,7 @@ def test_a_token_centring_head_takes_a_plain_file_and_fits_its_means_without_a_s
     head, start = GlobalHead.from_pretrained(result.best_path), GlobalHead.from_pretrained(plain.best_path)
     assert torch.equal(head.tokenizer.weight, start.tokenizer.weight)
     features = trainer._cached_features(config, open_training_data(config), 0, 1, False)
-    sample = trainer._whitening_batches(start, features, config.seed, 64, config.whitening_images)
+    sample = trainer._whitening_batches(start, features, config.seed, images=config.whitening_images)
     responses = torch.cat([start.tokenizer(batch).mean(dim=(2, 3)) for batch in sample])
     torch.testing.assert_close(head.token_means.float(), responses.mean(dim=0), atol=2e-3, rtol=2e-3)  # fp16 file
 

@@ -161,11 +161,11 @@ def _supergf_presets() -> list[Preset]:
     return presets
 
 
-def _pair_presets() -> list[Preset]:
-    """The sparse and dense XFeat heads together: measured ahead of NetVLAD on every real-image check
-    and of either head alone at night (docs/models.md)."""
-    sparse, dense = (next(p for p in _supergf_presets() if p.name == name)
-                     for name in ("supergf-sparse-xfeat", "supergf-dense-xfeat"))
+def _pair_presets(supergf: list[Preset]) -> list[Preset]:
+    """The sparse and dense XFeat heads of `supergf` together: measured ahead of NetVLAD on every
+    real-image check and of either head alone at night (docs/models.md)."""
+    by_name = {p.name: p for p in supergf}
+    sparse, dense = by_name["supergf-sparse-xfeat"], by_name["supergf-dense-xfeat"]
     return [Preset("supergf-pair-xfeat", PAIR_HEAD, {"sparse": sparse.name, "dense": dense.name},
                    sparse.frontend, "both", sparse.resolution, sparse.license, keypoints=sparse.keypoints)]
 
@@ -186,7 +186,12 @@ def _baseline_presets() -> list[Preset]:
     return presets
 
 
-PRESETS: dict[str, Preset] = {p.name: p for p in _supergf_presets() + _pair_presets() + _baseline_presets()}
+def _all_presets() -> list[Preset]:
+    supergf = _supergf_presets()
+    return supergf + _pair_presets(supergf) + _baseline_presets()
+
+
+PRESETS: dict[str, Preset] = {p.name: p for p in _all_presets()}
 
 
 class UnknownPresetError(SupergfError, KeyError):

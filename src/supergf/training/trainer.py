@@ -77,7 +77,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
         initialise_vocabulary(head, features, config.seed)
     head.to(device)
     if fresh and _token_centring(head):
-        head.fit_token_means(_whitening_batches(head, features, config.seed, 64, config.whitening_images))
+        head.fit_token_means(_whitening_batches(head, features, config.seed, images=config.whitening_images))
     if fresh and _slot_readout(head):
         fit_slot_readout(head, features, config.seed, shrink=config.whitening_shrink, images=config.whitening_images)
     elif fresh and (closed_form or not config.init_weights):  # a learned whitening of init_weights is kept
@@ -257,7 +257,7 @@ def fit_slot_readout(head: GlobalHead, features: CachedFeatures, seed: int, chun
     head.fit_slot_readout(_whitening_batches(head, features, seed, chunk, images), shrink=shrink)
 
 
-def _whitening_batches(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int, images: int = 0):
+def _whitening_batches(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, images: int = 0):
     """The head (put in eval mode) inputs of the whitening's image sample, `chunk` images at a time."""
     head.eval()
     picked = whitening_sample(len(features), seed, head, images)
