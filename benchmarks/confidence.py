@@ -6,10 +6,14 @@ Reads localize logs (`poses.log.jsonl`, next to their poses files; a rejected po
 record, so a log written at any --min-confidence serves) and the ground-truth poses. Queries are
 grouped by the folder part of their name (query_dusk/..., query_night/...).
 
-Run (the demo town's numbers in docs/localization.md):
-  supergf demo --out demo-output
-  python benchmarks/confidence.py --log demo-output/work/SuperGF-sparse_xfeat_-*/poses.log.jsonl \
-      --gt demo-output/town/query_poses.txt
+Run (the fit in docs/localization.md, on the town rendered for it):
+  supergf synth --preset town-val --seed 8 --textures ../shared/textures --out runs/town-fit
+  supergf eval-town --town runs/town-fit --work runs/evaltown-fit --rerank-top 10 \
+      --method SuperGF-pair-XFeat:xfeat:supergf-pair-xfeat:lighterglue \
+      --method SuperGF-sparse-XFeat:xfeat:supergf-sparse-xfeat:lighterglue
+  python benchmarks/confidence.py --log runs/evaltown-fit/SuperGF-*/poses.log.jsonl --gt runs/town-fit/query_poses.txt
+The same on the demo town: `supergf demo --out demo-output`, then --log
+demo-output/work/SuperGF-sparse_xfeat_-*/poses.log.jsonl --gt demo-output/town/query_poses.txt.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from supergf.io.text import read_poses
 from supergf.localization.verify import WEIGHTS, confidence
 
 SIGNALS = ("num_inliers", "inlier_ratio", "spread")
-MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9)
+MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.9)
 
 
 def auc(score: np.ndarray, right: np.ndarray) -> float:
@@ -58,30 +62,36 @@ def main() -> None:
     parser.add_argument("--gt", required=True, help="ground-truth poses of their queries")
     args = parser.parse_args()
     gt = read_poses(args.gt)
-    records, errors = [], []
+    all_records, all_right = [], []
     for log in args.log:
-        posed, err = posed_records(read_log(log), read_poses(log.removesuffix(".log.jsonl") + ".txt"), gt)
-        records += posed
-        errors.append(err)
-    right = np.concatenate([(e[:, 0] <= 5.0) & (e[:, 1] <= 10.0) for e in errors])
-    groups = sorted({r["name"].rpartition("/")[0] for r in records})
-    for group in groups:
+        records, errors = posed_records(read_log(log), read_poses(log.removesuffix(".log.jsonl") + ".txt"), gt)
+        right = (errors[:, 0] <= 5.0) & (errors[:, 1] <= 10.0)
+        print(log)
+        report(records, right, gt)
+        all_records += records
+        all_right.append(right)
+    w = fit_logistic(features(all_records), np.concatenate(all_right).astype(np.float64))
+    print(f"logistic fit on all posed queries of every log: intercept {w[0]:.2f}, "
+          + ", ".join(f"{name} {v:.2f}" for name, v in zip(WEIGHTS, w[1:])))
+
+
+def report(records: list[dict], right: np.ndarray, gt: dict) -> None:
+    """AUCs of the signals and of the confidence, and precision / recall at each of MIN_CONFIDENCES,
+    for each folder of query names of one log."""
+    for group in sorted({r["name"].rpartition("/")[0] for r in records}):
         sel = np.array([r["name"].rpartition("/")[0] == group for r in records])
         total = sum(name.rpartition("/")[0] == group for name in gt)
-        print(f"{group or '(no folder)'}: {total} queries, {sel.sum()} posed, {right[sel].sum()} right")
+        print(f"  {group or '(no folder)'}: {total} queries, {sel.sum()} posed, {right[sel].sum()} right")
         for signal in SIGNALS:
             score = np.array([r["signals"][signal] for r, s in zip(records, sel) if s])
-            print(f"  AUC {signal:13s} {auc(score, right[sel]):.3f}")
+            print(f"    AUC {signal:13s} {auc(score, right[sel]):.3f}")
         conf = np.array([confidence(r["signals"]) for r, s in zip(records, sel) if s])
-        print(f"  AUC confidence    {auc(conf, right[sel]):.3f}")
+        print(f"    AUC confidence    {auc(conf, right[sel]):.3f}")
         for minimum in MIN_CONFIDENCES:
             kept = conf >= minimum
             hits = int((kept & right[sel]).sum())
-            print(f"  min {minimum:.1f}: written {kept.sum():3d}, precision {hits / max(kept.sum(), 1):6.1%}, "
+            print(f"    min {minimum:.2f}: written {kept.sum():3d}, precision {hits / max(kept.sum(), 1):6.1%}, "
                   f"recall {hits / total:6.1%}")
-    w = fit_logistic(features(records), right.astype(np.float64))
-    print(f"logistic fit on all posed queries: intercept {w[0]:.2f}, "
-          + ", ".join(f"{name} {v:.2f}" for name, v in zip(WEIGHTS, w[1:])))
 
 
 if __name__ == "__main__":

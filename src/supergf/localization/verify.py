@@ -9,8 +9,8 @@ correspondences (no extra matching or RANSAC):
 - spread:       how much of the image the inliers cover, sqrt(std_x / W * std_y / H) * sqrt(12):
                 1 for inliers spread uniformly over the image, 0 for a single point.
 
-`confidence` is a logistic function of them, fitted on the demo town (docs/localization.md gives the
-fit, its check and the command that reproduces it).
+`confidence` is a logistic function of them, fitted on a rendered town that no result is reported on
+(docs/localization.md gives the fit, its checks and the commands that reproduce it).
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from supergf.localization import colmap
 # A pose below this confidence is rejected (docs/localization.md: the precision it gives).
 DEFAULT_MIN_CONFIDENCE = 0.7
 # confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `_features`
-INTERCEPT = -14.61
-WEIGHTS = {"log_num_inliers": 2.88, "inlier_ratio": 10.24, "spread": 3.14}
+INTERCEPT = -13.98
+WEIGHTS = {"log_num_inliers": 2.28, "inlier_ratio": 6.08, "spread": 7.21}
 
 
 def pose_signals(pose: colmap.AbsolutePose, keypoints: np.ndarray) -> dict[str, float]:
