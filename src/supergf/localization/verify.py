@@ -9,7 +9,7 @@ correspondences (no extra matching or RANSAC):
 - spread:       how much of the image the inliers cover, sqrt(std_x / W * std_y / H) * sqrt(12):
                 1 for inliers spread uniformly over the image, 0 for a single point.
 
-`confidence` is a logistic function of them, fitted on a rendered town that no result is reported on
+`confidence` is a logistic function of them, fitted on a rendered town kept for the fit alone
 (docs/localization.md gives the fit, its checks and the commands that reproduce it).
 """
 
@@ -21,7 +21,7 @@ from supergf.localization import colmap
 
 # A pose below this confidence is rejected (docs/localization.md: the precision it gives).
 DEFAULT_MIN_CONFIDENCE = 0.7
-# confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `_features`
+# confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `confidence`
 INTERCEPT = -13.98
 WEIGHTS = {"log_num_inliers": 2.28, "inlier_ratio": 6.08, "spread": 7.21}
 
