@@ -208,7 +208,7 @@ def test_bf16_autocast_keeps_the_descriptors_of_kmeans_started_heads():
     """The k-means starts threshold and centre near-equal numbers; the tokenizer, GeM and whitening
     run in fp32 under autocast so that bf16 training sees the descriptors fp32 inference gives."""
     from supergf.training.cache import CachedFeatures
-    from supergf.training.trainer import fit_whitening, initialise_vocabulary
+    from supergf.training.trainer import initialise_vocabulary
 
     torch.manual_seed(0)
     centres = F.normalize(torch.randn(16, 64), dim=1)
@@ -217,7 +217,8 @@ def test_bf16_autocast_keeps_the_descriptors_of_kmeans_started_heads():
     features = CachedFeatures("dense", dense=maps.half())
     head = SuperGFDense(in_dim=64, dim=64, depth=1, heads=2, mlp_dim=128, out_dim=64, whiten=True)
     initialise_vocabulary(head, features, seed=0)
-    fit_whitening(head, features, seed=0, centre_only=True)
+    with torch.no_grad():
+        head.whitening.centre(head.eval().pooled(maps))
     with torch.no_grad():
         fp32 = head(maps)
         with torch.autocast("cpu", dtype=torch.bfloat16):

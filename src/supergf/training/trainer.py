@@ -80,9 +80,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
         head.fit_token_means(_whitening_batches(head, features, config.seed, images=config.whitening_images))
     if fresh and _slot_readout(head):
         fit_slot_readout(head, features, config.seed, shrink=config.whitening_shrink, images=config.whitening_images)
-    elif fresh and (closed_form or not config.init_weights):  # a learned whitening of init_weights is kept
-        fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, centre_only=closed_form,
-                      images=config.whitening_images)
+    elif fresh and not closed_form and not config.init_weights:  # a learned whitening of init_weights is kept
+        fit_whitening(head, features, config.seed, shrink=config.whitening_shrink, images=config.whitening_images)
     if closed_form:
         head.whitening.requires_grad_(False)
     model = TrainingView(head)
@@ -229,15 +228,12 @@ def whitening_sample(images: int, seed: int, head: GlobalHead, count: int = 0) -
 
 @torch.no_grad()
 def fit_whitening(head: GlobalHead, features: CachedFeatures, seed: int, chunk: int = 64, shrink: float = 0.1,
-                  centre_only: bool = False, images: int = 0) -> None:
-    """Fit a head's whitening (or only its centring) to the pooled descriptors of a random image sample."""
+                  images: int = 0) -> None:
+    """Fit a head's whitening to the pooled descriptors of a random image sample."""
     if getattr(head, "whitening", None) is None:
         return
     pooled = torch.cat([head.pooled(batch) for batch in _whitening_batches(head, features, seed, chunk, images)])
-    if centre_only:
-        head.whitening.centre(pooled)
-    else:
-        head.whitening.fit(pooled, shrink=shrink)
+    head.whitening.fit(pooled, shrink=shrink)
 
 
 def _slot_readout(head: GlobalHead) -> bool:
@@ -366,13 +362,17 @@ def _refresh_and_validate(config, data, head, features, state, best, metrics_pat
     best so far). Step 0 is validated too, so best.safetensors is never worse than the starting
     point (the fitted whitening alone), and the log shows whether training helped.
     A closed-form whitening is refitted for validation (what is validated is what is exported),
-    from the same pooled vectors as the mining descriptors: each image goes through the head once."""
+    from the same pooled vectors as the mining descriptors: each image goes through the head once.
+    At step 0 the same vectors give the centring it trains with (a slots readout's whitening was
+    fitted whole with the readout, so it keeps that fit)."""
     if not _closed_form(config, head):
         descriptors = describe_all(head, features, rank, world)
         return descriptors, _record(config, data, head, state, descriptors, best, metrics_path, rank)
     pooled = pool_all(head, features, rank, world)
-    descriptors = F.normalize(head.whitened(pooled), dim=-1).cpu()
     sample = pooled[whitening_sample(len(features), config.seed, head, config.whitening_images)]
+    if state.step == 0 and not _slot_readout(head):
+        head.whitening.centre(sample)
+    descriptors = F.normalize(head.whitened(pooled), dim=-1).cpu()
     with _closed_form_whitening(head, sample, config.whitening_shrink):
         validated = F.normalize(head.whitened(pooled), dim=-1).cpu()
         best = _record(config, data, head, state, validated, best, metrics_path, rank)
