@@ -272,6 +272,15 @@ def test_save_load_round_trip(tmp_path, make):
     assert isinstance(GlobalHead.from_pretrained(path), type(model))
 
 
+def test_saving_the_same_head_again_gives_the_same_bytes(tmp_path):
+    """safetensors orders the metadata by hash, differently from call to call (6 orders in 20
+    saves when measured); a retrained file must reproduce the registered sha256."""
+    model = small_dense()
+    files = {model.save_pretrained(tmp_path / f"{i}.safetensors").read_bytes() for i in range(12)}
+    assert len(files) == 1
+    assert type(model).from_pretrained(tmp_path / "0.safetensors").config == model.config
+
+
 def test_loading_rejects_wrong_files_with_the_file_and_fix(tmp_path):
     not_safetensors = tmp_path / "xfeat.pt"
     not_safetensors.write_bytes(b"\x80\x04 a torch pickle")

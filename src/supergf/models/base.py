@@ -80,8 +80,9 @@ class GlobalHead(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:
-        """Write fp16 tensors and the JSON config to `path` (a .safetensors file)."""
-        from safetensors.torch import save_file
+        """Write fp16 tensors and the JSON config to `path` (a .safetensors file); the same
+        tensors and config always give the same bytes."""
+        from safetensors.torch import save
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -90,7 +91,7 @@ class GlobalHead(nn.Module):
             for name, t in self.state_dict().items()
         }
         metadata = {"format": "pt", CLASS_KEY: type(self).__name__, CONFIG_KEY: json.dumps(self.config)}
-        save_file(tensors, str(path), metadata=metadata)
+        path.write_bytes(sorted_metadata(save(tensors, metadata=metadata)))
         return path
 
     @classmethod
@@ -109,6 +110,19 @@ class GlobalHead(nn.Module):
         model = head_class(class_name)(**config)
         load_tensors_into(model, path)
         return model.eval()
+
+
+def sorted_metadata(data: bytes) -> bytes:
+    """The bytes of a safetensors file with its metadata keys sorted. safetensors writes them in
+    hash order, which changes from call to call, so the sha256 of a file written again from the
+    same tensors would differ; sorted, it is the same."""
+    size = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8 : 8 + size])
+    header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    if len(text) > size:
+        raise ValueError(f"the sorted safetensors header is {len(text)} bytes, longer than the {size} it replaces")
+    return data[:8] + text.ljust(size) + data[8 + size :]
 
 
 def head_class(class_name: str) -> type[GlobalHead]:

@@ -17,12 +17,12 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 
 # preset name -> sha256 of src/supergf/weights/<preset>.safetensors, filled in by training.
 TRAINED_SHA256: dict[str, str] = {
-    "supergf-dense-xfeat": "0d3c3c4171d4a9d0ad73c92bcbfd4a9cc65851f2ead873913bebf8549111170b",
-    "netvlad-xfeat": "03a33330aa058c4870d373289200d3b77d3c59e5e8d00807d77a6cc54cac2049",
-    "netvlad-sift": "0ec83e3f4c88814fa80aabee9952422a50d037121fad2bcdbb9360047406d73b",
+    "supergf-dense-xfeat": "40339f7ad2748d1c1a52d6439648ad2d615f7bcb46142a48c33ccd57e89b6177",
+    "netvlad-xfeat": "3464ea8f71b15c0bb849f3eeae410e27cd7cfbf96e0ab593eae7ac007678c880",
+    "netvlad-sift": "48ebcf41a15a1ff56f14795504caa68fc8baf1cdf9eca3f05e3c4ea4d0d3ef67",
     "supergf-sparse-sift": "c824d00133a6f67f1b7eb592594bdd51b0fbbf81c9190a115ca87db73a5410c4",
-    "supergf-sparse-xfeat": "695e2c1931826e6e1a05990395f0d4c9f06a428c7f31bc36c42ac670440cfcbc",
-    "supergf-dense-sift": "1e6742fc3a2630385e693beefc26c08d5c12fdecff8ed3cd10c1b35e0ea78614",
+    "supergf-sparse-xfeat": "2aba522003a37bf2d6a7e2d370dbc67600437318cbe9d27228b838423d0be823",
+    "supergf-dense-sift": "c8cf2279e297388b1f3668a2250fa96ad1fbc5ed527121fb879bc4e0791a224a",
 }
 
 PAIR_HEAD = "SuperGFPair"
