@@ -72,6 +72,7 @@ def _assert_localized(result: dict, log: dict, poses_path: Path) -> None:
     assert log["my photo.jpg"]["status"] == "failed" and "white space" in log["my photo.jpg"]["reason"]
     for name, error in result["errors"].items():
         assert error["position"] < 0.25 and error["rotation_deg"] < 2.0, name
+        assert log[name]["confidence"] > 0.99, name  # right poses of a real map: docs/localization.md
     assert result["recall"]["0.25m,2deg"] == 1.0
 
 
