@@ -219,7 +219,6 @@ def test_bf16_autocast_keeps_the_descriptors_of_kmeans_started_heads():
     initialise_vocabulary(head, features, seed=0)
     with torch.no_grad():
         head.whitening.centre(head.eval().pooled(maps))
-    with torch.no_grad():
         fp32 = head(maps)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             bf16 = head(maps).float()
