@@ -28,7 +28,7 @@ from supergf.io.text import read_poses
 from supergf.localization.verify import WEIGHTS, confidence
 
 SIGNALS = ("num_inliers", "inlier_ratio", "spread")
-MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.6, 0.65, 0.7, 0.75, 0.8, 0.9)
+MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9)
 
 
 def auc(score: np.ndarray, right: np.ndarray) -> float:

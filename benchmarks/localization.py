@@ -153,15 +153,16 @@ def fountain_scene(work: Path, args: argparse.Namespace) -> Scene:
 def town_scene(args: argparse.Namespace) -> Scene:
     """A town's map and descriptors from an eval-town work folder, and some of its queries."""
     from supergf.data.readers import open_dataset
-    from supergf.eval.town import Method, extraction_size, local_dir, method_dir
+    from supergf.eval.town import Method, local_dir, method_dir
 
     dataset = open_dataset(args.town, format="synthetic")
     method = Method(args.town_method, args.frontend, args.preset, args.matcher)
-    local, own = local_dir(Path(args.town_work), method, args.max_keypoints), method_dir(Path(args.town_work), method)
+    local = local_dir(Path(args.town_work), args.frontend, args.town_resize_max, args.max_keypoints)
+    own = method_dir(Path(args.town_work), method)
     picked = np.linspace(0, len(dataset.queries) - 1, args.town_queries).round().astype(int)
     queries = {q.name: (q.path, q.camera, q.pose) for q in (dataset.queries[i] for i in picked)}
     return Scene(f"town {Path(args.town).name}", local / f"model-{args.matcher}", local / "features.h5",
-                 own / "global.h5", extraction_size(method), queries)
+                 own / "global.h5", args.town_resize_max, queries)
 
 
 def time_queries(localizers: dict[str, OnePassLocalizer], scene: Scene, repeats: int) -> dict[str, dict]:
@@ -206,11 +207,12 @@ def main() -> int:
     parser.add_argument("--top-k", type=int, default=10)
     parser.add_argument("--map-neighbours", type=int, default=3)
     parser.add_argument("--max-keypoints", type=int, default=1024)
-    parser.add_argument("--resize-max", type=int, default=640, help="fountain only; a town uses its preset's size")
+    parser.add_argument("--resize-max", type=int, default=640, help="fountain only; a town uses --town-resize-max")
     parser.add_argument("--repeats", type=int, default=2, help="passes over the queries")
     parser.add_argument("--town", help="a rendered town (supergf synth); also give --town-work")
     parser.add_argument("--town-work", help="the town's `supergf eval-town --work` folder")
     parser.add_argument("--town-queries", type=int, default=20)
+    parser.add_argument("--town-resize-max", type=int, default=640, help="the eval-town run's --resize-max")
     parser.add_argument("--town-method", default="SuperGF-sparse-XFeat", help="the method's name in that eval-town run")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()

@@ -273,3 +273,36 @@ def test_global_keypoints_flag_sets_what_a_sparse_head_reads(image_dir, tmp_path
                                model.describe([features.strongest(16)])[0], atol=1e-5)
     assert main([*args, "--global-keypoints", "32"]) != 0
     assert "keypoints=16, not by" in capsys.readouterr().err
+
+
+def test_a_larger_resize_max_adds_a_pass_at_the_heads_resolution(tmp_path, monkeypatch):
+    from supergf.features.sift import SIFT
+
+    root = tmp_path / "large"
+    root.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=(480, 640)))
+    shapes = []
+    original = SIFT.extract
+    monkeypatch.setattr(SIFT, "extract", lambda self, images, **kw:
+                        shapes.extend(im.shape[:2] for im in images) or original(self, images, **kw))
+
+    def extract(name, **kwargs):
+        shapes.clear()
+        return extract_features(root, tmp_path / f"{name}.h5", frontend="sift", max_keypoints=256, progress=False,
+                                **kwargs)
+
+    head = dict(global_preset="gem-sift")  # trained at 320x240
+    one_pass = extract("one-pass", global_out=tmp_path / "one-pass-global.h5", **head)
+    assert shapes == [(240, 320)] * 3
+    two_pass = extract("two-pass", resize_max=640, global_out=tmp_path / "two-pass-global.h5", **head)
+    assert sorted(shapes) == [(240, 320)] * 3 + [(480, 640)] * 3
+    local_only = extract("local-only", resize_max=640)
+    for name in ("0.png", "1.png", "2.png"):
+        np.testing.assert_array_equal(read_entry(two_pass.global_path, name)["global_descriptor"],
+                                      read_entry(one_pass.global_path, name)["global_descriptor"])
+        np.testing.assert_array_equal(read_entry(two_pass, name)["keypoints"], read_entry(local_only, name)["keypoints"])
+    same_size = extract("same-size", resize_max=640, global_resize_max=640, global_out=tmp_path / "g640.h5", **head)
+    assert shapes == [(480, 640)] * 3  # the head at the local features' size: one pass again
+    assert not np.allclose(read_entry(same_size.global_path, "0.png")["global_descriptor"],
+                           read_entry(one_pass.global_path, "0.png")["global_descriptor"])

@@ -102,3 +102,20 @@ def test_localizer_saves_its_approximate_index_once_and_reloads_it(mapped_town, 
     with pytest.raises(ValueError, match="choose one of"):
         Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
                   index="lsh", **SETTINGS)
+
+
+def test_localizer_describes_a_query_at_its_heads_resolution_whatever_resize_max(mapped_town):
+    from supergf.io.h5 import read_entry
+
+    town, out = mapped_town
+    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                          resize_max=160, **SETTINGS)
+    seen = []
+    localizer.retrieve = lambda image, features: seen.append((image.shape[:2], localizer.global_model.describe(features)[0])) or []
+    name = localizer.db_names[0]
+    image = read_image(town / "images" / name)
+    assert max(image.shape[:2]) == 320  # town-tiny renders 320x240, supergf-sparse-sift's resolution
+    localizer.localize(image, None, name=name)
+    (shape, descriptor), = seen
+    assert shape == (240, 320)  # the head's pass, not the 160 px one of the local features
+    np.testing.assert_allclose(descriptor, read_entry(out / "global-db.h5", name)["global_descriptor"], atol=1e-5)

@@ -15,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a table row, e.g. SuperGF-dense-XFeat:xfeat:supergf-dense-xfeat:lighterglue (repeat)")
     parser.add_argument("--top-k", type=int, default=10, help="database images matched per query to localize")
     parser.add_argument("--rerank-top", type=int, default=25, help="candidates re-ranked by homography inliers")
-    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--max-keypoints", type=int, default=1024, help="local features per image")
+    parser.add_argument("--resize-max", type=int, default=640,
+                        help="longer image side of the local features (the global head reads its preset's resolution)")
     parser.add_argument("--markdown", help="also write the tables to this Markdown file")
     parser.add_argument("--allow-untrained", action="store_true")
 
@@ -35,7 +37,8 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     methods = [parse_method(m) for m in args.method]
     results = evaluate_town(args.town, args.work, methods, top_k=args.top_k, rerank_top=args.rerank_top,
-                            max_keypoints=args.max_keypoints, allow_untrained=args.allow_untrained)
+                            max_keypoints=args.max_keypoints, resize_max=args.resize_max,
+                            allow_untrained=args.allow_untrained)
     tables = markdown_tables(results)
     print(tables)
     if args.markdown:

@@ -1,4 +1,4 @@
-"""supergf extract: images -> local features (and global descriptors in the same pass)."""
+"""supergf extract: images -> local features (and global descriptors, from the same pass at the head's scale)."""
 
 from __future__ import annotations
 
@@ -14,13 +14,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-list", help="text file naming the images to use, one per line")
     parser.add_argument("--frontend", default="xfeat", choices=sorted(FRONTENDS))
     parser.add_argument("--max-keypoints", type=int, default=2048)
-    parser.add_argument("--resize-max", type=int, help="downscale so the longer side is at most this")
+    parser.add_argument("--resize-max", type=int,
+                        help="downscale so the longer side is at most this (default with --global: --global-resize-max)")
     add_upscale_argument(parser)
     parser.add_argument("--fp16", action="store_true", help="store descriptors and scores as float16")
     parser.add_argument("--out", required=True, help="hloc features HDF5 to write or resume")
     parser.add_argument("--global", dest="global_preset", help="also write global descriptors of this preset")
     parser.add_argument("--global-out", help="hloc global-descriptor HDF5 (with --global)")
     parser.add_argument("--global-weights", help="a .safetensors file of --global's architecture (e.g. your own training)")
+    parser.add_argument("--global-resize-max", type=int,
+                        help="longer side of the images the --global head reads (default: its preset's resolution, "
+                             "the scale it was trained at); a larger --resize-max adds a pass for the local features")
     parser.add_argument("--global-keypoints", type=int,
                         help="a sparse --global head reads each image's best N keypoints (default: the preset's, "
                              "`supergf models`; 0: all)")
@@ -58,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
         global_preset=args.global_preset,
         global_out=args.global_out,
         global_weights=args.global_weights,
+        global_resize_max=args.global_resize_max,
         global_keypoints=args.global_keypoints,
         allow_untrained=args.allow_untrained,
         batch_size=args.batch_size,

@@ -60,7 +60,7 @@ def textures_dir() -> Path | None:
 
 def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", seed: int = 0,
              frontend: str | None = None, top_k: int = 10, rerank_top: int = 10, max_keypoints: int = 1024,
-             map_neighbours: int = 5, progress: bool = True) -> Path:
+             resize_max: int = 640, map_neighbours: int = 5, progress: bool = True) -> Path:
     """Run the demo into `out_dir`; returns the report's path. Short settings, as docs/results.md
     uses on the validation town: the first `rerank_top` candidates are re-ranked (the ones matched
     to localize, so each query's pairs are matched once) and the map matches each database image
@@ -77,10 +77,11 @@ def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", see
     notes += method_notes
     print("\n".join(notes))
     results = evaluate_town(town, out / "work", methods, top_k=top_k, rerank_top=rerank_top,
-                            max_keypoints=max_keypoints, map_neighbours=map_neighbours, progress=progress)
+                            max_keypoints=max_keypoints, resize_max=resize_max, map_neighbours=map_neighbours,
+                            progress=progress)
     tables = markdown_tables(results)
     print(tables)
-    figures = _figures(town, out, methods[0], results[0], max_keypoints)
+    figures = _figures(town, out, methods[0], results[0], local_dir(out / "work", frontend, resize_max, max_keypoints))
     notes.append(f"total time {time.perf_counter() - started:.0f} s")
     report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
                         results=results, figures=figures)
@@ -88,12 +89,11 @@ def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", see
     return report
 
 
-def _figures(town: Path, out: Path, method: Method, result, max_keypoints: int) -> list[tuple[str, Path]]:
+def _figures(town: Path, out: Path, method: Method, result, local: Path) -> list[tuple[str, Path]]:
     from supergf.localization.colmap import load_model
 
     dataset = open_dataset(town, format="synthetic")
     work = Path(result.work_dir)
-    local = local_dir(work.parent, method, max_keypoints)
     matches = local / f"matches-{method.matcher}.h5"
     figures_dir = out / "figures"
     figures_dir.mkdir(parents=True, exist_ok=True)

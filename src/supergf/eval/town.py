@@ -1,8 +1,8 @@
 """The paper's three tables on a rendered town (Tables 1-3 in form): single-pass retrieval,
 two-stage retrieval (homography re-ranking), and hierarchical localization, by query condition.
 
-Every method runs the real stages on the town's images: one-pass extraction (local features and
-the global descriptor), retrieval, matching, re-ranking, the reference map triangulated from the
+Every method runs the real stages on the town's images: extraction (local features and the global
+descriptor; the head reads the images at its preset's resolution), retrieval, matching, re-ranking, the reference map triangulated from the
 database's known poses, and localization. Artifacts land under `work_dir/<method>/`; the map is
 built once per frontend and matcher and shared by the methods that use them.
 """
@@ -29,7 +29,6 @@ from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
 from supergf.localization.pipeline import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
 from supergf.matching.match import match_features
-from supergf.models.registry import get_preset
 from supergf.retrieval.pairs import covisible_pairs
 
 log = logging.getLogger(__name__)
@@ -64,6 +63,7 @@ def evaluate_town(
     top_k: int = 10,
     rerank_top: int = 25,
     max_keypoints: int = 1024,
+    resize_max: int = 640,
     positive_dist: float | None = None,
     allow_untrained: bool = False,
     map_neighbours: int = 10,
@@ -73,6 +73,8 @@ def evaluate_town(
 
     top_k: database images matched per query for localization (the paper's top-n).
     rerank_top: candidates re-ranked by homography inliers (the paper uses 100 on large databases).
+    max_keypoints, resize_max: the local features' (matching, re-ranking and the map); 640 px is
+    the paper's image size. The global head reads its own pass at its preset's resolution.
     positive_dist: metres for a retrieval to count as correct (default: the reader's, 25 m).
     map_neighbours: database images each one is matched with to triangulate the map (its nearest
     camera centres among those looking the same way, `covisible_pairs`).
@@ -86,21 +88,16 @@ def evaluate_town(
     for method in methods:
         log.info("evaluating %s", method.name)
         results.append(_evaluate_method(method, dataset, town, work, image_list, top_k=top_k, rerank_top=rerank_top,
-                                        max_keypoints=max_keypoints, positive_dist=positive_dist,
+                                        max_keypoints=max_keypoints, resize_max=resize_max, positive_dist=positive_dist,
                                         allow_untrained=allow_untrained, map_neighbours=map_neighbours,
                                         progress=progress))
     (work / "results.json").write_text(json.dumps([asdict(r) for r in results], indent=2))
     return results
 
 
-def extraction_size(method: Method) -> int:
-    """Longer side the images are resized to: the preset's resolution, as `extract` does."""
-    return max(get_preset(method.global_preset).resolution)
-
-
-def local_dir(work: Path, method: Method, max_keypoints: int) -> Path:
+def local_dir(work: Path, frontend: str, resize_max: int, max_keypoints: int) -> Path:
     """Local features, matches and map of one frontend at one size and keypoint budget."""
-    return work / f"local-{method.frontend}-{extraction_size(method)}px-{max_keypoints}kp"
+    return work / f"local-{frontend}-{resize_max}px-{max_keypoints}kp"
 
 
 def method_dir(work: Path, method: Method) -> Path:
@@ -112,15 +109,15 @@ def method_dir(work: Path, method: Method) -> Path:
     return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}"
 
 
-def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_top, max_keypoints, positive_dist,
-                     allow_untrained, map_neighbours, progress) -> MethodResult:
-    local = local_dir(work, method, max_keypoints)
+def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_top, max_keypoints, resize_max,
+                     positive_dist, allow_untrained, map_neighbours, progress) -> MethodResult:
+    local = local_dir(work, method.frontend, resize_max, max_keypoints)
     own = method_dir(work, method)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"
     extraction = replacing_stale_artifacts(lambda: extract_features(
         town / "images", features, frontend=method.frontend, image_list=image_list, max_keypoints=max_keypoints,
-        resize_max=extraction_size(method), global_preset=method.global_preset, global_out=own / "global.h5",
+        resize_max=resize_max, global_preset=method.global_preset, global_out=own / "global.h5",
         global_weights=method.global_weights, allow_untrained=allow_untrained, progress=progress,
     ), {features: local, own / "global.h5": own})
     if extraction.failed:

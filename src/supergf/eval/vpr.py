@@ -121,8 +121,8 @@ def evaluate_vpr(
     Writes into out_dir: features.h5, global.h5, pairs.txt (and matches.h5, reranked.txt),
     recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
     global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
-    resize_max, upscale_to: image sizes for the frontend (default: the preset's resolution; see
-    `extract_features`).
+    resize_max, upscale_to: image sizes for the frontend, one pass for the local features and the
+    head (default: the preset's resolution; see `extract_features`).
     """
     from supergf.features.extract import extract_features
     from supergf.localization.pipeline import retrieve_pairs, two_stage
@@ -148,6 +148,7 @@ def evaluate_vpr(
         resize_max=resize_max,
         upscale_to=upscale_to,
         global_preset=global_preset,
+        global_resize_max=resize_max,
         global_out=global_path,
         global_weights=global_weights,
         allow_untrained=allow_untrained,

@@ -1,4 +1,5 @@
-"""The extract stage: images -> hloc local features (and, in the same pass, global descriptors)."""
+"""The extract stage: images -> hloc local features (and global descriptors, from the same pass when
+the local features are wanted at the global head's scale)."""
 
 from __future__ import annotations
 
@@ -44,10 +45,30 @@ class ExtractResult:
         return str(self.path)
 
 
+@dataclass(frozen=True)
+class PassSizes:
+    """Longer sides of the frontend passes over one image: `local` for the local features and,
+    with a global head, `head` for the features the head reads (None: no head). An image whose
+    longer side is under `upscale_to` is upscaled to it in both passes."""
+
+    local: int | None
+    head: int | None = None
+    upscale_to: int | None = None
+
+    def resize(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The image of the local pass and that of the head's pass, None when one pass serves both."""
+        local = resize_max(image, self.local, min_side=self.upscale_to)
+        if self.head is None:
+            return local, None
+        head = resize_max(image, self.head, min_side=self.upscale_to)
+        return local, None if head.shape == local.shape else head
+
+
 @dataclass
 class _Loaded:
     name: str
-    image: np.ndarray  # as given to the frontend (after resize_max)
+    image: np.ndarray  # as given to the frontend for the local features
+    head_image: np.ndarray | None  # as given to it for the global head, None: the same as image
     original_size: tuple[int, int]  # (W, H) of the file
 
 
@@ -64,6 +85,7 @@ def extract_features(
     global_preset: str | None = None,
     global_out: str | os.PathLike | None = None,
     global_weights: str | os.PathLike | None = None,
+    global_resize_max: int | None = None,
     global_keypoints: int | None = None,
     allow_untrained: bool = False,
     batch_size: int = 4,
@@ -90,7 +112,7 @@ def extract_features(
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
     """
     check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
-                   batch_size=batch_size, checkpoint_every=checkpoint_every)
+                   global_resize_max=global_resize_max, batch_size=batch_size, checkpoint_every=checkpoint_every)
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
     if not names:
@@ -104,16 +126,19 @@ def extract_features(
                     if global_preset else None)
     if global_model is not None and global_out is None:
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
-    if global_model is not None and resize_max is None:
-        resize_max = max(global_model.resolution)
-    if global_model is not None and upscale_to is None:
-        upscale_to = upscale_side(frontend, global_model.resolution)
-    local_producer = local_identity(frontend, max_keypoints=max_keypoints, resize_max=resize_max,
-                                    upscale_to=upscale_to or None, fp16=fp16, options=frontend_options)
+    if global_model is not None:
+        global_resize_max = global_resize_max or max(global_model.resolution)
+        resize_max = resize_max or global_resize_max
+        if upscale_to is None:
+            upscale_to = upscale_side(frontend, global_model.resolution)
+    sizes = PassSizes(resize_max, global_resize_max if global_model else None, upscale_to or None)
+    identity = dict(max_keypoints=max_keypoints, upscale_to=upscale_to or None, fp16=fp16, options=frontend_options)
+    local_producer = local_identity(frontend, resize_max=resize_max, **identity)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
-        global_producer = f"{local_producer}; {global_model.identity}"
+        head_pass = local_identity(frontend, resize_max=global_resize_max, **identity)
+        global_producer = f"{head_pass}; {global_model.identity}"
         try:
             global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
         except BaseException:
@@ -123,16 +148,19 @@ def extract_features(
     failed: dict[str, str] = {}
     with local_writer, (global_writer or nullcontext()):
         extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
-        batches = _batches(_load_all(images_dir, todo, resize_max, upscale_to, failed), batch_size)
+        batches = _batches(_load_all(images_dir, todo, sizes, failed), batch_size)
+        dense = bool(global_model and global_model.uses_dense)
         with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
-                dense = bool(global_model and global_model.uses_dense)
+                head_images = [item.head_image for item in batch if item.head_image is not None]
                 features, local = extract_arrays(extractor, [item.image for item in batch],
                                                  [item.original_size for item in batch], max_keypoints=max_keypoints,
-                                                 dense=dense, fp16=fp16)
+                                                 dense=dense and not head_images, fp16=fp16)
                 for item, feats in zip(batch, local):
                     local_writer.add(item.name, feats)
                 if global_model is not None:
+                    if head_images:
+                        features = extractor.extract(head_images, max_keypoints=max_keypoints, dense=dense)
                     descriptors = global_model.describe(features)
                     for item, feats, desc in zip(batch, features, descriptors):
                         if global_model.reads_keypoints and feats.num_keypoints == 0:
@@ -168,9 +196,9 @@ def extract_arrays(
 
 
 def check_settings(**values: int | None) -> None:
-    """Every count must be at least 1 (resize_max, upscale_to: at least MIN_IMAGE_SIDE, or None)."""
+    """Every count must be at least 1 (image sides: at least MIN_IMAGE_SIDE, or None)."""
     for key, value in values.items():
-        low = MIN_IMAGE_SIDE if key in ("resize_max", "upscale_to") else 1
+        low = MIN_IMAGE_SIDE if key in ("resize_max", "upscale_to", "global_resize_max") else 1
         if value is not None and value < low:
             raise SupergfError(f"{key} must be at least {low}, got {value}; fix --{key.replace('_', '-')}")
 
@@ -195,8 +223,7 @@ def _load_global(preset: str, frontend: str, weights, keypoints: int | None, all
     return model
 
 
-def _load_all(root: Path, names: list[str], max_side: int | None, min_side: int | None,
-              failed: dict[str, str]) -> Iterator[_Loaded]:
+def _load_all(root: Path, names: list[str], sizes: PassSizes, failed: dict[str, str]) -> Iterator[_Loaded]:
     """Decode images in a background thread, a few ahead of the network."""
 
     def load(name: str) -> _Loaded | None:
@@ -208,14 +235,14 @@ def _load_all(root: Path, names: list[str], max_side: int | None, min_side: int 
         except ImageReadError as err:
             failed[name] = err.reason
             return None
-        original = (image.shape[1], image.shape[0])
-        image = resize_max(image, max_side)
-        if min(image.shape[:2]) < MIN_IMAGE_SIDE:  # upscaling does not make up for it
-            failed[name] = (f"too small ({image.shape[1]}x{image.shape[0]} px after resizing to --resize-max); "
+        height, width = image.shape[:2]
+        smaller = [resize_max(image, side) for side in (sizes.local, sizes.head)]
+        side = min(min(small.shape[:2]) for small in smaller)
+        if side < MIN_IMAGE_SIDE:  # upscaling does not make up for it
+            failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to --resize-max); "
                             f"features need at least {MIN_IMAGE_SIDE} px a side")
             return None
-        image = resize_max(image, max_side, min_side=min_side)
-        return _Loaded(name, image, original)
+        return _Loaded(name, *sizes.resize(image), (width, height))
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         window = 8
@@ -230,10 +257,14 @@ def _load_all(root: Path, names: list[str], max_side: int | None, min_side: int 
 
 
 def _batches(items: Iterator[_Loaded], batch_size: int) -> Iterator[list[_Loaded]]:
-    """Consecutive images of the same size, at most batch_size at a time."""
+    """Consecutive images of the same sizes, at most batch_size at a time."""
     batch: list[_Loaded] = []
+
+    def shapes(item: _Loaded) -> tuple:
+        return item.image.shape, None if item.head_image is None else item.head_image.shape
+
     for item in items:
-        if batch and (len(batch) == batch_size or item.image.shape != batch[0].image.shape):
+        if batch and (len(batch) == batch_size or shapes(item) != shapes(batch[0])):
             yield batch
             batch = []
         batch.append(item)

@@ -13,7 +13,6 @@ import numpy as np
 
 from supergf.io.h5 import H5Reader
 from supergf.io.hloc import match_indices
-from supergf.io.images import resize_max
 from supergf.io.text import Camera
 from supergf.localization import colmap, verify
 from supergf.localization.inputs import LocalizationError
@@ -34,7 +33,8 @@ class Localizer:
                         a 1M database in a tenth of the time of "pca", auto's choice there, keeping
                         97.8 % of flat's first answers (docs/benchmarks.md).
     frontend, matcher, max_keypoints, resize_max, upscale_to: as for the features of the map; they
-    must match (upscale_to defaults as in `extract_features`).
+    must match (upscale_to defaults as in `extract_features`, and the global head reads the
+    features of a pass at its preset's resolution, as there).
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
@@ -58,7 +58,7 @@ class Localizer:
         min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
         from supergf.features import get_frontend, upscale_side
-        from supergf.features.extract import check_settings
+        from supergf.features.extract import PassSizes, check_settings
         from supergf.matching.match import make_matcher
 
         check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None)
@@ -82,10 +82,10 @@ class Localizer:
             self._load_retrieval(global_preset, Path(global_descriptors_path), index, allow_untrained)
         self.top_k = top_k
         self.max_keypoints = max_keypoints
-        self.resize_max = resize_max
         if upscale_to is None and self.global_model is not None:
             upscale_to = upscale_side(frontend, self.global_model.resolution)
-        self.upscale_to = upscale_to or None
+        head_side = max(self.global_model.resolution) if self.global_model is not None else None
+        self.sizes = PassSizes(resize_max, head_side, upscale_to or None)
         self.max_error_px = max_error_px
         self.min_inliers = min_inliers
         self.min_confidence = min_confidence
@@ -107,12 +107,14 @@ class Localizer:
 
         start = time.perf_counter()
         height, width = image.shape[:2]
-        small = resize_max(image, self.resize_max, min_side=self.upscale_to)
+        small, head_image = self.sizes.resize(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
-                                            dense=dense)
+                                            dense=dense and head_image is None)
+        if head_image is not None:
+            features = self.frontend.extract([head_image], max_keypoints=self.max_keypoints, dense=dense)
         query_input = self.pair_matcher.prepare(query)
-        db_names = self.retrieve(small, features)
+        db_names = self.retrieve(small if head_image is None else head_image, features)
         with match_pairs(self.pair_matcher, db_names, lambda db_name: (query_input, self._db_input(db_name)),
                          lambda db_name: f"query {name} and database image {db_name}") as results:
             matched = [matches0 for matches0, _ in results]
