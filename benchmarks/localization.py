@@ -1,5 +1,6 @@
-"""Queries per second of online localization: SuperGF (one frontend pass gives the matching features
-and the global descriptor) against the same pipeline with a separate retrieval network of
+"""Queries per second of online localization: SuperGF (one frontend network gives the matching
+features and the global descriptor; a second pass of it at the head's smaller resolution when the
+matching size is larger) against the same pipeline with a separate retrieval network of
 NetVLAD-VGG16's cost, on the same map and query photos, interleaved query by query in one run.
 
 Scenes:
@@ -12,10 +13,10 @@ Scenes:
 Each query is localized end to end by `supergf.Localizer` (local features, global descriptor,
 retrieval, matching of the top-k, PnP) and timed.
 
-The one-pass pipeline retrieves with the trained SuperGF head (`--preset`, default the shipped
+The SuperGF pipeline retrieves with the trained SuperGF head (`--preset`, default the shipped
 supergf-sparse-xfeat). No trained NetVLAD-VGG16 exists here: the separate network has RANDOM
 weights (benchmarks/aggregators.py), so it computes its descriptor of the query and searches its
-index (both timed) and then matches the images the one-pass pipeline retrieved. Both therefore
+index (both timed) and then matches the images the SuperGF pipeline retrieved. Both therefore
 match the same pairs and reach the same poses: the pose recall is measured (against the GT poses)
 and equal by construction, and the comparison is of what a separate retrieval network costs.
 
@@ -80,7 +81,7 @@ class TimedFrontend:
         return features
 
 
-class OnePassLocalizer(Localizer):
+class SuperGFLocalizer(Localizer):
     """A Localizer that times its frontend and its retrieval step (global descriptor + search) and
     remembers what it retrieved for each query."""
 
@@ -104,13 +105,13 @@ class OnePassLocalizer(Localizer):
         return super().retrieve(image, features)
 
 
-class SeparateNetworkLocalizer(OnePassLocalizer):
+class SeparateNetworkLocalizer(SuperGFLocalizer):
     """Retrieval by a second network on the image (NetVLAD-VGG16, random weights), as in hloc; it
-    then matches what the one-pass pipeline retrieved for the query (see the module docstring)."""
+    then matches what the SuperGF pipeline retrieved for the query (see the module docstring)."""
 
-    def use_network(self, network: torch.nn.Module, db_images: list[Path], one_pass: OnePassLocalizer) -> None:
+    def use_network(self, network: torch.nn.Module, db_images: list[Path], ours: SuperGFLocalizer) -> None:
         self.network = network.eval()
-        self.one_pass = one_pass
+        self.ours = ours
         descriptors = np.concatenate([self._describe(read_image(p)) for p in db_images])
         self.network_index = DescriptorIndex(descriptors.shape[1])
         self.network_index.add(descriptors)
@@ -125,7 +126,7 @@ class SeparateNetworkLocalizer(OnePassLocalizer):
 
     def search(self, image, features) -> list[str]:
         self.network_index.search(self._describe(image), min(self.top_k, len(self.db_names)))
-        return self.one_pass.retrieved[self.query]
+        return self.ours.retrieved[self.query]
 
 
 def fountain_scene(work: Path, args: argparse.Namespace) -> Scene:
@@ -165,8 +166,8 @@ def town_scene(args: argparse.Namespace) -> Scene:
                  own / "global.h5", args.town_resize_max, queries)
 
 
-def time_queries(localizers: dict[str, OnePassLocalizer], scene: Scene, repeats: int) -> dict[str, dict]:
-    """Each query through each localizer in turn (one-pass first: the other matches its retrieval)."""
+def time_queries(localizers: dict[str, SuperGFLocalizer], scene: Scene, repeats: int) -> dict[str, dict]:
+    """Each query through each localizer in turn (SuperGF first: the other matches its retrieval)."""
     images = {name: read_image(path) for name, (path, _, _) in scene.queries.items()}
     first = next(iter(scene.queries))
     for localizer in localizers.values():  # warm-up: first-call allocations
@@ -227,17 +228,17 @@ def main() -> int:
         setup_s = time.perf_counter() - start
         common = dict(frontend=args.frontend, matcher=args.matcher, top_k=args.top_k,
                       max_keypoints=args.max_keypoints, resize_max=scene.resize_max)
-        one_pass = OnePassLocalizer(scene.model, scene.features_db, global_preset=args.preset,
+        ours = SuperGFLocalizer(scene.model, scene.features_db, global_preset=args.preset,
                                     global_descriptors_path=scene.global_db, **common)
         separate = SeparateNetworkLocalizer(scene.model, scene.features_db, **common)
-        one_pass.prepare()
+        ours.prepare()
         separate.prepare()
         db_images = [Path(args.town) / "images" / n for n in separate.db_names] if args.town else \
             [STRECHA / "images" / n for n in separate.db_names]
-        separate.use_network(full_network("NetVLAD-VGG16"), db_images, one_pass)
-        rows = time_queries({f"SuperGF one pass ({args.preset})": one_pass,
+        separate.use_network(full_network("NetVLAD-VGG16"), db_images, ours)
+        rows = time_queries({f"SuperGF, one network ({args.preset})": ours,
                              "separate NetVLAD-VGG16 (random weights)": separate}, scene, args.repeats)
-    print(f"{scene.name}: {len(one_pass.db_names)} db images in the map, {len(scene.queries)} queries "
+    print(f"{scene.name}: {len(ours.db_names)} db images in the map, {len(scene.queries)} queries "
           f"x {args.repeats}; {args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints "
           f"at {scene.resize_max} px; "
           f"torch threads {torch.get_num_threads()}; setup {setup_s:.1f} s (untimed); "
@@ -251,7 +252,7 @@ def main() -> int:
         print(f"{name:<48} {r['ms_per_query']:>9.0f} {r['qps']:>10.3f} {r['features_ms']:>12.0f}"
               f" {r['retrieval_ms']:>13.0f} {rest:>13.0f}  {r['recall']}")
     one, other = rows.values()
-    print(f"medians per query; whole-query speed-up of the one pass {other['ms_per_query'] / one['ms_per_query']:.2f}x")
+    print(f"medians per query; whole-query speed-up of SuperGF {other['ms_per_query'] / one['ms_per_query']:.2f}x")
     return 0
 
 

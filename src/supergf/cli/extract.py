@@ -50,6 +50,10 @@ def run(args: argparse.Namespace) -> int:
     if args.global_preset and not args.global_out:
         print("supergf extract: --global needs --global-out FILE", file=sys.stderr)
         return 2
+    if args.global_resize_max and not args.global_preset:
+        print("supergf extract: --global-resize-max sets the --global head's image size; give --global PRESET too",
+              file=sys.stderr)
+        return 2
     result = extract_features(
         args.images,
         args.out,

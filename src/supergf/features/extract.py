@@ -18,7 +18,7 @@ from tqdm import tqdm
 from supergf.errors import SupergfError
 from supergf.features import get_frontend, upscale_side
 from supergf.io.h5 import H5Writer
-from supergf.io.images import IMAGE_SUFFIXES, ImageReadError, list_images, read_image, resize_max
+from supergf.io.images import IMAGE_SUFFIXES, ImageReadError, list_images, read_image, resize_max, resized_size
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
 from supergf.local_features import LocalFeatures
@@ -236,8 +236,7 @@ def _load_all(root: Path, names: list[str], sizes: PassSizes, failed: dict[str, 
             failed[name] = err.reason
             return None
         height, width = image.shape[:2]
-        smaller = [resize_max(image, side) for side in (sizes.local, sizes.head)]
-        side = min(min(small.shape[:2]) for small in smaller)
+        side = min(min(resized_size((width, height), max_side)) for max_side in (sizes.local, sizes.head))
         if side < MIN_IMAGE_SIDE:  # upscaling does not make up for it
             failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to --resize-max); "
                             f"features need at least {MIN_IMAGE_SIDE} px a side")
