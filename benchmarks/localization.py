@@ -68,7 +68,7 @@ class Scene:
 
 
 class TimedFrontend:
-    """The frontend of a Localizer, recording the time of each extraction."""
+    """The frontend of a Localizer, recording the time of each extraction (a query may make two)."""
 
     def __init__(self, frontend) -> None:
         self.frontend = frontend
@@ -158,7 +158,7 @@ def town_scene(args: argparse.Namespace) -> Scene:
 
     dataset = open_dataset(args.town, format="synthetic")
     method = Method(args.town_method, args.frontend, args.preset, args.matcher)
-    local = local_dir(Path(args.town_work), args.frontend, args.town_resize_max, args.max_keypoints)
+    local = local_dir(Path(args.town_work), method, args.town_resize_max, args.max_keypoints)
     own = method_dir(Path(args.town_work), method)
     picked = np.linspace(0, len(dataset.queries) - 1, args.town_queries).round().astype(int)
     queries = {q.name: (q.path, q.camera, q.pose) for q in (dataset.queries[i] for i in picked)}
@@ -175,14 +175,17 @@ def time_queries(localizers: dict[str, SuperGFLocalizer], scene: Scene, repeats:
         localizer.localize(images[first], scene.queries[first][1])
         localizer.reset()
     totals = {label: [] for label in localizers}
+    features = {label: [] for label in localizers}  # per query: the sum of its frontend passes
     poses = {label: {} for label in localizers}
     for _ in range(repeats):
         for name, (_, camera, _) in scene.queries.items():
             for label, localizer in localizers.items():
                 localizer.query = name
+                passes = len(localizer.frontend.seconds)
                 start = time.perf_counter()
                 result = localizer.localize(images[name], camera, name=name)
                 totals[label].append(time.perf_counter() - start)
+                features[label].append(sum(localizer.frontend.seconds[passes:]))
                 if result.status == "ok":
                     poses[label][name] = (result.R, result.t)
     truth = {name: pose for name, (_, _, pose) in scene.queries.items()}
@@ -193,7 +196,7 @@ def time_queries(localizers: dict[str, SuperGFLocalizer], scene: Scene, repeats:
         rows[label] = {
             "ms_per_query": 1000 * median,
             "qps": 1.0 / median,
-            "features_ms": 1000 * statistics.median(localizer.frontend.seconds),
+            "features_ms": 1000 * statistics.median(features[label]),
             "retrieval_ms": 1000 * statistics.median(localizer.retrieval_seconds),
             "recall": " / ".join(f"{100 * v:.1f}" for v in recall.values()),
         }
@@ -229,7 +232,7 @@ def main() -> int:
         common = dict(frontend=args.frontend, matcher=args.matcher, top_k=args.top_k,
                       max_keypoints=args.max_keypoints, resize_max=scene.resize_max)
         ours = SuperGFLocalizer(scene.model, scene.features_db, global_preset=args.preset,
-                                    global_descriptors_path=scene.global_db, **common)
+                                global_descriptors_path=scene.global_db, **common)
         separate = SeparateNetworkLocalizer(scene.model, scene.features_db, **common)
         ours.prepare()
         separate.prepare()

@@ -306,3 +306,19 @@ def test_a_larger_resize_max_adds_a_pass_at_the_heads_resolution(tmp_path, monke
     assert shapes == [(480, 640)] * 3  # the head at the local features' size: one pass again
     assert not np.allclose(read_entry(same_size.global_path, "0.png")["global_descriptor"],
                            read_entry(one_pass.global_path, "0.png")["global_descriptor"])
+
+
+def test_a_batch_of_one_pass_and_two_pass_images_gives_what_each_image_alone_gives(tmp_path):
+    root = tmp_path / "mixed"
+    root.mkdir()
+    for i, size in enumerate([(150, 200), (480, 640), (150, 200), (480, 640), (480, 640)]):
+        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=size))
+    kwargs = dict(frontend="sift", max_keypoints=256, resize_max=640, global_preset="gem-sift", progress=False)
+    together = extract_features(root, tmp_path / "all.h5", global_out=tmp_path / "all-g.h5", batch_size=4, **kwargs)
+    for i in range(5):
+        (tmp_path / f"list{i}.txt").write_text(f"{i}.png\n")
+        alone = extract_features(root, tmp_path / f"{i}.h5", image_list=tmp_path / f"list{i}.txt",
+                                 global_out=tmp_path / f"{i}-g.h5", **kwargs)
+        np.testing.assert_allclose(read_entry(together.global_path, f"{i}.png")["global_descriptor"],
+                                   read_entry(alone.global_path, f"{i}.png")["global_descriptor"], atol=1e-6)
+        np.testing.assert_array_equal(read_entry(together, f"{i}.png")["keypoints"], read_entry(alone, f"{i}.png")["keypoints"])

@@ -119,3 +119,19 @@ def test_localizer_describes_a_query_at_its_heads_resolution_whatever_resize_max
     (shape, descriptor), = seen
     assert shape == (240, 320)  # the head's pass, not the 160 px one of the local features
     np.testing.assert_allclose(descriptor, read_entry(out / "global-db.h5", name)["global_descriptor"], atol=1e-5)
+
+
+def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_path):
+    import shutil
+
+    import h5py
+
+    from supergf.localization.inputs import LocalizationError
+
+    town, out = mapped_town
+    stale = tmp_path / "global-db.h5"
+    shutil.copy(out / "global-db.h5", stale)
+    with h5py.File(stale, "a") as f:  # what a pipeline run before the head read its own 320 px pass recorded
+        f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("resize_max=320", "resize_max=1024")
+    with pytest.raises(LocalizationError, match="global-db.h5: descriptors made by .*resize_max=1024.* at 320 px"):
+        Localizer(out / "model", out / "features-db.h5", global_descriptors_path=stale, **SETTINGS)

@@ -1,4 +1,4 @@
-"""SuperGF: one local-feature pass gives both matching features and a global descriptor.
+"""SuperGF: one local-feature network gives both matching features and a global descriptor.
 
 `supergf.Localizer` (loaded on first use) localizes new images one at a time against a map.
 """

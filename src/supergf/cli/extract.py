@@ -1,4 +1,5 @@
-"""supergf extract: images -> local features (and global descriptors, from the same pass at the head's scale)."""
+"""supergf extract: images -> local features (and global descriptors, from a pass at the head's scale:
+the same one when the two sizes agree)."""
 
 from __future__ import annotations
 
@@ -24,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--global-weights", help="a .safetensors file of --global's architecture (e.g. your own training)")
     parser.add_argument("--global-resize-max", type=int,
                         help="longer side of the images the --global head reads (default: its preset's resolution, "
-                             "the scale it was trained at); a larger --resize-max adds a pass for the local features")
+                             "the scale it was trained at); a --resize-max that resizes an image differently adds a pass "
+                             "for its local features")
     parser.add_argument("--global-keypoints", type=int,
                         help="a sparse --global head reads each image's best N keypoints (default: the preset's, "
                              "`supergf models`; 0: all)")

@@ -16,7 +16,7 @@ from importlib import import_module
 from supergf.errors import SupergfError
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "extract": ("extract", "local features (and, in the same pass, global descriptors) into hloc HDF5"),
+    "extract": ("extract", "local features (and global descriptors) into hloc HDF5"),
     "models": ("models", "list the named SuperGF presets"),
     "pairs": ("pairs", "image pairs to match: from known poses, exhaustive, or from retrieval"),
     "retrieve": ("retrieve", "global-descriptor retrieval into an hloc pairs file"),

@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--top-k", type=int, default=10, help="database images retrieved per query")
     parser.add_argument("--map-neighbours", type=int, default=10, help="pose neighbours matched per database image")
     parser.add_argument("--max-keypoints", type=int, default=2048)
-    parser.add_argument("--resize-max", type=int, default=1024, help="longer image side given to the frontend")
+    parser.add_argument("--resize-max", type=int, default=1024,
+                        help="longer image side of the matched local features (the --global head reads its preset's)")
     add_upscale_argument(parser)
     parser.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
                         help="a pose of lower confidence (estimated probability of being within 5 m / 10 deg) "

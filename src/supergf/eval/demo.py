@@ -81,7 +81,7 @@ def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", see
                             progress=progress)
     tables = markdown_tables(results)
     print(tables)
-    figures = _figures(town, out, methods[0], results[0], local_dir(out / "work", frontend, resize_max, max_keypoints))
+    figures = _figures(town, out, methods[0], results[0], local_dir(out / "work", methods[0], resize_max, max_keypoints))
     notes.append(f"total time {time.perf_counter() - started:.0f} s")
     report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
                         results=results, figures=figures)

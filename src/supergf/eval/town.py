@@ -2,9 +2,10 @@
 two-stage retrieval (homography re-ranking), and hierarchical localization, by query condition.
 
 Every method runs the real stages on the town's images: extraction (local features and the global
-descriptor; the head reads the images at its preset's resolution), retrieval, matching, re-ranking, the reference map triangulated from the
-database's known poses, and localization. Artifacts land under `work_dir/<method>/`; the map is
-built once per frontend and matcher and shared by the methods that use them.
+descriptor; the head reads the images at its preset's resolution), retrieval, matching,
+re-ranking, the reference map triangulated from the database's known poses, and localization.
+Artifacts land under `work_dir/<method>/`; the map is built once per frontend and matcher and
+shared by the methods that use them.
 """
 
 from __future__ import annotations
@@ -23,12 +24,14 @@ import numpy as np
 from supergf.data.readers import open_dataset
 from supergf.eval.localization import evaluate_poses
 from supergf.eval.vpr import KS, ranked_indices, recall_at_k
+from supergf.features import upscale_side
 from supergf.features.extract import extract_features
 from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
 from supergf.localization.pipeline import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
 from supergf.matching.match import match_features
+from supergf.models.registry import get_preset
 from supergf.retrieval.pairs import covisible_pairs
 
 log = logging.getLogger(__name__)
@@ -95,9 +98,11 @@ def evaluate_town(
     return results
 
 
-def local_dir(work: Path, frontend: str, resize_max: int, max_keypoints: int) -> Path:
-    """Local features, matches and map of one frontend at one size and keypoint budget."""
-    return work / f"local-{frontend}-{resize_max}px-{max_keypoints}kp"
+def local_dir(work: Path, method: Method, resize_max: int, max_keypoints: int) -> Path:
+    """Local features, matches and map of one frontend at one size, keypoint budget and upscaling
+    (the side small images are upscaled to follows the method's preset)."""
+    upscale = upscale_side(method.frontend, get_preset(method.global_preset).resolution)
+    return work / (f"local-{method.frontend}-{resize_max}px-{max_keypoints}kp" + (f"-up{upscale}" if upscale else ""))
 
 
 def method_dir(work: Path, method: Method) -> Path:
@@ -111,7 +116,7 @@ def method_dir(work: Path, method: Method) -> Path:
 
 def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_top, max_keypoints, resize_max,
                      positive_dist, allow_untrained, map_neighbours, progress) -> MethodResult:
-    local = local_dir(work, method.frontend, resize_max, max_keypoints)
+    local = local_dir(work, method, resize_max, max_keypoints)
     own = method_dir(work, method)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"

@@ -49,7 +49,7 @@ class ExtractResult:
 class PassSizes:
     """Longer sides of the frontend passes over one image: `local` for the local features and,
     with a global head, `head` for the features the head reads (None: no head). An image whose
-    longer side is under `upscale_to` is upscaled to it in both passes."""
+    longer side is under `upscale_to` is upscaled to it, at most to each pass's side."""
 
     local: int | None
     head: int | None = None
@@ -100,13 +100,17 @@ def extract_features(
     MIN_IMAGE_SIDE, names with white space (hloc's text files cannot hold them) and, for a sparse
     global head, images without keypoints are logged one line each and returned in
     `ExtractResult.failed`; the others are processed. Settings below 1 and a run with no image
-    raise SupergfError. With `global_preset`
-    the frontend runs once per image and feeds the global model too, written to `global_out`;
-    `resize_max` then defaults to the longer side of the preset's resolution (640 for the paper's
-    640x480; the training cache resizes the same way), and for XFeat so does `upscale_to`: an image
-    whose longer side is shorter is upscaled to it (bicubic), the scale the heads were trained at
-    (`supergf.features.upscale_side`; docs/results.md has what it gives on 160x120 and 64x48
-    images); `upscale_to=0` leaves small images as they are. `global_weights` replaces the preset's own file.
+    raise SupergfError. With `global_preset` the frontend's features of each image also feed the
+    global model, written to `global_out`. The head reads a pass at `global_resize_max`, by default
+    the longer side of the preset's resolution, the scale it was trained at (640 for the paper's
+    640x480; the training cache resizes the same way). `resize_max` defaults to the same, and then
+    one frontend pass per image serves both; when `resize_max` resizes an image differently (a
+    larger one: docs/localization.md has what matching at 640 px gives), its local features come
+    from a second pass. For XFeat `upscale_to` defaults to the preset's longer side too: an image
+    whose longer side is shorter is upscaled to it (bicubic, at most to each pass's size), the
+    scale the heads were trained at (`supergf.features.upscale_side`; docs/results.md has what it
+    gives on 160x120 and 64x48 images); `upscale_to=0` leaves small images as they are.
+    `global_weights` replaces the preset's own file.
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them). `shard` K/N: only the images
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
@@ -126,6 +130,8 @@ def extract_features(
                     if global_preset else None)
     if global_model is not None and global_out is None:
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
+    if global_model is None and global_resize_max is not None:
+        raise SupergfError("global_resize_max sets a global head's image size; give global_preset too")
     if global_model is not None:
         global_resize_max = global_resize_max or max(global_model.resolution)
         resize_max = resize_max or global_resize_max
@@ -236,11 +242,12 @@ def _load_all(root: Path, names: list[str], sizes: PassSizes, failed: dict[str, 
             failed[name] = err.reason
             return None
         height, width = image.shape[:2]
-        side = min(min(resized_size((width, height), max_side)) for max_side in (sizes.local, sizes.head))
-        if side < MIN_IMAGE_SIDE:  # upscaling does not make up for it
-            failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to --resize-max); "
-                            f"features need at least {MIN_IMAGE_SIDE} px a side")
-            return None
+        for option, max_side in (("--resize-max", sizes.local), ("the global head's size", sizes.head)):
+            side = min(resized_size((width, height), max_side))
+            if side < MIN_IMAGE_SIDE:  # upscaling does not make up for it
+                failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to {option}); "
+                                f"features need at least {MIN_IMAGE_SIDE} px a side")
+                return None
         return _Loaded(name, *sizes.resize(image), (width, height))
 
     with ThreadPoolExecutor(max_workers=1) as pool:

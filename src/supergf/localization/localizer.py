@@ -32,9 +32,10 @@ class Localizer:
                         database size for batches of queries. One query at a time, "ivf-pq" searched
                         a 1M database in a tenth of the time of "pca", auto's choice there, keeping
                         97.8 % of flat's first answers (docs/benchmarks.md).
-    frontend, matcher, max_keypoints, resize_max, upscale_to: as for the features of the map; they
-    must match (upscale_to defaults as in `extract_features`, and the global head reads the
-    features of a pass at its preset's resolution, as there).
+    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max: as for the
+    features of the map and its global descriptors; they must match (the defaults as in
+    `extract_features`: the global head reads a pass at its preset's resolution). Descriptors
+    that record another head or another head size are refused.
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
@@ -52,6 +53,7 @@ class Localizer:
         max_keypoints: int = 2048,
         resize_max: int | None = 1024,
         upscale_to: int | None = None,
+        global_resize_max: int | None = None,
         allow_untrained: bool = False,
         max_error_px: float = 12.0,
         min_inliers: int = 12,
@@ -61,7 +63,8 @@ class Localizer:
         from supergf.features.extract import PassSizes, check_settings
         from supergf.matching.match import make_matcher
 
-        check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None)
+        check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
+                       global_resize_max=global_resize_max)
         if (global_preset is None) != (global_descriptors_path is None):
             raise LocalizationError("give both global_preset and global_descriptors_path, or neither (exhaustive)")
         self.model = colmap.load_model(Path(model_dir))
@@ -77,26 +80,31 @@ class Localizer:
         self.pair_matcher = make_matcher(matcher)
         # each database image's matcher input, kept for the next queries that retrieve it
         self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
-        self.global_model, self.index = None, None
+        self.global_model, self.index, head_side = None, None, None
         if global_preset is not None:
-            self._load_retrieval(global_preset, Path(global_descriptors_path), index, allow_untrained)
+            head_side = self._load_retrieval(global_preset, Path(global_descriptors_path), index, allow_untrained,
+                                             global_resize_max)
+            if upscale_to is None:
+                upscale_to = upscale_side(frontend, self.global_model.resolution)
         self.top_k = top_k
         self.max_keypoints = max_keypoints
-        if upscale_to is None and self.global_model is not None:
-            upscale_to = upscale_side(frontend, self.global_model.resolution)
-        head_side = max(self.global_model.resolution) if self.global_model is not None else None
-        self.sizes = PassSizes(resize_max, head_side, upscale_to or None)
+        self.sizes = PassSizes(resize_max or head_side, head_side, upscale_to or None)
         self.max_error_px = max_error_px
         self.min_inliers = min_inliers
         self.min_confidence = min_confidence
 
-    def _load_retrieval(self, preset: str, descriptors_path: Path, kind: str, allow_untrained: bool) -> None:
+    def _load_retrieval(self, preset: str, descriptors_path: Path, kind: str, allow_untrained: bool,
+                        head_side: int | None) -> int:
+        """Load the head and the database index; returns the longer side of the head's images."""
         from supergf.models.global_model import load_global_model
         from supergf.retrieval.retrieve import database_index
 
         self.global_model = load_global_model(preset, allow_untrained=allow_untrained)
+        head_side = head_side or max(self.global_model.resolution)
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
+            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity, head_side)
             self.index = database_index(reader, self.db_names, kind=kind)
+        return head_side
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None
@@ -133,14 +141,27 @@ class Localizer:
 
     def retrieve(self, image: np.ndarray, features: list) -> list[str]:
         """Names of the database images to match: the `top_k` nearest by the global descriptor of
-        the query's features (one frontend pass), or all without a global preset. image: the RGB
-        array given to the frontend. Override to plug in another retrieval."""
+        the query's features (the head's pass), or all without a global preset. image: the RGB
+        array of that pass. Override to plug in another retrieval."""
         if self.index is None:
             return self.db_names
         from supergf.retrieval.retrieve import search_excluding
 
         ids = search_excluding(self.index, self.global_model.describe(features), self.top_k, np.full(1, -1))
         return [self.db_names[i] for i in ids[0] if i >= 0]
+
+
+def _check_descriptor_producer(path: Path, producer: str, identity: str, head_side: int) -> None:
+    """The database descriptors must come from this head reading images of `head_side` px (a file
+    that records no producer, e.g. hloc's, is taken as it is)."""
+    if not producer:
+        return
+    head_pass, _, made_by = producer.partition("; ")
+    if made_by != identity or f"resize_max={head_side}" not in head_pass.split():
+        raise LocalizationError(
+            f"{path}: descriptors made by [{producer}], not by [{identity}] reading images at {head_side} px; "
+            "extract the database again with this head (`supergf extract --global ...`), or give global_resize_max"
+        )
 
 
 def _check_descriptor_size(frontend, db_features: dict[str, dict], features_path: Path) -> None:
