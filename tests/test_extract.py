@@ -322,3 +322,19 @@ def test_a_batch_of_one_pass_and_two_pass_images_gives_what_each_image_alone_giv
         np.testing.assert_allclose(read_entry(together.global_path, f"{i}.png")["global_descriptor"],
                                    read_entry(alone.global_path, f"{i}.png")["global_descriptor"], atol=1e-6)
         np.testing.assert_array_equal(read_entry(together, f"{i}.png")["keypoints"], read_entry(alone, f"{i}.png")["keypoints"])
+
+
+def test_a_resumed_two_pass_extraction_equals_a_clean_one(tmp_path):
+    root = tmp_path / "large"
+    root.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=(480, 640)))
+    (tmp_path / "first.txt").write_text("0.png\n2.png\n")
+    kwargs = dict(frontend="sift", max_keypoints=256, resize_max=640, global_preset="gem-sift", progress=False)
+    extract_features(root, tmp_path / "r.h5", image_list=tmp_path / "first.txt", global_out=tmp_path / "r-g.h5", **kwargs)
+    resumed = extract_features(root, tmp_path / "r.h5", global_out=tmp_path / "r-g.h5", **kwargs)
+    clean = extract_features(root, tmp_path / "c.h5", global_out=tmp_path / "c-g.h5", **kwargs)
+    assert (resumed.extracted, resumed.skipped) == (1, 2)
+    for i in range(3):
+        for made, again, key in [(resumed.global_path, clean.global_path, "global_descriptor"), (resumed, clean, "keypoints")]:
+            np.testing.assert_array_equal(read_entry(made, f"{i}.png")[key], read_entry(again, f"{i}.png")[key])
