@@ -55,6 +55,20 @@ class PassSizes:
     head: int | None = None
     upscale_to: int | None = None
 
+    @classmethod
+    def of(cls, frontend: str, head_resolution: tuple[int, int] | None, *, resize_max: int | None,
+           global_resize_max: int | None, upscale_to: int | None) -> PassSizes:
+        """The sizes `extract_features` uses: with a head (trained at `head_resolution`), its pass
+        at `global_resize_max` or the resolution's longer side, the local one at `resize_max` or
+        the same, and for XFeat small images upscaled to that longer side unless `upscale_to`
+        says otherwise (0: never)."""
+        if head_resolution is None:
+            return cls(resize_max, None, upscale_to or None)
+        head = global_resize_max or max(head_resolution)
+        if upscale_to is None:
+            upscale_to = upscale_side(frontend, head_resolution)
+        return cls(resize_max or head, head, upscale_to or None)
+
     def resize(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The image of the local pass and that of the head's pass, None when one pass serves both."""
         local = resize_max(image, self.local, min_side=self.upscale_to)
@@ -132,18 +146,14 @@ def extract_features(
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
     if global_model is None and global_resize_max is not None:
         raise SupergfError("global_resize_max sets a global head's image size; give global_preset too")
-    if global_model is not None:
-        global_resize_max = global_resize_max or max(global_model.resolution)
-        resize_max = resize_max or global_resize_max
-        if upscale_to is None:
-            upscale_to = upscale_side(frontend, global_model.resolution)
-    sizes = PassSizes(resize_max, global_resize_max if global_model else None, upscale_to or None)
-    identity = dict(max_keypoints=max_keypoints, upscale_to=upscale_to or None, fp16=fp16, options=frontend_options)
-    local_producer = local_identity(frontend, resize_max=resize_max, **identity)
+    sizes = PassSizes.of(frontend, global_model.resolution if global_model else None, resize_max=resize_max,
+                         global_resize_max=global_resize_max, upscale_to=upscale_to)
+    identity = dict(max_keypoints=max_keypoints, upscale_to=sizes.upscale_to, fp16=fp16, options=frontend_options)
+    local_producer = local_identity(frontend, resize_max=sizes.local, **identity)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
-        head_pass = local_identity(frontend, resize_max=global_resize_max, **identity)
+        head_pass = local_identity(frontend, resize_max=sizes.head, **identity)
         global_producer = f"{head_pass}; {global_model.identity}"
         try:
             global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
@@ -158,15 +168,12 @@ def extract_features(
         dense = bool(global_model and global_model.uses_dense)
         with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
-                head_images = [item.head_image for item in batch if item.head_image is not None]
                 features, local = extract_arrays(extractor, [item.image for item in batch],
                                                  [item.original_size for item in batch], max_keypoints=max_keypoints,
-                                                 dense=dense and not head_images, fp16=fp16)
+                                                 dense=dense, fp16=fp16, head_images=[item.head_image for item in batch])
                 for item, feats in zip(batch, local):
                     local_writer.add(item.name, feats)
                 if global_model is not None:
-                    if head_images:
-                        features = extractor.extract(head_images, max_keypoints=max_keypoints, dense=dense)
                     descriptors = global_model.describe(features)
                     for item, feats, desc in zip(batch, features, descriptors):
                         if global_model.reads_keypoints and feats.num_keypoints == 0:
@@ -192,13 +199,19 @@ def extract_features(
 
 def extract_arrays(
     extractor, images: list[np.ndarray], original_sizes: list[tuple[int, int]], *, max_keypoints: int,
-    dense: bool = False, fp16: bool = False,
+    dense: bool = False, fp16: bool = False, head_images: list[np.ndarray | None] | None = None,
 ) -> tuple[list[LocalFeatures], list[dict]]:
-    """One frontend pass over in-memory images (RGB arrays as given to the frontend, resized):
-    the frontend's `LocalFeatures` (the input of a global model's `describe`) and each image's hloc
-    features, keypoints in the pixels of its original size (W, H)."""
-    features = extractor.extract(images, max_keypoints=max_keypoints, dense=dense)
-    return features, [feats.rescaled_to(size).to_hloc(fp16=fp16) for feats, size in zip(features, original_sizes)]
+    """The frontend over in-memory images (RGB arrays as given to the frontend, resized): the
+    `LocalFeatures` a global model `describe`s and each image's hloc features, keypoints in the
+    pixels of its original size (W, H). With `head_images` (`PassSizes.resize`'s second images,
+    all of one batch None or none of them), the model's features come from a second pass over
+    them; `dense` maps are computed in the pass the model reads."""
+    second = [image for image in head_images or [] if image is not None]
+    features = extractor.extract(images, max_keypoints=max_keypoints, dense=dense and not second)
+    local = [feats.rescaled_to(size).to_hloc(fp16=fp16) for feats, size in zip(features, original_sizes)]
+    if second:
+        features = extractor.extract(second, max_keypoints=max_keypoints, dense=dense)
+    return features, local
 
 
 def check_settings(**values: int | None) -> None:

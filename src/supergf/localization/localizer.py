@@ -59,7 +59,7 @@ class Localizer:
         min_inliers: int = 12,
         min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
-        from supergf.features import get_frontend, upscale_side
+        from supergf.features import get_frontend
         from supergf.features.extract import PassSizes, check_settings
         from supergf.matching.match import make_matcher
 
@@ -80,31 +80,27 @@ class Localizer:
         self.pair_matcher = make_matcher(matcher)
         # each database image's matcher input, kept for the next queries that retrieve it
         self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
-        self.global_model, self.index, head_side = None, None, None
+        self.global_model, self.index = None, None
         if global_preset is not None:
-            head_side = self._load_retrieval(global_preset, Path(global_descriptors_path), index, allow_untrained,
-                                             global_resize_max)
-            if upscale_to is None:
-                upscale_to = upscale_side(frontend, self.global_model.resolution)
+            from supergf.models.global_model import load_global_model
+
+            self.global_model = load_global_model(global_preset, allow_untrained=allow_untrained)
+        self.sizes = PassSizes.of(frontend, self.global_model.resolution if self.global_model else None,
+                                  resize_max=resize_max, global_resize_max=global_resize_max, upscale_to=upscale_to)
+        if self.global_model is not None:
+            self._load_index(Path(global_descriptors_path), index)
         self.top_k = top_k
         self.max_keypoints = max_keypoints
-        self.sizes = PassSizes(resize_max or head_side, head_side, upscale_to or None)
         self.max_error_px = max_error_px
         self.min_inliers = min_inliers
         self.min_confidence = min_confidence
 
-    def _load_retrieval(self, preset: str, descriptors_path: Path, kind: str, allow_untrained: bool,
-                        head_side: int | None) -> int:
-        """Load the head and the database index; returns the longer side of the head's images."""
-        from supergf.models.global_model import load_global_model
+    def _load_index(self, descriptors_path: Path, kind: str) -> None:
         from supergf.retrieval.retrieve import database_index
 
-        self.global_model = load_global_model(preset, allow_untrained=allow_untrained)
-        head_side = head_side or max(self.global_model.resolution)
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
-            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity, head_side)
+            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity, self.sizes.head)
             self.index = database_index(reader, self.db_names, kind=kind)
-        return head_side
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None
@@ -118,9 +114,7 @@ class Localizer:
         small, head_image = self.sizes.resize(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
-                                            dense=dense and head_image is None)
-        if head_image is not None:
-            features = self.frontend.extract([head_image], max_keypoints=self.max_keypoints, dense=dense)
+                                            dense=dense, head_images=[head_image])
         query_input = self.pair_matcher.prepare(query)
         db_names = self.retrieve(small if head_image is None else head_image, features)
         with match_pairs(self.pair_matcher, db_names, lambda db_name: (query_input, self._db_input(db_name)),
