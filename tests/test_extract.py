@@ -338,3 +338,30 @@ def test_a_resumed_two_pass_extraction_equals_a_clean_one(tmp_path):
     for i in range(3):
         for made, again, key in [(resumed.global_path, clean.global_path, "global_descriptor"), (resumed, clean, "keypoints")]:
             np.testing.assert_array_equal(read_entry(made, f"{i}.png")[key], read_entry(again, f"{i}.png")[key])
+
+
+def test_a_noisy_image_is_blurred_before_the_frontend_and_a_clean_one_is_not(tmp_path):
+    from supergf.io.images import DENOISE_ABOVE, denoised, noise_sigma
+
+    rng = np.random.default_rng(3)
+    clean = scene_image(0)
+    noisy = np.clip(clean + rng.normal(0, 25, clean.shape), 0, 255).astype(np.uint8)
+    assert noise_sigma(noisy) > DENOISE_ABOVE > noise_sigma(clean)
+    given, blurred = tmp_path / "given", tmp_path / "blurred"
+    for root, images in ((given, (clean, noisy)), (blurred, (clean, denoised(noisy, DENOISE_ABOVE)))):
+        root.mkdir()
+        for name, image in zip(("clean.png", "noisy.png"), images):
+            cv2.imwrite(str(root / name), image)
+    kwargs = dict(frontend="sift", max_keypoints=256, progress=False)
+    default = extract_features(given, tmp_path / "default.h5", **kwargs)
+    off = extract_features(given, tmp_path / "off.h5", denoise_above=0, **kwargs)
+    reference = extract_features(blurred, tmp_path / "reference.h5", denoise_above=0, **kwargs)
+    np.testing.assert_array_equal(read_entry(default, "noisy.png")["keypoints"], read_entry(reference, "noisy.png")["keypoints"])
+    np.testing.assert_array_equal(read_entry(default, "clean.png")["keypoints"], read_entry(off, "clean.png")["keypoints"])
+    assert read_entry(off, "noisy.png")["keypoints"].shape != read_entry(default, "noisy.png")["keypoints"].shape
+    with pytest.raises(ArtifactError, match=f"denoise_above={DENOISE_ABOVE:g}"):
+        extract_features(given, tmp_path / "default.h5", denoise_above=0, **kwargs)  # a resume never mixes the two
+    args = ["extract", "--images", str(given), "--frontend", "sift", "--max-keypoints", "256"]
+    assert main([*args, "--out", str(tmp_path / "cli-off.h5"), "--denoise-above", "0"]) == 0
+    np.testing.assert_array_equal(read_entry(tmp_path / "cli-off.h5", "noisy.png")["keypoints"],
+                                  read_entry(off, "noisy.png")["keypoints"])

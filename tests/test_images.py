@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from supergf.io.images import ImageReadError, list_images, read_image, resize_max, write_image_list
+from supergf.io.images import (
+    DENOISE_ABOVE, ImageReadError, denoised, list_images, noise_sigma, read_image, resize_max, write_image_list,
+)
 
 
 @pytest.fixture
@@ -88,3 +90,33 @@ def test_list_images_recurses_and_reads_lists(tmp_path, photo):
     # a written list reads back as the names it was given, in their order
     assert list_images(tmp_path, write_image_list(tmp_path / "w.txt", ["sub/b.png", "a.jpg"])) == ["sub/b.png", "a.jpg"]
     assert (tmp_path / "w.txt").read_text() == "sub/b.png\na.jpg\n"
+
+
+def _smooth_scene() -> np.ndarray:
+    yy, xx = np.mgrid[0:240, 0:320]
+    return 128 + 60 * np.sin(xx / 23.0) * np.cos(yy / 31.0)
+
+
+@pytest.mark.parametrize("sigma", [3.0, 8.0, 15.0, 25.0])
+def test_noise_sigma_reads_white_noise_within_a_fifth(rng, sigma):
+    noisy = np.clip(_smooth_scene() + rng.normal(0, sigma, (240, 320)), 0, 255).astype(np.uint8)
+    estimate = noise_sigma(np.repeat(noisy[..., None], 3, axis=2))
+    assert 0.8 * sigma < estimate < 1.05 * sigma
+
+
+def test_noise_sigma_does_not_read_texture_in_part_of_the_image_as_noise(rng):
+    scene = np.repeat(_smooth_scene()[..., None], 3, axis=2)
+    scene[:120, :160] = rng.integers(0, 256, (120, 160, 3))  # a quarter of fine texture, no noise elsewhere
+    assert noise_sigma(scene.astype(np.uint8)) < 1.0
+    assert noise_sigma(np.zeros((10, 10, 3), np.uint8)) == 0.0  # under one block
+
+
+def test_denoised_blurs_only_an_image_noisier_than_the_threshold(rng):
+    clean = np.repeat(_smooth_scene()[..., None], 3, axis=2).astype(np.uint8)
+    noisy = np.clip(clean + rng.normal(0, 20, clean.shape), 0, 255).astype(np.uint8)
+    assert denoised(clean, DENOISE_ABOVE) is clean
+    assert denoised(noisy, None) is noisy and denoised(noisy, 0) is noisy
+    blurred = denoised(noisy, DENOISE_ABOVE)
+    assert blurred.shape == noisy.shape and blurred.dtype == np.uint8
+    assert noise_sigma(blurred) < DENOISE_ABOVE / 2
+    assert np.abs(blurred.astype(float) - clean).mean() < np.abs(noisy.astype(float) - clean).mean() / 2

@@ -135,3 +135,21 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("resize_max=320", "resize_max=1024")
     with pytest.raises(LocalizationError, match="global-db.h5: descriptors made by .*resize_max=1024.* at 320 px"):
         Localizer(out / "model", out / "features-db.h5", global_descriptors_path=stale, **SETTINGS)
+
+
+def test_localizer_blurs_a_noisy_query_as_extract_does(mapped_town):
+    from supergf.io.images import DENOISE_ABOVE, denoised
+
+    town, out = mapped_town
+    for denoise_above in (DENOISE_ABOVE, 0):
+        localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                              denoise_above=denoise_above, **SETTINGS)
+        name = localizer.db_names[0]
+        image = read_image(town / "images" / name)
+        noisy = np.clip(image + np.random.default_rng(0).normal(0, 25, image.shape), 0, 255).astype(np.uint8)
+        seen = []
+        original = localizer.frontend.extract
+        localizer.frontend.extract = lambda images, **kw: seen.extend(images) or original(images, **kw)
+        localizer.localize(noisy, None, name=name)
+        np.testing.assert_array_equal(seen[0], denoised(noisy, denoise_above))
+        assert (seen[0] is noisy) == (denoise_above == 0)

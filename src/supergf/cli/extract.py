@@ -18,6 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resize-max", type=int,
                         help="downscale so the longer side is at most this (default with --global: --global-resize-max)")
     add_upscale_argument(parser)
+    add_denoise_argument(parser)
     parser.add_argument("--fp16", action="store_true", help="store descriptors and scores as float16")
     parser.add_argument("--out", required=True, help="hloc features HDF5 to write or resume")
     parser.add_argument("--global", dest="global_preset", help="also write global descriptors of this preset")
@@ -44,6 +45,14 @@ def add_upscale_argument(parser: argparse.ArgumentParser) -> None:
                              "preset's resolution, the scale its head was trained at; 0: never)")
 
 
+def add_denoise_argument(parser: argparse.ArgumentParser) -> None:
+    from supergf.io.images import DENOISE_ABOVE
+
+    parser.add_argument("--denoise-above", type=float, default=DENOISE_ABOVE,
+                        help="blur an image before the frontend when its estimated noise exceeds this many grey "
+                             "levels (default %(default)g: noisy night frames; 0: never)")
+
+
 def run(args: argparse.Namespace) -> int:
     from supergf.features.extract import extract_features
     from supergf.io.shards import parse_shard
@@ -64,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,
         upscale_to=args.upscale_to,
+        denoise_above=args.denoise_above,
         fp16=args.fp16,
         global_preset=args.global_preset,
         global_out=args.global_out,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from supergf.cli.extract import add_upscale_argument
+from supergf.cli.extract import add_denoise_argument, add_upscale_argument
 from supergf.features import FRONTENDS
 from supergf.localization.pipeline import RETRIEVAL_MODES
 from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
@@ -30,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resize-max", type=int, default=1024,
                         help="longer image side of the matched local features (the --global head reads its preset's)")
     add_upscale_argument(parser)
+    add_denoise_argument(parser)
     parser.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
                         help="a pose of lower confidence (estimated probability of being within 5 m / 10 deg) "
                              "is rejected: logged with the reason, not written (default %(default)s; 0 keeps every pose)")
@@ -58,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,
         upscale_to=args.upscale_to,
+        denoise_above=args.denoise_above,
         allow_untrained=args.allow_untrained,
         min_confidence=args.min_confidence,
         progress=True,

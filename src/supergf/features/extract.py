@@ -18,7 +18,9 @@ from tqdm import tqdm
 from supergf.errors import SupergfError
 from supergf.features import get_frontend, upscale_side
 from supergf.io.h5 import H5Writer
-from supergf.io.images import IMAGE_SUFFIXES, ImageReadError, list_images, read_image, resize_max, resized_size
+from supergf.io.images import (
+    DENOISE_ABOVE, IMAGE_SUFFIXES, ImageReadError, denoised, list_images, read_image, resize_max, resized_size,
+)
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
 from supergf.local_features import LocalFeatures
@@ -46,36 +48,42 @@ class ExtractResult:
 
 
 @dataclass(frozen=True)
-class PassSizes:
-    """Longer sides of the frontend passes over one image: `local` for the local features and,
-    with a global head, `head` for the features the head reads (None: no head). An image whose
-    longer side is under `upscale_to` is upscaled to it, at most to each pass's side."""
+class PassInputs:
+    """How the images of the frontend passes over one image are made. Longer sides: `local` for
+    the local features and, with a global head, `head` for the features the head reads (None: no
+    head). An image whose longer side is under `upscale_to` is upscaled to it, at most to each
+    pass's side. A pass's image whose estimated noise exceeds `denoise_above` grey levels is
+    blurred (`supergf.io.images.denoised`; None: never)."""
 
     local: int | None
     head: int | None = None
     upscale_to: int | None = None
+    denoise_above: float | None = None
 
     @classmethod
     def of(cls, frontend: str, head_resolution: tuple[int, int] | None, *, resize_max: int | None,
-           global_resize_max: int | None, upscale_to: int | None) -> PassSizes:
+           global_resize_max: int | None, upscale_to: int | None, denoise_above: float | None) -> PassInputs:
         """The sizes `extract_features` uses: with a head (trained at `head_resolution`), its pass
         at `global_resize_max` or the resolution's longer side, the local one at `resize_max` or
         the same, and for XFeat small images upscaled to that longer side unless `upscale_to`
         says otherwise (0: never)."""
+        denoise_above = denoise_above or None
         if head_resolution is None:
-            return cls(resize_max, None, upscale_to or None)
+            return cls(resize_max, None, upscale_to or None, denoise_above)
         head = global_resize_max or max(head_resolution)
         if upscale_to is None:
             upscale_to = upscale_side(frontend, head_resolution)
-        return cls(resize_max or head, head, upscale_to or None)
+        return cls(resize_max or head, head, upscale_to or None, denoise_above)
 
-    def resize(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The image of the local pass and that of the head's pass, None when one pass serves both."""
         local = resize_max(image, self.local, min_side=self.upscale_to)
         if self.head is None:
-            return local, None
+            return denoised(local, self.denoise_above), None
         head = resize_max(image, self.head, min_side=self.upscale_to)
-        return local, None if head.shape == local.shape else head
+        if head.shape == local.shape:
+            return denoised(local, self.denoise_above), None
+        return denoised(local, self.denoise_above), denoised(head, self.denoise_above)
 
 
 @dataclass
@@ -101,6 +109,7 @@ def extract_features(
     global_weights: str | os.PathLike | None = None,
     global_resize_max: int | None = None,
     global_keypoints: int | None = None,
+    denoise_above: float | None = DENOISE_ABOVE,
     allow_untrained: bool = False,
     batch_size: int = 4,
     checkpoint_every: int = 64,
@@ -124,7 +133,9 @@ def extract_features(
     whose longer side is shorter is upscaled to it (bicubic, at most to each pass's size), the
     scale the heads were trained at (`supergf.features.upscale_side`; docs/results.md has what it
     gives on 160x120 and 64x48 images); `upscale_to=0` leaves small images as they are.
-    `global_weights` replaces the preset's own file.
+    `global_weights` replaces the preset's own file. Each pass's image whose estimated noise
+    exceeds `denoise_above` grey levels (default DENOISE_ABOVE; 0 or None: never) is blurred
+    first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night).
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them). `shard` K/N: only the images
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
@@ -146,9 +157,10 @@ def extract_features(
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
     if global_model is None and global_resize_max is not None:
         raise SupergfError("global_resize_max sets a global head's image size; give global_preset too")
-    sizes = PassSizes.of(frontend, global_model.resolution if global_model else None, resize_max=resize_max,
-                         global_resize_max=global_resize_max, upscale_to=upscale_to)
-    identity = dict(max_keypoints=max_keypoints, upscale_to=sizes.upscale_to, fp16=fp16, options=frontend_options)
+    sizes = PassInputs.of(frontend, global_model.resolution if global_model else None, resize_max=resize_max,
+                          global_resize_max=global_resize_max, upscale_to=upscale_to, denoise_above=denoise_above)
+    identity = dict(max_keypoints=max_keypoints, upscale_to=sizes.upscale_to, denoise_above=sizes.denoise_above,
+                    fp16=fp16, options=frontend_options)
     local_producer = local_identity(frontend, resize_max=sizes.local, **identity)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
@@ -203,7 +215,7 @@ def extract_arrays(
 ) -> tuple[list[LocalFeatures], list[dict]]:
     """The frontend over in-memory images (RGB arrays as given to the frontend, resized): the
     `LocalFeatures` a global model `describe`s and each image's hloc features, keypoints in the
-    pixels of its original size (W, H). With `head_images` (`PassSizes.resize`'s second images,
+    pixels of its original size (W, H). With `head_images` (`PassInputs.prepare`'s second images,
     all of one batch None or none of them), the model's features come from a second pass over
     them; `dense` maps are computed in the pass the model reads."""
     second = [image for image in head_images or [] if image is not None]
@@ -223,10 +235,11 @@ def check_settings(**values: int | None) -> None:
 
 
 def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, upscale_to: int | None,
-                   fp16: bool, options: dict | None) -> str:
+                   denoise_above: float | None, fp16: bool, options: dict | None) -> str:
     """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
     upscale = f" upscale_to={upscale_to}" if upscale_to else ""
-    return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max}{upscale} fp16={fp16} "
+    denoise = f" denoise_above={denoise_above:g}" if denoise_above else ""
+    return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max}{upscale}{denoise} fp16={fp16} "
             f"options={json.dumps(options or {}, sort_keys=True)}")
 
 
@@ -242,7 +255,7 @@ def _load_global(preset: str, frontend: str, weights, keypoints: int | None, all
     return model
 
 
-def _load_all(root: Path, names: list[str], sizes: PassSizes, failed: dict[str, str]) -> Iterator[_Loaded]:
+def _load_all(root: Path, names: list[str], sizes: PassInputs, failed: dict[str, str]) -> Iterator[_Loaded]:
     """Decode images in a background thread, a few ahead of the network."""
 
     def load(name: str) -> _Loaded | None:
@@ -261,7 +274,7 @@ def _load_all(root: Path, names: list[str], sizes: PassSizes, failed: dict[str, 
                 failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to {option}); "
                                 f"features need at least {MIN_IMAGE_SIDE} px a side")
                 return None
-        return _Loaded(name, *sizes.resize(image), (width, height))
+        return _Loaded(name, *sizes.prepare(image), (width, height))
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         window = 8

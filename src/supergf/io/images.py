@@ -14,6 +14,14 @@ from supergf.io.text import read_text
 
 EXIF_ORIENTATION = 0x0112  # values 5-8 turn the image by 90 degrees
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
+# Noise above which a frontend's input is blurred, in grey levels (docs/localization.md, noisy images):
+# 147 of each town's 150 night frames read over 10 at 640 px, its day and dusk frames at most 7.4,
+# and every image of the real checks at most 9.5 as the heads read them (320 px).
+DENOISE_ABOVE = 10.0
+DENOISE_SIGMA = 1.5  # px, of the Gaussian blur
+# Immerkaer's noise mask: zero on planes and ramps; on white noise of std s its response has std 6 s.
+_NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float32)
+_NOISE_BLOCK = 16
 
 
 class ImageReadError(SupergfError, RuntimeError):
@@ -126,3 +134,28 @@ def write_image_list(path: str | os.PathLike, names: list[str]) -> Path:
     path = Path(path)
     path.write_text("".join(name + "\n" for name in names))
     return path
+
+
+def noise_sigma(image: np.ndarray) -> float:
+    """Estimated standard deviation of an RGB uint8 image's pixel noise, in grey levels (0-255).
+
+    The median absolute response of Immerkaer's mask over the grey image, per 16x16 block; the 10th
+    percentile of the blocks, so that texture, which fills few blocks of a photograph, is not read
+    as noise. 0 for an image smaller than one block.
+    """
+    gray = image.astype(np.float32).mean(axis=2)
+    response = np.abs(cv2.filter2D(gray, -1, _NOISE_MASK)[1:-1, 1:-1])
+    rows, cols = (side // _NOISE_BLOCK for side in response.shape)
+    if rows == 0 or cols == 0:
+        return 0.0
+    blocks = response[: rows * _NOISE_BLOCK, : cols * _NOISE_BLOCK].reshape(rows, _NOISE_BLOCK, cols, _NOISE_BLOCK)
+    medians = np.median(blocks.transpose(0, 2, 1, 3).reshape(rows * cols, -1), axis=1)
+    return float(np.percentile(medians, 10)) / (0.6745 * 6.0)
+
+
+def denoised(image: np.ndarray, above: float | None) -> np.ndarray:
+    """The image blurred (Gaussian of DENOISE_SIGMA px) when its `noise_sigma` exceeds `above`,
+    else the image itself; None or 0: never."""
+    if not above or noise_sigma(image) <= above:
+        return image
+    return cv2.GaussianBlur(image, (0, 0), DENOISE_SIGMA)

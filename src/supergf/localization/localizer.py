@@ -13,6 +13,7 @@ import numpy as np
 
 from supergf.io.h5 import H5Reader
 from supergf.io.hloc import match_indices
+from supergf.io.images import DENOISE_ABOVE
 from supergf.io.text import Camera
 from supergf.localization import colmap, verify
 from supergf.localization.inputs import LocalizationError
@@ -32,7 +33,7 @@ class Localizer:
                         database size for batches of queries. One query at a time, "ivf-pq" searched
                         a 1M database in a tenth of the time of "pca", auto's choice there, keeping
                         97.8 % of flat's first answers (docs/benchmarks.md).
-    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max: as for the
+    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max, denoise_above: as for the
     features of the map and its global descriptors; they must match (the defaults as in
     `extract_features`: the global head reads a pass at its preset's resolution). Descriptors
     that record another head or another head size are refused.
@@ -54,13 +55,14 @@ class Localizer:
         resize_max: int | None = 1024,
         upscale_to: int | None = None,
         global_resize_max: int | None = None,
+        denoise_above: float | None = DENOISE_ABOVE,
         allow_untrained: bool = False,
         max_error_px: float = 12.0,
         min_inliers: int = 12,
         min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
         from supergf.features import get_frontend
-        from supergf.features.extract import PassSizes, check_settings
+        from supergf.features.extract import PassInputs, check_settings
         from supergf.matching.match import make_matcher
 
         check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
@@ -85,8 +87,9 @@ class Localizer:
             from supergf.models.global_model import load_global_model
 
             self.global_model = load_global_model(global_preset, allow_untrained=allow_untrained)
-        self.sizes = PassSizes.of(frontend, self.global_model.resolution if self.global_model else None,
-                                  resize_max=resize_max, global_resize_max=global_resize_max, upscale_to=upscale_to)
+        self.sizes = PassInputs.of(frontend, self.global_model.resolution if self.global_model else None,
+                                   resize_max=resize_max, global_resize_max=global_resize_max, upscale_to=upscale_to,
+                                   denoise_above=denoise_above)
         if self.global_model is not None:
             self._load_index(Path(global_descriptors_path), index)
         self.top_k = top_k
@@ -111,7 +114,7 @@ class Localizer:
 
         start = time.perf_counter()
         height, width = image.shape[:2]
-        small, head_image = self.sizes.resize(image)
+        small, head_image = self.sizes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
                                             dense=dense, head_images=[head_image])

@@ -26,7 +26,7 @@ import os
 from pathlib import Path
 
 from supergf.io.h5 import H5Reader
-from supergf.io.images import list_images, write_image_list
+from supergf.io.images import DENOISE_ABOVE, list_images, write_image_list
 from supergf.io.text import SPACE_IN_NAME, has_space, read_cameras, read_pairs, read_poses, write_cameras, write_pairs
 from supergf.localization import verify
 from supergf.localization.inputs import LocalizationError
@@ -177,6 +177,7 @@ def run_pipeline(
     max_keypoints: int = 2048,
     resize_max: int | None = 1024,
     upscale_to: int | None = None,
+    denoise_above: float | None = DENOISE_ABOVE,
     allow_untrained: bool = False,
     min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     progress: bool = False,
@@ -194,6 +195,8 @@ def run_pipeline(
                         when a global preset is given, else "exhaustive".
     upscale_to:         images with a shorter longer side are upscaled to it (default for XFeat:
                         the global preset's resolution; see `extract_features`).
+    denoise_above:      an image whose estimated noise exceeds this many grey levels is blurred
+                        before the frontend (0 or None: never; see `extract_features`).
     min_confidence:     a query whose pose has a lower `verify.confidence` is logged as rejected
                         and left out of poses.txt.
     """
@@ -218,7 +221,7 @@ def run_pipeline(
     write_image_list(out / "query-images.txt", query_names)
     extract = dict(
         frontend=frontend, max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to,
-        allow_untrained=allow_untrained,
+        denoise_above=denoise_above, allow_untrained=allow_untrained,
         global_preset=global_preset if retrieval == "global" else None, progress=progress,
     )
     db_extract = extract_features(db_dir, out / "features-db.h5", image_list=out / "db-images.txt",

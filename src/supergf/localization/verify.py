@@ -20,10 +20,10 @@ import numpy as np
 from supergf.localization import colmap
 
 # A pose below this confidence is rejected (docs/localization.md: the precision it gives).
-DEFAULT_MIN_CONFIDENCE = 0.65
+DEFAULT_MIN_CONFIDENCE = 0.75
 # confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `confidence`
-INTERCEPT = -15.23
-WEIGHTS = {"log_num_inliers": 2.35, "inlier_ratio": 4.99, "spread": 9.62}
+INTERCEPT = -14.77
+WEIGHTS = {"log_num_inliers": 2.28, "inlier_ratio": 6.31, "spread": 8.21}
 
 
 def pose_signals(pose: colmap.AbsolutePose, keypoints: np.ndarray) -> dict[str, float]:
