@@ -67,6 +67,9 @@ class PassInputs:
         at `global_resize_max` or the resolution's longer side, the local one at `resize_max` or
         the same, and for XFeat small images upscaled to that longer side unless `upscale_to`
         says otherwise (0: never)."""
+        if denoise_above is not None and not denoise_above >= 0:  # NaN too
+            raise SupergfError(f"denoise_above must be at least 0 (0: never blur), got {denoise_above}; "
+                               "fix --denoise-above")
         denoise_above = denoise_above or None
         if head_resolution is None:
             return cls(resize_max, None, upscale_to or None, denoise_above)
