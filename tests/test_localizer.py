@@ -10,7 +10,7 @@ import pytest
 
 from supergf.data.synthetic import render_town
 from supergf.geometry import pose_error
-from supergf.io.images import read_image
+from supergf.io.images import DENOISE_ABOVE, read_image
 from supergf.io.text import read_cameras, read_poses
 from supergf.localization import Localizer
 from supergf.localization.pipeline import run_pipeline
@@ -137,19 +137,20 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
         Localizer(out / "model", out / "features-db.h5", global_descriptors_path=stale, **SETTINGS)
 
 
-def test_localizer_blurs_a_noisy_query_as_extract_does(mapped_town):
-    from supergf.io.images import DENOISE_ABOVE, denoised
+
+@pytest.mark.parametrize("denoise_above", [DENOISE_ABOVE, 0])
+def test_localizer_blurs_a_noisy_query_as_extract_does(mapped_town, denoise_above):
+    from supergf.io.images import denoised
 
     town, out = mapped_town
-    for denoise_above in (DENOISE_ABOVE, 0):
-        localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                              denoise_above=denoise_above, **SETTINGS)
-        name = localizer.db_names[0]
-        image = read_image(town / "images" / name)
-        noisy = np.clip(image + np.random.default_rng(0).normal(0, 25, image.shape), 0, 255).astype(np.uint8)
-        seen = []
-        original = localizer.frontend.extract
-        localizer.frontend.extract = lambda images, **kw: seen.extend(images) or original(images, **kw)
-        localizer.localize(noisy, None, name=name)
-        np.testing.assert_array_equal(seen[0], denoised(noisy, denoise_above))
-        assert (seen[0] is noisy) == (denoise_above == 0)
+    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                          denoise_above=denoise_above, **SETTINGS)
+    name = localizer.db_names[0]
+    image = read_image(town / "images" / name)
+    noisy = np.clip(image + np.random.default_rng(0).normal(0, 25, image.shape), 0, 255).astype(np.uint8)
+    seen = []
+    original = localizer.frontend.extract
+    localizer.frontend.extract = lambda images, **kw: seen.extend(images) or original(images, **kw)
+    localizer.localize(noisy, None, name=name)
+    np.testing.assert_array_equal(seen[0], denoised(noisy, denoise_above))
+    assert (seen[0] is noisy) == (denoise_above == 0)
