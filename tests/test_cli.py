@@ -76,3 +76,32 @@ def test_every_registered_matcher_builds():
     assert isinstance(make_matcher("nn-ratio"), PairMatcher)
     with pytest.raises(MatchError, match="choose one of"):
         make_matcher("superglue")
+
+
+@pytest.mark.parametrize(("given", "expected"), [([], 10.0), (["--denoise-above", "0"], 0.0)])
+def test_pipeline_passes_denoise_above_to_extract(tmp_path, monkeypatch, given, expected):
+    import numpy as np
+
+    from supergf.features import extract
+    from supergf.io.images import write_jpeg
+
+    for folder in ("db", "queries"):
+        (tmp_path / folder).mkdir()
+        write_jpeg(tmp_path / folder / "a.jpg", np.zeros((64, 64, 3), np.uint8))
+    (tmp_path / "poses.txt").write_text("a.jpg 1 0 0 0 0 0 0\n")
+    (tmp_path / "cameras.txt").write_text("a.jpg PINHOLE 64 64 50 50 32 32\n")
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def extract_features(*args, **kwargs):
+        seen.append(kwargs["denoise_above"])
+        raise Stop
+
+    monkeypatch.setattr(extract, "extract_features", extract_features)
+    with pytest.raises(Stop):
+        main(["pipeline", "--db", str(tmp_path / "db"), "--db-poses", str(tmp_path / "poses.txt"),
+              "--cameras", str(tmp_path / "cameras.txt"), "--queries", str(tmp_path / "queries"),
+              "--out", str(tmp_path / "out"), *given])
+    assert seen == [expected]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import h5py
 import numpy as np
 import pytest
 
@@ -78,9 +79,11 @@ def test_two_stage_evaluation_on_real_images(tmp_path, corridor_dir, capsys):
     status = main([
         "eval-vpr", "--database", str(database), "--queries", str(queries), "--global", "gem-xfeat",
         "--positive-dist", "2.5", "--rerank", "5", "--matcher", "nn-mutual", "--max-keypoints", "512",
-        "--out", str(tmp_path / "out"),
+        "--denoise-above", "0", "--out", str(tmp_path / "out"),
     ])
     assert status == 0
+    with h5py.File(tmp_path / "out" / "features.h5", "r") as f:
+        assert "denoise_above" not in f.attrs["supergf_producer"]  # the option reaches extract
     assert "two-stage" in capsys.readouterr().out
     out = tmp_path / "out" / "recall.json"
     record = json.loads(out.read_text())

@@ -358,10 +358,35 @@ def test_a_noisy_image_is_blurred_before_the_frontend_and_a_clean_one_is_not(tmp
     reference = extract_features(blurred, tmp_path / "reference.h5", denoise_above=0, **kwargs)
     np.testing.assert_array_equal(read_entry(default, "noisy.png")["keypoints"], read_entry(reference, "noisy.png")["keypoints"])
     np.testing.assert_array_equal(read_entry(default, "clean.png")["keypoints"], read_entry(off, "clean.png")["keypoints"])
-    assert read_entry(off, "noisy.png")["keypoints"].shape != read_entry(default, "noisy.png")["keypoints"].shape
+    unblurred, blurred_keypoints = (read_entry(f, "noisy.png")["keypoints"] for f in (off, default))
+    assert unblurred.shape != blurred_keypoints.shape or not np.array_equal(unblurred, blurred_keypoints)
     with pytest.raises(ArtifactError, match=f"denoise_above={DENOISE_ABOVE:g}"):
         extract_features(given, tmp_path / "default.h5", denoise_above=0, **kwargs)  # a resume never mixes the two
     args = ["extract", "--images", str(given), "--frontend", "sift", "--max-keypoints", "256"]
     assert main([*args, "--out", str(tmp_path / "cli-off.h5"), "--denoise-above", "0"]) == 0
     np.testing.assert_array_equal(read_entry(tmp_path / "cli-off.h5", "noisy.png")["keypoints"],
                                   read_entry(off, "noisy.png")["keypoints"])
+
+
+def test_each_pass_is_blurred_by_its_own_noise(tmp_path, monkeypatch):
+    from supergf.features.sift import SIFT
+    from supergf.io.images import DENOISE_ABOVE, denoised, noise_sigma, read_image, resize_max
+
+    rng = np.random.default_rng(4)
+    clean = scene_image(1, size=(480, 640))
+    grey_noise = rng.normal(0, 16, clean.shape[:2])[..., None]  # the same in every channel
+    root = tmp_path / "images"
+    root.mkdir()
+    cv2.imwrite(str(root / "noisy.png"), np.clip(clean + grey_noise, 0, 255).astype(np.uint8))
+    noisy = read_image(root / "noisy.png")
+    head_image = resize_max(noisy, 320)  # the area resize averages the noise away
+    assert noise_sigma(noisy) > DENOISE_ABOVE > noise_sigma(head_image)
+    seen = []
+    original = SIFT.extract
+    monkeypatch.setattr(SIFT, "extract", lambda self, images, **kw: seen.extend(images) or original(self, images, **kw))
+    extract_features(root, tmp_path / "f.h5", frontend="sift", max_keypoints=256, resize_max=640,
+                     global_preset="gem-sift", global_out=tmp_path / "g.h5", progress=False)
+    local, head = seen
+    np.testing.assert_array_equal(local, denoised(noisy, DENOISE_ABOVE))
+    assert local.shape == noisy.shape and not np.array_equal(local, noisy)
+    np.testing.assert_array_equal(head, head_image)

@@ -98,7 +98,7 @@ def _smooth_scene() -> np.ndarray:
 
 
 @pytest.mark.parametrize("sigma", [3.0, 8.0, 15.0, 25.0])
-def test_noise_sigma_reads_white_noise_within_a_fifth(rng, sigma):
+def test_noise_sigma_reads_grey_white_noise_at_most_a_fifth_low(rng, sigma):
     noisy = np.clip(_smooth_scene() + rng.normal(0, sigma, (240, 320)), 0, 255).astype(np.uint8)
     estimate = noise_sigma(np.repeat(noisy[..., None], 3, axis=2))
     assert 0.8 * sigma < estimate < 1.05 * sigma

@@ -59,7 +59,8 @@ def test_localizer_refuses_half_a_retrieval_setup(mapped_town):
         Localizer(out / "model", out / "features-db.h5", frontend="sift", global_preset="supergf-sparse-sift")
 
 
-@pytest.mark.parametrize("setting", [{"upscale_to": 16}, {"resize_max": 8}, {"max_keypoints": 0}])
+@pytest.mark.parametrize("setting", [{"upscale_to": 16}, {"resize_max": 8}, {"max_keypoints": 0},
+                                     {"denoise_above": -1.0}])
 def test_localizer_refuses_the_image_settings_extract_refuses(mapped_town, setting):
     from supergf.errors import SupergfError
 
@@ -137,9 +138,8 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
         Localizer(out / "model", out / "features-db.h5", global_descriptors_path=stale, **SETTINGS)
 
 
-
 @pytest.mark.parametrize("denoise_above", [DENOISE_ABOVE, 0])
-def test_localizer_blurs_a_noisy_query_as_extract_does(mapped_town, denoise_above):
+def test_localizer_blurs_a_noisy_query(mapped_town, denoise_above):
     from supergf.io.images import denoised
 
     town, out = mapped_town

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from supergf.cli.extract import add_upscale_argument
+from supergf.cli.extract import add_denoise_argument, add_upscale_argument
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--resize-max", type=int, help="longer image side (default: the preset's resolution)")
     add_upscale_argument(parser)
+    add_denoise_argument(parser)
     parser.add_argument("--index", default="flat", choices=sorted(INDEX_KINDS))
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained preset run (timing only)")
     parser.add_argument("--out", required=True, help="folder for the artifacts and recall.txt / recall.json")
@@ -44,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,
         upscale_to=args.upscale_to,
+        denoise_above=args.denoise_above,
         index=args.index,
         allow_untrained=args.allow_untrained,
     )

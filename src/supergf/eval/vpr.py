@@ -17,7 +17,7 @@ import numpy as np
 from supergf.data.readers import FORMAT_ALIASES, VPRDataset, open_dataset
 from supergf.errors import SupergfError
 from supergf.io.h5 import list_entries
-from supergf.io.images import write_image_list
+from supergf.io.images import DENOISE_ABOVE, write_image_list
 from supergf.io.text import read_pairs
 
 KS = (1, 5, 10, 20)
@@ -112,6 +112,7 @@ def evaluate_vpr(
     max_keypoints: int = 2048,
     resize_max: int | None = None,
     upscale_to: int | None = None,
+    denoise_above: float | None = DENOISE_ABOVE,
     index: str = "flat",
     ks: Sequence[int] = KS,
     allow_untrained: bool = False,
@@ -122,7 +123,7 @@ def evaluate_vpr(
     recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
     global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
     resize_max, upscale_to: image sizes for the frontend, one pass for the local features and the
-    head (default: the preset's resolution; see `extract_features`).
+    head (default: the preset's resolution; see `extract_features`); denoise_above as there.
     """
     from supergf.features.extract import extract_features
     from supergf.localization.pipeline import retrieve_pairs, two_stage
@@ -147,6 +148,7 @@ def evaluate_vpr(
         max_keypoints=max_keypoints,
         resize_max=resize_max,
         upscale_to=upscale_to,
+        denoise_above=denoise_above,
         global_preset=global_preset,
         global_resize_max=resize_max,
         global_out=global_path,

@@ -63,13 +63,10 @@ class PassInputs:
     @classmethod
     def of(cls, frontend: str, head_resolution: tuple[int, int] | None, *, resize_max: int | None,
            global_resize_max: int | None, upscale_to: int | None, denoise_above: float | None) -> PassInputs:
-        """The sizes `extract_features` uses: with a head (trained at `head_resolution`), its pass
+        """The inputs `extract_features` uses: with a head (trained at `head_resolution`), its pass
         at `global_resize_max` or the resolution's longer side, the local one at `resize_max` or
-        the same, and for XFeat small images upscaled to that longer side unless `upscale_to`
-        says otherwise (0: never)."""
-        if denoise_above is not None and not denoise_above >= 0:  # NaN too
-            raise SupergfError(f"denoise_above must be at least 0 (0: never blur), got {denoise_above}; "
-                               "fix --denoise-above")
+        the same, for XFeat small images upscaled to that longer side unless `upscale_to` says
+        otherwise (0: never), and noisy images blurred above `denoise_above` (0: never)."""
         denoise_above = denoise_above or None
         if head_resolution is None:
             return cls(resize_max, None, upscale_to or None, denoise_above)
@@ -81,12 +78,9 @@ class PassInputs:
     def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The image of the local pass and that of the head's pass, None when one pass serves both."""
         local = resize_max(image, self.local, min_side=self.upscale_to)
-        if self.head is None:
-            return denoised(local, self.denoise_above), None
-        head = resize_max(image, self.head, min_side=self.upscale_to)
-        if head.shape == local.shape:
-            return denoised(local, self.denoise_above), None
-        return denoised(local, self.denoise_above), denoised(head, self.denoise_above)
+        head = None if self.head is None else resize_max(image, self.head, min_side=self.upscale_to)
+        second_pass = head is not None and head.shape != local.shape
+        return denoised(local, self.denoise_above), denoised(head, self.denoise_above) if second_pass else None
 
 
 @dataclass
@@ -145,6 +139,7 @@ def extract_features(
     """
     check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
                    global_resize_max=global_resize_max, batch_size=batch_size, checkpoint_every=checkpoint_every)
+    check_denoise_above(denoise_above)
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
     if not names:
@@ -235,6 +230,12 @@ def check_settings(**values: int | None) -> None:
         low = MIN_IMAGE_SIDE if key in ("resize_max", "upscale_to", "global_resize_max") else 1
         if value is not None and value < low:
             raise SupergfError(f"{key} must be at least {low}, got {value}; fix --{key.replace('_', '-')}")
+
+
+def check_denoise_above(value: float | None) -> None:
+    """A noise threshold must be at least 0 (0 or None: never blur); NaN is refused too."""
+    if value is not None and not value >= 0:
+        raise SupergfError(f"denoise_above must be at least 0 (0: never blur), got {value}; fix --denoise-above")
 
 
 def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, upscale_to: int | None,

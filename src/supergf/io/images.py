@@ -22,6 +22,7 @@ DENOISE_SIGMA = 1.5  # px, of the Gaussian blur
 # Immerkaer's noise mask: zero on planes and ramps; on white noise of std s its response has std 6 s.
 _NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float32)
 _NOISE_BLOCK = 16
+_MAD_TO_STD = 1.0 / 0.6745  # a Gaussian's standard deviation over its median absolute value
 
 
 class ImageReadError(SupergfError, RuntimeError):
@@ -137,11 +138,13 @@ def write_image_list(path: str | os.PathLike, names: list[str]) -> Path:
 
 
 def noise_sigma(image: np.ndarray) -> float:
-    """Estimated standard deviation of an RGB uint8 image's pixel noise, in grey levels (0-255).
+    """Estimated standard deviation of the pixel noise of an RGB uint8 image's grey version (the
+    channels' mean, which XFeat reads), in grey levels (0-255).
 
-    The median absolute response of Immerkaer's mask over the grey image, per 16x16 block; the 10th
-    percentile of the blocks, so that texture, which fills few blocks of a photograph, is not read
-    as noise. 0 for an image smaller than one block.
+    The median absolute response of Immerkaer's mask per 16x16 block; the 10th percentile of the
+    blocks, so that texture, which fills few blocks of a photograph, is not read as noise. It reads
+    white noise of the grey image about 10 % low, and noise independent in the three channels at
+    about half its per-channel deviation. 0 for an image smaller than one block.
     """
     gray = image.astype(np.float32).mean(axis=2)
     response = np.abs(cv2.filter2D(gray, -1, _NOISE_MASK)[1:-1, 1:-1])
@@ -150,7 +153,7 @@ def noise_sigma(image: np.ndarray) -> float:
         return 0.0
     blocks = response[: rows * _NOISE_BLOCK, : cols * _NOISE_BLOCK].reshape(rows, _NOISE_BLOCK, cols, _NOISE_BLOCK)
     medians = np.median(blocks.transpose(0, 2, 1, 3).reshape(rows * cols, -1), axis=1)
-    return float(np.percentile(medians, 10)) / (0.6745 * 6.0)
+    return float(np.percentile(medians, 10)) * _MAD_TO_STD / 6.0
 
 
 def denoised(image: np.ndarray, above: float | None) -> np.ndarray:

@@ -33,10 +33,12 @@ class Localizer:
                         database size for batches of queries. One query at a time, "ivf-pq" searched
                         a 1M database in a tenth of the time of "pca", auto's choice there, keeping
                         97.8 % of flat's first answers (docs/benchmarks.md).
-    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max, denoise_above: as for the
+    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max: as for the
     features of the map and its global descriptors; they must match (the defaults as in
     `extract_features`: the global head reads a pass at its preset's resolution). Descriptors
     that record another head or another head size are refused.
+    denoise_above:      a query noisier than this is blurred first (`extract_features`); it
+                        cleans up one image and need not match the database's setting.
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
@@ -62,11 +64,12 @@ class Localizer:
         min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
         from supergf.features import get_frontend
-        from supergf.features.extract import PassInputs, check_settings
+        from supergf.features.extract import PassInputs, check_denoise_above, check_settings
         from supergf.matching.match import make_matcher
 
         check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
                        global_resize_max=global_resize_max)
+        check_denoise_above(denoise_above)
         if (global_preset is None) != (global_descriptors_path is None):
             raise LocalizationError("give both global_preset and global_descriptors_path, or neither (exhaustive)")
         self.model = colmap.load_model(Path(model_dir))
