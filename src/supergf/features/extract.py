@@ -155,15 +155,15 @@ def extract_features(
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
     if global_model is None and global_resize_max is not None:
         raise SupergfError("global_resize_max sets a global head's image size; give global_preset too")
-    sizes = PassInputs.of(frontend, global_model.resolution if global_model else None, resize_max=resize_max,
+    passes = PassInputs.of(frontend, global_model.resolution if global_model else None, resize_max=resize_max,
                           global_resize_max=global_resize_max, upscale_to=upscale_to, denoise_above=denoise_above)
-    identity = dict(max_keypoints=max_keypoints, upscale_to=sizes.upscale_to, denoise_above=sizes.denoise_above,
+    identity = dict(max_keypoints=max_keypoints, upscale_to=passes.upscale_to, denoise_above=passes.denoise_above,
                     fp16=fp16, options=frontend_options)
-    local_producer = local_identity(frontend, resize_max=sizes.local, **identity)
+    local_producer = local_identity(frontend, resize_max=passes.local, **identity)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
-        head_pass = local_identity(frontend, resize_max=sizes.head, **identity)
+        head_pass = local_identity(frontend, resize_max=passes.head, **identity)
         global_producer = f"{head_pass}; {global_model.identity}"
         try:
             global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
@@ -174,7 +174,7 @@ def extract_features(
     failed: dict[str, str] = {}
     with local_writer, (global_writer or nullcontext()):
         extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
-        batches = _batches(_load_all(images_dir, todo, sizes, failed), batch_size)
+        batches = _batches(_load_all(images_dir, todo, passes, failed), batch_size)
         dense = bool(global_model and global_model.uses_dense)
         with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
@@ -259,7 +259,7 @@ def _load_global(preset: str, frontend: str, weights, keypoints: int | None, all
     return model
 
 
-def _load_all(root: Path, names: list[str], sizes: PassInputs, failed: dict[str, str]) -> Iterator[_Loaded]:
+def _load_all(root: Path, names: list[str], passes: PassInputs, failed: dict[str, str]) -> Iterator[_Loaded]:
     """Decode images in a background thread, a few ahead of the network."""
 
     def load(name: str) -> _Loaded | None:
@@ -272,13 +272,13 @@ def _load_all(root: Path, names: list[str], sizes: PassInputs, failed: dict[str,
             failed[name] = err.reason
             return None
         height, width = image.shape[:2]
-        for option, max_side in (("--resize-max", sizes.local), ("the global head's size", sizes.head)):
+        for option, max_side in (("--resize-max", passes.local), ("the global head's size", passes.head)):
             side = min(resized_size((width, height), max_side))
             if side < MIN_IMAGE_SIDE:  # upscaling does not make up for it
                 failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to {option}); "
                                 f"features need at least {MIN_IMAGE_SIDE} px a side")
                 return None
-        return _Loaded(name, *sizes.prepare(image), (width, height))
+        return _Loaded(name, *passes.prepare(image), (width, height))
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         window = 8

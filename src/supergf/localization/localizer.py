@@ -90,7 +90,7 @@ class Localizer:
             from supergf.models.global_model import load_global_model
 
             self.global_model = load_global_model(global_preset, allow_untrained=allow_untrained)
-        self.sizes = PassInputs.of(frontend, self.global_model.resolution if self.global_model else None,
+        self.passes = PassInputs.of(frontend, self.global_model.resolution if self.global_model else None,
                                    resize_max=resize_max, global_resize_max=global_resize_max, upscale_to=upscale_to,
                                    denoise_above=denoise_above)
         if self.global_model is not None:
@@ -105,7 +105,7 @@ class Localizer:
         from supergf.retrieval.retrieve import database_index
 
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
-            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity, self.sizes.head)
+            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity, self.passes.head)
             self.index = database_index(reader, self.db_names, kind=kind)
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
@@ -117,7 +117,7 @@ class Localizer:
 
         start = time.perf_counter()
         height, width = image.shape[:2]
-        small, head_image = self.sizes.prepare(image)
+        small, head_image = self.passes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
                                             dense=dense, head_images=[head_image])
