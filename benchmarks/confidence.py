@@ -27,7 +27,7 @@ from supergf.eval.localization import posed_records, read_log
 from supergf.io.text import read_poses
 from supergf.localization.verify import WEIGHTS, confidence
 
-SIGNALS = ("num_inliers", "inlier_ratio", "spread")
+SIGNALS = ("num_inliers", "inlier_ratio", "spread", "noise_sigma")
 MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9)
 
 
@@ -40,9 +40,11 @@ def auc(score: np.ndarray, right: np.ndarray) -> float:
 
 
 def features(records: list[dict]) -> np.ndarray:
-    """(N, 3) log num_inliers, inlier_ratio, spread: the inputs of the confidence, in WEIGHTS' order."""
+    """(N, 4) log num_inliers, inlier_ratio, spread, noise_sigma: the inputs of the confidence, in
+    WEIGHTS' order."""
     s = [r["signals"] for r in records]
-    return np.array([[np.log(x["num_inliers"]), x["inlier_ratio"], x["spread"]] for x in s], dtype=np.float64)
+    return np.array([[np.log(x["num_inliers"]), x["inlier_ratio"], x["spread"], x["noise_sigma"]] for x in s],
+                    dtype=np.float64)
 
 
 def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2) -> np.ndarray:
@@ -71,8 +73,8 @@ def main() -> None:
         all_records += records
         all_right.append(right)
     w = fit_logistic(features(all_records), np.concatenate(all_right).astype(np.float64))
-    print(f"logistic fit on all posed queries of every log: intercept {w[0]:.2f}, "
-          + ", ".join(f"{name} {v:.2f}" for name, v in zip(WEIGHTS, w[1:])))
+    print(f"logistic fit on all posed queries of every log: intercept {w[0]:.3f}, "
+          + ", ".join(f"{name} {v:.3f}" for name, v in zip(WEIGHTS, w[1:])))
 
 
 def report(records: list[dict], right: np.ndarray, gt: dict) -> None:

@@ -80,14 +80,19 @@ FILES = {
 }
 
 
-def features_entry(keypoints: np.ndarray) -> dict[str, np.ndarray]:
+def features_entry(keypoints: np.ndarray, noise_sigma: float | None = 2.0) -> dict[str, np.ndarray]:
+    """A features group as `supergf extract` writes it, of an image with `noise_sigma` grey levels
+    of noise (a day photograph's); None: without it, as hloc writes it."""
     n = len(keypoints)
-    return {
+    entry = {
         "keypoints": keypoints.astype(np.float32),
         "descriptors": np.zeros((8, n), dtype=np.float32),
         "scores": np.ones(n, dtype=np.float32),
         "image_size": np.array([CAMERA.width, CAMERA.height]),
     }
+    if noise_sigma is not None:
+        entry["noise_sigma"] = np.float32(noise_sigma)
+    return entry
 
 
 def make_scene(rng: np.random.Generator, *, num_images: int = 6, num_points: int = 400, noise_px: float = 0.3) -> Scene:

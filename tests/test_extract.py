@@ -360,6 +360,9 @@ def test_a_noisy_image_is_blurred_before_the_frontend_and_a_clean_one_is_not(tmp
     np.testing.assert_array_equal(read_entry(default, "clean.png")["keypoints"], read_entry(off, "clean.png")["keypoints"])
     unblurred, blurred_keypoints = (read_entry(f, "noisy.png")["keypoints"] for f in (off, default))
     assert unblurred.shape != blurred_keypoints.shape or not np.array_equal(unblurred, blurred_keypoints)
+    for made in (default, off):  # the noise before any blur, a pose signal whether or not the image is blurred
+        assert float(read_entry(made, "noisy.png")["noise_sigma"]) == pytest.approx(noise_sigma(noisy))
+        assert float(read_entry(made, "clean.png")["noise_sigma"]) == pytest.approx(noise_sigma(clean))
     with pytest.raises(ArtifactError, match=f"denoise_above={DENOISE_ABOVE:g}"):
         extract_features(given, tmp_path / "default.h5", denoise_above=0, **kwargs)  # a resume never mixes the two
     args = ["extract", "--images", str(given), "--frontend", "sift", "--max-keypoints", "256"]

@@ -140,11 +140,12 @@ def test_matches_from_other_query_features_are_refused(mapped, tmp_path, rng):
         _localize(paths, tmp_path / "poses.txt")
 
 
-def _add_query(paths, name, keypoints, matches0_per_db):
-    """A query with its keypoints (N, 2) and matches0 (N,) to each database image given."""
+def _add_query(paths, name, keypoints, matches0_per_db, noise_sigma=2.0):
+    """A query with its keypoints (N, 2) and matches0 (N,) to each database image given (its image's
+    noise_sigma: see features_entry)."""
     write_cameras(paths["queries"], {name: CAMERA})
     with H5Writer(paths["features"]) as writer:
-        writer.add(name, features_entry(keypoints))
+        writer.add(name, features_entry(keypoints, noise_sigma))
     with H5Writer(paths["matches"]) as writer:
         for db, matches0 in matches0_per_db.items():
             writer.add(names_to_pair(name, db), {"matches0": matches0, "matching_scores0": np.ones(len(matches0))})
@@ -207,9 +208,48 @@ def test_no_query_gets_a_database_or_another_query_pose(mapped, tmp_path):
             assert pose_error(*pose, *scene.poses[other])[0] > 0.5
 
 
-@pytest.mark.parametrize("signal", ["num_inliers", "inlier_ratio", "spread"])
-def test_confidence_increases_with_every_signal(signal):
-    base = {"num_inliers": 30.0, "inlier_ratio": 0.3, "spread": 0.4}
+@pytest.mark.parametrize("signal", ["num_inliers", "inlier_ratio", "spread", "noise_sigma"])
+def test_confidence_increases_with_every_signal_and_falls_with_the_noise(signal):
+    base = {"num_inliers": 30.0, "inlier_ratio": 0.3, "spread": 0.4, "noise_sigma": 5.0}
     values = np.linspace(base[signal] * 0.5, base[signal] * 2.0, 20)
     scores = [verify.confidence({**base, signal: v}) for v in values]
-    assert all(0.0 <= s <= 1.0 for s in scores) and np.all(np.diff(scores) > 0)
+    assert all(0.0 <= s <= 1.0 for s in scores)
+    assert np.all(np.diff(scores) < 0) if signal == "noise_sigma" else np.all(np.diff(scores) > 0)
+
+
+def test_the_same_correspondences_from_a_noisy_image_are_trusted_less(mapped, tmp_path, rng):
+    """Two queries with the same keypoints and matches, one recorded as a noisy night frame: the
+    same pose, a lower confidence, and only the clean one written at a minimum between the two."""
+    scene, paths = mapped
+    matches0 = _true_matches(len(scene.points), 45, rng)
+    for name, noise in (("clean.jpg", 2.0), ("noisy.jpg", 20.0)):
+        _add_query(paths, name, scene.keypoints["img05.jpg"], {DB[0]: matches0}, noise_sigma=noise)
+    write_cameras(paths["queries"], {"clean.jpg": CAMERA, "noisy.jpg": CAMERA})
+    write_pairs(paths["query_pairs"], [("clean.jpg", DB[0]), ("noisy.jpg", DB[0])])
+    log = _log(_localize(paths, tmp_path / "poses.txt"))
+    clean, noisy = log["clean.jpg"], log["noisy.jpg"]
+    assert (clean["signals"]["noise_sigma"], noisy["signals"]["noise_sigma"]) == (2.0, 20.0)
+    assert clean["num_inliers"] == noisy["num_inliers"] and noisy["confidence"] < clean["confidence"]
+    between = (clean["confidence"] + noisy["confidence"]) / 2
+    out = localize(model_dir=paths["model"], queries_path=paths["queries"], features_path=paths["features"],
+                   pairs_path=paths["query_pairs"], matches_path=paths["matches"], out_path=tmp_path / "mid.txt",
+                   min_confidence=between)
+    assert sorted(read_poses(out)) == ["clean.jpg"]
+
+
+def test_features_without_noise_sigma_are_taken_as_noiseless_with_a_warning(mapped, tmp_path, rng, caplog):
+    scene, paths = mapped
+    _add_query(paths, "hloc.jpg", scene.keypoints["img05.jpg"], {DB[0]: _true_matches(len(scene.points), 45, rng)},
+               noise_sigma=None)  # hloc's layout
+    with caplog.at_level("WARNING"):
+        record = _log(_localize(paths, tmp_path / "poses.txt"))["hloc.jpg"]
+    assert "1 image(s) without noise_sigma, e.g. hloc.jpg" in caplog.text and "supergf extract" in caplog.text
+    assert record["signals"]["noise_sigma"] == 0.0 and record["status"] == "ok"
+
+
+def _true_matches(num_points: int, count: int, rng) -> np.ndarray:
+    """matches0 of a query that sees the map's points: `count` of them matched to themselves."""
+    chosen = rng.choice(num_points, count, replace=False)
+    matches0 = np.full(num_points, -1)
+    matches0[chosen] = chosen
+    return matches0

@@ -140,7 +140,7 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
 
 @pytest.mark.parametrize("denoise_above", [DENOISE_ABOVE, 0])
 def test_localizer_blurs_a_noisy_query(mapped_town, denoise_above):
-    from supergf.io.images import denoised
+    from supergf.io.images import denoised, noise_sigma
 
     town, out = mapped_town
     localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
@@ -151,6 +151,8 @@ def test_localizer_blurs_a_noisy_query(mapped_town, denoise_above):
     seen = []
     original = localizer.frontend.extract
     localizer.frontend.extract = lambda images, **kw: seen.extend(images) or original(images, **kw)
-    localizer.localize(noisy, None, name=name)
+    result = localizer.localize(noisy, None, name=name)
     np.testing.assert_array_equal(seen[0], denoised(noisy, denoise_above))
     assert (seen[0] is noisy) == (denoise_above == 0)
+    assert result.signals, result.reason  # a pose's confidence reads the noise before the blur, blurred or not
+    assert result.signals["noise_sigma"] == pytest.approx(noise_sigma(noisy))

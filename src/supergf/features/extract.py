@@ -18,8 +18,10 @@ from tqdm import tqdm
 from supergf.errors import SupergfError
 from supergf.features import get_frontend, upscale_side
 from supergf.io.h5 import H5Writer
+from supergf.io.hloc import NOISE_SIGMA
 from supergf.io.images import (
-    DENOISE_ABOVE, IMAGE_SUFFIXES, ImageReadError, denoised, list_images, read_image, resize_max, resized_size,
+    DENOISE_ABOVE, IMAGE_SUFFIXES, ImageReadError, denoised, list_images, noise_sigma, read_image, resize_max,
+    resized_size,
 )
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
@@ -75,12 +77,15 @@ class PassInputs:
             upscale_to = upscale_side(frontend, head_resolution)
         return cls(resize_max or head, head, upscale_to or None, denoise_above)
 
-    def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """The image of the local pass and that of the head's pass, None when one pass serves both."""
+    def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
+        """The image of the local pass, that of the head's pass (None when one pass serves both) and
+        the local pass's `noise_sigma` before any blur (a pose signal, `supergf.localization.verify`)."""
         local = resize_max(image, self.local, min_side=self.upscale_to)
         head = None if self.head is None else resize_max(image, self.head, min_side=self.upscale_to)
         second_pass = head is not None and head.shape != local.shape
-        return denoised(local, self.denoise_above), denoised(head, self.denoise_above) if second_pass else None
+        noise = noise_sigma(local)
+        return (denoised(local, self.denoise_above, noise),
+                denoised(head, self.denoise_above) if second_pass else None, noise)
 
 
 @dataclass
@@ -88,6 +93,7 @@ class _Loaded:
     name: str
     image: np.ndarray  # as given to the frontend for the local features
     head_image: np.ndarray | None  # as given to it for the global head, None: the same as image
+    noise: float  # noise_sigma of the local pass's image before any blur
     original_size: tuple[int, int]  # (W, H) of the file
 
 
@@ -182,7 +188,7 @@ def extract_features(
                                                  [item.original_size for item in batch], max_keypoints=max_keypoints,
                                                  dense=dense, fp16=fp16, head_images=[item.head_image for item in batch])
                 for item, feats in zip(batch, local):
-                    local_writer.add(item.name, feats)
+                    local_writer.add(item.name, feats | {NOISE_SIGMA: np.float32(item.noise)})
                 if global_model is not None:
                     descriptors = global_model.describe(features)
                     for item, feats, desc in zip(batch, features, descriptors):
@@ -240,11 +246,12 @@ def check_denoise_above(value: float | None) -> None:
 
 def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, upscale_to: int | None,
                    denoise_above: float | None, fp16: bool, options: dict | None) -> str:
-    """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
+    """The settings that determine a local-feature entry, recorded in the file so a resume never mixes
+    two; `records` names the datasets an entry holds beside hloc's (files made before it lack them)."""
     upscale = f" upscale_to={upscale_to}" if upscale_to else ""
     denoise = f" denoise_above={denoise_above:g}" if denoise_above else ""
     return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max}{upscale}{denoise} fp16={fp16} "
-            f"options={json.dumps(options or {}, sort_keys=True)}")
+            f"options={json.dumps(options or {}, sort_keys=True)} records={NOISE_SIGMA}")
 
 
 def _load_global(preset: str, frontend: str, weights, keypoints: int | None, allow_untrained: bool):

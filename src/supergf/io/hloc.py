@@ -5,6 +5,9 @@ centres at integers), `descriptors` stored D x N (the transpose of the (N, D) ro
 wants), `scores` (N,) and `image_size` (W, H). Matches: one group per pair, named
 `names_to_pair(name0, name1)`, with `matches0` (N0,) (the keypoint of name1 matched to each
 keypoint of name0, -1 for none) and `matching_scores0`; a pair is stored once, in either order.
+supergf's features groups also hold `noise_sigma` (a scalar): the image's estimated noise in grey
+levels as the frontend's pass read it, before any blur (`supergf.io.images.noise_sigma`), one of
+the pose confidence's signals; hloc ignores it.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from supergf.io.h5 import H5Reader
+
+NOISE_SIGMA = "noise_sigma"
 
 
 def names_to_pair(name0: str, name1: str) -> str:
@@ -43,6 +48,13 @@ def has_keypoints(features: H5Reader, name: str) -> bool:
 def read_keypoints(features: H5Reader, name: str) -> np.ndarray:
     """(N, 2) float64 keypoints of one image (the caller checks `has_keypoints` for its own error)."""
     return np.asarray(features.get(name, "keypoints"), dtype=np.float64).reshape(-1, 2)
+
+
+def read_noise_sigma(features: H5Reader, name: str) -> float | None:
+    """The `noise_sigma` of one image's features group; None for a file that does not record it."""
+    if NOISE_SIGMA not in features.keys(name):
+        return None
+    return float(features.get(name, NOISE_SIGMA))
 
 
 def stored_pair(matches: H5Reader, name0: str, name1: str) -> tuple[str, bool] | None:

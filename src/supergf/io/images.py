@@ -156,9 +156,9 @@ def noise_sigma(image: np.ndarray) -> float:
     return float(np.percentile(medians, 10)) * _MAD_TO_STD / 6.0
 
 
-def denoised(image: np.ndarray, above: float | None) -> np.ndarray:
-    """The image blurred (Gaussian of DENOISE_SIGMA px) when its `noise_sigma` exceeds `above`,
-    else the image itself; None or 0: never."""
-    if not above or noise_sigma(image) <= above:
+def denoised(image: np.ndarray, above: float | None, noise: float | None = None) -> np.ndarray:
+    """The image blurred (Gaussian of DENOISE_SIGMA px) when its `noise_sigma` (or `noise`, when
+    already estimated) exceeds `above`, else the image itself; None or 0: never."""
+    if not above or (noise_sigma(image) if noise is None else noise) <= above:
         return image
     return cv2.GaussianBlur(image, (0, 0), DENOISE_SIGMA)

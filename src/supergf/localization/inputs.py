@@ -3,6 +3,7 @@ errors that name the file and the fix."""
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -10,9 +11,12 @@ import numpy as np
 
 from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
-from supergf.io.hloc import read_keypoints, read_pair_matches
+from supergf.io.hloc import read_keypoints, read_noise_sigma, read_pair_matches
 from supergf.io.text import Camera
 from supergf.localization.colmap import rescale_camera
+
+
+log = logging.getLogger(__name__)
 
 
 class LocalizationError(SupergfError, ValueError):
@@ -35,6 +39,17 @@ def keypoints_of(features: H5Reader, name: str) -> np.ndarray:
     if name not in features:
         raise LocalizationError(f"{features.path}: no features for {name!r}; run `supergf extract` on its image")
     return read_keypoints(features, name)
+
+
+def noise_sigmas(features: H5Reader, names: list[str]) -> dict[str, float]:
+    """Each image's recorded `noise_sigma` (a pose signal); 0 for images of a file that does not
+    record it (hloc's, or supergf's before it did), with a warning naming the fix."""
+    recorded = {name: read_noise_sigma(features, name) if name in features else None for name in names}
+    missing = [name for name, noise in recorded.items() if noise is None]
+    if missing:
+        log.warning("%s: %d image(s) without noise_sigma, e.g. %s; their pose confidence takes them as noiseless "
+                    "(extract them again with `supergf extract` to record it)", features.path, len(missing), missing[0])
+    return {name: noise or 0.0 for name, noise in recorded.items()}
 
 
 def camera_for_features(camera: Camera, features: H5Reader, name: str) -> Camera:

@@ -25,6 +25,7 @@ from supergf.localization.inputs import (
     LocalizationError,
     camera_for_features,
     keypoints_of,
+    noise_sigmas,
     pair_matches,
     require_cameras,
 )
@@ -99,12 +100,14 @@ def localize_query(
     keypoints: np.ndarray,
     camera: Camera,
     db_matches: dict[str, np.ndarray],
+    noise_sigma: float,
     max_error_px: float = 12.0,
     min_inliers: int = 12,
     estimate_focal: bool = False,
     min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
 ) -> QueryResult:
-    """Pose of one query from its keypoints (N, 2) and its matches to database images.
+    """Pose of one query from its keypoints (N, 2), its matches to database images and its image's
+    `noise_sigma` (`supergf.io.images.noise_sigma`, a signal of `verify.confidence`).
 
     estimate_focal: the camera's focal length is a guess; estimate it with the pose.
     min_confidence: a pose of lower `verify.confidence` is rejected (status "rejected", no pose).
@@ -134,7 +137,7 @@ def localize_query(
             else "no retrieved database image in the pairs file"
         )
         return QueryResult(status="failed", reason=reason, num_inliers=0, time_s=time.perf_counter() - start, **counts)
-    signals = verify.pose_signals(pose, keypoints[query_idx])
+    signals = verify.pose_signals(pose, keypoints[query_idx], noise_sigma)
     confidence = verify.confidence(signals)
     result = QueryResult(status="ok", reason="", num_inliers=pose.num_inliers, time_s=0.0, camera=pose.camera,
                          confidence=confidence, signals=signals, **counts)
@@ -190,6 +193,7 @@ def localize(
     retrieved = _retrieved_per_query(read_pairs(pairs_path), names)
     results = []
     with H5Reader(features_path) as features, H5Reader(matches_path) as matches:
+        noise = noise_sigmas(features, names)
         for name in names:
             db_matches = {db: pair_matches(matches, name, db) for db in retrieved[name]}
             results.append(
@@ -199,6 +203,7 @@ def localize(
                     keypoints=keypoints_of(features, name),
                     camera=camera_for_features(cameras[name], features, name),
                     db_matches=db_matches,
+                    noise_sigma=noise[name],
                     max_error_px=max_error_px,
                     min_inliers=min_inliers,
                     estimate_focal=estimate_focal,

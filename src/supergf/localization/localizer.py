@@ -117,7 +117,7 @@ class Localizer:
 
         start = time.perf_counter()
         height, width = image.shape[:2]
-        small, head_image = self.passes.prepare(image)
+        small, head_image, noise = self.passes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
                                             dense=dense, head_images=[head_image])
@@ -132,6 +132,7 @@ class Localizer:
             keypoints=query["keypoints"].astype(np.float64),
             camera=camera if camera is not None else guess_camera((width, height)),
             db_matches={db_name: match_indices(matches0) for db_name, matches0 in zip(db_names, matched)},
+            noise_sigma=noise,
             max_error_px=self.max_error_px,
             min_inliers=self.min_inliers,
             estimate_focal=camera is None,

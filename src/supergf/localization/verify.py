@@ -7,7 +7,10 @@ correspondences (no extra matching or RANSAC):
 - num_inliers:  PnP inliers;
 - inlier_ratio: PnP inliers / 2D-3D matches;
 - spread:       how much of the image the inliers cover, sqrt(std_x / W * std_y / H) * sqrt(12):
-                1 for inliers spread uniformly over the image, 0 for a single point.
+                1 for inliers spread uniformly over the image, 0 for a single point;
+- noise_sigma:  the query image's estimated noise in grey levels, as the frontend's pass read it
+                (`supergf.io.images.noise_sigma`): of two poses with the same inliers, the one from
+                the noisier image is more often wrong.
 
 `confidence` is a logistic function of them, fitted on a rendered town kept for the fit alone
 (docs/localization.md gives the fit, its checks and the commands that reproduce it).
@@ -20,19 +23,21 @@ import numpy as np
 from supergf.localization import colmap
 
 # A pose below this confidence is rejected (docs/localization.md: the precision it gives).
-DEFAULT_MIN_CONFIDENCE = 0.75
+DEFAULT_MIN_CONFIDENCE = 0.65
 # confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `confidence`
-INTERCEPT = -14.77
-WEIGHTS = {"log_num_inliers": 2.28, "inlier_ratio": 6.31, "spread": 8.21}
+INTERCEPT = -12.785
+WEIGHTS = {"log_num_inliers": 2.066, "inlier_ratio": 8.318, "spread": 8.172, "noise_sigma": -0.155}
 
 
-def pose_signals(pose: colmap.AbsolutePose, keypoints: np.ndarray) -> dict[str, float]:
-    """The signals of `pose`, estimated from the (C, 2) query keypoints of its C correspondences."""
+def pose_signals(pose: colmap.AbsolutePose, keypoints: np.ndarray, noise_sigma: float) -> dict[str, float]:
+    """The signals of `pose`, estimated from the (C, 2) query keypoints of its C correspondences and
+    the query image's `noise_sigma`."""
     inliers = keypoints[pose.inliers]
     return {
         "num_inliers": float(pose.num_inliers),
         "inlier_ratio": pose.num_inliers / max(len(keypoints), 1),
         "spread": inlier_spread(inliers, (pose.camera.width, pose.camera.height)),
+        "noise_sigma": float(noise_sigma),
     }
 
 
@@ -46,11 +51,12 @@ def inlier_spread(keypoints: np.ndarray, image_size: tuple[int, int]) -> float:
 
 def confidence(signals: dict[str, float]) -> float:
     """Estimated probability that the pose is within 5 m / 10 deg of the truth, in [0, 1];
-    increasing in every signal."""
+    increasing in every signal but the noise, decreasing in the noise."""
     features = {
         "log_num_inliers": np.log(max(signals["num_inliers"], 1.0)),
         "inlier_ratio": signals["inlier_ratio"],
         "spread": signals["spread"],
+        "noise_sigma": signals["noise_sigma"],
     }
     score = INTERCEPT + sum(weight * features[name] for name, weight in WEIGHTS.items())
     return float(1.0 / (1.0 + np.exp(-score)))
