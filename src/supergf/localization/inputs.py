@@ -44,12 +44,12 @@ def keypoints_of(features: H5Reader, name: str) -> np.ndarray:
 def noise_sigmas(features: H5Reader, names: list[str]) -> dict[str, float]:
     """Each image's recorded `noise_sigma` (a pose signal); 0 for images of a file that does not
     record it (hloc's, or supergf's before it did), with a warning naming the fix."""
-    recorded = {name: read_noise_sigma(features, name) if name in features else None for name in names}
+    recorded = {name: read_noise_sigma(features, name) for name in names if name in features}
     missing = [name for name, noise in recorded.items() if noise is None]
     if missing:
         log.warning("%s: %d image(s) without noise_sigma, e.g. %s; their pose confidence takes them as noiseless "
                     "(extract them again with `supergf extract` to record it)", features.path, len(missing), missing[0])
-    return {name: noise or 0.0 for name, noise in recorded.items()}
+    return {name: recorded.get(name) or 0.0 for name in names}
 
 
 def camera_for_features(camera: Camera, features: H5Reader, name: str) -> Camera:

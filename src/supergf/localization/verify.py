@@ -1,8 +1,8 @@
 """Signals that tell a right pose from a wrong one, and the confidence made of them.
 
 A PnP pose can pass the inlier minimum and still be wrong: a retrieved image of a similar facade
-elsewhere gives a small set of consistent 2D-3D matches. The signals, all from the pose's own
-correspondences (no extra matching or RANSAC):
+elsewhere gives a small set of consistent 2D-3D matches. The signals, from the pose's own
+correspondences and the query image (no extra matching or RANSAC):
 
 - num_inliers:  PnP inliers;
 - inlier_ratio: PnP inliers / 2D-3D matches;
