@@ -3,7 +3,8 @@ wrong ones, the logistic fit behind `supergf.localization.verify.confidence`, an
 recall the shipped confidence gives at several minimum confidences.
 
 Reads localize logs (`poses.log.jsonl`, next to their poses files; a rejected pose is in its log
-record, so a log written at any --min-confidence serves) and the ground-truth poses. Queries are
+record, so a log written at any --min-confidence serves, but only one whose signals hold
+`noise_sigma`, recorded since the confidence reads it) and the ground-truth poses. Queries are
 grouped by the folder part of their name (query_dusk/..., query_night/...).
 
 Run (the fit in docs/localization.md, on the town rendered for it):

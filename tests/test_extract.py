@@ -371,6 +371,17 @@ def test_a_noisy_image_is_blurred_before_the_frontend_and_a_clean_one_is_not(tmp
                                   read_entry(off, "noisy.png")["keypoints"])
 
 
+def test_local_features_from_before_noise_sigma_was_recorded_are_refused_on_resume(image_dir, tmp_path):
+    """A file whose producer lacks `records=noise_sigma` has entries without it: refused, never mixed."""
+    made = extract_features(image_dir, tmp_path / "f.h5", frontend="sift", max_keypoints=64, progress=False)
+    with h5py.File(made, "r+") as f:
+        producer = f.attrs["supergf_producer"]
+        assert producer.endswith(" records=noise_sigma")
+        f.attrs["supergf_producer"] = producer.removesuffix(" records=noise_sigma")
+    with pytest.raises(ArtifactError, match="records=noise_sigma"):
+        extract_features(image_dir, tmp_path / "f.h5", frontend="sift", max_keypoints=64, progress=False)
+
+
 def test_each_pass_is_blurred_by_its_own_noise(tmp_path, monkeypatch):
     from supergf.features.sift import SIFT
     from supergf.io.images import DENOISE_ABOVE, denoised, noise_sigma, read_image, resize_max

@@ -7,7 +7,8 @@ import pytest
 from PIL import Image
 
 from supergf.io.images import (
-    DENOISE_ABOVE, ImageReadError, denoised, list_images, noise_sigma, read_image, resize_max, write_image_list,
+    DENOISE_ABOVE, NOISE_SIGNAL_SIDE, ImageReadError, denoised, list_images, noise_sigma, noise_signal, read_image,
+    resize_max, write_image_list,
 )
 
 
@@ -120,3 +121,12 @@ def test_denoised_blurs_only_an_image_noisier_than_the_threshold(rng):
     assert blurred.shape == noisy.shape and blurred.dtype == np.uint8
     assert noise_sigma(blurred) < DENOISE_ABOVE / 2
     assert np.abs(blurred.astype(float) - clean).mean() < np.abs(noisy.astype(float) - clean).mean() / 2
+
+
+def test_the_noise_signal_is_read_at_the_confidence_fits_size(rng):
+    """A larger image of the same noisy scene reads noisier; the signal downscales it to the fit's 640 px."""
+    large = np.clip(128 + rng.normal(0, 20, (960, 1280, 3)), 0, 255).astype(np.uint8)
+    small = resize_max(large, NOISE_SIGNAL_SIDE)
+    assert noise_sigma(large) > 1.5 * noise_sigma(small)
+    assert noise_signal(large) == noise_sigma(small)
+    assert noise_signal(small) == noise_sigma(small) and noise_signal(small, noise=3.0) == 3.0

@@ -20,8 +20,8 @@ from supergf.features import get_frontend, upscale_side
 from supergf.io.h5 import H5Writer
 from supergf.io.hloc import NOISE_SIGMA
 from supergf.io.images import (
-    DENOISE_ABOVE, IMAGE_SUFFIXES, ImageReadError, denoised, list_images, noise_sigma, read_image, resize_max,
-    resized_size,
+    DENOISE_ABOVE, IMAGE_SUFFIXES, ImageReadError, denoised, list_images, noise_sigma, noise_signal, read_image,
+    resize_max, resized_size,
 )
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
@@ -79,13 +79,13 @@ class PassInputs:
 
     def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
         """The image of the local pass, that of the head's pass (None when one pass serves both) and
-        the local pass's `noise_sigma` before any blur (a pose signal, `supergf.localization.verify`)."""
+        the local pass's `noise_signal` before any blur (a pose signal, `supergf.localization.verify`)."""
         local = resize_max(image, self.local, min_side=self.upscale_to)
         head = None if self.head is None else resize_max(image, self.head, min_side=self.upscale_to)
         second_pass = head is not None and head.shape != local.shape
         noise = noise_sigma(local)
         return (denoised(local, self.denoise_above, noise),
-                denoised(head, self.denoise_above) if second_pass else None, noise)
+                denoised(head, self.denoise_above) if second_pass else None, noise_signal(local, noise))
 
 
 @dataclass
@@ -93,7 +93,7 @@ class _Loaded:
     name: str
     image: np.ndarray  # as given to the frontend for the local features
     head_image: np.ndarray | None  # as given to it for the global head, None: the same as image
-    noise: float  # noise_sigma of the local pass's image before any blur
+    noise: float  # noise_signal of the local pass's image before any blur
     original_size: tuple[int, int]  # (W, H) of the file
 
 
@@ -165,7 +165,8 @@ def extract_features(
                           global_resize_max=global_resize_max, upscale_to=upscale_to, denoise_above=denoise_above)
     identity = dict(max_keypoints=max_keypoints, upscale_to=passes.upscale_to, denoise_above=passes.denoise_above,
                     fp16=fp16, options=frontend_options)
-    local_producer = local_identity(frontend, resize_max=passes.local, **identity)
+    # records: the dataset its entries hold beside hloc's, which files made before lack
+    local_producer = f"{local_identity(frontend, resize_max=passes.local, **identity)} records={NOISE_SIGMA}"
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
@@ -246,12 +247,11 @@ def check_denoise_above(value: float | None) -> None:
 
 def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, upscale_to: int | None,
                    denoise_above: float | None, fp16: bool, options: dict | None) -> str:
-    """The settings that determine a local-feature entry, recorded in the file so a resume never mixes
-    two; `records` names the datasets an entry holds beside hloc's (files made before it lack them)."""
+    """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
     upscale = f" upscale_to={upscale_to}" if upscale_to else ""
     denoise = f" denoise_above={denoise_above:g}" if denoise_above else ""
     return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max}{upscale}{denoise} fp16={fp16} "
-            f"options={json.dumps(options or {}, sort_keys=True)} records={NOISE_SIGMA}")
+            f"options={json.dumps(options or {}, sort_keys=True)}")
 
 
 def _load_global(preset: str, frontend: str, weights, keypoints: int | None, allow_untrained: bool):

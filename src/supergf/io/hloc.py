@@ -5,9 +5,9 @@ centres at integers), `descriptors` stored D x N (the transpose of the (N, D) ro
 wants), `scores` (N,) and `image_size` (W, H). Matches: one group per pair, named
 `names_to_pair(name0, name1)`, with `matches0` (N0,) (the keypoint of name1 matched to each
 keypoint of name0, -1 for none) and `matching_scores0`; a pair is stored once, in either order.
-supergf's features groups also hold `noise_sigma` (a scalar): the image's estimated noise in grey
-levels as the frontend's pass read it, before any blur (`supergf.io.images.noise_sigma`), one of
-the pose confidence's signals; hloc ignores it.
+supergf's features groups also hold `noise_sigma` (a scalar): the estimated noise in grey levels of
+the image the frontend's pass read, before any blur, at most at 640 px (`supergf.io.images.noise_signal`),
+one of the pose confidence's signals; hloc ignores it.
 """
 
 from __future__ import annotations

@@ -19,6 +19,9 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".p
 # and every image of the real checks at most 9.5 as the heads read them (320 px).
 DENOISE_ABOVE = 10.0
 DENOISE_SIGMA = 1.5  # px, of the Gaussian blur
+# The pose confidence's noise signal is read on the image downscaled to at most this longer side, the
+# size its weight was fitted at (docs/localization.md): a larger image of the same camera reads noisier.
+NOISE_SIGNAL_SIDE = 640
 # Immerkaer's noise mask: zero on planes and ramps; on white noise of std s its response has std 6 s.
 _NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float32)
 _NOISE_BLOCK = 16
@@ -154,6 +157,14 @@ def noise_sigma(image: np.ndarray) -> float:
     blocks = response[: rows * _NOISE_BLOCK, : cols * _NOISE_BLOCK].reshape(rows, _NOISE_BLOCK, cols, _NOISE_BLOCK)
     medians = np.median(blocks.transpose(0, 2, 1, 3).reshape(rows * cols, -1), axis=1)
     return float(np.percentile(medians, 10)) * _MAD_TO_STD / 6.0
+
+
+def noise_signal(image: np.ndarray, noise: float | None = None) -> float:
+    """`noise_sigma` of the image downscaled to at most NOISE_SIGNAL_SIDE; `noise`: the image's own
+    estimate, when already made (used as it is when no downscaling is needed)."""
+    if max(image.shape[:2]) > NOISE_SIGNAL_SIDE:
+        return noise_sigma(resize_max(image, NOISE_SIGNAL_SIDE))
+    return noise_sigma(image) if noise is None else noise
 
 
 def denoised(image: np.ndarray, above: float | None, noise: float | None = None) -> np.ndarray:
