@@ -9,8 +9,9 @@ correspondences and the query image (no extra matching or RANSAC):
 - spread:       how much of the image the inliers cover, sqrt(std_x / W * std_y / H) * sqrt(12):
                 1 for inliers spread uniformly over the image, 0 for a single point;
 - noise_sigma:  the query image's estimated noise in grey levels, as the frontend's pass read it,
-                at most at 640 px (`supergf.io.images.noise_signal`): of two poses with the same
-                inliers, the one from the noisier image is more often wrong.
+                at most at 640 px (`supergf.io.images.noise_signal`): over the fit's dusk and
+                night queries, of two poses with the same inliers the one from the noisier
+                (night) image is more often wrong.
 
 `confidence` is a logistic function of them, fitted on a rendered town kept for the fit alone
 (docs/localization.md gives the fit, its checks and the commands that reproduce it).
