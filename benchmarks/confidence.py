@@ -26,7 +26,7 @@ import numpy as np
 
 from supergf.eval.localization import posed_records, read_log
 from supergf.io.text import read_poses
-from supergf.localization.verify import WEIGHTS, confidence
+from supergf.localization.verify import WEIGHTS, confidence, confidence_features
 
 SIGNALS = ("num_inliers", "inlier_ratio", "spread", "noise_sigma")
 MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9)
@@ -41,11 +41,9 @@ def auc(score: np.ndarray, right: np.ndarray) -> float:
 
 
 def features(records: list[dict]) -> np.ndarray:
-    """(N, 4) log num_inliers, inlier_ratio, spread, noise_sigma: the inputs of the confidence, in
-    WEIGHTS' order."""
-    s = [r["signals"] for r in records]
-    return np.array([[np.log(x["num_inliers"]), x["inlier_ratio"], x["spread"], x["noise_sigma"]] for x in s],
-                    dtype=np.float64)
+    """(N, len(WEIGHTS)) inputs of the confidence (`confidence_features`) of each record, in WEIGHTS' order."""
+    rows = [confidence_features(r["signals"]) for r in records]
+    return np.array([[row[name] for name in WEIGHTS] for row in rows], dtype=np.float64)
 
 
 def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-2) -> np.ndarray:

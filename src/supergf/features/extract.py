@@ -165,7 +165,7 @@ def extract_features(
                           global_resize_max=global_resize_max, upscale_to=upscale_to, denoise_above=denoise_above)
     identity = dict(max_keypoints=max_keypoints, upscale_to=passes.upscale_to, denoise_above=passes.denoise_above,
                     fp16=fp16, options=frontend_options)
-    # records: the dataset its entries hold beside hloc's, which files made before lack
+    # `records=`: the dataset its entries hold beside hloc's; a file made before it lacks it and is refused
     local_producer = f"{local_identity(frontend, resize_max=passes.local, **identity)} records={NOISE_SIGMA}"
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None

@@ -50,14 +50,19 @@ def inlier_spread(keypoints: np.ndarray, image_size: tuple[int, int]) -> float:
     return float(np.sqrt(std[0] * std[1] * 12.0))
 
 
-def confidence(signals: dict[str, float]) -> float:
-    """Estimated probability that the pose is within 5 m / 10 deg of the truth, in [0, 1];
-    increasing in every signal but the noise, decreasing in the noise."""
-    features = {
-        "log_num_inliers": np.log(max(signals["num_inliers"], 1.0)),
+def confidence_features(signals: dict[str, float]) -> dict[str, float]:
+    """The inputs of the confidence's logistic, named as in WEIGHTS, from a pose's signals."""
+    return {
+        "log_num_inliers": float(np.log(max(signals["num_inliers"], 1.0))),
         "inlier_ratio": signals["inlier_ratio"],
         "spread": signals["spread"],
         "noise_sigma": signals["noise_sigma"],
     }
+
+
+def confidence(signals: dict[str, float]) -> float:
+    """Estimated probability that the pose is within 5 m / 10 deg of the truth, in [0, 1];
+    increasing in every signal but the noise, decreasing in the noise."""
+    features = confidence_features(signals)
     score = INTERCEPT + sum(weight * features[name] for name, weight in WEIGHTS.items())
     return float(1.0 / (1.0 + np.exp(-score)))
