@@ -95,14 +95,14 @@ class SuperGFLocalizer(Localizer):
         self.retrieval_seconds: list[float] = []
         self.frontend.seconds = []
 
-    def retrieve(self, image, features) -> list[str]:
+    def retrieve(self, image, head_passes) -> list[str]:
         start = time.perf_counter()
-        names = self.search(image, features)
+        names = self.search(image, head_passes)
         self.retrieval_seconds.append(time.perf_counter() - start)
         return self.retrieved.setdefault(self.query, names)
 
-    def search(self, image, features) -> list[str]:
-        return super().retrieve(image, features)
+    def search(self, image, head_passes) -> list[str]:
+        return super().retrieve(image, head_passes)
 
 
 class SeparateNetworkLocalizer(SuperGFLocalizer):
@@ -124,7 +124,7 @@ class SeparateNetworkLocalizer(SuperGFLocalizer):
         tensor = torch.from_numpy(resized).permute(2, 0, 1)[None].float() / 255.0
         return self.network(tensor).numpy().astype(np.float32)
 
-    def search(self, image, features) -> list[str]:
+    def search(self, image, head_passes) -> list[str]:
         self.network_index.search(self._describe(image), min(self.top_k, len(self.db_names)))
         return self.ours.retrieved[self.query]
 

@@ -308,6 +308,49 @@ def test_a_larger_resize_max_adds_a_pass_at_the_heads_resolution(tmp_path, monke
                            read_entry(one_pass.global_path, "0.png")["global_descriptor"])
 
 
+def test_a_multi_scale_head_joins_one_pass_per_scale(tmp_path, monkeypatch):
+    from supergf.features.sift import SIFT
+
+    root = tmp_path / "large"
+    root.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=(480, 640)))
+    shapes = []
+    original = SIFT.extract
+    monkeypatch.setattr(SIFT, "extract", lambda self, images, **kw:
+                        shapes.extend(im.shape[:2] for im in images) or original(self, images, **kw))
+    kwargs = dict(frontend="sift", max_keypoints=256, global_preset="gem-sift", progress=False)
+    single = {side: extract_features(root, tmp_path / f"{side}.h5", global_out=tmp_path / f"{side}-g.h5",
+                                     global_resize_max=side, **kwargs).global_path for side in (320, 480)}
+    shapes.clear()
+    joined = extract_features(root, tmp_path / "j.h5", global_out=tmp_path / "j-g.h5", global_scales=(1.0, 1.5), **kwargs)
+    assert sorted(shapes) == [(240, 320)] * 3 + [(360, 480)] * 3  # the local pass serves the first scale
+    for name in ("0.png", "1.png", "2.png"):
+        expected = sum(read_entry(path, name)["global_descriptor"] for path in single.values())
+        np.testing.assert_allclose(read_entry(joined.global_path, name)["global_descriptor"],
+                                   expected / np.linalg.norm(expected), atol=1e-5)
+    with pytest.raises(ArtifactError, match=r"resize_max=320\+480"):  # a resume with one pass never mixes the two
+        extract_features(root, tmp_path / "j.h5", global_out=tmp_path / "j-g.h5", **kwargs)
+
+
+def test_a_small_image_is_upscaled_in_each_scaled_pass(tmp_path, monkeypatch, weights_dir):
+    from supergf.features.xfeat import XFeat
+    from supergf.models.registry import get_preset
+
+    root = tmp_path / "small"
+    root.mkdir()
+    cv2.imwrite(str(root / "0.png"), cv2.resize(scene_image(0), (160, 120), interpolation=cv2.INTER_AREA))
+    shapes = []
+    original = XFeat.extract
+    monkeypatch.setattr(XFeat, "extract", lambda self, images, **kw:
+                        shapes.extend(im.shape[:2] for im in images) or original(self, images, **kw))
+    preset = get_preset("netvlad-xfeat")
+    assert preset.scales == (1.0, 2 ** 0.5)
+    extract_features(root, tmp_path / "f.h5", frontend="xfeat", global_preset=preset.name,
+                     global_out=tmp_path / "g.h5", progress=False)
+    assert shapes == [(240, 320), (340, 453)]  # 320 and sqrt(2) x 320, the longer side upscaled to each
+
+
 def test_a_batch_of_one_pass_and_two_pass_images_gives_what_each_image_alone_gives(tmp_path):
     root = tmp_path / "mixed"
     root.mkdir()

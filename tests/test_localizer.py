@@ -112,7 +112,8 @@ def test_localizer_describes_a_query_at_its_heads_resolution_whatever_resize_max
     localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
                           resize_max=160, **SETTINGS)
     seen = []
-    localizer.retrieve = lambda image, features: seen.append((image.shape[:2], localizer.global_model.describe(features)[0])) or []
+    localizer.retrieve = lambda image, passes: seen.append((image.shape[:2],
+                                                            localizer.global_model.describe_passes(passes)[0])) or []
     name = localizer.db_names[0]
     image = read_image(town / "images" / name)
     assert max(image.shape[:2]) == 320  # town-tiny renders 320x240, supergf-sparse-sift's resolution
@@ -136,6 +137,29 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("resize_max=320", "resize_max=1024")
     with pytest.raises(LocalizationError, match="global-db.h5: descriptors made by .*resize_max=1024.* at 320 px"):
         Localizer(out / "model", out / "features-db.h5", global_descriptors_path=stale, **SETTINGS)
+
+
+def test_localizer_reads_the_heads_passes_the_database_was_described_with(mapped_town, tmp_path):
+    from supergf.features.extract import extract_features
+    from supergf.io.h5 import read_entry
+    from supergf.localization.inputs import LocalizationError
+
+    town, out = mapped_town
+    names = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                      **SETTINGS).db_names
+    (tmp_path / "list.txt").write_text("".join(f"{n}\n" for n in names))
+    scales = (1.0, 1.5)
+    described = extract_features(town / "images", tmp_path / "f.h5", frontend="sift", image_list=tmp_path / "list.txt",
+                                 global_preset=SETTINGS["global_preset"], global_out=tmp_path / "g.h5",
+                                 global_scales=scales, progress=False).global_path
+    with pytest.raises(LocalizationError, match="at 320 px"):  # two passes' descriptors, one pass asked for
+        Localizer(out / "model", out / "features-db.h5", global_descriptors_path=described, **SETTINGS)
+    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=described,
+                          global_scales=scales, **SETTINGS)
+    seen = []
+    localizer.retrieve = lambda image, passes: seen.append(localizer.global_model.describe_passes(passes)[0]) or []
+    localizer.localize(read_image(town / "images" / names[0]), None, name=names[0])
+    np.testing.assert_allclose(seen[0], read_entry(described, names[0])["global_descriptor"], atol=1e-5)
 
 
 @pytest.mark.parametrize("denoise_above", [DENOISE_ABOVE, 0])

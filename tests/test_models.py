@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from safetensors.torch import save_file
 
 from supergf.cli.main import main as cli_main
+from supergf.errors import SupergfError
 from supergf.features import FRONTENDS, LocalFeatures
 from supergf.models.base import GlobalHead, ModelFileError
 from supergf.models.gem_head import GeMHead
@@ -340,6 +341,29 @@ def test_untrained_preset_refuses():
     assert load_global_model("gem-xfeat").dim == 64  # GeM with p=3 needs no training
 
 
+def test_describe_passes_joins_the_unit_descriptors_of_each_pass():
+    with pytest.warns(UserWarning, match="RANDOM weights"):  # fitted below
+        model = load_global_model("vlad-xfeat", allow_untrained=True, scales=(1.0, 1.5))
+    model.head.fit(torch.nn.functional.normalize(torch.randn(500, 64, generator=torch.Generator().manual_seed(0)), dim=-1))
+    passes = [[random_features(50, dim=64, seed=seed + 10 * p) for seed in range(3)] for p in range(2)]
+    joined = model.describe_passes(passes)
+    expected = model.describe(passes[0]) + model.describe(passes[1])
+    np.testing.assert_allclose(joined, expected / np.linalg.norm(expected, axis=1, keepdims=True), atol=1e-6)
+    np.testing.assert_allclose(model.describe_passes(passes[:1]), model.describe(passes[0]), atol=1e-6)
+    assert not np.allclose(joined, model.describe(passes[0]), atol=1e-3)
+
+
+def test_the_trained_xfeat_heads_read_two_scales_and_the_others_one():
+    two = {name for name, preset in PRESETS.items() if preset.scales != (1.0,)}
+    assert two == {"supergf-sparse-xfeat", "supergf-dense-xfeat", "supergf-pair-xfeat", "netvlad-xfeat"}
+    assert all(PRESETS[name].scales == (1.0, 2 ** 0.5) for name in two)
+    assert load_global_model("gem-xfeat").scales == (1.0,)
+    assert load_global_model("gem-xfeat", scales=(1.0, 0.5)).scales == (1.0, 0.5)
+    for bad in ((), (1.0, -1.0), (float("nan"),)):
+        with pytest.raises(SupergfError, match="--global-scales"):
+            load_global_model("gem-xfeat", scales=bad)
+
+
 def test_global_model_describes_mixed_dense_sizes_in_order():
     with pytest.warns(UserWarning, match="RANDOM weights"):
         model = load_global_model("supergf-dense-xfeat-paper", allow_untrained=True)
@@ -412,7 +436,7 @@ def test_models_command_lists_presets(capsys):
     for name in ("supergf-dense-xfeat", "supergf-sparse-superpoint", "netvlad-xfeat", "vlad-aliked"):
         assert name in table
     pair_row = next(line.split() for line in table.splitlines() if line.startswith("supergf-pair-xfeat "))
-    assert pair_row[1:9] == ["SuperGFPair", "xfeat", "both", "64", "2048", "320x240", "1024", "yes"]
+    assert pair_row[1:10] == ["SuperGFPair", "xfeat", "both", "64", "2048", "320x240", "1,1.41", "1024", "yes"]
 
 
 @pytest.mark.shared

@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--global-keypoints", type=int,
                         help="a sparse --global head reads each image's best N keypoints (default: the preset's, "
                              "`supergf models`; 0: all)")
+    parser.add_argument("--global-scales", type=float, nargs="+", metavar="S",
+                        help="the --global head reads one pass per scale, at S times --global-resize-max, and joins "
+                             "their descriptors (default: the preset's, `supergf models`; 1: one pass)")
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained --global preset run")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--checkpoint-every", type=int, default=64, help="images between crash-safe checkpoints")
@@ -61,9 +64,9 @@ def run(args: argparse.Namespace) -> int:
     if args.global_preset and not args.global_out:
         print("supergf extract: --global needs --global-out FILE", file=sys.stderr)
         return 2
-    if args.global_resize_max and not args.global_preset:
-        print("supergf extract: --global-resize-max sets the --global head's image size; give --global PRESET too",
-              file=sys.stderr)
+    if (args.global_resize_max or args.global_scales) and not args.global_preset:
+        print("supergf extract: --global-resize-max and --global-scales set the --global head's passes; "
+              "give --global PRESET too", file=sys.stderr)
         return 2
     result = extract_features(
         args.images,
@@ -80,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         global_weights=args.global_weights,
         global_resize_max=args.global_resize_max,
         global_keypoints=args.global_keypoints,
+        global_scales=tuple(args.global_scales) if args.global_scales else None,
         allow_untrained=args.allow_untrained,
         batch_size=args.batch_size,
         checkpoint_every=args.checkpoint_every,

@@ -6,7 +6,8 @@ import argparse
 
 from supergf.models.registry import PRESETS, Preset
 
-COLUMNS = ("preset", "head", "frontend", "input", "in_dim", "dim", "resolution", "keypoints", "trained", "license")
+COLUMNS = ("preset", "head", "frontend", "input", "in_dim", "dim", "resolution", "scales", "keypoints", "trained",
+           "license")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -15,9 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def preset_row(preset: Preset) -> tuple[str, ...]:
     w, h = preset.resolution
+    trained = "yes" if preset.trained else ("not needed" if preset.training_free else "no")
     return (preset.name, preset.head, preset.frontend, preset.input_kind, str(preset.in_dim), str(preset.out_dim),
-            f"{w}x{h}", _keypoints(preset), "yes" if preset.trained else ("not needed" if preset.training_free else "no"),
-            preset.license)
+            f"{w}x{h}", ",".join(f"{s:.3g}" for s in preset.scales), _keypoints(preset), trained, preset.license)
 
 
 def _keypoints(preset: Preset) -> str:

@@ -52,47 +52,66 @@ class ExtractResult:
 @dataclass(frozen=True)
 class PassInputs:
     """How the images of the frontend passes over one image are made. Longer sides: `local` for
-    the local features and, with a global head, `head` for the features the head reads (None: no
-    head). An image whose longer side is under `upscale_to` is upscaled to it, at most to each
-    pass's side. A pass's image whose estimated noise exceeds `denoise_above` grey levels is
-    blurred (`supergf.io.images.denoised`; None: never)."""
+    the local features and, with a global head, `head` times each of `scales` for the passes the
+    head reads (`head` None: no head). An image whose longer side is under `upscale_to` is
+    upscaled to it (in a head's pass at scale s, to s times it), at most to each pass's side. A
+    pass's image whose estimated noise exceeds `denoise_above` grey levels is blurred
+    (`supergf.io.images.denoised`; None: never)."""
 
     local: int | None
     head: int | None = None
     upscale_to: int | None = None
     denoise_above: float | None = None
+    scales: tuple[float, ...] = (1.0,)
 
     @classmethod
     def of(cls, frontend: str, head_resolution: tuple[int, int] | None, *, resize_max: int | None,
-           global_resize_max: int | None, upscale_to: int | None, denoise_above: float | None) -> PassInputs:
-        """The inputs `extract_features` uses: with a head (trained at `head_resolution`), its pass
-        at `global_resize_max` or the resolution's longer side, the local one at `resize_max` or
-        the same, for XFeat small images upscaled to that longer side unless `upscale_to` says
-        otherwise (0: never), and noisy images blurred above `denoise_above` (0: never)."""
+           global_resize_max: int | None, upscale_to: int | None, denoise_above: float | None,
+           head_scales: tuple[float, ...] = (1.0,)) -> PassInputs:
+        """The inputs `extract_features` uses: with a head (trained at `head_resolution`), its passes
+        at `global_resize_max` or the resolution's longer side times each of `head_scales`, the
+        local one at `resize_max` or that side, for XFeat small images upscaled to that longer side
+        unless `upscale_to` says otherwise (0: never), and noisy images blurred above
+        `denoise_above` (0: never)."""
         denoise_above = denoise_above or None
         if head_resolution is None:
             return cls(resize_max, None, upscale_to or None, denoise_above)
         head = global_resize_max or max(head_resolution)
         if upscale_to is None:
             upscale_to = upscale_side(frontend, head_resolution)
-        return cls(resize_max or head, head, upscale_to or None, denoise_above)
+        return cls(resize_max or head, head, upscale_to or None, denoise_above, tuple(head_scales))
 
-    def prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, float]:
-        """The image of the local pass, that of the head's pass (None when one pass serves both) and
-        the local pass's `noise_signal` before any blur (a pose signal, `supergf.localization.verify`)."""
+    @property
+    def head_sides(self) -> tuple[int, ...]:
+        """The longer side of each of the head's passes (() without a head)."""
+        return () if self.head is None else tuple(round(self.head * scale) for scale in self.scales)
+
+    @property
+    def head_label(self) -> str:
+        """The head's pass sides as the producer strings record them, e.g. "320+453"."""
+        return "+".join(map(str, self.head_sides))
+
+    def prepare(self, image: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray | None, ...], float]:
+        """The image of the local pass, those of the head's passes (None where the local pass
+        serves one) and the local pass's `noise_signal` before any blur (a pose signal,
+        `supergf.localization.verify`)."""
         local = resize_max(image, self.local, min_side=self.upscale_to)
-        head = None if self.head is None else resize_max(image, self.head, min_side=self.upscale_to)
-        second_pass = head is not None and head.shape != local.shape
         noise = noise_sigma(local)
-        return (denoised(local, self.denoise_above, noise),
-                denoised(head, self.denoise_above) if second_pass else None, noise_signal(local, noise))
+        heads = tuple(self._head_image(image, side, scale, local.shape)
+                      for side, scale in zip(self.head_sides, self.scales))
+        return denoised(local, self.denoise_above, noise), heads, noise_signal(local, noise)
+
+    def _head_image(self, image: np.ndarray, side: int, scale: float, local_shape: tuple) -> np.ndarray | None:
+        upscale = None if self.upscale_to is None else round(self.upscale_to * scale)
+        head = resize_max(image, side, min_side=upscale)
+        return None if head.shape == local_shape else denoised(head, self.denoise_above)
 
 
 @dataclass
 class _Loaded:
     name: str
     image: np.ndarray  # as given to the frontend for the local features
-    head_image: np.ndarray | None  # as given to it for the global head, None: the same as image
+    head_images: tuple[np.ndarray | None, ...]  # as given to it for each of the head's passes, None: image
     noise: float  # noise_signal of the local pass's image before any blur
     original_size: tuple[int, int]  # (W, H) of the file
 
@@ -112,6 +131,7 @@ def extract_features(
     global_weights: str | os.PathLike | None = None,
     global_resize_max: int | None = None,
     global_keypoints: int | None = None,
+    global_scales: tuple[float, ...] | None = None,
     denoise_above: float | None = DENOISE_ABOVE,
     allow_untrained: bool = False,
     batch_size: int = 4,
@@ -140,7 +160,10 @@ def extract_features(
     exceeds `denoise_above` grey levels (default DENOISE_ABOVE; 0 or None: never) is blurred
     first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night).
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
-    (default: the preset's budget, `supergf models`; <= 0: all of them). `shard` K/N: only the images
+    (default: the preset's budget, `supergf models`; <= 0: all of them). With several
+    `global_scales` (default: the preset's, `supergf models`), the head reads one pass per scale,
+    at that multiple of its side (and of `upscale_to`), and its descriptors are joined
+    (`GlobalModel.describe_passes`). `shard` K/N: only the images
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
     """
     check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
@@ -155,14 +178,15 @@ def extract_features(
         names = shard.select(names)
         out_path = shard.path(out_path)
         global_out = shard.path(global_out) if global_out is not None else None
-    global_model = (_load_global(global_preset, frontend, global_weights, global_keypoints, allow_untrained)
-                    if global_preset else None)
+    global_model = (_load_global(global_preset, frontend, global_weights, global_keypoints, global_scales,
+                                 allow_untrained) if global_preset else None)
     if global_model is not None and global_out is None:
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
-    if global_model is None and global_resize_max is not None:
-        raise SupergfError("global_resize_max sets a global head's image size; give global_preset too")
+    if global_model is None and (global_resize_max is not None or global_scales is not None):
+        raise SupergfError("global_resize_max and global_scales set a global head's passes; give global_preset too")
     passes = PassInputs.of(frontend, global_model.resolution if global_model else None, resize_max=resize_max,
-                          global_resize_max=global_resize_max, upscale_to=upscale_to, denoise_above=denoise_above)
+                          global_resize_max=global_resize_max, upscale_to=upscale_to, denoise_above=denoise_above,
+                          head_scales=global_model.scales if global_model else (1.0,))
     identity = dict(max_keypoints=max_keypoints, upscale_to=passes.upscale_to, denoise_above=passes.denoise_above,
                     fp16=fp16, options=frontend_options)
     # `records=`: the dataset its entries hold beside hloc's; a file made before it lacks it and is refused
@@ -170,7 +194,7 @@ def extract_features(
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
-        head_pass = local_identity(frontend, resize_max=passes.head, **identity)
+        head_pass = local_identity(frontend, resize_max=passes.head_label, **identity)
         global_producer = f"{head_pass}; {global_model.identity}"
         try:
             global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
@@ -185,15 +209,15 @@ def extract_features(
         dense = bool(global_model and global_model.uses_dense)
         with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
-                features, local = extract_arrays(extractor, [item.image for item in batch],
-                                                 [item.original_size for item in batch], max_keypoints=max_keypoints,
-                                                 dense=dense, fp16=fp16, head_images=[item.head_image for item in batch])
+                head_passes, local = extract_arrays(extractor, [item.image for item in batch],
+                                                    [item.original_size for item in batch], max_keypoints=max_keypoints,
+                                                    dense=dense, fp16=fp16, head_images=[item.head_images for item in batch])
                 for item, feats in zip(batch, local):
                     local_writer.add(item.name, feats | {NOISE_SIGMA: np.float32(item.noise)})
                 if global_model is not None:
-                    descriptors = global_model.describe(features)
-                    for item, feats, desc in zip(batch, features, descriptors):
-                        if global_model.reads_keypoints and feats.num_keypoints == 0:
+                    descriptors = global_model.describe_passes(head_passes)
+                    for index, (item, desc) in enumerate(zip(batch, descriptors)):
+                        if global_model.reads_keypoints and any(p[index].num_keypoints == 0 for p in head_passes):
                             failed[item.name] = NO_KEYPOINTS
                             continue
                         global_writer.add(item.name, {"global_descriptor": desc.astype(np.float16 if fp16 else np.float32)})
@@ -216,19 +240,23 @@ def extract_features(
 
 def extract_arrays(
     extractor, images: list[np.ndarray], original_sizes: list[tuple[int, int]], *, max_keypoints: int,
-    dense: bool = False, fp16: bool = False, head_images: list[np.ndarray | None] | None = None,
-) -> tuple[list[LocalFeatures], list[dict]]:
+    dense: bool = False, fp16: bool = False, head_images: list[tuple[np.ndarray | None, ...]] | None = None,
+) -> tuple[list[list[LocalFeatures]], list[dict]]:
     """The frontend over in-memory images (RGB arrays as given to the frontend, resized): the
-    `LocalFeatures` a global model `describe`s and each image's hloc features, keypoints in the
-    pixels of its original size (W, H). With `head_images` (`PassInputs.prepare`'s second images,
-    all of one batch None or none of them), the model's features come from a second pass over
-    them; `dense` maps are computed in the pass the model reads."""
-    second = [image for image in head_images or [] if image is not None]
-    features = extractor.extract(images, max_keypoints=max_keypoints, dense=dense and not second)
+    `LocalFeatures` of each pass a global model reads (a list per pass, one entry per image, for
+    `GlobalModel.describe_passes`) and each image's hloc features, keypoints in the pixels of its
+    original size (W, H). `head_images`: per image, `PassInputs.prepare`'s head images (within one
+    batch, a pass's entries are all None or none of them); a None pass is the local pass, and
+    without head images the local pass is the one pass. `dense` maps are computed in the passes
+    the model reads."""
+    head_passes = list(zip(*head_images)) if head_images else []
+    local_serves = not head_passes or any(images_of_pass[0] is None for images_of_pass in head_passes)
+    features = extractor.extract(images, max_keypoints=max_keypoints, dense=dense and local_serves)
     local = [feats.rescaled_to(size).to_hloc(fp16=fp16) for feats, size in zip(features, original_sizes)]
-    if second:
-        features = extractor.extract(second, max_keypoints=max_keypoints, dense=dense)
-    return features, local
+    passes = [features if images_of_pass[0] is None
+              else extractor.extract(list(images_of_pass), max_keypoints=max_keypoints, dense=dense)
+              for images_of_pass in head_passes]
+    return passes or [features], local
 
 
 def check_settings(**values: int | None) -> None:
@@ -245,7 +273,7 @@ def check_denoise_above(value: float | None) -> None:
         raise SupergfError(f"denoise_above must be at least 0 (0: never blur), got {value}; fix --denoise-above")
 
 
-def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None, upscale_to: int | None,
+def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | str | None, upscale_to: int | None,
                    denoise_above: float | None, fp16: bool, options: dict | None) -> str:
     """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
     upscale = f" upscale_to={upscale_to}" if upscale_to else ""
@@ -254,10 +282,12 @@ def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | None,
             f"options={json.dumps(options or {}, sort_keys=True)}")
 
 
-def _load_global(preset: str, frontend: str, weights, keypoints: int | None, allow_untrained: bool):
+def _load_global(preset: str, frontend: str, weights, keypoints: int | None, scales: tuple[float, ...] | None,
+                 allow_untrained: bool):
     from supergf.models.global_model import load_global_model
 
-    model = load_global_model(preset, weights=weights, keypoints=keypoints, allow_untrained=allow_untrained)
+    model = load_global_model(preset, weights=weights, keypoints=keypoints, scales=scales,
+                              allow_untrained=allow_untrained)
     if model.frontend != frontend:
         raise SupergfError(
             f"global preset {preset!r} aggregates {model.frontend!r} features, but the frontend is {frontend!r}; "
@@ -279,7 +309,8 @@ def _load_all(root: Path, names: list[str], passes: PassInputs, failed: dict[str
             failed[name] = err.reason
             return None
         height, width = image.shape[:2]
-        for option, max_side in (("--resize-max", passes.local), ("the global head's size", passes.head)):
+        sides = [("--resize-max", passes.local)] + [("the global head's size", side) for side in passes.head_sides]
+        for option, max_side in sides:
             side = min(resized_size((width, height), max_side))
             if side < MIN_IMAGE_SIDE:  # upscaling does not make up for it
                 failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to {option}); "
@@ -304,7 +335,7 @@ def _batches(items: Iterator[_Loaded], batch_size: int) -> Iterator[list[_Loaded
     batch: list[_Loaded] = []
 
     def shapes(item: _Loaded) -> tuple:
-        return item.image.shape, None if item.head_image is None else item.head_image.shape
+        return item.image.shape, tuple(None if head is None else head.shape for head in item.head_images)
 
     for item in items:
         if batch and (len(batch) == batch_size or shapes(item) != shapes(batch[0])):

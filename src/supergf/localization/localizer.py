@@ -33,10 +33,10 @@ class Localizer:
                         database size for batches of queries. One query at a time, "ivf-pq" searched
                         a 1M database in a tenth of the time of "pca", auto's choice there, keeping
                         97.8 % of flat's first answers (docs/benchmarks.md).
-    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max: as for the
-    features of the map and its global descriptors; they must match (the defaults as in
-    `extract_features`: the global head reads a pass at its preset's resolution). Descriptors
-    that record another head or another head size are refused.
+    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max, global_scales: as
+    for the features of the map and its global descriptors; they must match (the defaults as in
+    `extract_features`: the global head reads its preset's passes, `scales` times its
+    resolution). Descriptors that record another head or other head sizes are refused.
     denoise_above:      a query noisier than this is blurred first (`extract_features`); it
                         cleans up one image and need not match the database's setting.
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
@@ -57,6 +57,7 @@ class Localizer:
         resize_max: int | None = 1024,
         upscale_to: int | None = None,
         global_resize_max: int | None = None,
+        global_scales: tuple[float, ...] | None = None,
         denoise_above: float | None = DENOISE_ABOVE,
         allow_untrained: bool = False,
         max_error_px: float = 12.0,
@@ -89,10 +90,11 @@ class Localizer:
         if global_preset is not None:
             from supergf.models.global_model import load_global_model
 
-            self.global_model = load_global_model(global_preset, allow_untrained=allow_untrained)
+            self.global_model = load_global_model(global_preset, scales=global_scales, allow_untrained=allow_untrained)
         self.passes = PassInputs.of(frontend, self.global_model.resolution if self.global_model else None,
                                    resize_max=resize_max, global_resize_max=global_resize_max, upscale_to=upscale_to,
-                                   denoise_above=denoise_above)
+                                   denoise_above=denoise_above,
+                                   head_scales=self.global_model.scales if self.global_model else (1.0,))
         if self.global_model is not None:
             self._load_index(Path(global_descriptors_path), index)
         self.top_k = top_k
@@ -105,7 +107,8 @@ class Localizer:
         from supergf.retrieval.retrieve import database_index
 
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
-            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity, self.passes.head)
+            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity,
+                                       self.passes.head_label)
             self.index = database_index(reader, self.db_names, kind=kind)
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
@@ -117,12 +120,13 @@ class Localizer:
 
         start = time.perf_counter()
         height, width = image.shape[:2]
-        small, head_image, noise = self.passes.prepare(image)
+        small, head_images, noise = self.passes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
-        features, (query,) = extract_arrays(self.frontend, [small], [(width, height)], max_keypoints=self.max_keypoints,
-                                            dense=dense, head_images=[head_image])
+        head_passes, (query,) = extract_arrays(self.frontend, [small], [(width, height)],
+                                               max_keypoints=self.max_keypoints, dense=dense, head_images=[head_images])
         query_input = self.pair_matcher.prepare(query)
-        db_names = self.retrieve(small if head_image is None else head_image, features)
+        first_head = head_images[0] if head_images and head_images[0] is not None else small
+        db_names = self.retrieve(first_head, head_passes)
         with match_pairs(self.pair_matcher, db_names, lambda db_name: (query_input, self._db_input(db_name)),
                          lambda db_name: f"query {name} and database image {db_name}") as results:
             matched = [matches0 for matches0, _ in results]
@@ -140,28 +144,30 @@ class Localizer:
         )
         return replace(result, time_s=time.perf_counter() - start)
 
-    def retrieve(self, image: np.ndarray, features: list) -> list[str]:
+    def retrieve(self, image: np.ndarray, head_passes: list[list]) -> list[str]:
         """Names of the database images to match: the `top_k` nearest by the global descriptor of
-        the query's features (the head's pass), or all without a global preset. image: the RGB
-        array of that pass. Override to plug in another retrieval."""
+        the query's features in the head's passes (`GlobalModel.describe_passes`), or all without a
+        global preset. image: the RGB array of the head's first pass. Override to plug in another
+        retrieval."""
         if self.index is None:
             return self.db_names
         from supergf.retrieval.retrieve import search_excluding
 
-        ids = search_excluding(self.index, self.global_model.describe(features), self.top_k, np.full(1, -1))
+        ids = search_excluding(self.index, self.global_model.describe_passes(head_passes), self.top_k, np.full(1, -1))
         return [self.db_names[i] for i in ids[0] if i >= 0]
 
 
-def _check_descriptor_producer(path: Path, producer: str, identity: str, head_side: int) -> None:
-    """The database descriptors must come from this head reading images of `head_side` px (a file
-    that records no producer, e.g. hloc's, is taken as it is)."""
+def _check_descriptor_producer(path: Path, producer: str, identity: str, head_sides: str) -> None:
+    """The database descriptors must come from this head reading passes of `head_sides` px
+    (`PassInputs.head_label`; a file that records no producer, e.g. hloc's, is taken as it is)."""
     if not producer:
         return
     head_pass, _, made_by = producer.partition("; ")
-    if made_by != identity or f"resize_max={head_side}" not in head_pass.split():
+    if made_by != identity or f"resize_max={head_sides}" not in head_pass.split():
         raise LocalizationError(
-            f"{path}: descriptors made by [{producer}], not by [{identity}] reading images at {head_side} px; "
-            "extract the database again with this head (`supergf extract --global ...`), or give global_resize_max"
+            f"{path}: descriptors made by [{producer}], not by [{identity}] reading images at {head_sides} px; "
+            "extract the database again with this head (`supergf extract --global ...`), or give the "
+            "global_resize_max and global_scales it was extracted with"
         )
 
 

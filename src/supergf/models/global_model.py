@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import math
 import os
 import warnings
 from pathlib import Path
@@ -27,15 +28,19 @@ class GlobalModel:
     which local features to extract; describe() turns them into global descriptors."""
 
     def __init__(self, *, preset: Preset, head: GlobalHead, weights: str, batch_size: int = 8,
-                 keypoints: int | None = None) -> None:
+                 keypoints: int | None = None, scales: tuple[float, ...] | None = None) -> None:
         """weights: what the head's parameters are ("sha256:<hex>" of the file, "training-free" or
         "random"); with the preset it names the producer of the descriptors (see `identity`).
         keypoints: a sparse head reads each image's `keypoints` best (default: the preset's
-        budget; <= 0: all of them). Dense heads ignore it."""
+        budget; <= 0: all of them). Dense heads ignore it. scales: the passes `describe_passes`
+        joins, multiples of the resolution's longer side (default: the preset's)."""
         self.preset = preset
         self.head = head.eval()
         self.weights = weights
         self.batch_size = batch_size
+        self.scales = tuple(preset.scales if scales is None else scales)
+        if not self.scales or not all(math.isfinite(s) and s > 0 for s in self.scales):
+            raise SupergfError(f"global scales must be positive numbers, got {list(self.scales)}; fix --global-scales")
         self.keypoints = None
         if self.reads_keypoints:
             chosen = preset.keypoints if keypoints is None else keypoints
@@ -78,6 +83,12 @@ class GlobalModel:
             out[indices] = self.head(chunk).float()
         return out.numpy()
 
+    def describe_passes(self, passes: list[list[LocalFeatures]]) -> np.ndarray:
+        """Global descriptors (B, dim) of B images seen in several passes (one list of B features
+        per scale): the sum of each pass's unit descriptors, normalised again."""
+        total = sum(self.describe(features) for features in passes)
+        return total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)
+
     def _batches(self, features: list[LocalFeatures]):
         """(indices, head input) per batch: sparse sets padded, dense maps grouped by shape (with
         their sparse sets for a pair)."""
@@ -109,18 +120,19 @@ class GlobalModel:
 
 def load_global_model(
     preset: str, *, allow_untrained: bool = False, weights: str | os.PathLike | None = None,
-    keypoints: int | None = None,
+    keypoints: int | None = None, scales: tuple[float, ...] | None = None,
 ) -> GlobalModel:
     """The GlobalModel of `preset` (see `supergf models`).
 
     weights: a .safetensors file from save_pretrained to use instead of the preset's own; its
     architecture must be the preset's. allow_untrained: accept a preset with no trained weights
     and use random ones (for tests and timing only: its descriptors mean nothing). keypoints:
-    replaces a sparse preset's keypoint budget (<= 0: every extracted keypoint).
+    replaces a sparse preset's keypoint budget (<= 0: every extracted keypoint); scales, the
+    preset's passes (`GlobalModel.describe_passes`).
     """
     spec = get_preset(preset)
     head, source = _head_and_weights(spec, weights, allow_untrained)
-    return GlobalModel(preset=spec, head=head, weights=source, keypoints=keypoints)
+    return GlobalModel(preset=spec, head=head, weights=source, keypoints=keypoints, scales=scales)
 
 
 def _head_and_weights(spec: Preset, weights: str | os.PathLike | None, allow_untrained: bool) -> tuple[GlobalHead, str]:

@@ -6,7 +6,8 @@ sha256 is added as ONE line to TRAINED_SHA256 below; nothing else changes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,9 @@ class Preset:
     keypoints: int | None = None
     # keypoints extracted per training image (the trainer's default max_keypoints)
     train_keypoints: int = 2048
+    # the head's passes at inference, as multiples of the resolution's longer side: each pass's
+    # descriptor is computed, the unit descriptors summed and normalised again (training reads 1.0)
+    scales: tuple[float, ...] = (1.0,)
 
     @property
     def parts(self) -> tuple[Preset, ...]:
@@ -138,6 +142,12 @@ READOUT = {"supergf-sparse-xfeat": {"readout": "slots", "slot_dim": 32}}
 # (SuperGFDense token_centring): measured better at night on the real checks and the validation town
 # (docs/models.md).
 TOKEN_CENTRING = {"supergf-dense-xfeat": {"token_centring": 0.5}}
+# The trained XFeat heads describe each image at their resolution and at sqrt(2) times it (Radenović
+# et al.'s multi-scale descriptor): measured better on every real-image check and the validation town
+# for the SuperGF heads and NetVLAD alike; GeM lost half its night corridor queries (docs/models.md).
+MULTI_SCALE = (1.0, math.sqrt(2))
+SCALES = {name: MULTI_SCALE for name in
+          ("supergf-sparse-xfeat", "supergf-dense-xfeat", "supergf-pair-xfeat", "netvlad-xfeat")}
 
 
 def _supergf_presets() -> list[Preset]:
@@ -188,7 +198,8 @@ def _baseline_presets() -> list[Preset]:
 
 def _all_presets() -> list[Preset]:
     supergf = _supergf_presets()
-    return supergf + _pair_presets(supergf) + _baseline_presets()
+    presets = supergf + _pair_presets(supergf) + _baseline_presets()
+    return [replace(p, scales=SCALES[p.name]) if p.name in SCALES else p for p in presets]
 
 
 PRESETS: dict[str, Preset] = {p.name: p for p in _all_presets()}
