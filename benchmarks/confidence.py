@@ -29,7 +29,7 @@ from supergf.io.text import read_poses
 from supergf.localization.verify import WEIGHTS, confidence, confidence_features
 
 SIGNALS = ("num_inliers", "inlier_ratio", "spread", "noise_sigma")
-MIN_CONFIDENCES = (0.0, 0.3, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9)
+MIN_CONFIDENCES = (0.0, *(round(0.3 + 0.05 * step, 2) for step in range(13)))  # 0 and 0.3 to 0.9 in steps of 0.05
 
 
 def auc(score: np.ndarray, right: np.ndarray) -> float:

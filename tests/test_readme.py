@@ -47,11 +47,18 @@ def test_the_tour_has_every_stage():
 
 
 def _check_results(folder: Path, outputs: list[str]) -> None:
-    one_call = (folder / "out" / "poses.txt").read_text().splitlines()
-    staged = (folder / "poses.txt").read_text().splitlines()
-    # of 3 night queries and 10 queries; with LighterGlue two night poses fall below the default
-    # confidence, rightly: both were 27 m off (2026-12-17)
-    assert len(one_call) >= 1 and len(staged) >= 5
+    from supergf.geometry import pose_error
+    from supergf.io.text import read_poses
+
+    truth = read_poses(folder / "town" / "query_poses.txt")
+    one_call = read_poses(folder / "out" / "poses.txt")  # of the 3 night queries
+    staged = read_poses(folder / "poses.txt")  # of the 10 queries
+    assert len((folder / "out" / "poses.log.jsonl").read_text().splitlines()) == 3 and len(staged) >= 5
+    # a night pose is written only when right: with nn-mutual matches all three were 32-154 m off
+    # and rejected (2026-12-18)
+    for name, (R, t) in one_call.items():
+        metres, degrees = pose_error(R, t, *truth[f"query_night/{name}"])
+        assert metres < 5 and degrees < 10, name
     assert any("localized" in output for output in outputs) and (folder / "vpr" / "recall.json").is_file()
     assert (folder / "vlad-db.safetensors").is_file() and (folder / "global-vlad.h5").is_file()
 

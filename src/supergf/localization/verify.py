@@ -26,8 +26,8 @@ from supergf.localization import colmap
 # A pose below this confidence is rejected (docs/localization.md: the precision it gives).
 DEFAULT_MIN_CONFIDENCE = 0.65
 # confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `confidence`
-INTERCEPT = -12.785
-WEIGHTS = {"log_num_inliers": 2.066, "inlier_ratio": 8.318, "spread": 8.172, "noise_sigma": -0.155}
+INTERCEPT = -12.458
+WEIGHTS = {"log_num_inliers": 2.158, "inlier_ratio": 11.258, "spread": 7.394, "noise_sigma": -0.248}
 
 
 def pose_signals(pose: colmap.AbsolutePose, keypoints: np.ndarray, noise_sigma: float) -> dict[str, float]:
