@@ -1,6 +1,6 @@
 """Queries per second of online localization: SuperGF (one frontend network gives the matching
-features and the global descriptor; a second pass of it at the head's smaller resolution when the
-matching size is larger) against the same pipeline with a separate retrieval network of
+features and the global descriptor, from a pass at the matching size and passes at the head's
+scales) against the same pipeline with a separate retrieval network of
 NetVLAD-VGG16's cost, on the same map and query photos, interleaved query by query in one run.
 
 Scenes:

@@ -91,11 +91,14 @@ def _features(path: Path, rng, names=("a.jpg", "b.jpg"), dim: int = 64, n: int =
     (lambda a, t: a.extend(["--global", "gem-sift", "--global-out", str(t / "g.h5"), "--global-scales", "1", "0"]),
      ["global scales must be positive numbers, got [1.0, 0.0]", "--global-scales"]),
     (lambda a, t: a.extend(["--global-scales", "1.5"]), ["--global-scales", "give --global PRESET"]),
+    (lambda a, t: a.extend(["--global", "gem-sift", "--global-out", str(t / "g.h5"), "--global-scales", "1", "0.05"]),
+     ["global scales [1.0, 0.05] make a 16 px head pass", "at least 32 px", "--global-scales"]),
     (lambda a, t: a.__setitem__(a.index("--out") + 1, str(t / "notes" / "f.h5")), ["notes/f.h5", "cannot write"]),
     (lambda a, t: a.__setitem__(a.index("--out") + 1, str(t)), ["a folder, not an HDF5 file"]),
 ], ids=["missing-folder", "empty-folder", "missing-list", "max-keypoints-0", "max-keypoints-negative",
         "resize-max-negative", "upscale-to-16", "denoise-above-negative", "denoise-above-nan",
-        "global-resize-max-16", "global-resize-max-alone", "global-scales-0", "global-scales-alone", "unwritable-out",
+        "global-resize-max-16", "global-resize-max-alone", "global-scales-0", "global-scales-alone", "global-scales-16-px",
+        "unwritable-out",
         "out-is-a-folder"])
 def test_extract_refuses_a_run_that_cannot_be_right(images, tmp_path, capsys, change, fragments):
     (tmp_path / "notes").write_text("a file, not a folder")

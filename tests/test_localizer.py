@@ -148,7 +148,7 @@ def test_localizer_reads_the_heads_passes_the_database_was_described_with(mapped
     names = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
                       **SETTINGS).db_names
     (tmp_path / "list.txt").write_text("".join(f"{n}\n" for n in names))
-    scales = (1.0, 1.5)
+    scales = (1.0, 0.75)  # SIFT keeps town-tiny's 320 px frames as they are: the second pass is a 240 px one
     described = extract_features(town / "images", tmp_path / "f.h5", frontend="sift", image_list=tmp_path / "list.txt",
                                  global_preset=SETTINGS["global_preset"], global_out=tmp_path / "g.h5",
                                  global_scales=scales, progress=False).global_path
@@ -160,6 +160,9 @@ def test_localizer_reads_the_heads_passes_the_database_was_described_with(mapped
     localizer.retrieve = lambda image, passes: seen.append(localizer.global_model.describe_passes(passes)[0]) or []
     localizer.localize(read_image(town / "images" / names[0]), None, name=names[0])
     np.testing.assert_allclose(seen[0], read_entry(described, names[0])["global_descriptor"], atol=1e-5)
+    assert not np.allclose(seen[0], read_entry(out / "global-db.h5", names[0])["global_descriptor"], atol=1e-3)
+    with pytest.raises(LocalizationError, match="give global_preset"):
+        Localizer(out / "model", out / "features-db.h5", frontend="sift", global_scales=scales)
 
 
 @pytest.mark.parametrize("denoise_above", [DENOISE_ABOVE, 0])

@@ -122,8 +122,9 @@ def evaluate_vpr(
     Writes into out_dir: features.h5, global.h5, pairs.txt (and matches.h5, reranked.txt),
     recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
     global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
-    resize_max, upscale_to: image sizes for the frontend, one pass for the local features and the
-    head (default: the preset's resolution; see `extract_features`); denoise_above as there.
+    resize_max, upscale_to: image sizes for the frontend, the local features' pass and the head's
+    first (default: the preset's resolution; a preset with several scales adds a pass at each
+    multiple of it, see `extract_features`); denoise_above as there.
     """
     from supergf.features.extract import extract_features
     from supergf.localization.pipeline import retrieve_pairs, two_stage

@@ -1,5 +1,5 @@
-"""The extract stage: images -> hloc local features (and global descriptors, from the same pass when
-the local features are wanted at the global head's scale)."""
+"""The extract stage: images -> hloc local features (and global descriptors, from the head's passes:
+the local features' pass serves one whose size it has)."""
 
 from __future__ import annotations
 
@@ -79,7 +79,11 @@ class PassInputs:
         head = global_resize_max or max(head_resolution)
         if upscale_to is None:
             upscale_to = upscale_side(frontend, head_resolution)
-        return cls(resize_max or head, head, upscale_to or None, denoise_above, tuple(head_scales))
+        passes = cls(resize_max or head, head, upscale_to or None, denoise_above, tuple(head_scales))
+        if min(passes.head_sides) < MIN_IMAGE_SIDE:
+            raise SupergfError(f"global scales {list(head_scales)} make a {min(passes.head_sides)} px head pass; "
+                               f"each pass needs at least {MIN_IMAGE_SIDE} px; fix --global-scales")
+        return passes
 
     @property
     def head_sides(self) -> tuple[int, ...]:

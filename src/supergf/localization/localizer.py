@@ -73,6 +73,8 @@ class Localizer:
         check_denoise_above(denoise_above)
         if (global_preset is None) != (global_descriptors_path is None):
             raise LocalizationError("give both global_preset and global_descriptors_path, or neither (exhaustive)")
+        if global_preset is None and (global_resize_max is not None or global_scales is not None):
+            raise LocalizationError("global_resize_max and global_scales set a global head's passes; give global_preset")
         self.model = colmap.load_model(Path(model_dir))
         self.db_names = list(self.model.poses)
         with H5Reader(features_path) as features:

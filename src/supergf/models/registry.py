@@ -143,8 +143,9 @@ READOUT = {"supergf-sparse-xfeat": {"readout": "slots", "slot_dim": 32}}
 # (docs/models.md).
 TOKEN_CENTRING = {"supergf-dense-xfeat": {"token_centring": 0.5}}
 # The trained XFeat heads describe each image at their resolution and at sqrt(2) times it (Radenović
-# et al.'s multi-scale descriptor): measured better on every real-image check and the validation town
-# for the SuperGF heads and NetVLAD alike; GeM lost half its night corridor queries (docs/models.md).
+# et al.'s multi-scale descriptor): the sparse head gained on every real-image check and at both
+# validation town conditions, the dense head, the pair and NetVLAD on most; GeM lost half its night
+# corridor queries, so it keeps one pass (docs/experiments.md, 2026-12-18).
 MULTI_SCALE = (1.0, math.sqrt(2))
 SCALES = {name: MULTI_SCALE for name in
           ("supergf-sparse-xfeat", "supergf-dense-xfeat", "supergf-pair-xfeat", "netvlad-xfeat")}
