@@ -33,6 +33,24 @@ def scene_image(seed: int, size=(240, 320)) -> np.ndarray:
     return cv2.GaussianBlur(image, (3, 3), 0)
 
 
+def large_scenes(root, count: int = 3):
+    """`count` 640x480 scene images 0.png, 1.png, ... in a new folder `root`."""
+    root.mkdir()
+    for i in range(count):
+        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=(480, 640)))
+    return root
+
+
+def record_input_shapes(monkeypatch, *frontends) -> list:
+    """The (H, W) of every image the frontends' `extract` is given, in call order."""
+    shapes = []
+    for frontend in frontends:
+        original = frontend.extract
+        monkeypatch.setattr(frontend, "extract", lambda self, images, _original=original, **kw:
+                            shapes.extend(im.shape[:2] for im in images) or _original(self, images, **kw))
+    return shapes
+
+
 @pytest.fixture
 def image_dir(tmp_path):
     root = tmp_path / "images"
@@ -177,11 +195,7 @@ def test_small_images_are_upscaled_to_an_xfeat_heads_resolution_and_kept_for_sif
     for i in range(2):
         cv2.imwrite(str(root / f"{i}.png"), cv2.resize(scene_image(i), (160, 120), interpolation=cv2.INTER_AREA))
     cv2.imwrite(str(root / "dot.png"), np.zeros((1, 1, 3), np.uint8))
-    shapes = []
-    for frontend in (SIFT, XFeat):
-        original = frontend.extract
-        monkeypatch.setattr(frontend, "extract", lambda self, images, _original=original, **kw:
-                            shapes.extend(im.shape[:2] for im in images) or _original(self, images, **kw))
+    shapes = record_input_shapes(monkeypatch, SIFT, XFeat)
 
     def extract(name, preset, **kwargs):
         shapes.clear()
@@ -278,14 +292,8 @@ def test_global_keypoints_flag_sets_what_a_sparse_head_reads(image_dir, tmp_path
 def test_a_larger_resize_max_adds_a_pass_at_the_heads_resolution(tmp_path, monkeypatch):
     from supergf.features.sift import SIFT
 
-    root = tmp_path / "large"
-    root.mkdir()
-    for i in range(3):
-        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=(480, 640)))
-    shapes = []
-    original = SIFT.extract
-    monkeypatch.setattr(SIFT, "extract", lambda self, images, **kw:
-                        shapes.extend(im.shape[:2] for im in images) or original(self, images, **kw))
+    root = large_scenes(tmp_path / "large")
+    shapes = record_input_shapes(monkeypatch, SIFT)
 
     def extract(name, **kwargs):
         shapes.clear()
@@ -311,14 +319,8 @@ def test_a_larger_resize_max_adds_a_pass_at_the_heads_resolution(tmp_path, monke
 def test_a_multi_scale_head_joins_one_pass_per_scale(tmp_path, monkeypatch):
     from supergf.features.sift import SIFT
 
-    root = tmp_path / "large"
-    root.mkdir()
-    for i in range(3):
-        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=(480, 640)))
-    shapes = []
-    original = SIFT.extract
-    monkeypatch.setattr(SIFT, "extract", lambda self, images, **kw:
-                        shapes.extend(im.shape[:2] for im in images) or original(self, images, **kw))
+    root = large_scenes(tmp_path / "large")
+    shapes = record_input_shapes(monkeypatch, SIFT)
     kwargs = dict(frontend="sift", max_keypoints=256, global_preset="gem-sift", progress=False)
     single = {side: extract_features(root, tmp_path / f"{side}.h5", global_out=tmp_path / f"{side}-g.h5",
                                      global_resize_max=side, **kwargs).global_path for side in (320, 480)}
@@ -340,10 +342,7 @@ def test_a_small_image_is_upscaled_in_each_scaled_pass(tmp_path, monkeypatch, we
     root = tmp_path / "small"
     root.mkdir()
     cv2.imwrite(str(root / "0.png"), cv2.resize(scene_image(0), (160, 120), interpolation=cv2.INTER_AREA))
-    shapes = []
-    original = XFeat.extract
-    monkeypatch.setattr(XFeat, "extract", lambda self, images, **kw:
-                        shapes.extend(im.shape[:2] for im in images) or original(self, images, **kw))
+    shapes = record_input_shapes(monkeypatch, XFeat)
     preset = get_preset("netvlad-xfeat")
     assert preset.scales == (1.0, 2 ** 0.5)
     extract_features(root, tmp_path / "f.h5", frontend="xfeat", global_preset=preset.name,
@@ -368,10 +367,7 @@ def test_a_batch_of_one_pass_and_two_pass_images_gives_what_each_image_alone_giv
 
 
 def test_a_resumed_two_pass_extraction_equals_a_clean_one(tmp_path):
-    root = tmp_path / "large"
-    root.mkdir()
-    for i in range(3):
-        cv2.imwrite(str(root / f"{i}.png"), scene_image(i, size=(480, 640)))
+    root = large_scenes(tmp_path / "large")
     (tmp_path / "first.txt").write_text("0.png\n2.png\n")
     kwargs = dict(frontend="sift", max_keypoints=256, resize_max=640, global_preset="gem-sift", progress=False)
     extract_features(root, tmp_path / "r.h5", image_list=tmp_path / "first.txt", global_out=tmp_path / "r-g.h5", **kwargs)
