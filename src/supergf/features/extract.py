@@ -65,23 +65,22 @@ class PassInputs:
     scales: tuple[float, ...] = (1.0,)
 
     @classmethod
-    def of(cls, frontend: str, head_resolution: tuple[int, int] | None, *, resize_max: int | None,
-           global_resize_max: int | None, upscale_to: int | None, denoise_above: float | None,
-           head_scales: tuple[float, ...] = (1.0,)) -> PassInputs:
-        """The inputs `extract_features` uses: with a head (trained at `head_resolution`), its passes
-        at `global_resize_max` or the resolution's longer side times each of `head_scales`, the
-        local one at `resize_max` or that side, for XFeat small images upscaled to that longer side
-        unless `upscale_to` says otherwise (0: never), and noisy images blurred above
-        `denoise_above` (0: never)."""
+    def of(cls, frontend: str, global_model, *, resize_max: int | None, global_resize_max: int | None,
+           upscale_to: int | None, denoise_above: float | None) -> PassInputs:
+        """The inputs `extract_features` uses: with a head (`global_model`, a `GlobalModel`; None: no
+        head), its passes at `global_resize_max` or its resolution's longer side times each of its
+        `scales`, the local one at `resize_max` or that side, for XFeat small images upscaled to
+        that longer side unless `upscale_to` says otherwise (0: never), and noisy images blurred
+        above `denoise_above` (0: never)."""
         denoise_above = denoise_above or None
-        if head_resolution is None:
+        if global_model is None:
             return cls(resize_max, None, upscale_to or None, denoise_above)
-        head = global_resize_max or max(head_resolution)
+        head = global_resize_max or max(global_model.resolution)
         if upscale_to is None:
-            upscale_to = upscale_side(frontend, head_resolution)
-        passes = cls(resize_max or head, head, upscale_to or None, denoise_above, tuple(head_scales))
+            upscale_to = upscale_side(frontend, global_model.resolution)
+        passes = cls(resize_max or head, head, upscale_to or None, denoise_above, global_model.scales)
         if min(passes.head_sides) < MIN_IMAGE_SIDE:
-            raise SupergfError(f"global scales {list(head_scales)} make a {min(passes.head_sides)} px head pass; "
+            raise SupergfError(f"global scales {list(global_model.scales)} make a {min(passes.head_sides)} px head pass; "
                                f"each pass needs at least {MIN_IMAGE_SIDE} px; fix --global-scales")
         return passes
 
@@ -188,9 +187,8 @@ def extract_features(
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
     if global_model is None and (global_resize_max is not None or global_scales is not None):
         raise SupergfError("global_resize_max and global_scales set a global head's passes; give global_preset too")
-    passes = PassInputs.of(frontend, global_model.resolution if global_model else None, resize_max=resize_max,
-                          global_resize_max=global_resize_max, upscale_to=upscale_to, denoise_above=denoise_above,
-                          head_scales=global_model.scales if global_model else (1.0,))
+    passes = PassInputs.of(frontend, global_model, resize_max=resize_max, global_resize_max=global_resize_max,
+                          upscale_to=upscale_to, denoise_above=denoise_above)
     identity = dict(max_keypoints=max_keypoints, upscale_to=passes.upscale_to, denoise_above=passes.denoise_above,
                     fp16=fp16, options=frontend_options)
     # `records=`: the dataset its entries hold beside hloc's; a file made before it lacks it and is refused

@@ -93,10 +93,9 @@ class Localizer:
             from supergf.models.global_model import load_global_model
 
             self.global_model = load_global_model(global_preset, scales=global_scales, allow_untrained=allow_untrained)
-        self.passes = PassInputs.of(frontend, self.global_model.resolution if self.global_model else None,
-                                   resize_max=resize_max, global_resize_max=global_resize_max, upscale_to=upscale_to,
-                                   denoise_above=denoise_above,
-                                   head_scales=self.global_model.scales if self.global_model else (1.0,))
+        self.passes = PassInputs.of(frontend, self.global_model, resize_max=resize_max,
+                                   global_resize_max=global_resize_max, upscale_to=upscale_to,
+                                   denoise_above=denoise_above)
         if self.global_model is not None:
             self._load_index(Path(global_descriptors_path), index)
         self.top_k = top_k
