@@ -443,3 +443,68 @@ def test_each_pass_is_blurred_by_its_own_noise(tmp_path, monkeypatch):
     np.testing.assert_array_equal(local, denoised(noisy, DENOISE_ABOVE))
     assert local.shape == noisy.shape and not np.array_equal(local, noisy)
     np.testing.assert_array_equal(head, head_image)
+
+
+def noisy_copy(image: np.ndarray, sigma: float, seed: int = 5) -> np.ndarray:
+    """The image with grey Gaussian noise of `sigma` grey levels, the same in every channel."""
+    noise = np.random.default_rng(seed).normal(0, sigma, image.shape[:2])[..., None]
+    return np.clip(image + noise, 0, 255).astype(np.uint8)
+
+
+def test_an_xfeat_heads_pass_blurs_a_noisy_image_before_upscaling_it_and_a_downscaled_one_never():
+    from supergf.features.extract import PassInputs
+    from supergf.io.images import DENOISE_ABOVE, HEAD_DENOISE_ABOVE, HEAD_DENOISE_SIGMA, noise_sigma, resize_max
+    from supergf.models.global_model import load_global_model
+
+    model = load_global_model("supergf-dense-xfeat")
+    passes = PassInputs.of("xfeat", model, resize_max=None, global_resize_max=None, upscale_to=None,
+                           denoise_above=DENOISE_ABOVE)
+    assert (passes.head_sides, passes.head_denoise_above) == ((320, 453), HEAD_DENOISE_ABOVE)
+    clean = scene_image(0, size=(120, 160))
+    noisy = noisy_copy(clean, 8)
+    assert DENOISE_ABOVE > noise_sigma(noisy) > HEAD_DENOISE_ABOVE > noise_sigma(clean)
+    assert noise_sigma(resize_max(noisy, 320, min_side=320)) < HEAD_DENOISE_ABOVE  # upscaled, it reads clean
+
+    local, heads, _ = passes.prepare(noisy)
+    np.testing.assert_array_equal(local, resize_max(noisy, 320, min_side=320))  # matching keeps its own rule
+    blurred = cv2.GaussianBlur(noisy, (0, 0), HEAD_DENOISE_SIGMA)
+    for head, side in zip(heads, (320, 453)):
+        np.testing.assert_array_equal(head, resize_max(blurred, side, min_side=side))
+    local, heads, _ = passes.prepare(clean)
+    assert heads[0] is None  # the local pass serves the first head pass
+    np.testing.assert_array_equal(heads[1], resize_max(clean, 453, min_side=453))
+
+    large = noisy_copy(scene_image(1, size=(480, 640)), 8)
+    assert DENOISE_ABOVE > noise_sigma(large) > HEAD_DENOISE_ABOVE
+    local, heads, _ = passes.prepare(large)
+    for head, side in zip(heads, (320, 453)):
+        np.testing.assert_array_equal(local if head is None else head, resize_max(large, side))
+
+    never = PassInputs.of("xfeat", model, resize_max=None, global_resize_max=None, upscale_to=None, denoise_above=0)
+    assert never.head_denoise_above is None and never.prepare(noisy)[1][0] is None
+    sift = PassInputs.of("sift", load_global_model("gem-sift"), resize_max=None, global_resize_max=None,
+                         upscale_to=None, denoise_above=DENOISE_ABOVE)
+    assert sift.head_denoise_above is None and sift.head_denoise_label == ""
+
+
+def test_extract_describes_a_noisy_small_image_as_its_blurred_copy_and_records_the_rule(tmp_path, weights_dir):
+    from supergf.io.images import HEAD_DENOISE_ABOVE, HEAD_DENOISE_SIGMA
+
+    noisy = noisy_copy(scene_image(2, size=(120, 160)), 8)
+    given, blurred = tmp_path / "given", tmp_path / "blurred"
+    for root, image in ((given, noisy), (blurred, cv2.GaussianBlur(noisy, (0, 0), HEAD_DENOISE_SIGMA))):
+        root.mkdir()
+        cv2.imwrite(str(root / "0.png"), image)
+    kwargs = dict(frontend="xfeat", global_preset="supergf-dense-xfeat", progress=False)
+    made = extract_features(given, tmp_path / "f.h5", global_out=tmp_path / "g.h5", **kwargs)
+    reference = extract_features(blurred, tmp_path / "r.h5", global_out=tmp_path / "rg.h5", denoise_above=0, **kwargs)
+    off = extract_features(given, tmp_path / "o.h5", global_out=tmp_path / "og.h5", denoise_above=0, **kwargs)
+    default, blurred_first, unblurred = (read_entry(f.global_path, "0.png")["global_descriptor"] for f in (made, reference, off))
+    np.testing.assert_allclose(default, blurred_first, atol=1e-5)
+    assert not np.allclose(default, unblurred, atol=1e-3)
+    rule = f" head_denoise_above={HEAD_DENOISE_ABOVE:g}"
+    with h5py.File(made.global_path, "r+") as f:  # as a file made before the rule records it
+        assert f"{rule};" in f.attrs["supergf_producer"]
+        f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace(rule, "")
+    with pytest.raises(ArtifactError, match=rule):  # a resume never mixes descriptors made without it
+        extract_features(given, tmp_path / "f.h5", global_out=tmp_path / "g.h5", **kwargs)

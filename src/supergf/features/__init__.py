@@ -14,9 +14,9 @@ FRONTENDS = {
     "superpoint": "supergf.features.superpoint:SuperPoint",
 }
 
-# Frontends whose small images are upscaled to a global head's resolution: measured on XFeat
-# (docs/results.md); on SIFT it lowered netvlad-sift and supergf-dense-sift, and ALIKED and
-# SuperPoint have no trained head to measure it with.
+# Frontends whose small images are upscaled to a global head's resolution, and blurred first when
+# noisy (`PassInputs`): measured on XFeat (docs/results.md); on SIFT upscaling lowered netvlad-sift
+# and supergf-dense-sift, and ALIKED and SuperPoint have no trained head to measure either with.
 UPSCALED_FRONTENDS = frozenset({"xfeat"})
 
 

@@ -16,12 +16,12 @@ import numpy as np
 from tqdm import tqdm
 
 from supergf.errors import SupergfError
-from supergf.features import get_frontend, upscale_side
+from supergf.features import UPSCALED_FRONTENDS, get_frontend, upscale_side
 from supergf.io.h5 import H5Writer
 from supergf.io.hloc import NOISE_SIGMA
 from supergf.io.images import (
-    DENOISE_ABOVE, IMAGE_SUFFIXES, ImageReadError, denoised, list_images, noise_sigma, noise_signal, read_image,
-    resize_max, resized_size,
+    DENOISE_ABOVE, HEAD_DENOISE_ABOVE, HEAD_DENOISE_SIGMA, IMAGE_SUFFIXES, ImageReadError, denoised, list_images,
+    noise_sigma, noise_signal, read_image, resize_max, resized_size,
 )
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
@@ -56,13 +56,16 @@ class PassInputs:
     head reads (`head` None: no head). An image whose longer side is under `upscale_to` is
     upscaled to it (in a head's pass at scale s, to s times it), at most to each pass's side. A
     pass's image whose estimated noise exceeds `denoise_above` grey levels is blurred
-    (`supergf.io.images.denoised`; None: never)."""
+    (`supergf.io.images.denoised`; None: never); a head's pass that does not downscale the image
+    blurs it before any upscaling, at its own size, when its noise exceeds `head_denoise_above`
+    (HEAD_DENOISE_SIGMA px; None: never)."""
 
     local: int | None
     head: int | None = None
     upscale_to: int | None = None
     denoise_above: float | None = None
     scales: tuple[float, ...] = (1.0,)
+    head_denoise_above: float | None = None
 
     @classmethod
     def of(cls, frontend: str, global_model, *, resize_max: int | None, global_resize_max: int | None,
@@ -71,14 +74,16 @@ class PassInputs:
         head), its passes at `global_resize_max` or its resolution's longer side times each of its
         `scales`, the local one at `resize_max` or that side, for XFeat small images upscaled to
         that longer side unless `upscale_to` says otherwise (0: never), and noisy images blurred
-        above `denoise_above` (0: never)."""
+        above `denoise_above` (0: never; with it, for XFeat, the head's passes blur above HEAD_DENOISE_ABOVE)."""
         denoise_above = denoise_above or None
         if global_model is None:
             return cls(resize_max, None, upscale_to or None, denoise_above)
         head = global_resize_max or max(global_model.resolution)
         if upscale_to is None:
             upscale_to = upscale_side(frontend, global_model.resolution)
-        passes = cls(resize_max or head, head, upscale_to or None, denoise_above, global_model.scales)
+        head_denoise_above = HEAD_DENOISE_ABOVE if denoise_above and frontend in UPSCALED_FRONTENDS else None
+        passes = cls(resize_max or head, head, upscale_to or None, denoise_above, global_model.scales,
+                     head_denoise_above)
         if min(passes.head_sides) < MIN_IMAGE_SIDE:
             raise SupergfError(f"global scales {list(global_model.scales)} make a {min(passes.head_sides)} px head pass; "
                                f"each pass needs at least {MIN_IMAGE_SIDE} px; fix --global-scales")
@@ -94,20 +99,30 @@ class PassInputs:
         """The head's pass sides as the producer strings record them, e.g. "320+453"."""
         return "+".join(map(str, self.head_sides))
 
+    @property
+    def head_denoise_label(self) -> str:
+        """The head's own blur rule as the global producer records it ("" without one)."""
+        return f" head_denoise_above={self.head_denoise_above:g}" if self.head_denoise_above else ""
+
     def prepare(self, image: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray | None, ...], float]:
         """The image of the local pass, those of the head's passes (None where the local pass
         serves one) and the local pass's `noise_signal` before any blur (a pose signal,
         `supergf.localization.verify`)."""
         local = resize_max(image, self.local, min_side=self.upscale_to)
         noise = noise_sigma(local)
-        heads = tuple(self._head_image(image, side, scale, local.shape)
+        local_input = denoised(local, self.denoise_above, noise)
+        heads = tuple(self._head_image(image, side, scale, local_input)
                       for side, scale in zip(self.head_sides, self.scales))
-        return denoised(local, self.denoise_above, noise), heads, noise_signal(local, noise)
+        return local_input, heads, noise_signal(local, noise)
 
-    def _head_image(self, image: np.ndarray, side: int, scale: float, local_shape: tuple) -> np.ndarray | None:
+    def _head_image(self, image: np.ndarray, side: int, scale: float, local_input: np.ndarray) -> np.ndarray | None:
         upscale = None if self.upscale_to is None else round(self.upscale_to * scale)
-        head = resize_max(image, side, min_side=upscale)
-        return None if head.shape == local_shape else denoised(head, self.denoise_above)
+        if max(image.shape[:2]) <= side:  # not downscaled, so its noise is not averaged away
+            source = denoised(image, self.head_denoise_above, sigma=HEAD_DENOISE_SIGMA)
+            head = resize_max(source, side, min_side=upscale)
+        else:
+            head = denoised(resize_max(image, side, min_side=upscale), self.denoise_above)
+        return None if head.shape == local_input.shape and np.array_equal(head, local_input) else head
 
 
 @dataclass
@@ -161,7 +176,9 @@ def extract_features(
     gives on 160x120 and 64x48 images); `upscale_to=0` leaves small images as they are.
     `global_weights` replaces the preset's own file. Each pass's image whose estimated noise
     exceeds `denoise_above` grey levels (default DENOISE_ABOVE; 0 or None: never) is blurred
-    first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night).
+    first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night); a
+    head's pass that reads an image at its own size or upscaled blurs it before upscaling above
+    HEAD_DENOISE_ABOVE instead (docs/retrieval.md, noisy images).
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them). With several
     `global_scales` (default: the preset's, `supergf models`), the head reads one pass per scale,
@@ -196,7 +213,7 @@ def extract_features(
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
-        head_pass = local_identity(frontend, resize_max=passes.head_label, **identity)
+        head_pass = local_identity(frontend, resize_max=passes.head_label, **identity) + passes.head_denoise_label
         global_producer = f"{head_pass}; {global_model.identity}"
         try:
             global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)

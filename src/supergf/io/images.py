@@ -19,6 +19,11 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".p
 # and every image of the real checks at most 9.5 as the heads read them (320 px).
 DENOISE_ABOVE = 10.0
 DENOISE_SIGMA = 1.5  # px, of the Gaussian blur
+# A global head's pass that reads an image at its own size or upscaled blurs it first, in its own
+# pixels, above this noise: upscaling magnifies the noise that downscaling would average away.
+# The night real-image checks read 4.2-7.2 at their own size, their day images at most 9.5 (docs/retrieval.md).
+HEAD_DENOISE_ABOVE = 4.0
+HEAD_DENOISE_SIGMA = 1.0  # px of the image's own size
 # The pose confidence's noise signal is read on the image downscaled to at most this longer side, the
 # size its weight was fitted at (docs/localization.md): a larger image of the same camera reads noisier.
 NOISE_SIGNAL_SIDE = 640
@@ -167,9 +172,10 @@ def noise_signal(image: np.ndarray, noise: float | None = None) -> float:
     return noise_sigma(image) if noise is None else noise
 
 
-def denoised(image: np.ndarray, above: float | None, noise: float | None = None) -> np.ndarray:
-    """The image blurred (Gaussian of DENOISE_SIGMA px) when its `noise_sigma` (or `noise`, when
-    already estimated) exceeds `above`, else the image itself; None or 0: never."""
+def denoised(image: np.ndarray, above: float | None, noise: float | None = None, *,
+             sigma: float = DENOISE_SIGMA) -> np.ndarray:
+    """The image blurred (Gaussian of `sigma` px) when its `noise_sigma` (or `noise`, when already
+    estimated) exceeds `above`, else the image itself; None or 0: never."""
     if not above or (noise_sigma(image) if noise is None else noise) <= above:
         return image
-    return cv2.GaussianBlur(image, (0, 0), DENOISE_SIGMA)
+    return cv2.GaussianBlur(image, (0, 0), sigma)
