@@ -53,7 +53,8 @@ def add_denoise_argument(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--denoise-above", type=float, default=DENOISE_ABOVE,
                         help="blur an image before the frontend when its estimated noise exceeds this many grey "
-                             "levels (default %(default)g: noisy night frames; 0: never)")
+                             "levels (default %(default)g: noisy night frames; 0: never, and no XFeat head's "
+                             "blur either: docs/retrieval.md)")
 
 
 def run(args: argparse.Namespace) -> int:

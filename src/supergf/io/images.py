@@ -21,7 +21,8 @@ DENOISE_ABOVE = 10.0
 DENOISE_SIGMA = 1.5  # px, of the Gaussian blur
 # A global head's pass that reads an image at its own size or upscaled blurs it first, in its own
 # pixels, above this noise: upscaling magnifies the noise that downscaling would average away.
-# The night real-image checks read 4.2-7.2 at their own size, their day images at most 9.5 (docs/retrieval.md).
+# The night queries of the real-image checks read 4.2-7.2 at their own size, the day corridor at most 0.6
+# (docs/retrieval.md, noisy images).
 HEAD_DENOISE_ABOVE = 4.0
 HEAD_DENOISE_SIGMA = 1.0  # px of the image's own size
 # The pose confidence's noise signal is read on the image downscaled to at most this longer side, the
