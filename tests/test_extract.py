@@ -480,11 +480,32 @@ def test_an_xfeat_heads_pass_blurs_a_noisy_image_before_upscaling_it_and_a_downs
     for head, side in zip(heads, (320, 453)):
         np.testing.assert_array_equal(local if head is None else head, resize_max(large, side))
 
+    at_its_side = noisy_copy(scene_image(3), 8)  # 320x240: the first pass reads it at its own size
+    assert noise_sigma(at_its_side) > HEAD_DENOISE_ABOVE
+    local, heads, _ = passes.prepare(at_its_side)
+    np.testing.assert_array_equal(local, at_its_side)
+    np.testing.assert_array_equal(heads[0], cv2.GaussianBlur(at_its_side, (0, 0), HEAD_DENOISE_SIGMA))
+
     never = PassInputs.of("xfeat", model, resize_max=None, global_resize_max=None, upscale_to=None, denoise_above=0)
-    assert never.head_denoise_above is None and never.prepare(noisy)[1][0] is None
-    sift = PassInputs.of("sift", load_global_model("gem-sift"), resize_max=None, global_resize_max=None,
-                         upscale_to=None, denoise_above=DENOISE_ABOVE)
-    assert sift.head_denoise_above is None and sift.head_denoise_label == ""
+    _, heads, _ = never.prepare(noisy)
+    assert never.head_denoise_above is None and heads[0] is None
+    np.testing.assert_array_equal(heads[1], resize_max(noisy, 453, min_side=453))
+
+
+def test_a_sift_heads_pass_keeps_the_frontends_blur_and_shares_the_local_pass():
+    from supergf.features.extract import PassInputs
+    from supergf.io.images import DENOISE_ABOVE, denoised, noise_sigma
+    from supergf.models.global_model import load_global_model
+
+    passes = PassInputs.of("sift", load_global_model("gem-sift"), resize_max=None, global_resize_max=None,
+                           upscale_to=None, denoise_above=DENOISE_ABOVE)
+    assert passes.head_denoise_above is None and passes.head_denoise_label == ""
+    for size in ((240, 320), (120, 160)):  # at the head's side, and smaller (SIFT images are not upscaled)
+        noisy = noisy_copy(scene_image(0, size=size), 25)
+        assert noise_sigma(noisy) > DENOISE_ABOVE
+        local, heads, _ = passes.prepare(noisy)
+        np.testing.assert_array_equal(local, denoised(noisy, DENOISE_ABOVE))
+        assert heads == (None,)
 
 
 def test_extract_describes_a_noisy_small_image_as_its_blurred_copy_and_records_the_rule(tmp_path, weights_dir):

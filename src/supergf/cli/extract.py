@@ -54,7 +54,7 @@ def add_denoise_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--denoise-above", type=float, default=DENOISE_ABOVE,
                         help="blur an image before the frontend when its estimated noise exceeds this many grey "
                              "levels (default %(default)g: noisy night frames; 0: never, and no XFeat head's "
-                             "blur either: docs/retrieval.md)")
+                             "own blur above 4 either; other values leave that rule as it is: docs/retrieval.md)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -56,9 +56,9 @@ class PassInputs:
     head reads (`head` None: no head). An image whose longer side is under `upscale_to` is
     upscaled to it (in a head's pass at scale s, to s times it), at most to each pass's side. A
     pass's image whose estimated noise exceeds `denoise_above` grey levels is blurred
-    (`supergf.io.images.denoised`; None: never); a head's pass that does not downscale the image
-    blurs it before any upscaling, at its own size, when its noise exceeds `head_denoise_above`
-    (HEAD_DENOISE_SIGMA px; None: never)."""
+    (`supergf.io.images.denoised`; None: never), except that with `head_denoise_above` a head's
+    pass that does not downscale the image blurs it instead before any upscaling, at its own size,
+    when its noise exceeds `head_denoise_above` (HEAD_DENOISE_SIGMA px)."""
 
     local: int | None
     head: int | None = None
@@ -117,7 +117,7 @@ class PassInputs:
 
     def _head_image(self, image: np.ndarray, side: int, scale: float, local_input: np.ndarray) -> np.ndarray | None:
         upscale = None if self.upscale_to is None else round(self.upscale_to * scale)
-        if max(image.shape[:2]) <= side:  # not downscaled, so its noise is not averaged away
+        if self.head_denoise_above and max(image.shape[:2]) <= side:  # not downscaled: its noise is not averaged away
             source = denoised(image, self.head_denoise_above, sigma=HEAD_DENOISE_SIGMA)
             head = resize_max(source, side, min_side=upscale)
         else:

@@ -37,8 +37,10 @@ class Localizer:
     for the features of the map and its global descriptors; they must match (the defaults as in
     `extract_features`: the global head reads its preset's passes, `scales` times its
     resolution). Descriptors that record another head or other head sizes are refused.
-    denoise_above:      a query noisier than this is blurred first (`extract_features`); it
-                        cleans up one image and need not match the database's setting.
+    denoise_above:      a query noisier than this is blurred first (`extract_features`, with the
+                        XFeat heads' own rule for the passes that do not downscale it); it cleans
+                        up one image and need not match the database's setting (descriptors of a
+                        database extracted without the heads' rule differ only on its noisy images).
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
