@@ -176,9 +176,9 @@ def extract_features(
     gives on 160x120 and 64x48 images); `upscale_to=0` leaves small images as they are.
     `global_weights` replaces the preset's own file. Each pass's image whose estimated noise
     exceeds `denoise_above` grey levels (default DENOISE_ABOVE; 0 or None: never) is blurred
-    first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night); a
-    head's pass that reads an image at its own size or upscaled blurs it before upscaling above
-    HEAD_DENOISE_ABOVE instead (docs/retrieval.md, noisy images).
+    first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night); an
+    XFeat head's pass that reads an image at its own size or upscaled blurs it before upscaling
+    above HEAD_DENOISE_ABOVE instead (docs/retrieval.md, noisy images).
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them). With several
     `global_scales` (default: the preset's, `supergf models`), the head reads one pass per scale,
