@@ -139,6 +139,23 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
         Localizer(out / "model", out / "features-db.h5", global_descriptors_path=stale, **SETTINGS)
 
 
+def test_localizer_warns_of_descriptors_made_with_another_blur_rule_for_the_heads(mapped_town, tmp_path, caplog):
+    import shutil
+
+    import h5py
+
+    town, out = mapped_town
+    Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5", **SETTINGS)
+    assert "blur rule" not in caplog.text
+    other = tmp_path / "global-db.h5"
+    shutil.copy(out / "global-db.h5", other)
+    with h5py.File(other, "a") as f:  # as an XFeat extraction records its heads' rule; this SIFT one has none
+        f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("; ", " head_denoise_above=4; ", 1)
+    Localizer(out / "model", out / "features-db.h5", global_descriptors_path=other, **SETTINGS)
+    assert "global-db.h5: database descriptors made with the heads' blur rule [head_denoise_above=4], " \
+           "the queries get [none]" in caplog.text
+
+
 def test_localizer_reads_the_heads_passes_the_database_was_described_with(mapped_town, tmp_path):
     from supergf.features.extract import extract_features
     from supergf.io.h5 import read_entry

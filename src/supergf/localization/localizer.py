@@ -3,6 +3,7 @@ new image (RGB array + camera) is localized without rebuilding or rereading anyt
 
 from __future__ import annotations
 
+import logging
 import os
 import time
 from dataclasses import replace
@@ -18,6 +19,8 @@ from supergf.io.text import Camera
 from supergf.localization import colmap, verify
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import QueryResult, guess_camera, localize_query
+
+log = logging.getLogger(__name__)
 
 
 class Localizer:
@@ -40,7 +43,8 @@ class Localizer:
     denoise_above:      a query noisier than this is blurred first (`extract_features`, with the
                         XFeat heads' own rule for the passes that do not downscale it); it cleans
                         up one image and need not match the database's setting (descriptors of a
-                        database extracted without the heads' rule differ only on its noisy images).
+                        database extracted without the heads' rule differ only on its noisy images, and a
+                        warning names the file).
     min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
     """
 
@@ -111,7 +115,7 @@ class Localizer:
 
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
             _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity,
-                                       self.passes.head_label)
+                                       self.passes.head_label, self.passes.head_denoise_label)
             self.index = database_index(reader, self.db_names, kind=kind)
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
@@ -160,9 +164,11 @@ class Localizer:
         return [self.db_names[i] for i in ids[0] if i >= 0]
 
 
-def _check_descriptor_producer(path: Path, producer: str, identity: str, head_sides: str) -> None:
+def _check_descriptor_producer(path: Path, producer: str, identity: str, head_sides: str, head_denoise: str) -> None:
     """The database descriptors must come from this head reading passes of `head_sides` px
-    (`PassInputs.head_label`; a file that records no producer, e.g. hloc's, is taken as it is)."""
+    (`PassInputs.head_label`; a file that records no producer, e.g. hloc's, is taken as it is).
+    Descriptors made with another of the heads' blur rules than the queries' (`head_denoise`,
+    `PassInputs.head_denoise_label`) are used with a warning: they differ only on noisy images."""
     if not producer:
         return
     head_pass, _, made_by = producer.partition("; ")
@@ -172,6 +178,11 @@ def _check_descriptor_producer(path: Path, producer: str, identity: str, head_si
             "extract the database again with this head (`supergf extract --global ...`), or give the "
             "global_resize_max and global_scales it was extracted with"
         )
+    recorded = " ".join(token for token in head_pass.split() if token.startswith("head_denoise_above="))
+    if recorded != head_denoise.strip():
+        log.warning("%s: database descriptors made with the heads' blur rule [%s], the queries get [%s]; noisy "
+                    "database images are described unlike the queries; extract the database again with the "
+                    "same --denoise-above to match", path, recorded or "none", head_denoise.strip() or "none")
 
 
 def _check_descriptor_size(frontend, db_features: dict[str, dict], features_path: Path) -> None:
