@@ -102,7 +102,7 @@ class PassInputs:
     @property
     def head_denoise_label(self) -> str:
         """The head's own blur rule as the global producer records it ("" without one)."""
-        return f" head_denoise_above={self.head_denoise_above:g}" if self.head_denoise_above else ""
+        return f"head_denoise_above={self.head_denoise_above:g}" if self.head_denoise_above else ""
 
     def prepare(self, image: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray | None, ...], float]:
         """The image of the local pass, those of the head's passes (None where the local pass
@@ -111,18 +111,22 @@ class PassInputs:
         local = resize_max(image, self.local, min_side=self.upscale_to)
         noise = noise_sigma(local)
         local_input = denoised(local, self.denoise_above, noise)
-        heads = tuple(self._head_image(image, side, scale, local_input)
+        # the heads' rule is estimated and applied once, for every pass that does not downscale the image
+        own_size = max(image.shape[:2]) if self.head_denoise_above else None
+        blurred = (denoised(image, self.head_denoise_above, sigma=HEAD_DENOISE_SIGMA)
+                   if own_size is not None and own_size <= max(self.head_sides) else image)
+        heads = tuple(self._head_image(image, blurred, own_size, side, scale, local_input)
                       for side, scale in zip(self.head_sides, self.scales))
         return local_input, heads, noise_signal(local, noise)
 
-    def _head_image(self, image: np.ndarray, side: int, scale: float, local_input: np.ndarray) -> np.ndarray | None:
+    def _head_image(self, image: np.ndarray, blurred: np.ndarray, own_size: int | None, side: int, scale: float,
+                    local_input: np.ndarray) -> np.ndarray | None:
         upscale = None if self.upscale_to is None else round(self.upscale_to * scale)
-        if self.head_denoise_above and max(image.shape[:2]) <= side:  # not downscaled: its noise is not averaged away
-            source = denoised(image, self.head_denoise_above, sigma=HEAD_DENOISE_SIGMA)
-            head = resize_max(source, side, min_side=upscale)
+        if own_size is not None and own_size <= side:  # not downscaled: its noise is not averaged away
+            head = resize_max(blurred, side, min_side=upscale)
         else:
             head = denoised(resize_max(image, side, min_side=upscale), self.denoise_above)
-        return None if head.shape == local_input.shape and np.array_equal(head, local_input) else head
+        return None if np.array_equal(head, local_input) else head
 
 
 @dataclass
@@ -213,7 +217,8 @@ def extract_features(
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
-        head_pass = local_identity(frontend, resize_max=passes.head_label, **identity) + passes.head_denoise_label
+        head_pass = " ".join(filter(None, (local_identity(frontend, resize_max=passes.head_label, **identity),
+                                           passes.head_denoise_label)))
         global_producer = f"{head_pass}; {global_model.identity}"
         try:
             global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)

@@ -179,10 +179,10 @@ def _check_descriptor_producer(path: Path, producer: str, identity: str, head_si
             "global_resize_max and global_scales it was extracted with"
         )
     recorded = " ".join(token for token in head_pass.split() if token.startswith("head_denoise_above="))
-    if recorded != head_denoise.strip():
+    if recorded != head_denoise:
         log.warning("%s: database descriptors made with the heads' blur rule [%s], the queries get [%s]; noisy "
                     "database images are described unlike the queries; extract the database again with the "
-                    "same --denoise-above to match", path, recorded or "none", head_denoise.strip() or "none")
+                    "same --denoise-above to match", path, recorded or "none", head_denoise or "none")
 
 
 def _check_descriptor_size(frontend, db_features: dict[str, dict], features_path: Path) -> None:
