@@ -8,9 +8,9 @@ In memory the cache is one padded fp16 tensor set, indexed by image number.
 Images are resized as `extract` resizes them for a global head (longer side at most
 max(resolution), aspect kept; for the frontends of `supergf.features.UPSCALED_FRONTENDS` smaller
 images upscaled to it), so a head trains on the maps it will read; unlike `extract`, noisy images
-are not blurred (the shipped files were trained so, and no check's image reaches `extract`'s
-threshold at the heads' size). Dense
-maps are stacked, so a dense cache of images of several aspects gives every image the most common
+are not blurred: the shipped files were trained so, and their closed-form last stages refitted on
+a cache blurred by `extract`'s rules lost on the real checks (docs/experiments.md). Dense maps
+are stacked, so a dense cache of images of several aspects gives every image the most common
 size, and says how many it stretched.
 """
 
