@@ -1,15 +1,22 @@
 #!/usr/bin/env bash
 # Trains the paper's configuration (supergf-sparse-xfeat-paper, supergf-dense-xfeat-paper: width 512,
-# 640x480; the sparse head 512 slots refined 6 times) with the recipe of the shipped heads, then runs
-# the real-image checks and the validation town on each result. Made for a GPU host (device=auto);
-# it runs unchanged on a CPU, only slower.
+# 640x480; the sparse head 512 slots refined 6 times) with the three stages of the shipped XFeat heads
+# (docs/training.md): the training town, then the town beside views of real photographs, then the
+# closed-form last stage (the sparse head's slots readout, the dense head's token centring and
+# whitening). Then it runs the real-image checks and the validation town on each result. Made for a
+# GPU host (device=auto); it runs unchanged on a CPU, only slower.
 #
 #   scripts/train-paper.sh OUT [key=value ...]     the overrides go to every `supergf train`
+#                                                  (the last stage keeps epochs=0)
 #
 # OUT/town-train-640   the training town (rendered unless TOWN names one)
-# OUT/train-<preset>/  checkpoints, best.safetensors, metrics.jsonl, curves.png (a rerun resumes)
+# OUT/town-val-640     the validation town (rendered unless VAL_TOWN names one)
+# OUT/photo-views-640  views of the texture pack's photographs (rendered unless VIEWS names them)
+# OUT/train-<preset>/, OUT/train-<preset>-photos/, OUT/train-<preset>-{slots,whiten}/
+#                      each stage's checkpoints, best.safetensors, metrics.jsonl, curves.png (a rerun
+#                      resumes); the last stage's best.safetensors is the candidate -paper file
 # OUT/real-<preset>/   real.txt: the real-image checks REAL_CHECKS (default: all; needs SHARED, default ../shared)
-# OUT/val-<preset>/    recall.txt on the validation town (VAL_TOWN, rendered unless given)
+# OUT/val-<preset>/    recall.txt on the validation town
 set -euo pipefail
 out=${1:?usage: scripts/train-paper.sh OUT [key=value ...]}
 shift
@@ -17,6 +24,7 @@ shared=${SHARED:-$(cd "$(dirname "$0")/.." && pwd)/../shared}
 supergf=${SUPERGF:-supergf}
 town=${TOWN:-$out/town-train-640}
 val_town=${VAL_TOWN:-$out/town-val-640}
+views=${VIEWS:-$out/photo-views-640}
 read -r -a checks <<< "${REAL_CHECKS:-corridor corridor-night corridor-tiny photos-night}"
 if [ -z "${TOWN:-}" ]; then
   $supergf synth --preset town-train --seed 1 --size 640x480 --textures "$shared/textures" --out "$town"
@@ -24,13 +32,30 @@ fi
 if [ -z "${VAL_TOWN:-}" ]; then
   $supergf synth --preset town-val --seed 7 --size 640x480 --textures "$shared/textures" --out "$val_town"
 fi
-for preset in supergf-sparse-xfeat-paper supergf-dense-xfeat-paper; do
-  run="$out/train-$preset"
-  resume=()
+if [ -z "${VIEWS:-}" ]; then
+  $supergf synth-views --textures "$shared/textures" --size 640x480 --out "$views"
+fi
+
+stage() {  # stage CONFIG RUN [key=value ...]: one `supergf train`, resumed where RUN has a checkpoint
+  local config=$1 run=$2 resume=()
+  shift 2
   [ -f "$run/checkpoint.safetensors" ] && resume=(--resume)
-  $supergf train --config "$preset.yaml" --no-progress "${resume[@]}" dataset="$town" out_dir="$run" "$@"
+  $supergf train --config "$config" --no-progress "${resume[@]}" out_dir="$run" "$@"
+}
+
+both="dataset=[\"$town\", \"$views\"]"
+for preset in supergf-sparse-xfeat-paper supergf-dense-xfeat-paper; do
+  case $preset in
+    supergf-sparse-*) last=slots ;;
+    *) last=whiten ;;
+  esac
+  first="$out/train-$preset"
+  stage "$preset.yaml" "$first" dataset="$town" "$@"
+  stage "$preset-photos.yaml" "$first-photos" "$both" init_weights="$first/best.safetensors" "$@"
+  stage "$preset-$last.yaml" "$first-$last" "$both" init_weights="$first-photos/best.safetensors" "$@" epochs=0
+  weights="$first-$last/best.safetensors"
   $supergf eval-real --shared "$shared" --out "$out/real-$preset" --checks "${checks[@]}" \
-                     --presets "$preset=$run/best.safetensors" netvlad-xfeat gem-xfeat
+                     --presets "$preset=$weights" netvlad-xfeat gem-xfeat
   $supergf eval-vpr --dataset "$val_town" --format synthetic --global "$preset" \
-                    --global-weights "$run/best.safetensors" --out "$out/val-$preset"
+                    --global-weights "$weights" --out "$out/val-$preset"
 done

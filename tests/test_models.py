@@ -667,15 +667,21 @@ def test_a_clustering_moves_only_between_readouts_of_one_body():
         SuperGFSparse(desc_dim=16, slots=8, slot_dim=4, out_dim=48, readout="slots", whiten=True)
 
 
-def test_the_sparse_xfeat_preset_reads_slots_and_the_others_the_papers_gem():
-    assert get_preset("supergf-sparse-xfeat").head_kwargs["readout"] == "slots"
-    for name in ("supergf-sparse-sift", "supergf-sparse-xfeat-paper"):
+def test_the_sparse_xfeat_presets_read_slots_of_one_length_and_the_others_the_papers_gem():
+    lengths = set()
+    for name in ("supergf-sparse-xfeat", "supergf-sparse-xfeat-paper"):
+        kwargs = get_preset(name).head_kwargs
+        assert kwargs["readout"] == "slots"
+        lengths.add(kwargs["slots"] * kwargs["slot_dim"])
+    assert lengths == {4096}
+    for name in ("supergf-sparse-sift", "supergf-sparse-sift-paper"):
         assert get_preset(name).head_kwargs.get("readout", "gem") == "gem"
 
 
-def test_only_the_dense_xfeat_preset_centres_its_tokens_and_its_file_holds_fitted_means():
-    assert get_preset("supergf-dense-xfeat").head_kwargs["token_centring"] == 0.5
-    for name in ("supergf-dense-sift", "supergf-dense-xfeat-paper"):
+def test_only_the_dense_xfeat_presets_centre_their_tokens_and_the_file_holds_fitted_means():
+    for name in ("supergf-dense-xfeat", "supergf-dense-xfeat-paper"):
+        assert get_preset(name).head_kwargs["token_centring"] == 0.5
+    for name in ("supergf-dense-sift", "supergf-dense-sift-paper"):
         assert "token_centring" not in get_preset(name).head_kwargs
     means = load_global_model("supergf-dense-xfeat").head.token_means
     assert torch.isfinite(means).all() and means.abs().max() > 0

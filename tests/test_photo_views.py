@@ -86,3 +86,12 @@ def test_cli_writes_a_dataset_the_trainer_reads(photo_dir, tmp_path, capsys):
     assert "3 photographs" in capsys.readouterr().out
     assert len(open_dataset(tmp_path / "v", "vpr-bench").queries) == 6
     assert main(["synth-views", "--photos", str(tmp_path / "nowhere"), "--out", str(tmp_path / "w")]) == 2
+
+
+def test_cli_writes_views_at_the_size_asked(photo_dir, tmp_path):
+    assert main(["synth-views", "--photos", str(photo_dir), "--out", str(tmp_path / "v"), "--query-views", "0",
+                 "--size", "64x48"]) == 0
+    refs = sorted((tmp_path / "v" / "ref").iterdir())
+    assert len(refs) == 3 and all(read_image(path).shape[:2] == (48, 64) for path in refs)
+    with pytest.raises(SystemExit):
+        main(["synth-views", "--photos", str(photo_dir), "--out", str(tmp_path / "w"), "--size", "64"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -11,8 +12,11 @@ from pathlib import Path
 import pytest
 
 from supergf.data.synthetic import render_town
+from supergf.data.synthetic.photo_views import render_photo_views
+from supergf.eval.real import training_photos
+from supergf.models.global_model import load_global_model
 from supergf.models.registry import get_preset
-from supergf.training.config import ConfigError, load_config, shipped_configs
+from supergf.training.config import STAGE_OVERRIDES, ConfigError, load_config, shipped_configs
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "train-paper.sh"
 
@@ -28,8 +32,15 @@ def test_resolution_and_keypoints_come_from_the_preset():
 def test_every_shipped_config_trains_at_its_preset_resolution():
     for name in shipped_configs():
         config = load_config(name)
-        if not config.head_overrides:
+        if not set(config.head_overrides) - STAGE_OVERRIDES:
             assert config.resolution == get_preset(config.preset).resolution, name
+
+
+def test_a_stage_of_the_preset_head_is_held_to_its_resolution():
+    with pytest.raises(ConfigError, match="reads images at 320x240"):
+        load_config("supergf-sparse-xfeat.yaml", ["resolution=[640, 480]"])
+    with pytest.raises(ConfigError, match="reads images at 640x480"):
+        load_config("supergf-sparse-xfeat-paper-photos.yaml", ["resolution=[320, 240]"])
 
 
 def test_a_fractional_keypoint_budget_is_refused():
@@ -54,23 +65,29 @@ def test_an_unknown_preset_is_a_config_error():
 
 @pytest.mark.slow
 @pytest.mark.shared
-def test_train_paper_script_runs_on_a_tiny_town(tmp_path, weights_dir, corridor_dir, textures_dir):
+def test_train_paper_script_runs_its_three_stages_on_a_tiny_town(tmp_path, weights_dir, corridor_dir, textures_dir):
     """The script as shipped, on a tiny town (its 160x120 images stay that size at the paper's
-    640x480: never upscaled) and one real check, a few steps."""
+    640x480: never upscaled), views of three photographs and one real check, a few steps."""
     town = render_town("town-tiny", tmp_path / "town", seed=3)
+    views = render_photo_views(training_photos(textures_dir)[:3], tmp_path / "views", query_views=2, size=(160, 120))
     shared = tmp_path / "shared"
     (shared / "data").mkdir(parents=True)
     os.symlink(corridor_dir, shared / "data" / "corridor")
     os.symlink(textures_dir, shared / "textures")
-    env = {**os.environ, "TOWN": str(town), "VAL_TOWN": str(town), "SHARED": str(shared),
+    env = {**os.environ, "TOWN": str(town), "VAL_TOWN": str(town), "VIEWS": str(views), "SHARED": str(shared),
            "REAL_CHECKS": "corridor-tiny", "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
     steps = ["epochs=1", "steps_per_epoch=2", "queries_per_step=2", "negatives=1", "soft_negatives=1",
              "max_keypoints=128", "threads=1", "query_weights={}"]
     result = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), *steps], env=env,
-                            capture_output=True, text=True, timeout=1200)
+                            capture_output=True, text=True, timeout=1800)
     assert result.returncode == 0, result.stderr[-3000:]
-    for preset in ("supergf-sparse-xfeat-paper", "supergf-dense-xfeat-paper"):
-        assert (tmp_path / "out" / f"train-{preset}" / "best.safetensors").is_file()
+    for preset, last in (("supergf-sparse-xfeat-paper", "slots"), ("supergf-dense-xfeat-paper", "whiten")):
+        run = tmp_path / "out" / f"train-{preset}"
+        for stage, steps_taken in ((run, 2), (run.with_name(run.name + "-photos"), 2), (run.with_name(f"{run.name}-{last}"), 0)):
+            metrics = [json.loads(line) for line in (stage / "metrics.jsonl").read_text().splitlines()]
+            assert sum(m["kind"] == "step" for m in metrics) == steps_taken, stage
+        model = load_global_model(preset, weights=run.with_name(f"{run.name}-{last}") / "best.safetensors")
+        assert model.head.config.get("readout", "gem") == get_preset(preset).head_kwargs.get("readout", "gem")
         real = (tmp_path / "out" / f"real-{preset}" / "real.txt").read_text()
         assert preset in real and "corridor-tiny" in real
         assert (tmp_path / "out" / f"val-{preset}" / "recall.json").is_file()

@@ -1,7 +1,9 @@
-# The paper's configuration of supergf-dense-xfeat (width 512, 640x480) trained
-# with the recipe of supergf-dense-xfeat.yaml; resolution and keypoint budget come from the preset.
-# Run by scripts/train-paper.sh (docs/training.md); threads and device are torch's defaults.
+# First stage of the paper's configuration of supergf-dense-xfeat (width 512, 640x480) with the
+# recipe of supergf-dense-xfeat.yaml; resolution and keypoint budget come from the preset. It
+# trains without the token centring, which supergf-dense-xfeat-paper-whiten.yaml fits after the
+# second stage. Run by scripts/train-paper.sh (docs/training.md); threads and device are torch's defaults.
 preset: supergf-dense-xfeat-paper
+head_overrides: {token_centring: 0}
 dataset: runs/town-train-640
 out_dir: runs/train-supergf-dense-xfeat-paper
 epochs: 4

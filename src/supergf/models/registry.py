@@ -137,11 +137,13 @@ TRAIN_KEYPOINTS = {"": 512, "-paper": 2048}
 MEASURED_KEYPOINTS = {"supergf-sparse-xfeat": 1024}
 # The sparse XFeat head reads its trained clusters out slot by slot (SuperGFSparse readout "slots")
 # instead of the paper's encoder and GeM: measured better on every real-image check (docs/models.md).
-READOUT = {"supergf-sparse-xfeat": {"readout": "slots", "slot_dim": 32}}
+# The paper's configuration takes the same readout at the same length, 512 slots of 8 (docs/training.md).
+READOUT = {"supergf-sparse-xfeat": {"readout": "slots", "slot_dim": 32},
+           "supergf-sparse-xfeat-paper": {"readout": "slots", "slot_dim": 8}}
 # The dense XFeat head moves each image's mean tokenizer response half-way to the training images'
 # (SuperGFDense token_centring): measured better at night on the real checks and the validation town
-# (docs/models.md).
-TOKEN_CENTRING = {"supergf-dense-xfeat": {"token_centring": 0.5}}
+# (docs/models.md). The paper's configuration takes it too.
+TOKEN_CENTRING = {name: {"token_centring": 0.5} for name in ("supergf-dense-xfeat", "supergf-dense-xfeat-paper")}
 # The trained XFeat heads describe each image at their resolution and at sqrt(2) times it (Radenović
 # et al.'s multi-scale descriptor): the sparse head gained on every real-image check and at both
 # validation town conditions, the dense head, the pair and NetVLAD on most; GeM lost half its night

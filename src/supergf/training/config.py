@@ -21,6 +21,9 @@ class ConfigError(SupergfError, ValueError):
 WHITENING_MODES = ("learned", "closed-form")
 PRECISIONS = ("fp32", "bf16")
 DEVICES = ("auto", "cpu", "cuda")
+# Head overrides that train a stage of the preset's own head (its readout or token centring fitted
+# later, docs/training.md): the file still reads images at the preset's resolution.
+STAGE_OVERRIDES = {"readout", "token_centring"}
 
 
 @dataclass
@@ -125,7 +128,7 @@ class TrainConfig:
         self.resolution = tuple(int(v) for v in (self.resolution or preset.resolution))
         keypoints = preset.train_keypoints if self.max_keypoints is None else self.max_keypoints
         self.max_keypoints = _coerce("max_keypoints", keypoints, int)
-        if self.resolution != preset.resolution and not self.head_overrides:
+        if self.resolution != preset.resolution and not set(self.head_overrides) - STAGE_OVERRIDES:
             w, h = preset.resolution
             raise ConfigError(
                 f"resolution={list(self.resolution)}, but {self.preset} reads images at {w}x{h}; "
