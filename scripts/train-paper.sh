@@ -7,7 +7,8 @@
 # GPU host (device=auto); it runs unchanged on a CPU, only slower.
 #
 #   scripts/train-paper.sh OUT [key=value ...]     the overrides go to every `supergf train`
-#                                                  (the last stage keeps epochs=0)
+#                                                  (not dataset, init_weights, out_dir, cache_dir;
+#                                                  the last stage keeps epochs=0)
 #
 # OUT/town-train-640   the training town (rendered unless TOWN names one)
 # OUT/town-val-640     the validation town (rendered unless VAL_TOWN names one)
@@ -16,7 +17,8 @@
 #                      each stage's checkpoints, best.safetensors, metrics.jsonl, curves.png (a rerun
 #                      resumes); the last stage's best.safetensors is the candidate -paper file
 # OUT/real-<preset>/   real.txt: the real-image checks REAL_CHECKS (default: all; needs SHARED, default ../shared)
-# OUT/val-<preset>/    recall.txt on the validation town
+# OUT/val-<preset>/    recall.txt and recall.json on the validation town
+# OUT/cache           the stages' feature caches (one file per dataset and head kind)
 set -euo pipefail
 out=${1:?usage: scripts/train-paper.sh OUT [key=value ...]}
 shift
@@ -36,23 +38,32 @@ if [ -z "${VIEWS:-}" ]; then
   $supergf synth-views --textures "$shared/textures" --size 640x480 --out "$views"
 fi
 
-stage() {  # stage CONFIG RUN [key=value ...]: one `supergf train`, resumed where RUN has a checkpoint
-  local config=$1 run=$2 resume=()
-  shift 2
-  [ -f "$run/checkpoint.safetensors" ] && resume=(--resume)
-  $supergf train --config "$config" --no-progress "${resume[@]}" out_dir="$run" "$@"
+yaml() {  # a path as a single-quoted YAML string, for a key=value override
+  local quote="'"
+  printf "'%s'" "${1//$quote/$quote$quote}"
 }
 
-both="dataset=[\"$town\", \"$views\"]"
+stage() {  # stage CONFIG RUN [key=value ...]: one `supergf train` into RUN, resumed where RUN has a checkpoint
+  local config=$1 run=$2
+  shift 2
+  local resume=()
+  [ -f "$run/checkpoint.safetensors" ] && resume=(--resume)
+  $supergf train --config "$config" --no-progress ${resume[@]+"${resume[@]}"} "$@" \
+                 out_dir="$(yaml "$run")" cache_dir="$(yaml "$out/cache")"
+}
+
+town_only="dataset=$(yaml "$town")"
+both="dataset=[$(yaml "$town"), $(yaml "$views")]"
 for preset in supergf-sparse-xfeat-paper supergf-dense-xfeat-paper; do
   case $preset in
     supergf-sparse-*) last=slots ;;
     *) last=whiten ;;
   esac
   first="$out/train-$preset"
-  stage "$preset.yaml" "$first" dataset="$town" "$@"
-  stage "$preset-photos.yaml" "$first-photos" "$both" init_weights="$first/best.safetensors" "$@"
-  stage "$preset-$last.yaml" "$first-$last" "$both" init_weights="$first-photos/best.safetensors" "$@" epochs=0
+  # the script's keys come after the caller's overrides, so the stages stay chained
+  stage "$preset.yaml" "$first" "$@" "$town_only"
+  stage "$preset-photos.yaml" "$first-photos" "$@" "$both" init_weights="$(yaml "$first/best.safetensors")"
+  stage "$preset-$last.yaml" "$first-$last" "$@" "$both" init_weights="$(yaml "$first-photos/best.safetensors")" epochs=0
   weights="$first-$last/best.safetensors"
   $supergf eval-real --shared "$shared" --out "$out/real-$preset" --checks "${checks[@]}" \
                      --presets "$preset=$weights" netvlad-xfeat gem-xfeat

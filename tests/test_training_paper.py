@@ -91,4 +91,7 @@ def test_train_paper_script_runs_its_three_stages_on_a_tiny_town(tmp_path, weigh
         real = (tmp_path / "out" / f"real-{preset}" / "real.txt").read_text()
         assert preset in real and "corridor-tiny" in real
         assert (tmp_path / "out" / f"val-{preset}" / "recall.json").is_file()
+    caches = sorted(path.name.split("-")[1] for path in (tmp_path / "out" / "cache").glob("*.h5"))
+    assert caches == ["dense", "dense", "sparse", "sparse"]  # the town, and the town beside the views
+    assert not list((tmp_path / "out").glob("train-*/cache"))
     shutil.rmtree(tmp_path / "out")

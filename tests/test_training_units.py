@@ -334,17 +334,22 @@ def test_an_xfeat_cache_upscales_small_images_as_extract_does_and_a_sift_cache_k
     assert key() != upscaled  # a cache of the other resize rule is never reused
 
 
-def test_the_slots_readout_stage_fits_on_the_second_stage_without_a_step():
-    slots, photos = load_config("supergf-sparse-xfeat-slots.yaml"), load_config("supergf-sparse-xfeat-photos.yaml")
+@pytest.mark.parametrize("preset", ["supergf-sparse-xfeat", "supergf-sparse-xfeat-paper"])
+def test_the_slots_readout_stage_fits_on_the_second_stage_without_a_step(preset):
+    slots, photos = load_config(f"{preset}-slots.yaml"), load_config(f"{preset}-photos.yaml")
+    assert slots.preset == photos.preset == preset
     assert Path(slots.init_weights) == Path(photos.out_dir) / "best.safetensors"
     assert slots.dataset == photos.dataset and slots.epochs == 0
-    assert photos.head_overrides == {"readout": "gem"} == load_config("supergf-sparse-xfeat.yaml").head_overrides
+    assert photos.head_overrides == {"readout": "gem"} == load_config(f"{preset}.yaml").head_overrides
 
 
-def test_the_dense_whitening_stage_refits_the_second_stage_on_every_image_without_a_step():
-    whiten, photos = load_config("supergf-dense-xfeat-whiten.yaml"), load_config("supergf-dense-xfeat-photos.yaml")
+@pytest.mark.parametrize("preset", ["supergf-dense-xfeat", "supergf-dense-xfeat-paper"])
+def test_the_dense_whitening_stage_refits_the_second_stage_on_every_image_without_a_step(preset):
+    whiten, photos = load_config(f"{preset}-whiten.yaml"), load_config(f"{preset}-photos.yaml")
+    assert whiten.preset == photos.preset == preset
     assert Path(whiten.init_weights) == Path(photos.out_dir) / "best.safetensors"
     assert whiten.dataset == photos.dataset and whiten.epochs == 0
+    assert photos.head_overrides == {"token_centring": 0} == load_config(f"{preset}.yaml").head_overrides
     assert whiten.whitening == "closed-form" and whiten.whitening_images >= 5585  # every image of the two datasets
 
 

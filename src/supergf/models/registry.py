@@ -121,7 +121,7 @@ FRONTEND_INPUTS = {
 # cores, plus a learned whitening after GeM (supergf.models.whitening: without it the AP loss
 # collapses a head trained from scratch). "-paper" is the paper's configuration (Sec. 3, 4.1) at
 # 640x480, untrained here, with the same whitening so that the shipped recipe trains it
-# (scripts/train-paper.sh).
+# (scripts/train-paper.sh), and for XFeat the readout and token centring below.
 SUPERGF_CONFIGS = {
     "": {"dim": 256, "depth": 3, "heads": 4, "mlp_dim": 512, "out_dim": 1024, "whiten": True},
     "-paper": {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024, "whiten": True},

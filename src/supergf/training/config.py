@@ -37,7 +37,7 @@ class TrainConfig:
     out_dir: str = "runs/train"
     cache_dir: str = ""  # default: <out_dir>/cache
     # (W, H) of the frontend input; default: the preset's, the resolution its head infers at. Another
-    # one is refused unless head_overrides make the head an architecture the preset does not load
+    # one is refused unless head_overrides (beyond STAGE_OVERRIDES) make the head another architecture
     resolution: tuple[int, int] | None = None
     # keypoints extracted per training image; default: the preset's training budget
     # (Preset.train_keypoints); dense heads ignore the keypoints
