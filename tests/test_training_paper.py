@@ -86,8 +86,11 @@ def test_train_paper_script_runs_its_three_stages_on_a_tiny_town(tmp_path, weigh
         for stage, steps_taken in ((run, 2), (run.with_name(run.name + "-photos"), 2), (run.with_name(f"{run.name}-{last}"), 0)):
             metrics = [json.loads(line) for line in (stage / "metrics.jsonl").read_text().splitlines()]
             assert sum(m["kind"] == "step" for m in metrics) == steps_taken, stage
-        model = load_global_model(preset, weights=run.with_name(f"{run.name}-{last}") / "best.safetensors")
-        assert model.head.config.get("readout", "gem") == get_preset(preset).head_kwargs.get("readout", "gem")
+        head = load_global_model(preset, weights=run.with_name(f"{run.name}-{last}") / "best.safetensors").head
+        if last == "slots":
+            assert head.config["readout"] == "slots"
+        else:
+            assert head.token_means.abs().max() > 0  # fitted by the last stage
         real = (tmp_path / "out" / f"real-{preset}" / "real.txt").read_text()
         assert preset in real and "corridor-tiny" in real
         assert (tmp_path / "out" / f"val-{preset}" / "recall.json").is_file()
