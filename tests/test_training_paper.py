@@ -82,11 +82,11 @@ def test_train_paper_script_runs_its_three_stages_on_a_tiny_town(tmp_path, weigh
                             capture_output=True, text=True, timeout=1800)
     assert result.returncode == 0, result.stderr[-3000:]
     for preset, last in (("supergf-sparse-xfeat-paper", "slots"), ("supergf-dense-xfeat-paper", "whiten")):
-        run = tmp_path / "out" / f"train-{preset}"
-        for stage, steps_taken in ((run, 2), (run.with_name(run.name + "-photos"), 2), (run.with_name(f"{run.name}-{last}"), 0)):
-            metrics = [json.loads(line) for line in (stage / "metrics.jsonl").read_text().splitlines()]
-            assert sum(m["kind"] == "step" for m in metrics) == steps_taken, stage
-        head = load_global_model(preset, weights=run.with_name(f"{run.name}-{last}") / "best.safetensors").head
+        first, photos, final = (tmp_path / "out" / f"train-{preset}{stage}" for stage in ("", "-photos", f"-{last}"))
+        for run, steps_taken in ((first, 2), (photos, 2), (final, 0)):
+            metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+            assert sum(m["kind"] == "step" for m in metrics) == steps_taken, run
+        head = load_global_model(preset, weights=final / "best.safetensors").head
         if last == "slots":
             assert head.config["readout"] == "slots"
         else:

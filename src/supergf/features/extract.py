@@ -112,17 +112,16 @@ class PassInputs:
         noise = noise_sigma(local)
         local_input = denoised(local, self.denoise_above, noise)
         # the heads' rule is estimated and applied once, for every pass that does not downscale the image
-        own_size = max(image.shape[:2]) if self.head_denoise_above else None
         blurred = (denoised(image, self.head_denoise_above, sigma=HEAD_DENOISE_SIGMA)
-                   if own_size is not None and own_size <= max(self.head_sides) else image)
-        heads = tuple(self._head_image(image, blurred, own_size, side, scale, local_input)
+                   if self.head_denoise_above and max(image.shape[:2]) <= max(self.head_sides) else None)
+        heads = tuple(self._head_image(image, blurred, side, scale, local_input)
                       for side, scale in zip(self.head_sides, self.scales))
         return local_input, heads, noise_signal(local, noise)
 
-    def _head_image(self, image: np.ndarray, blurred: np.ndarray, own_size: int | None, side: int, scale: float,
+    def _head_image(self, image: np.ndarray, blurred: np.ndarray | None, side: int, scale: float,
                     local_input: np.ndarray) -> np.ndarray | None:
         upscale = None if self.upscale_to is None else round(self.upscale_to * scale)
-        if own_size is not None and own_size <= side:  # not downscaled: its noise is not averaged away
+        if blurred is not None and max(image.shape[:2]) <= side:  # not downscaled: its noise is not averaged away
             head = resize_max(blurred, side, min_side=upscale)
         else:
             head = denoised(resize_max(image, side, min_side=upscale), self.denoise_above)
