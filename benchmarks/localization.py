@@ -41,8 +41,8 @@ import torch
 from supergf.eval.localization import evaluate_poses, read_strecha_cameras
 from supergf.io.images import read_image
 from supergf.io.text import Camera, write_cameras, write_poses
-from supergf.localization.localizer import Localizer
-from supergf.localization.pipeline import run_pipeline
+from supergf.pipeline.localizer import Localizer
+from supergf.pipeline.steps import run_pipeline
 from supergf.retrieval.index import DescriptorIndex
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -37,3 +37,8 @@ def test_only_the_colmap_adapter_imports_pycolmap():
     importers = {path.relative_to(PACKAGE).as_posix() for path in PACKAGE.rglob("*.py")
                  if re.search(r"^\s*(?:import|from) pycolmap\b", path.read_text(), re.M)}
     assert importers == {"localization/colmap.py"}
+
+
+def test_the_run_layer_sits_above_the_stages():
+    importers = {package for package, targets in subpackage_imports().items() if "pipeline" in targets}
+    assert importers <= {"cli", "eval", "serve"}, importers

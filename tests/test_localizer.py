@@ -12,8 +12,8 @@ from supergf.data.synthetic import render_town
 from supergf.geometry import pose_error
 from supergf.io.images import DENOISE_ABOVE, read_image
 from supergf.io.text import read_cameras, read_poses
-from supergf.localization import Localizer
-from supergf.localization.pipeline import run_pipeline
+from supergf.pipeline import Localizer
+from supergf.pipeline.steps import run_pipeline
 
 SETTINGS = dict(frontend="sift", matcher="nn-ratio", global_preset="supergf-sparse-sift", top_k=5)
 

@@ -14,10 +14,10 @@ import pytest
 from supergf.eval.localization import evaluate_poses, read_strecha_cameras
 from supergf.io.images import read_image
 from supergf.io.text import read_cameras, read_poses, write_cameras, write_poses
-from supergf.localization import Localizer
+from supergf.pipeline import Localizer
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import log_path_for
-from supergf.localization.pipeline import run_pipeline
+from supergf.pipeline.steps import run_pipeline
 
 NAMES = [f"{i:04d}.jpg" for i in range(11)]
 QUERIES = ["0002.jpg", "0005.jpg", "0008.jpg"]
@@ -130,7 +130,7 @@ def test_global_retrieval_without_a_preset_is_refused(tmp_path):
 
 
 def test_exhaustive_retrieval_refuses_large_sets(tmp_path, monkeypatch):
-    import supergf.localization.pipeline as pipeline
+    import supergf.pipeline.steps as pipeline
 
     monkeypatch.setattr(pipeline, "MAX_EXHAUSTIVE_PAIRS", 5)
     write_poses(tmp_path / "db-poses.txt", {f"db{i}.jpg": (np.eye(3), np.zeros(3)) for i in range(3)})

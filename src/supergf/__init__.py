@@ -17,7 +17,7 @@ __version__ = "0.1.0"
 
 def __getattr__(name: str):
     if name == "Localizer":
-        from supergf.localization.localizer import Localizer
+        from supergf.pipeline.localizer import Localizer
 
         return Localizer
     raise AttributeError(f"module 'supergf' has no attribute {name!r}")

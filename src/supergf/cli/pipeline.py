@@ -7,7 +7,7 @@ import logging
 
 from supergf.cli.extract import add_denoise_argument, add_upscale_argument
 from supergf.features import FRONTENDS
-from supergf.localization.pipeline import RETRIEVAL_MODES
+from supergf.pipeline.steps import RETRIEVAL_MODES
 from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
 from supergf.matching import MATCHERS
 
@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from supergf.cli.localize import summary
     from supergf.localization.localize import log_path_for
-    from supergf.localization.pipeline import run_pipeline
+    from supergf.pipeline.steps import run_pipeline
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     poses = run_pipeline(

@@ -29,7 +29,7 @@ from supergf.features.extract import extract_features
 from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
-from supergf.localization.pipeline import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
+from supergf.pipeline.steps import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
 from supergf.matching.match import match_features
 from supergf.models.registry import get_preset
 from supergf.retrieval.pairs import covisible_pairs

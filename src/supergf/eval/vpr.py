@@ -127,7 +127,7 @@ def evaluate_vpr(
     multiple of it, see `extract_features`); denoise_above as there.
     """
     from supergf.features.extract import extract_features
-    from supergf.localization.pipeline import retrieve_pairs, two_stage
+    from supergf.pipeline.steps import retrieve_pairs, two_stage
     from supergf.models.registry import get_preset
 
     out_dir = Path(out_dir)
