@@ -5,17 +5,24 @@ pose the pipeline's localize stage gave it, and that pose must be near the groun
 
 from __future__ import annotations
 
+import json
+import shutil
+
+import h5py
 import numpy as np
 import pytest
 
 from supergf.data.synthetic import render_town
+from supergf.errors import SupergfError
 from supergf.geometry import pose_error
 from supergf.io.images import DENOISE_ABOVE, read_image
 from supergf.io.text import read_cameras, read_poses
 from supergf.pipeline import Localizer
+from supergf.pipeline.config import RunConfig
 from supergf.pipeline.steps import run_pipeline
 
 SETTINGS = dict(frontend="sift", matcher="nn-ratio", global_preset="supergf-sparse-sift", top_k=5)
+CONFIG = RunConfig.of(**SETTINGS)
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +31,20 @@ def mapped_town(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
     run_pipeline(db_dir=town / "images", db_poses_path=town / "db_poses.txt", cameras_path=town / "db_with_intrinsics.txt",
                  queries_dir=town / "images" / "query_day", out_dir=out,
-                 query_cameras_path=_query_day_cameras(town, out), **SETTINGS)
+                 query_cameras_path=_query_day_cameras(town, out), config=CONFIG)
     return town, out
+
+
+def _unrecorded(features_path, tmp_path):
+    """A copy of a features file without its producer, as another tool writes them: the localizer
+    cannot check how it was made."""
+    from supergf.io.h5 import PRODUCER_ATTR
+
+    copy = tmp_path / "unrecorded-features.h5"
+    shutil.copy(features_path, copy)
+    with h5py.File(copy, "r+") as f:
+        del f.attrs[PRODUCER_ATTR]
+    return copy
 
 
 def _query_day_cameras(town, out):
@@ -39,7 +58,7 @@ def _query_day_cameras(town, out):
 
 def test_localizer_gives_the_pipeline_pose_near_the_ground_truth(mapped_town):
     town, out = mapped_town
-    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5", **SETTINGS)
+    localizer = Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=out / "global-db.h5")
     staged, truth = read_poses(out / "poses.txt"), read_poses(town / "query_poses.txt")
     cameras = read_cameras(out / "query-day-cameras.txt")
     assert len(staged) >= 2  # of the 4 day queries (SIFT on procedural textures)
@@ -56,34 +75,76 @@ def test_localizer_refuses_half_a_retrieval_setup(mapped_town):
 
     _, out = mapped_town
     with pytest.raises(LocalizationError, match="global_preset and global_descriptors_path"):
-        Localizer(out / "model", out / "features-db.h5", frontend="sift", global_preset="supergf-sparse-sift")
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(frontend="sift", global_preset="supergf-sparse-sift"))
 
 
 @pytest.mark.parametrize("setting", [{"upscale_to": 16}, {"resize_max": 8}, {"max_keypoints": 0},
                                      {"denoise_above": -1.0}])
 def test_localizer_refuses_the_image_settings_extract_refuses(mapped_town, setting):
-    from supergf.errors import SupergfError
 
     _, out = mapped_town
     key = next(iter(setting))
     with pytest.raises(SupergfError, match=f"{key} must be at least"):
-        Localizer(out / "model", out / "features-db.h5", frontend="sift", **setting)
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(frontend="sift", **setting))
 
 
-def test_localizer_refuses_a_frontend_of_another_descriptor_size(mapped_town, weights_dir):
+def test_localizer_refuses_a_frontend_of_another_descriptor_size(mapped_town, weights_dir, tmp_path):
     from supergf.localization.inputs import LocalizationError
 
     _, out = mapped_town  # the map's features are SIFT's, 128-d
+    with pytest.raises(LocalizationError, match=r"other settings \(frontend: "):
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(frontend="xfeat", matcher="nn-ratio"))
+    hloc_made = _unrecorded(out / "features-db.h5", tmp_path)  # another tool's file: the sizes say it
     with pytest.raises(LocalizationError, match=r"\[128\]-d, but frontend 'xfeat' gives 64-d"):
-        Localizer(out / "model", out / "features-db.h5", frontend="xfeat", matcher="nn-ratio")
+        Localizer(out / "model", hloc_made, RunConfig.of(frontend="xfeat", matcher="nn-ratio"))
+
+
+@pytest.mark.parametrize("setting", [{"resize_max": 640}, {"max_keypoints": 1024}])
+def test_localizer_refuses_local_feature_settings_other_than_the_maps(mapped_town, setting):
+    from supergf.localization.inputs import LocalizationError
+
+    _, out = mapped_town
+    with pytest.raises(LocalizationError, match=f"other settings \\({next(iter(setting))}: "):
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(**{**SETTINGS, **setting}),
+                  global_descriptors_path=out / "global-db.h5")
+
+
+def test_from_run_reads_every_setting_back_and_localizes_like_the_explicit_localizer(mapped_town):
+    town, out = mapped_town
+    recorded = json.loads((out / "run.json").read_text())
+    assert recorded["config"]["extract"]["frontend"] == "sift" and recorded["config"]["retrieval"]["top_k"] == 5
+    explicit = Localizer(out / "model", out / "features-db.h5", CONFIG, global_descriptors_path=out / "global-db.h5")
+    from_run = Localizer.from_run(out)
+    assert from_run.config == explicit.config
+    name = sorted(read_cameras(out / "queries.txt"))[0]
+    image = read_image(town / "images" / "query_day" / name)
+    first, second = explicit.localize(image, None, name=name), from_run.localize(image, None, name=name)
+    assert first.status == second.status and first.num_inliers == second.num_inliers
+    assert Localizer.from_run(out, {"retrieval.top_k": 2}).config.retrieval.top_k == 2
+
+
+@pytest.mark.parametrize("override", ["extract.resize_max=640", "extract.frontend=xfeat"])
+def test_from_run_refuses_an_override_of_what_the_features_mean(mapped_town, override):
+    from supergf.localization.inputs import LocalizationError
+
+    _, out = mapped_town
+    with pytest.raises(LocalizationError, match=f"{override.split('=')[0]} set what the map's features mean"):
+        Localizer.from_run(out, [override])
+
+
+def test_from_run_of_a_folder_without_a_run_names_it(tmp_path):
+    from supergf.pipeline.run import RunError
+
+    with pytest.raises(RunError, match=f"{tmp_path}: no run.json"):
+        Localizer.from_run(tmp_path)
 
 
 def test_localizer_below_its_min_confidence_rejects_and_gives_no_pose(mapped_town):
     town, out = mapped_town
     staged = read_poses(out / "poses.txt")
     name = next(iter(staged))
-    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                          min_confidence=1.0, **SETTINGS)
+    localizer = Localizer(out / "model", out / "features-db.h5", RunConfig.of(min_confidence=1.0, **SETTINGS),
+                          global_descriptors_path=out / "global-db.h5")
     cameras = read_cameras(out / "query-day-cameras.txt")
     result = localizer.localize(read_image(town / "images" / "query_day" / name), cameras[name])
     assert result.status == "rejected" and result.R is None and result.t is None
@@ -93,24 +154,21 @@ def test_localizer_below_its_min_confidence_rejects_and_gives_no_pose(mapped_tow
 def test_localizer_saves_its_approximate_index_once_and_reloads_it(mapped_town, caplog):
     _, out = mapped_town
     caplog.set_level("INFO")
-    first = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                      index="hnsw", **SETTINGS)
+    first = Localizer(out / "model", out / "features-db.h5", RunConfig.of(index="hnsw", **SETTINGS), global_descriptors_path=out / "global-db.h5")
     assert first.index.kind == "hnsw" and "built and saved" in caplog.text
     caplog.clear()
-    again = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                      index="hnsw", **SETTINGS)
+    again = Localizer(out / "model", out / "features-db.h5", RunConfig.of(index="hnsw", **SETTINGS), global_descriptors_path=out / "global-db.h5")
     assert "loaded from" in caplog.text and len(again.index) == len(first.index)
     with pytest.raises(ValueError, match="choose one of"):
-        Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                  index="lsh", **SETTINGS)
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(index="lsh", **SETTINGS), global_descriptors_path=out / "global-db.h5")
 
 
-def test_localizer_describes_a_query_at_its_heads_resolution_whatever_resize_max(mapped_town):
+def test_localizer_describes_a_query_at_its_heads_resolution_whatever_resize_max(mapped_town, tmp_path):
     from supergf.io.h5 import read_entry
 
     town, out = mapped_town
-    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                          resize_max=160, **SETTINGS)
+    localizer = Localizer(out / "model", _unrecorded(out / "features-db.h5", tmp_path), RunConfig.of(resize_max=160, **SETTINGS),
+                          global_descriptors_path=out / "global-db.h5")
     seen = []
     localizer.retrieve = lambda image, passes: seen.append((image.shape[:2],
                                                             localizer.global_model.describe_passes(passes)[0])) or []
@@ -136,7 +194,7 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
     with h5py.File(stale, "a") as f:  # what a pipeline run before the head read its own 320 px pass recorded
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("resize_max=320", "resize_max=1024")
     with pytest.raises(LocalizationError, match="global-db.h5: descriptors made by .*resize_max=1024.* at 320 px"):
-        Localizer(out / "model", out / "features-db.h5", global_descriptors_path=stale, **SETTINGS)
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=stale)
 
 
 def test_localizer_warns_of_descriptors_made_with_another_blur_rule_for_the_heads(mapped_town, tmp_path, caplog):
@@ -145,13 +203,13 @@ def test_localizer_warns_of_descriptors_made_with_another_blur_rule_for_the_head
     import h5py
 
     town, out = mapped_town
-    Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5", **SETTINGS)
+    Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=out / "global-db.h5")
     assert "blur rule" not in caplog.text
     other = tmp_path / "global-db.h5"
     shutil.copy(out / "global-db.h5", other)
     with h5py.File(other, "a") as f:  # as an XFeat extraction records its heads' rule; this SIFT one has none
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("; ", " head_denoise_above=4; ", 1)
-    Localizer(out / "model", out / "features-db.h5", global_descriptors_path=other, **SETTINGS)
+    Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=other)
     assert "global-db.h5: database descriptors made with the heads' blur rule [head_denoise_above=4], " \
            "the queries get [none]" in caplog.text
 
@@ -162,33 +220,31 @@ def test_localizer_reads_the_heads_passes_the_database_was_described_with(mapped
     from supergf.localization.inputs import LocalizationError
 
     town, out = mapped_town
-    names = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                      **SETTINGS).db_names
+    names = Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=out / "global-db.h5").db_names
     (tmp_path / "list.txt").write_text("".join(f"{n}\n" for n in names))
     scales = (1.0, 0.75)  # SIFT keeps town-tiny's 320 px frames as they are: the second pass is a 240 px one
     described = extract_features(town / "images", tmp_path / "f.h5", frontend="sift", image_list=tmp_path / "list.txt",
                                  global_preset=SETTINGS["global_preset"], global_out=tmp_path / "g.h5",
                                  global_scales=scales, progress=False).global_path
     with pytest.raises(LocalizationError, match="at 320 px"):  # two passes' descriptors, one pass asked for
-        Localizer(out / "model", out / "features-db.h5", global_descriptors_path=described, **SETTINGS)
-    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=described,
-                          global_scales=scales, **SETTINGS)
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=described)
+    localizer = Localizer(out / "model", out / "features-db.h5", RunConfig.of(global_scales=scales, **SETTINGS), global_descriptors_path=described)
     seen = []
     localizer.retrieve = lambda image, passes: seen.append(localizer.global_model.describe_passes(passes)[0]) or []
     localizer.localize(read_image(town / "images" / names[0]), None, name=names[0])
     np.testing.assert_allclose(seen[0], read_entry(described, names[0])["global_descriptor"], atol=1e-5)
     assert not np.allclose(seen[0], read_entry(out / "global-db.h5", names[0])["global_descriptor"], atol=1e-3)
-    with pytest.raises(LocalizationError, match="give global_preset"):
-        Localizer(out / "model", out / "features-db.h5", frontend="sift", global_scales=scales)
+    with pytest.raises(SupergfError, match="give global_preset"):
+        RunConfig.of(frontend="sift", global_scales=scales)
 
 
 @pytest.mark.parametrize("denoise_above", [DENOISE_ABOVE, 0])
-def test_localizer_blurs_a_noisy_query(mapped_town, denoise_above):
+def test_localizer_blurs_a_noisy_query(mapped_town, denoise_above, tmp_path):
     from supergf.io.images import denoised, noise_sigma
 
     town, out = mapped_town
-    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
-                          denoise_above=denoise_above, **SETTINGS)
+    localizer = Localizer(out / "model", _unrecorded(out / "features-db.h5", tmp_path), RunConfig.of(denoise_above=denoise_above, **SETTINGS),
+                          global_descriptors_path=out / "global-db.h5")
     name = localizer.db_names[0]
     image = read_image(town / "images" / name)
     noisy = np.clip(image + np.random.default_rng(0).normal(0, 25, image.shape), 0, 255).astype(np.uint8)

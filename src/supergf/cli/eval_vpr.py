@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from supergf.cli.extract import add_denoise_argument, add_upscale_argument
+from supergf.cli.settings import add_plain_flags
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,8 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--matcher", default="nn-mutual", choices=sorted(MATCHERS), help="matcher of the re-ranking")
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--resize-max", type=int, help="longer image side (default: the preset's resolution)")
-    add_upscale_argument(parser)
-    add_denoise_argument(parser)
+    add_plain_flags(parser, "--upscale-to", "--denoise-above")
     parser.add_argument("--index", default="flat", choices=sorted(INDEX_KINDS))
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained preset run (timing only)")
     parser.add_argument("--out", required=True, help="folder for the artifacts and recall.txt / recall.json")

@@ -1,46 +1,78 @@
-"""supergf localize: query features matched to a reference model -> 6-DoF query poses."""
+"""supergf localize: query features matched to a reference model -> 6-DoF query poses; or, with
+--run, new photos localized against a finished run's map with the run's own settings."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
-from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
+from supergf.cli.settings import add_setting_flags
+
+FILE_INPUTS = ("model", "queries", "features", "pairs", "matches")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="COLMAP model folder (from `supergf map`, hloc or COLMAP)")
-    parser.add_argument("--queries", required=True, help="query intrinsics `name MODEL W H params...` (hloc query list)")
-    parser.add_argument("--features", required=True, help="hloc features HDF5 with the query keypoints")
-    parser.add_argument("--pairs", required=True, help="query-database pairs (retrieval)")
-    parser.add_argument("--matches", required=True, help="hloc matches HDF5 of those pairs")
+    parser.add_argument("--run", help="a finished `supergf pipeline` (or stage) run folder: localize the photos of "
+                                      "--images against its map, with its settings (run.json)")
+    parser.add_argument("--images", help="with --run: folder of the photos to localize")
+    parser.add_argument("--model", help="COLMAP model folder (from `supergf map`, hloc or COLMAP)")
+    parser.add_argument("--queries", help="query intrinsics `name MODEL W H params...` (hloc query list)")
+    parser.add_argument("--features", help="hloc features HDF5 with the query keypoints")
+    parser.add_argument("--pairs", help="query-database pairs (retrieval)")
+    parser.add_argument("--matches", help="hloc matches HDF5 of those pairs")
     parser.add_argument("--out", required=True, help="poses file to write; the per-query log goes next to it")
-    parser.add_argument("--max-error", type=float, default=12.0, help="PnP RANSAC reprojection threshold (px)")
-    parser.add_argument("--min-inliers", type=int, default=12, help="fewer PnP inliers: the query failed")
     parser.add_argument("--estimate-focal", action="store_true",
                         help="the query focal lengths are guesses: estimate them with the poses")
-    parser.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
-                        help="a pose of lower confidence (estimated probability of being within 5 m / 10 deg) "
-                             "is rejected: logged with the reason, not written (default %(default)s; 0 keeps every pose)")
+    add_setting_flags(parser, "--max-error", "--min-inliers", "--min-confidence", "--top-k")
 
 
 def run(args: argparse.Namespace) -> int:
-    from supergf.localization.localize import localize, log_path_for
+    from supergf.localization.localize import log_path_for
 
-    out = localize(
-        model_dir=args.model,
-        queries_path=args.queries,
-        features_path=args.features,
-        pairs_path=args.pairs,
-        matches_path=args.matches,
-        out_path=args.out,
-        max_error_px=args.max_error,
-        min_inliers=args.min_inliers,
-        estimate_focal=args.estimate_focal,
-        min_confidence=args.min_confidence,
-    )
+    if args.run:
+        given = [f"--{name}" for name in FILE_INPUTS if getattr(args, name)]
+        if given or not args.images:
+            print(f"supergf localize: --run takes --images DIR and no {' '.join(given) or 'file inputs'}; "
+                  "the map, features and settings come from the run", file=sys.stderr)
+            return 2
+        out = _localize_photos(args)
+    else:
+        missing = [f"--{name}" for name in FILE_INPUTS if not getattr(args, name)]
+        if missing:
+            print(f"supergf localize: give {' '.join(missing)} (or --run FOLDER --images DIR)", file=sys.stderr)
+            return 2
+        out = _localize_files(args)
     print(summary(log_path_for(out)))
     return 0
+
+
+def _localize_files(args: argparse.Namespace):
+    from pathlib import Path
+
+    from supergf.cli.settings import run_config
+    from supergf.localization.localize import localize
+    from supergf.pipeline.run import Run
+
+    settings = run_config(args).localize
+    out = localize(model_dir=args.model, queries_path=args.queries, features_path=args.features,
+                   pairs_path=args.pairs, matches_path=args.matches, out_path=args.out, settings=settings,
+                   estimate_focal=args.estimate_focal)
+    Run.open(Path(out).parent).recorded([settings], {"poses": out})
+    return out
+
+
+def _localize_photos(args: argparse.Namespace):
+    from supergf.pipeline.localizer import localize_folder
+
+    overrides = {flag_key: getattr(args, flag_key) for flag_key in vars(args) if "." in flag_key}
+    return localize_folder(args.run, args.images, args.out, overrides={**overrides, **_words(args.overrides)})
+
+
+def _words(words: list[str]) -> dict:
+    from supergf.pipeline.config import parse_override
+
+    return dict(parse_override(word) for word in words)
 
 
 def summary(log_path) -> str:

@@ -16,10 +16,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--images", help="the database images, only to colour the 3D points")
     parser.add_argument("--max-epipolar-error", type=float, default=4.0,
                         help="with --db-poses, drop matches farther than this (px) from their epipolar line")
+    parser.epilog = "run.json beside --out records the model and the features it was built from (Localizer.from_run)"
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from supergf.localization.mapping import build_map
+    from supergf.pipeline.run import Run
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     out = build_map(
@@ -32,5 +36,8 @@ def run(args: argparse.Namespace) -> int:
         image_dir=args.images,
         max_epipolar_error_px=args.max_epipolar_error,
     )
+    run = Run.open(Path(args.out).parent)
+    run.recorded([], {"model": out, "map_features": args.features,
+                      "map_global": run.optional_path(run.global_of(args.features))})
     print(f"model -> {out}")
     return 0

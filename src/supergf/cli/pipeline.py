@@ -5,11 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from supergf.cli.extract import add_denoise_argument, add_upscale_argument
-from supergf.features import FRONTENDS
-from supergf.pipeline.steps import RETRIEVAL_MODES
-from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
-from supergf.matching import MATCHERS
+from supergf.cli.settings import BY_FLAG, add_setting_flags
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,27 +14,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cameras", required=True, help="their intrinsics `name MODEL W H params...`")
     parser.add_argument("--queries", required=True, help="folder of the images to localize")
     parser.add_argument("--query-cameras", help="query intrinsics; without: guessed, and each focal length estimated")
-    parser.add_argument("--out", required=True, help="output folder; poses.txt and every intermediate go there")
-    parser.add_argument("--frontend", default="xfeat", choices=sorted(FRONTENDS))
-    parser.add_argument("--global", dest="global_preset", help="global-descriptor preset for retrieval (`supergf models`)")
-    parser.add_argument("--retrieval", choices=RETRIEVAL_MODES,
-                        help="default: global with --global, else exhaustive (small sets only)")
-    parser.add_argument("--matcher", default="lighterglue", choices=sorted(MATCHERS))
-    parser.add_argument("--top-k", type=int, default=10, help="database images retrieved per query")
-    parser.add_argument("--map-neighbours", type=int, default=10, help="pose neighbours matched per database image")
-    parser.add_argument("--max-keypoints", type=int, default=2048)
-    parser.add_argument("--resize-max", type=int, default=1024,
-                        help="longer image side of the matched local features (the --global head reads its preset's)")
-    add_upscale_argument(parser)
-    add_denoise_argument(parser)
-    parser.add_argument("--min-confidence", type=float, default=DEFAULT_MIN_CONFIDENCE,
-                        help="a pose of lower confidence (estimated probability of being within 5 m / 10 deg) "
-                             "is rejected: logged with the reason, not written (default %(default)s; 0 keeps every pose)")
-    parser.add_argument("--allow-untrained", action="store_true", help="let an untrained --global preset run (testing only)")
+    parser.add_argument("--out", required=True,
+                        help="output folder; poses.txt, every intermediate and run.json (the settings) go there")
+    add_setting_flags(parser, *BY_FLAG)
 
 
 def run(args: argparse.Namespace) -> int:
     from supergf.cli.localize import summary
+    from supergf.cli.settings import run_config
     from supergf.localization.localize import log_path_for
     from supergf.pipeline.steps import run_pipeline
 
@@ -50,18 +33,7 @@ def run(args: argparse.Namespace) -> int:
         queries_dir=args.queries,
         query_cameras_path=args.query_cameras,
         out_dir=args.out,
-        frontend=args.frontend,
-        global_preset=args.global_preset,
-        retrieval=args.retrieval,
-        matcher=args.matcher,
-        top_k=args.top_k,
-        map_neighbours=args.map_neighbours,
-        max_keypoints=args.max_keypoints,
-        resize_max=args.resize_max,
-        upscale_to=args.upscale_to,
-        denoise_above=args.denoise_above,
-        allow_untrained=args.allow_untrained,
-        min_confidence=args.min_confidence,
+        config=run_config(args),
         progress=True,
     )
     print(f"poses -> {poses}")

@@ -30,7 +30,7 @@ from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
 from supergf.pipeline.steps import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
-from supergf.matching.match import match_features
+from supergf.matching.match import MatchSettings, match_features
 from supergf.models.registry import get_preset
 from supergf.retrieval.pairs import covisible_pairs
 
@@ -132,14 +132,16 @@ def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_t
                            query_names=[q.name for q in dataset.queries], db_names=[d.name for d in dataset.database],
                            top_k=depth)
     matches = local / f"matches-{method.matcher}.h5"
-    reranked = two_stage(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top, matcher=method.matcher,
-                         match=match_replacing_stale, progress=progress)
+    reranked = two_stage(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top,
+                         match_settings=MatchSettings(matcher=method.matcher), match=match_replacing_stale,
+                         progress=progress)
     result = MethodResult(method.name, work_dir=str(own))
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
     model = _reference_map(dataset, town, local, features, method.matcher, map_neighbours, progress)
     poses = localize_retrieved(model, _query_cameras(dataset, own), features, pairs, matches, own / "poses.txt",
-                               top_k=top_k, matcher=method.matcher, match=match_replacing_stale, progress=progress)
+                               top_k=top_k, match_settings=MatchSettings(matcher=method.matcher),
+                               match=match_replacing_stale, progress=progress)
     result.localization = _pose_recall_by_condition(dataset, poses)
     return result
 
@@ -176,8 +178,8 @@ def _reference_map(dataset, town, local_dir, features, matcher, neighbours, prog
     if (model_dir / "points3D.bin").exists() and db_pairs.exists() and read_pairs(db_pairs) == pairs:
         return model_dir  # points3D.bin is written last: a complete model of these pairs
     return map_from_poses(features, town / "db_poses.txt", town / "db_with_intrinsics.txt", pairs_path=db_pairs,
-                          matches_path=local_dir / f"matches-db-{matcher}.h5", model_dir=model_dir, matcher=matcher,
-                          neighbours=neighbours, match=match_replacing_stale, progress=progress)
+                          matches_path=local_dir / f"matches-db-{matcher}.h5", model_dir=model_dir,
+                          match_settings=MatchSettings(matcher=matcher), neighbours=neighbours, match=match_replacing_stale, progress=progress)
 
 
 def _query_cameras(dataset, method_dir: Path) -> Path:

@@ -127,6 +127,7 @@ def evaluate_vpr(
     multiple of it, see `extract_features`); denoise_above as there.
     """
     from supergf.features.extract import extract_features
+    from supergf.matching.match import MatchSettings
     from supergf.pipeline.steps import retrieve_pairs, two_stage
     from supergf.models.registry import get_preset
 
@@ -173,7 +174,8 @@ def evaluate_vpr(
     if rerank_top:
         start = time.perf_counter()
         reranked = read_pairs(two_stage(pairs_path, features, out_dir / f"matches-{matcher}.h5",
-                                        out_dir / f"reranked-{matcher}.txt", top=rerank_top, matcher=matcher))
+                                        out_dir / f"reranked-{matcher}.txt", top=rerank_top,
+                                        match_settings=MatchSettings(matcher=matcher)))
         seconds["match+rerank"] = time.perf_counter() - start
         results["two-stage"] = recall_at_k(ranked_indices(reranked, query_names, db_names, depth), positives, ks)
     info = {

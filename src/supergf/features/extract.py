@@ -26,6 +26,7 @@ from supergf.io.images import (
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
 from supergf.local_features import LocalFeatures
+from supergf.settings import Settings
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +34,41 @@ log = logging.getLogger(__name__)
 MIN_IMAGE_SIDE = 32
 # A sparse head's descriptor of no keypoints is the same constant for every such image: not written.
 NO_KEYPOINTS = "no keypoints found (a blank image?): its local features are kept, no global descriptor is written"
+
+
+@dataclass(frozen=True)
+class ExtractSettings(Settings):
+    """Every setting that decides what an extracted entry holds, declared once: the `extract`
+    section of a run's configuration (`supergf.pipeline.config.RunConfig`), recorded in each file it
+    writes. `extract_features` documents each one."""
+
+    section = "extract"
+    frontend: str = "xfeat"
+    max_keypoints: int = 2048
+    resize_max: int | None = None
+    upscale_to: int | None = None
+    denoise_above: float | None = DENOISE_ABOVE
+    fp16: bool = False
+    frontend_options: dict | None = None
+    global_preset: str | None = None
+    global_weights: str | None = None
+    global_resize_max: int | None = None
+    global_keypoints: int | None = None
+    global_scales: tuple[float, ...] | None = None
+    allow_untrained: bool = False
+
+    def __post_init__(self) -> None:
+        if self.resize_max == 0:  # 0: the head's side with a global head, else the image's own size
+            object.__setattr__(self, "resize_max", None)
+        check_settings(max_keypoints=self.max_keypoints, resize_max=self.resize_max,
+                       upscale_to=self.upscale_to or None, global_resize_max=self.global_resize_max)
+        check_denoise_above(self.denoise_above)
+        if self.global_preset is None and (self.global_resize_max is not None or self.global_scales is not None):
+            raise SupergfError("global_resize_max and global_scales set a global head's passes; give global_preset too")
+        if self.global_scales is not None:
+            object.__setattr__(self, "global_scales", tuple(float(s) for s in self.global_scales))
+        if self.global_weights is not None:
+            object.__setattr__(self, "global_weights", str(self.global_weights))
 
 
 @dataclass(frozen=True)
@@ -140,28 +176,19 @@ class _Loaded:
 def extract_features(
     images_dir: str | os.PathLike,
     out_path: str | os.PathLike,
+    settings: ExtractSettings | None = None,
     *,
-    frontend: str = "xfeat",
     image_list: str | os.PathLike | None = None,
-    max_keypoints: int = 2048,
-    resize_max: int | None = None,
-    upscale_to: int | None = None,
-    fp16: bool = False,
-    global_preset: str | None = None,
     global_out: str | os.PathLike | None = None,
-    global_weights: str | os.PathLike | None = None,
-    global_resize_max: int | None = None,
-    global_keypoints: int | None = None,
-    global_scales: tuple[float, ...] | None = None,
-    denoise_above: float | None = DENOISE_ABOVE,
-    allow_untrained: bool = False,
     batch_size: int = 4,
     checkpoint_every: int = 64,
-    frontend_options: dict | None = None,
     shard: Shard | None = None,
     progress: bool = True,
+    **overrides,
 ) -> ExtractResult:
-    """Extract features of every image under `images_dir` (or those in `image_list`) into `out_path`.
+    """Extract features of every image under `images_dir` (or those in `image_list`) into `out_path`,
+    as `settings` say (`ExtractSettings`; `overrides` replace its fields by name, e.g.
+    `max_keypoints=1024`).
 
     Images already in the output are skipped, so a rerun resumes. Unreadable images, images under
     MIN_IMAGE_SIDE, names with white space (hloc's text files cannot hold them) and, for a sparse
@@ -189,9 +216,8 @@ def extract_features(
     (`GlobalModel.describe_passes`). `shard` K/N: only the images
     of shard K, into `out_path` and `global_out` renamed by `Shard.path` (see supergf.io.shards).
     """
-    check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
-                   global_resize_max=global_resize_max, batch_size=batch_size, checkpoint_every=checkpoint_every)
-    check_denoise_above(denoise_above)
+    settings = (settings or ExtractSettings()).with_overrides(**overrides)
+    check_settings(batch_size=batch_size, checkpoint_every=checkpoint_every)
     images_dir = Path(images_dir)
     names = list_images(images_dir, image_list)
     if not names:
@@ -201,24 +227,16 @@ def extract_features(
         names = shard.select(names)
         out_path = shard.path(out_path)
         global_out = shard.path(global_out) if global_out is not None else None
-    global_model = (_load_global(global_preset, frontend, global_weights, global_keypoints, global_scales,
-                                 allow_untrained) if global_preset else None)
+    global_model = load_global(settings)
     if global_model is not None and global_out is None:
         raise SupergfError("global_preset needs global_out, the path of the global-descriptor file")
-    if global_model is None and (global_resize_max is not None or global_scales is not None):
-        raise SupergfError("global_resize_max and global_scales set a global head's passes; give global_preset too")
-    passes = PassInputs.of(frontend, global_model, resize_max=resize_max, global_resize_max=global_resize_max,
-                          upscale_to=upscale_to, denoise_above=denoise_above)
-    identity = dict(max_keypoints=max_keypoints, upscale_to=passes.upscale_to, denoise_above=passes.denoise_above,
-                    fp16=fp16, options=frontend_options)
-    # `records=`: the dataset its entries hold beside hloc's; a file made before it lacks it and is refused
-    local_producer = f"{local_identity(frontend, resize_max=passes.local, **identity)} records={NOISE_SIGMA}"
+    passes = PassInputs.of(settings.frontend, global_model, resize_max=settings.resize_max,
+                          global_resize_max=settings.global_resize_max, upscale_to=settings.upscale_to,
+                          denoise_above=settings.denoise_above)
+    local_producer, global_producer = producers(settings, passes, global_model)
     local_writer = H5Writer(out_path, flush_every=checkpoint_every, producer=local_producer)
     global_writer = None
     if global_model is not None:
-        head_pass = " ".join(filter(None, (local_identity(frontend, resize_max=passes.head_label, **identity),
-                                           passes.head_denoise_label)))
-        global_producer = f"{head_pass}; {global_model.identity}"
         try:
             global_writer = H5Writer(global_out, flush_every=checkpoint_every, producer=global_producer)
         except BaseException:
@@ -227,14 +245,15 @@ def extract_features(
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
     failed: dict[str, str] = {}
     with local_writer, (global_writer or nullcontext()):
-        extractor = get_frontend(frontend, **(frontend_options or {})) if todo else None
+        extractor = get_frontend(settings.frontend, **(settings.frontend_options or {})) if todo else None
         batches = _batches(_load_all(images_dir, todo, passes, failed), batch_size)
         dense = bool(global_model and global_model.uses_dense)
-        with tqdm(total=len(todo), desc=f"extract {frontend}", unit="img", disable=not progress) as bar:
+        with tqdm(total=len(todo), desc=f"extract {settings.frontend}", unit="img", disable=not progress) as bar:
             for batch in batches:
                 head_passes, local = extract_arrays(extractor, [item.image for item in batch],
-                                                    [item.original_size for item in batch], max_keypoints=max_keypoints,
-                                                    dense=dense, fp16=fp16, head_images=[item.head_images for item in batch])
+                                                    [item.original_size for item in batch],
+                                                    max_keypoints=settings.max_keypoints, dense=dense, fp16=settings.fp16,
+                                                    head_images=[item.head_images for item in batch])
                 for item, feats in zip(batch, local):
                     local_writer.add(item.name, feats | {NOISE_SIGMA: np.float32(item.noise)})
                 if global_model is not None:
@@ -243,7 +262,7 @@ def extract_features(
                         if global_model.reads_keypoints and any(p[index].num_keypoints == 0 for p in head_passes):
                             failed[item.name] = NO_KEYPOINTS
                             continue
-                        global_writer.add(item.name, {"global_descriptor": desc.astype(np.float16 if fp16 else np.float32)})
+                        global_writer.add(item.name, {"global_descriptor": desc.astype(np.float16 if settings.fp16 else np.float32)})
                 bar.update(len(batch))
             bar.update(len(todo) - bar.n)
     if shard is not None:  # a shard with no image still leaves its file, so that the merge finds every shard
@@ -296,25 +315,42 @@ def check_denoise_above(value: float | None) -> None:
         raise SupergfError(f"denoise_above must be at least 0 (0: never blur), got {value}; fix --denoise-above")
 
 
+def producers(settings: ExtractSettings, passes: PassInputs, global_model) -> tuple[str, str]:
+    """What the local-features file and (with `global_model`) the global-descriptor file record as
+    their producer: the settings that determine an entry, so a resume never mixes two."""
+    identity = dict(max_keypoints=settings.max_keypoints, upscale_to=passes.upscale_to,
+                    denoise_above=passes.denoise_above, fp16=settings.fp16, options=settings.frontend_options)
+    # `records=`: the dataset its entries hold beside hloc's; a file made before it lacks it and is refused
+    local = f"{local_identity(settings.frontend, resize_max=passes.local, **identity)} records={NOISE_SIGMA}"
+    if global_model is None:
+        return local, ""
+    head_pass = " ".join(filter(None, (local_identity(settings.frontend, resize_max=passes.head_label, **identity),
+                                       passes.head_denoise_label)))
+    return local, f"{head_pass}; {global_model.identity}"
+
+
 def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | str | None, upscale_to: int | None,
                    denoise_above: float | None, fp16: bool, options: dict | None) -> str:
-    """The settings that determine a local-feature entry, recorded in the file so a resume never mixes two."""
+    """The settings that determine a local-feature entry, as `key=value` words after the frontend."""
     upscale = f" upscale_to={upscale_to}" if upscale_to else ""
     denoise = f" denoise_above={denoise_above:g}" if denoise_above else ""
     return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max}{upscale}{denoise} fp16={fp16} "
             f"options={json.dumps(options or {}, sort_keys=True)}")
 
 
-def _load_global(preset: str, frontend: str, weights, keypoints: int | None, scales: tuple[float, ...] | None,
-                 allow_untrained: bool):
+def load_global(settings: ExtractSettings):
+    """The global model of `settings.global_preset` (None without one), checked against the frontend."""
+    if not settings.global_preset:
+        return None
     from supergf.models.global_model import load_global_model
 
-    model = load_global_model(preset, weights=weights, keypoints=keypoints, scales=scales,
-                              allow_untrained=allow_untrained)
-    if model.frontend != frontend:
+    model = load_global_model(settings.global_preset, weights=settings.global_weights,
+                              keypoints=settings.global_keypoints, scales=settings.global_scales,
+                              allow_untrained=settings.allow_untrained)
+    if model.frontend != settings.frontend:
         raise SupergfError(
-            f"global preset {preset!r} aggregates {model.frontend!r} features, but the frontend is {frontend!r}; "
-            f"use --frontend {model.frontend}"
+            f"global preset {settings.global_preset!r} aggregates {model.frontend!r} features, but the frontend is "
+            f"{settings.frontend!r}; use --frontend {model.frontend}"
         )
     return model
 

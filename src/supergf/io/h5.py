@@ -52,6 +52,21 @@ class ProducerMismatchError(ArtifactError):
         self.path = path
 
 
+def producer_differences(recorded: str, wanted: str) -> list[str]:
+    """The settings (`key=value` words of two producer strings) whose values differ, by key;
+    `frontend` when the first word (the frontend) differs, `weights` when the head's identity after
+    "; " does."""
+    def words(producer: str) -> tuple[dict[str, str], str, str]:
+        settings, _, identity = producer.partition("; ")
+        first, *rest = settings.split(" ") or [""]
+        return dict(word.partition("=")[::2] for word in rest), first, identity
+
+    (mine, frontend0, head0), (theirs, frontend1, head1) = words(recorded), words(wanted)
+    differing = ["frontend"] if frontend0 != frontend1 else []
+    differing += [key for key in sorted(mine.keys() | theirs.keys()) if mine.get(key) != theirs.get(key)]
+    return differing + (["global head or its weights"] if head0 != head1 else [])
+
+
 def open_h5(path: str | os.PathLike, mode: str = "r") -> h5py.File:
     """Open an artifact, with an error that names the file and the fix."""
     if Path(path).is_dir():
@@ -231,8 +246,10 @@ class H5Writer:
     def _refuse_other_producer(self, path: Path, found: str) -> None:
         if not self.producer or found == self.producer:
             return
+        differing = producer_differences(found, self.producer) if found else []
+        keys = f" (settings that differ: {', '.join(differing)})" if differing else ""
         raise ProducerMismatchError(
-            f"{path} holds entries made by {found or 'an unrecorded producer'}, not by {self.producer}; "
+            f"{path} holds entries made by {found or 'an unrecorded producer'}, not by {self.producer}{keys}; "
             f"delete {self.path} (and {self.parts_dir}) or write to another file",
             self.path,
         )

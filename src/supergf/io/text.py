@@ -191,11 +191,15 @@ def _check_finite(path, values: dict[str, np.ndarray]) -> None:
 
 
 def _write(path: str | os.PathLike, lines: list[str]) -> Path:
+    return write_text_atomic(path, "".join(line + "\n" for line in lines))
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     """Write atomically: a temporary file (one per process, so concurrent runs never share one)
     renamed over the target."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text("".join(line + "\n" for line in lines))
+    tmp.write_text(text)
     os.replace(tmp, path)
     return path

@@ -29,6 +29,10 @@ from supergf.localization.inputs import (
     pair_matches,
     require_cameras,
 )
+from supergf.settings import Settings
+
+# A camera pose has 6 degrees of freedom: three 2D-3D points determine it up to a few solutions.
+MIN_PNP_INLIERS = 4
 
 
 @dataclass
@@ -66,6 +70,29 @@ class QueryResult:
         return json.dumps(record)
 
 
+@dataclass(frozen=True)
+class LocalizeSettings(Settings):
+    """The settings of a query's pose, declared once: the `localize` section of a run's
+    configuration. max_error_px: the PnP RANSAC reprojection threshold; min_inliers: fewer PnP
+    inliers and the query failed; min_confidence: a pose of lower `verify.confidence` (an estimated
+    probability of being within 5 m / 10 deg) is rejected."""
+
+    section = "localize"
+    max_error_px: float = 12.0
+    min_inliers: int = 12
+    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE
+
+    def __post_init__(self) -> None:
+        if not 0 < self.max_error_px < float("inf"):
+            raise LocalizationError(f"max_error_px must be a positive number of pixels, got {self.max_error_px}; "
+                                    "fix --max-error (e.g. 12)")
+        if self.min_inliers < MIN_PNP_INLIERS:
+            raise LocalizationError(f"min_inliers must be at least {MIN_PNP_INLIERS} (a pose needs that many points), "
+                                    f"got {self.min_inliers}; fix --min-inliers")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise LocalizationError(f"min_confidence {self.min_confidence:g} is not a probability; give a value in [0, 1]")
+
+
 def lift_matches(
     model: colmap.ReferenceModel, db_matches: dict[str, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -101,19 +128,18 @@ def localize_query(
     camera: Camera,
     db_matches: dict[str, np.ndarray],
     noise_sigma: float,
-    max_error_px: float = 12.0,
-    min_inliers: int = 12,
+    settings: LocalizeSettings | None = None,
     estimate_focal: bool = False,
-    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
 ) -> QueryResult:
     """Pose of one query from its keypoints (N, 2), its matches to database images and its image's
     `noise_sigma` (`supergf.io.images.noise_sigma`, a signal of `verify.confidence`).
 
     estimate_focal: the camera's focal length is a guess; estimate it with the pose.
-    min_confidence: a pose of lower `verify.confidence` is rejected (status "rejected", no pose).
+    settings: the PnP threshold and minima (`LocalizeSettings`); a pose below its min_confidence is
+    rejected (status "rejected", no pose).
     """
-    if not 0.0 <= min_confidence <= 1.0:
-        raise LocalizationError(f"min_confidence {min_confidence:g} is not a probability; give a value in [0, 1]")
+    settings = settings or LocalizeSettings()
+    max_error_px, min_inliers, min_confidence = settings.max_error_px, settings.min_inliers, settings.min_confidence
     start = time.perf_counter()
     query_idx, point_idx = lift_matches(model, db_matches)
     if len(query_idx) and query_idx.max() >= len(keypoints):
@@ -172,10 +198,9 @@ def localize(
     pairs_path: str | os.PathLike,
     matches_path: str | os.PathLike,
     out_path: str | os.PathLike,
-    max_error_px: float = 12.0,
-    min_inliers: int = 12,
+    settings: LocalizeSettings | None = None,
     estimate_focal: bool = False,
-    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
+    **overrides,
 ) -> Path:
     """Localize every query of `queries_path` (`name MODEL W H params...`, hloc's query list with
     intrinsics) against the model; write the poses of the localized ones to `out_path` and one JSON
@@ -183,9 +208,11 @@ def localize(
 
     pairs_path: query-database pairs (retrieval); matches_path: their matches; features_path holds
     the query keypoints (the database side comes from the model). estimate_focal: the query focal
-    lengths are guesses (see `guess_camera`); estimate each with its pose. min_confidence: a query
-    whose pose has a lower `verify.confidence` is logged as rejected and left out of the poses file.
+    lengths are guesses (see `guess_camera`); estimate each with its pose. settings
+    (`LocalizeSettings`; `overrides` replace its fields by name): a query whose pose has a lower
+    `verify.confidence` than its min_confidence is logged as rejected and left out of the poses file.
     """
+    settings = (settings or LocalizeSettings()).with_overrides(**overrides)
     model = colmap.load_model(Path(model_dir))
     cameras = read_cameras(queries_path)
     names = list(cameras)
@@ -204,10 +231,8 @@ def localize(
                     camera=camera_for_features(cameras[name], features, name),
                     db_matches=db_matches,
                     noise_sigma=noise[name],
-                    max_error_px=max_error_px,
-                    min_inliers=min_inliers,
+                    settings=settings,
                     estimate_focal=estimate_focal,
-                    min_confidence=min_confidence,
                 )
             )
     return write_results(results, out_path)

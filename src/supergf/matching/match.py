@@ -31,6 +31,7 @@ from supergf.matching import MATCHERS
 from supergf.matching.nn import nn_match
 from supergf.matching.workers import pair_workers
 from supergf.plugins import load_entry
+from supergf.settings import Settings
 from supergf.weights import sha256_of
 
 # A kill loses at most this many seconds of matching (or 64 pairs, whichever is less).
@@ -56,28 +57,46 @@ class MatchError(SupergfError, ValueError):
     pass
 
 
+@dataclass(frozen=True)
+class MatchSettings(Settings):
+    """The settings that decide a pair's matches, declared once: the `match` section of a run's
+    configuration. matcher: a key of `supergf.matching.MATCHERS`; ratio: Lowe's ratio for
+    "nn-ratio"; weights: an explicit LightGlue checkpoint (default: looked up by name)."""
+
+    section = "match"
+    matcher: str = "nn-mutual"
+    ratio: float = 0.8
+    weights: str | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 < self.ratio <= 1:
+            raise MatchError(f"ratio must be in (0, 1], got {self.ratio}; fix --ratio (Lowe's ratio, e.g. 0.8)")
+        if self.weights is not None:
+            object.__setattr__(self, "weights", str(self.weights))
+
+
 def match_features(
     pairs_path: str | os.PathLike,
     features_path: str | os.PathLike,
     out_path: str | os.PathLike,
+    settings: MatchSettings | None = None,
     *,
-    matcher: str = "nn-mutual",
     features_db_path: str | os.PathLike | None = None,
-    ratio: float = 0.8,
-    weights: str | os.PathLike | None = None,
     device: str = "cpu",
     shard: Shard | None = None,
     progress: bool = True,
+    **overrides,
 ) -> Path:
-    """Match every pair of `pairs_path` into `out_path`.
+    """Match every pair of `pairs_path` into `out_path` as `settings` say (`MatchSettings`;
+    `overrides` replace its fields by name, e.g. `matcher="lighterglue"`).
 
     features_path: hloc features of the first image of each pair (and of the second, unless
-    features_db_path holds those). ratio: Lowe's ratio for "nn-ratio". weights: an explicit
-    LightGlue checkpoint. shard K/N: only the pairs of shard K (a pair and its reverse fall in the
-    same shard), into `out_path` renamed by `Shard.path` (see supergf.io.shards). Returns the output path.
+    features_db_path holds those). shard K/N: only the pairs of shard K (a pair and its reverse
+    fall in the same shard), into `out_path` renamed by `Shard.path` (see supergf.io.shards).
+    Returns the output path.
     """
-    if not 0 < ratio <= 1:
-        raise MatchError(f"ratio must be in (0, 1], got {ratio}; fix --ratio (Lowe's ratio, e.g. 0.8)")
+    settings = (settings or MatchSettings()).with_overrides(**overrides)
+    matcher, ratio, weights = settings.matcher, settings.ratio, settings.weights
     pair_matcher = make_matcher(matcher, ratio=ratio, weights=weights, device=device)
     pairs = read_pairs(pairs_path)
     if not pairs:

@@ -6,19 +6,21 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Iterable, Mapping
 from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from supergf.io.h5 import H5Reader
+from supergf.io.h5 import H5Reader, producer_differences
 from supergf.io.hloc import match_indices
-from supergf.io.images import DENOISE_ABOVE
 from supergf.io.text import Camera
-from supergf.localization import colmap, verify
+from supergf.localization import colmap
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import QueryResult, guess_camera, localize_query
+from supergf.pipeline.config import RunConfig
 
 log = logging.getLogger(__name__)
 
@@ -26,89 +28,94 @@ log = logging.getLogger(__name__)
 class Localizer:
     """Localize single images against a map built by `supergf map` / `supergf pipeline`.
 
+    `Localizer.from_run(folder)` loads the map, its features, its index and every setting from a
+    finished run's folder. The constructor takes them one by one:
+
     model_dir:          the COLMAP model.
     features_path:      hloc features of the database images, as used to build the model
                         (`features-db.h5` of a pipeline run).
-    global_preset, global_descriptors_path: retrieve the `top_k` nearest database images by
-                        these global descriptors (`global-db.h5` of a pipeline run); without, every
-                        registered database image is matched (small maps only).
-    index:              the faiss index kind (`supergf.retrieval.INDEX_KINDS`); "auto" picks by the
-                        database size for batches of queries. One query at a time, "ivf-pq" searched
-                        a 1M database in a tenth of the time of "pca", auto's choice there, keeping
-                        97.8 % of flat's first answers (docs/benchmarks.md).
-    frontend, matcher, max_keypoints, resize_max, upscale_to, global_resize_max, global_scales: as
-    for the features of the map and its global descriptors; they must match (the defaults as in
-    `extract_features`: the global head reads its preset's passes, `scales` times its
-    resolution). Descriptors that record another head or other head sizes are refused.
-    denoise_above:      a query noisier than this is blurred first (`extract_features`, with the
-                        XFeat heads' own rule for the passes that do not downscale it); it cleans
-                        up one image and need not match the database's setting (descriptors of a
-                        database extracted without the heads' rule differ only on its noisy images, and a
-                        warning names the file).
-    min_confidence:     a pose of lower `verify.confidence` is returned as status "rejected".
+    config:             the run's settings (`RunConfig`); its extract section must be the one the
+                        map's features and global descriptors were made with: a features file or a
+                        descriptors file that records other settings is refused, naming them.
+    global_descriptors_path: the global descriptors of the database images (`global-db.h5` of a
+                        pipeline run), with `config.extract.global_preset`: the
+                        `config.retrieval.top_k` nearest database images are matched; without,
+                        every registered database image (small maps only). The faiss index kind
+                        is `config.retrieval.index`; "auto" picks by the database size for batches
+                        of queries. One query at a time, "ivf-pq" searched a 1M database in a tenth
+                        of the time of "pca", auto's choice there, keeping 97.8 % of flat's first
+                        answers (docs/benchmarks.md).
+    A pose of lower `verify.confidence` than `config.localize.min_confidence` is returned as status
+    "rejected".
     """
 
     def __init__(
         self,
         model_dir: str | os.PathLike,
         features_path: str | os.PathLike,
+        config: RunConfig | None = None,
         *,
-        frontend: str = "xfeat",
-        matcher: str = "lighterglue",
-        global_preset: str | None = None,
         global_descriptors_path: str | os.PathLike | None = None,
-        top_k: int = 10,
-        index: str = "auto",
-        max_keypoints: int = 2048,
-        resize_max: int | None = 1024,
-        upscale_to: int | None = None,
-        global_resize_max: int | None = None,
-        global_scales: tuple[float, ...] | None = None,
-        denoise_above: float | None = DENOISE_ABOVE,
-        allow_untrained: bool = False,
-        max_error_px: float = 12.0,
-        min_inliers: int = 12,
-        min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     ) -> None:
         from supergf.features import get_frontend
-        from supergf.features.extract import PassInputs, check_denoise_above, check_settings
+        from supergf.features.extract import PassInputs, load_global
         from supergf.matching.match import make_matcher
 
-        check_settings(max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to or None,
-                       global_resize_max=global_resize_max)
-        check_denoise_above(denoise_above)
-        if (global_preset is None) != (global_descriptors_path is None):
-            raise LocalizationError("give both global_preset and global_descriptors_path, or neither (exhaustive)")
-        if global_preset is None and (global_resize_max is not None or global_scales is not None):
-            raise LocalizationError("global_resize_max and global_scales set a global head's passes; give global_preset")
+        self.config = config = config or RunConfig()
+        extract = config.extract
+        if (extract.global_preset is None) != (global_descriptors_path is None):
+            raise LocalizationError("give both extract.global_preset and global_descriptors_path, or neither (exhaustive)")
         self.model = colmap.load_model(Path(model_dir))
         self.db_names = list(self.model.poses)
+        self.global_model = load_global(extract)
+        self.passes = PassInputs.of(extract.frontend, self.global_model, resize_max=extract.resize_max,
+                                   global_resize_max=extract.global_resize_max, upscale_to=extract.upscale_to,
+                                   denoise_above=extract.denoise_above)
+        self.db_features = self._load_features(Path(features_path))
+        self.frontend = get_frontend(extract.frontend, **(extract.frontend_options or {}))
+        _check_descriptor_size(self.frontend, self.db_features, Path(features_path))
+        self.pair_matcher = make_matcher(config.match.matcher, ratio=config.match.ratio, weights=config.match.weights)
+        # each database image's matcher input, kept for the next queries that retrieve it
+        self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
+        self.index = None
+        if self.global_model is not None:
+            self._load_index(Path(global_descriptors_path), config.retrieval.index)
+
+    @classmethod
+    def from_run(cls, folder: str | os.PathLike, overrides: Mapping[str, Any] | Iterable[str] = ()) -> Localizer:
+        """The localizer of a finished `supergf pipeline` run or stage run in `folder`: its map, the
+        features and global descriptors the map was built from and every setting, read from its
+        `run.json`. `overrides` (`section.key` values, e.g. {"retrieval.top_k": 5}) change the
+        settings of retrieval, matching and pose; one that changes what the map's features mean
+        (the extract section) is refused, naming the key."""
+        from supergf.pipeline.run import Run
+
+        run = Run.load(folder)
+        config = run.config.with_overrides(overrides, source=f"{run.file} override")
+        fixed = [key for key in config.differing_keys(run.config) if key.startswith("extract.")]
+        if fixed:
+            raise LocalizationError(f"{run.file}: {', '.join(fixed)} set what the map's features mean and cannot be "
+                                    "overridden; extract and map again with the new value")
+        descriptors = run.path("map_global") if config.extract.global_preset else None
+        return cls(run.path("model"), run.path("map_features"), config, global_descriptors_path=descriptors)
+
+    def _load_features(self, features_path: Path) -> dict[str, dict]:
+        """The database images' features, refused when the file records other extract settings."""
+        from supergf.features.extract import producers
+
         with H5Reader(features_path) as features:
+            expected, _ = producers(self.config.extract, self.passes, self.global_model)
+            if features.producer and features.producer != expected:
+                raise LocalizationError(
+                    f"{features_path}: features made with other settings "
+                    f"({', '.join(producer_differences(features.producer, expected))}: [{features.producer}], this "
+                    f"localizer's: [{expected}]); give the settings the map was extracted with, or use Localizer.from_run"
+                )
             missing = [n for n in self.db_names if n not in features]
             if missing:
                 raise LocalizationError(f"{features_path}: no features for database images {missing[:3]}; "
                                         "pass the features the model was built from")
-            self.db_features = {n: features.get(n) for n in self.db_names}
-        self.frontend = get_frontend(frontend)
-        _check_descriptor_size(self.frontend, self.db_features, Path(features_path))
-        self.pair_matcher = make_matcher(matcher)
-        # each database image's matcher input, kept for the next queries that retrieve it
-        self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
-        self.global_model, self.index = None, None
-        if global_preset is not None:
-            from supergf.models.global_model import load_global_model
-
-            self.global_model = load_global_model(global_preset, scales=global_scales, allow_untrained=allow_untrained)
-        self.passes = PassInputs.of(frontend, self.global_model, resize_max=resize_max,
-                                   global_resize_max=global_resize_max, upscale_to=upscale_to,
-                                   denoise_above=denoise_above)
-        if self.global_model is not None:
-            self._load_index(Path(global_descriptors_path), index)
-        self.top_k = top_k
-        self.max_keypoints = max_keypoints
-        self.max_error_px = max_error_px
-        self.min_inliers = min_inliers
-        self.min_confidence = min_confidence
+            return {n: features.get(n) for n in self.db_names}
 
     def _load_index(self, descriptors_path: Path, kind: str) -> None:
         from supergf.retrieval.retrieve import database_index
@@ -130,7 +137,7 @@ class Localizer:
         small, head_images, noise = self.passes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         head_passes, (query,) = extract_arrays(self.frontend, [small], [(width, height)],
-                                               max_keypoints=self.max_keypoints, dense=dense, head_images=[head_images])
+                                               max_keypoints=self.config.extract.max_keypoints, dense=dense, head_images=[head_images])
         query_input = self.pair_matcher.prepare(query)
         first_head = head_images[0] if head_images and head_images[0] is not None else small
         db_names = self.retrieve(first_head, head_passes)
@@ -144,10 +151,8 @@ class Localizer:
             camera=camera if camera is not None else guess_camera((width, height)),
             db_matches={db_name: match_indices(matches0) for db_name, matches0 in zip(db_names, matched)},
             noise_sigma=noise,
-            max_error_px=self.max_error_px,
-            min_inliers=self.min_inliers,
+            settings=self.config.localize,
             estimate_focal=camera is None,
-            min_confidence=self.min_confidence,
         )
         return replace(result, time_s=time.perf_counter() - start)
 
@@ -160,8 +165,33 @@ class Localizer:
             return self.db_names
         from supergf.retrieval.retrieve import search_excluding
 
-        ids = search_excluding(self.index, self.global_model.describe_passes(head_passes), self.top_k, np.full(1, -1))
+        ids = search_excluding(self.index, self.global_model.describe_passes(head_passes), self.config.retrieval.top_k,
+                               np.full(1, -1))
         return [self.db_names[i] for i in ids[0] if i >= 0]
+
+
+def localize_folder(run_dir: str | os.PathLike, images_dir: str | os.PathLike, out_path: str | os.PathLike, *,
+                    overrides: Mapping[str, Any] | Iterable[str] = ()) -> Path:
+    """Every image of `images_dir` localized against the map of the run in `run_dir`
+    (`Localizer.from_run`), its focal length estimated with its pose; the poses of the localized
+    ones to `out_path` and one JSON line per image to `log_path_for(out_path)` (an unreadable image
+    is logged as failed). Returns `out_path`."""
+    from supergf.io.images import ImageReadError, list_images, read_image
+    from supergf.localization.localize import unreadable_query, write_results
+
+    names = list_images(images_dir)
+    if not names:
+        raise LocalizationError(f"{images_dir}: no images to localize")
+    localizer = Localizer.from_run(run_dir, overrides)
+    results = []
+    for name in names:
+        try:
+            image = read_image(Path(images_dir) / name)
+        except ImageReadError as err:
+            results.append(unreadable_query(name, err.reason))
+            continue
+        results.append(localizer.localize(image, None, name=name))
+    return write_results(results, out_path)
 
 
 def _check_descriptor_producer(path: Path, producer: str, identity: str, head_sides: str, head_denoise: str) -> None:

@@ -23,22 +23,22 @@ from __future__ import annotations
 
 import logging
 import os
+from dataclasses import replace
 from pathlib import Path
 
 from supergf.io.h5 import H5Reader
-from supergf.io.images import DENOISE_ABOVE, list_images, write_image_list
+from supergf.io.images import list_images, write_image_list
 from supergf.io.text import SPACE_IN_NAME, has_space, read_cameras, read_pairs, read_poses, write_cameras, write_pairs
-from supergf.localization import verify
 from supergf.localization.inputs import LocalizationError
-from supergf.localization.localize import append_results, guess_camera, localize, unreadable_query
+from supergf.localization.localize import LocalizeSettings, append_results, guess_camera, localize, unreadable_query
 from supergf.localization.mapping import build_map
 from supergf.localization.rerank import rerank
-from supergf.matching.match import match_features
+from supergf.matching.match import MatchSettings, match_features
+from supergf.pipeline.config import RetrievalSettings, RunConfig
 from supergf.retrieval.pairs import exhaustive_pairs, pairs_from_poses, top_pairs_per_query
 
 log = logging.getLogger(__name__)
 
-RETRIEVAL_MODES = ("global", "exhaustive")
 # Exhaustive query-database matching costs queries x database pairs; beyond this it is a mistake.
 MAX_EXHAUSTIVE_PAIRS = 5000
 
@@ -76,7 +76,7 @@ def map_from_poses(
     pairs_path: str | os.PathLike,
     matches_path: str | os.PathLike,
     model_dir: str | os.PathLike,
-    matcher: str,
+    match_settings: MatchSettings,
     neighbours: int = 10,
     image_dir: str | os.PathLike | None = None,
     match=match_features,
@@ -86,7 +86,7 @@ def map_from_poses(
     `pairs_from_poses` to `pairs_path`, matched into `matches_path` by `match` (a
     `match_features`-like callable), triangulated into `model_dir`, which is returned."""
     pairs = pairs_from_poses(db_poses_path, pairs_path, num_neighbours=neighbours)
-    matches = match(pairs, features_path, matches_path, matcher=matcher, features_db_path=None, progress=progress)
+    matches = match(pairs, features_path, matches_path, match_settings, features_db_path=None, progress=progress)
     return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
                      db_poses_path=db_poses_path, out_dir=model_dir, image_dir=image_dir)
 
@@ -98,7 +98,7 @@ def match_first(
     features_path: str | os.PathLike,
     matches_path: str | os.PathLike,
     *,
-    matcher: str,
+    match_settings: MatchSettings,
     features_db_path: str | os.PathLike | None = None,
     match=match_features,
     progress: bool = False,
@@ -108,7 +108,7 @@ def match_first(
     head = Path(pairs_path)
     if top is not None:
         head = write_pairs(head_path, top_pairs_per_query(read_pairs(pairs_path), top))
-    matches = match(head, features_path, matches_path, matcher=matcher, features_db_path=features_db_path,
+    matches = match(head, features_path, matches_path, match_settings, features_db_path=features_db_path,
                     progress=progress)
     return head, matches
 
@@ -120,7 +120,7 @@ def two_stage(
     out_path: str | os.PathLike,
     *,
     top: int,
-    matcher: str,
+    match_settings: MatchSettings,
     match=match_features,
     progress: bool = False,
 ) -> Path:
@@ -129,7 +129,7 @@ def two_stage(
     re-ranked by homography inliers into `out_path`."""
     out_path = Path(out_path)
     _, matches = match_first(pairs_path, top, out_path.with_name(f"{out_path.stem}-top{top}.txt"), features_path,
-                             matches_path, matcher=matcher, match=match, progress=progress)
+                             matches_path, match_settings=match_settings, match=match, progress=progress)
     return rerank(pairs_path, features_path, matches, out_path, top=top, progress=progress)
 
 
@@ -141,23 +141,23 @@ def localize_retrieved(
     matches_path: str | os.PathLike,
     out_path: str | os.PathLike,
     *,
-    matcher: str,
+    match_settings: MatchSettings,
     top_k: int | None = None,
     features_db_path: str | os.PathLike | None = None,
     estimate_focal: bool = False,
-    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
+    localize_settings: LocalizeSettings | None = None,
     match=match_features,
     progress: bool = False,
 ) -> Path:
     """The pairs of `pairs_path` (with `top_k`: each query's first `top_k`, written to
     `pairs-localize.txt` beside `out_path`) matched into `matches_path` by `match`, then localized
-    against the map; returns the poses file `out_path`."""
+    against the map as `localize_settings` say; returns the poses file `out_path`."""
     head, matches = match_first(pairs_path, top_k, Path(out_path).with_name("pairs-localize.txt"), features_path,
-                                matches_path, matcher=matcher, features_db_path=features_db_path, match=match,
-                                progress=progress)
+                                matches_path, match_settings=match_settings, features_db_path=features_db_path,
+                                match=match, progress=progress)
     return localize(model_dir=model_dir, queries_path=queries_path, features_path=features_path, pairs_path=head,
-                    matches_path=matches, out_path=out_path, estimate_focal=estimate_focal,
-                    min_confidence=min_confidence)
+                    matches_path=matches, out_path=out_path, settings=localize_settings,
+                    estimate_focal=estimate_focal)
 
 
 def run_pipeline(
@@ -167,43 +167,27 @@ def run_pipeline(
     cameras_path: str | os.PathLike,
     queries_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
+    config: RunConfig | None = None,
     query_cameras_path: str | os.PathLike | None = None,
-    frontend: str = "xfeat",
-    global_preset: str | None = None,
-    retrieval: str | None = None,
-    matcher: str = "lighterglue",
-    top_k: int = 10,
-    map_neighbours: int = 10,
-    max_keypoints: int = 2048,
-    resize_max: int | None = 1024,
-    upscale_to: int | None = None,
-    denoise_above: float | None = DENOISE_ABOVE,
-    allow_untrained: bool = False,
-    min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
     progress: bool = False,
 ) -> Path:
-    """Localize every image of `queries_dir` in the area mapped by the images of `db_dir`; returns
-    `out_dir/poses.txt` (failed queries, unreadable ones included, are absent;
-    `out_dir/poses.log.jsonl` says why).
+    """Localize every image of `queries_dir` in the area mapped by the images of `db_dir`, with the
+    settings of `config` (`RunConfig`); returns `out_dir/poses.txt` (failed queries, unreadable ones
+    included, are absent; `out_dir/poses.log.jsonl` says why). The settings and the artifacts are
+    recorded in `out_dir/run.json` (`supergf.pipeline.run`): `Localizer.from_run(out_dir)` reads
+    them back, and a rerun into the same folder with other extract, match or mapping settings is
+    refused, naming the keys that differ.
 
     db_poses_path:      world-to-camera poses of the database images (they name the images used).
     cameras_path:       intrinsics of the database images.
     query_cameras_path: intrinsics of the queries; without it each query gets `guess_camera` and
                         its focal length is estimated with its pose.
-    retrieval:          "global" (the `top_k` nearest by `global_preset` descriptors) or
-                        "exhaustive" (every database image; small sets only). Default: "global"
-                        when a global preset is given, else "exhaustive".
-    upscale_to:         images with a shorter longer side are upscaled to it (default for XFeat:
-                        the global preset's resolution; see `extract_features`).
-    denoise_above:      an image whose estimated noise exceeds this many grey levels is blurred
-                        before the frontend (0 or None: never; see `extract_features`).
-    min_confidence:     a query whose pose has a lower `verify.confidence` is logged as rejected
-                        and left out of poses.txt.
     """
     from supergf.features.extract import extract_features
+    from supergf.pipeline.run import Run
 
-    retrieval = retrieval or ("global" if global_preset else "exhaustive")
-    _check_retrieval(retrieval, global_preset)
+    config = config or RunConfig()
+    retrieval = config.retrieval_mode
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     poses = read_poses(db_poses_path)
@@ -215,41 +199,38 @@ def run_pipeline(
         raise LocalizationError(
             f"exhaustive retrieval would match {len(query_names)} x {len(db_names)} pairs; give --global PRESET"
         )
+    run = Run.open(out).recorded([config.extract, config.match, config.mapping, config.retrieval, config.localize],
+                                 {})
     unlisted = {n: SPACE_IN_NAME for n in query_names if has_space(n)}  # an image list cannot hold them
     query_names = [n for n in query_names if n not in unlisted]
     write_image_list(out / "db-images.txt", db_names)
     write_image_list(out / "query-images.txt", query_names)
-    extract = dict(
-        frontend=frontend, max_keypoints=max_keypoints, resize_max=resize_max, upscale_to=upscale_to,
-        denoise_above=denoise_above, allow_untrained=allow_untrained,
-        global_preset=global_preset if retrieval == "global" else None, progress=progress,
-    )
-    db_extract = extract_features(db_dir, out / "features-db.h5", image_list=out / "db-images.txt",
-                                  global_out=out / "global-db.h5", **extract)
-    query_extract = extract_features(queries_dir, out / "features-query.h5", image_list=out / "query-images.txt",
-                                     global_out=out / "global-query.h5", **extract)
+    extract = (config.extract if retrieval == "global"
+               else replace(config.extract, global_preset=None, global_resize_max=None, global_scales=None))
+    db_extract = extract_features(db_dir, out / "features-db.h5", extract, image_list=out / "db-images.txt",
+                                  global_out=out / "global-db.h5", progress=progress)
+    query_extract = extract_features(queries_dir, out / "features-query.h5", extract,
+                                     image_list=out / "query-images.txt", global_out=out / "global-query.h5",
+                                     progress=progress)
     _report_failed(db_extract.failed, db_dir, fatal=True)
     query_failed = {**unlisted, **query_extract.failed}
     _report_failed(query_failed, queries_dir, fatal=False)
 
     model_dir = map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, pairs_path=out / "pairs-db.txt",
-                               matches_path=out / "matches-db.h5", model_dir=out / "model", matcher=matcher,
-                               neighbours=map_neighbours, image_dir=db_dir, progress=progress)
+                               matches_path=out / "matches-db.h5", model_dir=out / "model",
+                               match_settings=config.match, neighbours=config.mapping.neighbours, image_dir=db_dir,
+                               progress=progress)
+    run = run.recorded([], {"model": model_dir, "map_features": db_extract.path, "map_global": db_extract.global_path})
     query_names = [n for n in query_names if n not in query_failed]
-    query_pairs = _query_pairs(retrieval, out, query_names, db_names, top_k)
+    query_pairs = _query_pairs(retrieval, out, query_names, db_names, config.retrieval)
     queries_path, estimate_focal = _query_cameras(query_cameras_path, out, query_names)
     poses_path = localize_retrieved(model_dir, queries_path, out / "features-query.h5", query_pairs,
-                                    out / "matches-query.h5", out / "poses.txt", matcher=matcher,
+                                    out / "matches-query.h5", out / "poses.txt", match_settings=config.match,
                                     features_db_path=out / "features-db.h5", estimate_focal=estimate_focal,
-                                    min_confidence=min_confidence, progress=progress)
-    return append_results([unreadable_query(n, r) for n, r in query_failed.items()], poses_path)
-
-
-def _check_retrieval(retrieval: str, global_preset: str | None) -> None:
-    if retrieval not in RETRIEVAL_MODES:
-        raise LocalizationError(f"unknown retrieval {retrieval!r}; choose one of {RETRIEVAL_MODES}")
-    if retrieval == "global" and not global_preset:
-        raise LocalizationError("retrieval 'global' needs --global PRESET (see `supergf models`), or use --retrieval exhaustive")
+                                    localize_settings=config.localize, progress=progress)
+    poses_path = append_results([unreadable_query(n, r) for n, r in query_failed.items()], poses_path)
+    run.recorded([], {"poses": poses_path})
+    return poses_path
 
 
 def _report_failed(failed: dict[str, str], images_dir, *, fatal: bool) -> None:
@@ -262,11 +243,13 @@ def _report_failed(failed: dict[str, str], images_dir, *, fatal: bool) -> None:
         )
 
 
-def _query_pairs(retrieval: str, out: Path, query_names: list[str], db_names: list[str], top_k: int) -> Path:
+def _query_pairs(retrieval: str, out: Path, query_names: list[str], db_names: list[str],
+                 settings: RetrievalSettings) -> Path:
     path = out / "pairs-query.txt"
     if retrieval == "exhaustive":
         return write_pairs(path, exhaustive_pairs(query_names, db_names))
-    return retrieve_pairs(out / "global-query.h5", out / "global-db.h5", path, query_names=query_names, top_k=top_k)
+    return retrieve_pairs(out / "global-query.h5", out / "global-db.h5", path, query_names=query_names,
+                          top_k=settings.top_k, index=settings.index)
 
 
 def _query_cameras(query_cameras_path, out: Path, query_names: list[str]) -> tuple[Path, bool]:

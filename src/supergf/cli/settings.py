@@ -1,0 +1,131 @@
+"""How the commands' flags and `section.key=value` words build a run's configuration (`RunConfig`).
+
+Each flag that sets a run setting is declared here once, with the setting it sets; a command adds
+the flags of the settings it reads (`add_setting_flags`), its `--help` says which keys they are,
+and `run_config(args)` builds the configuration: `RunConfig`'s defaults, then the flags given, then
+the `key=value` words.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from supergf.pipeline.config import RunConfig
+
+
+@dataclass(frozen=True)
+class Flag:
+    flag: str
+    key: str  # the run setting it sets, section.key
+    help: str
+    type: Callable[[str], Any] | None = None
+    nargs: str | None = None
+    choices: Callable[[], list[str]] | None = None
+    switch: bool = False  # a store_true flag
+
+
+def _frontends() -> list[str]:
+    from supergf.features import FRONTENDS
+
+    return sorted(FRONTENDS)
+
+
+def _matchers() -> list[str]:
+    from supergf.matching import MATCHERS
+
+    return sorted(MATCHERS)
+
+
+def _index_kinds() -> list[str]:
+    from supergf.retrieval import INDEX_KINDS
+
+    return ["auto", *sorted(INDEX_KINDS)]
+
+
+FLAGS = [
+    Flag("--frontend", "extract.frontend", "local-feature network", choices=_frontends),
+    Flag("--max-keypoints", "extract.max_keypoints", "keypoints per image", int),
+    Flag("--resize-max", "extract.resize_max",
+         "longer side of the images the matched local features are extracted at (0: the --global head's side, "
+         "one pass for both; without --global, the image's own size)", int),
+    Flag("--upscale-to", "extract.upscale_to",
+         "images whose longer side is shorter are upscaled to it (default for XFeat: the --global preset's "
+         "resolution, the scale its head was trained at; 0: never)", int),
+    Flag("--denoise-above", "extract.denoise_above",
+         "blur an image before the frontend when its estimated noise exceeds this many grey levels (0: never, and "
+         "no XFeat head's own blur above 4 either; other values leave that rule as it is: docs/retrieval.md)", float),
+    Flag("--fp16", "extract.fp16", "store descriptors and scores as float16", switch=True),
+    Flag("--global", "extract.global_preset", "global-descriptor preset (`supergf models`)"),
+    Flag("--global-weights", "extract.global_weights",
+         "a .safetensors file of --global's architecture (e.g. your own training)"),
+    Flag("--global-resize-max", "extract.global_resize_max",
+         "longer side of the images the --global head reads (default: its preset's resolution, the scale it was "
+         "trained at)", int),
+    Flag("--global-keypoints", "extract.global_keypoints",
+         "a sparse --global head reads each image's best N keypoints (default: the preset's; 0: all)", int),
+    Flag("--global-scales", "extract.global_scales",
+         "the --global head reads one pass per scale, at S times its side, and joins their descriptors (default: "
+         "the preset's; 1: one pass)", float, nargs="+"),
+    Flag("--allow-untrained", "extract.allow_untrained", "let an untrained --global preset run (testing only)",
+         switch=True),
+    Flag("--matcher", "match.matcher", "local-feature matcher", choices=_matchers),
+    Flag("--ratio", "match.ratio", "Lowe's ratio of nn-ratio", float),
+    Flag("--weights", "match.weights", "explicit LightGlue checkpoint (default: looked up by name)"),
+    Flag("--retrieval", "retrieval.mode", "global (with --global) or exhaustive (every database image; small sets "
+         "only)", choices=lambda: ["global", "exhaustive"]),
+    Flag("--top-k", "retrieval.top_k", "database images retrieved per query", int),
+    Flag("--index", "retrieval.index", "faiss index kind (auto picks by the database size)", choices=_index_kinds),
+    Flag("--map-neighbours", "mapping.neighbours", "with known poses, the pose neighbours matched per database image",
+         int),
+    Flag("--max-error", "localize.max_error_px", "PnP RANSAC reprojection threshold (px)", float),
+    Flag("--min-inliers", "localize.min_inliers", "fewer PnP inliers: the query failed", int),
+    Flag("--min-confidence", "localize.min_confidence",
+         "a pose of lower confidence (estimated probability of being within 5 m / 10 deg) is rejected: logged with "
+         "the reason, not written (0 keeps every pose)", float),
+]
+BY_FLAG = {flag.flag: flag for flag in FLAGS}
+
+
+def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: bool = True) -> None:
+    """The named flags (each with its setting's default in its help) and, with `overrides`, the
+    positional `section.key=value` words; the epilog lists the run settings the command sets."""
+    defaults = RunConfig()
+    for name in flags:
+        flag = BY_FLAG[name]
+        section, key = flag.key.split(".")
+        default = getattr(getattr(defaults, section), key)
+        help_text = f"{flag.help} [{flag.key}, default {default}]"
+        if flag.switch:
+            parser.add_argument(flag.flag, dest=flag.key, action="store_true", default=argparse.SUPPRESS, help=help_text)
+            continue
+        parser.add_argument(flag.flag, dest=flag.key, type=flag.type, nargs=flag.nargs, default=argparse.SUPPRESS,
+                            choices=flag.choices() if flag.choices else None, help=help_text)
+    if overrides:
+        parser.add_argument("overrides", nargs="*", metavar="section.key=value",
+                            help="any other run setting, e.g. extract.max_keypoints=4096 (values are YAML)")
+    keys = ", ".join(BY_FLAG[name].key for name in flags)
+    parser.epilog = f"run settings: {keys}; `section.key=value` sets any of them. They are recorded in run.json " \
+                    "beside the output."
+
+
+def add_plain_flags(parser: argparse.ArgumentParser, *flags: str) -> None:
+    """The named flags for a command that takes no run configuration (an evaluation): plain
+    `args.<name>` attributes with the run settings' defaults."""
+    defaults = RunConfig()
+    for name in flags:
+        flag = BY_FLAG[name]
+        section, key = flag.key.split(".")
+        default = getattr(getattr(defaults, section), key)
+        parser.add_argument(flag.flag, type=flag.type, nargs=flag.nargs, default=default,
+                            choices=flag.choices() if flag.choices else None, help=f"{flag.help} (default {default})")
+
+
+def run_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """`base` (default: `RunConfig()`) with the flags given, then the `key=value` words."""
+    given = {flag.key: getattr(args, flag.key) for flag in FLAGS if hasattr(args, flag.key)}
+    if "extract.global_scales" in given:
+        given["extract.global_scales"] = tuple(given["extract.global_scales"])
+    config = (base or RunConfig()).with_overrides(given, source="command line")
+    return config.with_overrides(getattr(args, "overrides", None) or [], source="command line")
