@@ -42,6 +42,7 @@ from supergf.eval.localization import evaluate_poses, read_strecha_cameras
 from supergf.io.images import read_image
 from supergf.io.text import Camera, write_cameras, write_poses
 from supergf.pipeline.localizer import Localizer
+from supergf.pipeline.config import RunConfig
 from supergf.pipeline.steps import run_pipeline
 from supergf.retrieval.index import DescriptorIndex
 
@@ -125,7 +126,7 @@ class SeparateNetworkLocalizer(SuperGFLocalizer):
         return self.network(tensor).numpy().astype(np.float32)
 
     def search(self, image, head_passes) -> list[str]:
-        self.network_index.search(self._describe(image), min(self.top_k, len(self.db_names)))
+        self.network_index.search(self._describe(image), min(self.config.retrieval.top_k, len(self.db_names)))
         return self.ours.retrieved[self.query]
 
 
@@ -143,8 +144,9 @@ def fountain_scene(work: Path, args: argparse.Namespace) -> Scene:
     run_pipeline(
         db_dir=work / "db", db_poses_path=work / "db-poses.txt", cameras_path=work / "cameras.txt",
         queries_dir=work / "queries", query_cameras_path=work / "query-cameras.txt", out_dir=out,
-        frontend=args.frontend, global_preset=args.preset, matcher=args.matcher, top_k=args.top_k,
-        map_neighbours=args.map_neighbours, max_keypoints=args.max_keypoints, resize_max=args.resize_max,
+        config=RunConfig.of(frontend=args.frontend, global_preset=args.preset, matcher=args.matcher, top_k=args.top_k,
+                            neighbours=args.map_neighbours, max_keypoints=args.max_keypoints,
+                            resize_max=args.resize_max),
     )
     queries = {n: (STRECHA / "images" / n, cameras[n], poses[n]) for n in QUERIES}
     return Scene("Strecha fountain-P11", out / "model", out / "features-db.h5", out / "global-db.h5",
@@ -231,9 +233,9 @@ def main() -> int:
         setup_s = time.perf_counter() - start
         common = dict(frontend=args.frontend, matcher=args.matcher, top_k=args.top_k,
                       max_keypoints=args.max_keypoints, resize_max=scene.resize_max)
-        ours = SuperGFLocalizer(scene.model, scene.features_db, global_preset=args.preset,
-                                global_descriptors_path=scene.global_db, **common)
-        separate = SeparateNetworkLocalizer(scene.model, scene.features_db, **common)
+        ours = SuperGFLocalizer(scene.model, scene.features_db, RunConfig.of(global_preset=args.preset, **common),
+                                global_descriptors_path=scene.global_db)
+        separate = SeparateNetworkLocalizer(scene.model, scene.features_db, RunConfig.of(**common))
         ours.prepare()
         separate.prepare()
         db_images = [Path(args.town) / "images" / n for n in separate.db_names] if args.town else \

@@ -17,6 +17,7 @@ from supergf.io.text import read_cameras, read_poses, write_cameras, write_poses
 from supergf.pipeline import Localizer
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import log_path_for
+from supergf.pipeline.config import RunConfig, RunConfigError
 from supergf.pipeline.steps import run_pipeline
 
 NAMES = [f"{i:04d}.jpg" for i in range(11)]
@@ -56,8 +57,7 @@ def _strecha_run(strecha_dir: Path, tmp_path: Path, *, with_query_cameras: bool,
         queries_dir=queries_dir,
         query_cameras_path=tmp_path / "query-cameras.txt" if with_query_cameras else None,
         out_dir=tmp_path / "out",
-        resize_max=1024,
-        **options,
+        config=RunConfig.of(resize_max=1024, **options),
     )
     result = evaluate_poses(read_poses(poses_path), {n: poses[n] for n in QUERIES})
     log = [json.loads(line) for line in log_path_for(poses_path).read_text().splitlines()]
@@ -93,7 +93,7 @@ def test_sift_pipeline_localizes_held_out_images(sift_run):
 def test_localizer_gives_the_pose_of_the_localize_stage(sift_run, strecha_dir):
     _, _, poses_path = sift_run
     out = poses_path.parent
-    localizer = Localizer(out / "model", out / "features-db.h5", resize_max=1024, **SIFT)
+    localizer = Localizer.from_run(out)
     query_cameras = read_cameras(out / "queries.txt")
     stage_poses = read_poses(poses_path)
     for name in QUERIES[:2]:
@@ -120,13 +120,11 @@ def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_p
     _assert_localized(result, log, poses_path)
 
 
-def test_global_retrieval_without_a_preset_is_refused(tmp_path):
-    with pytest.raises(LocalizationError, match="needs --global PRESET"):
-        run_pipeline(db_dir=tmp_path, db_poses_path=tmp_path / "p.txt", cameras_path=tmp_path / "c.txt",
-                     queries_dir=tmp_path, out_dir=tmp_path / "out", retrieval="global")
-    with pytest.raises(LocalizationError, match="unknown retrieval"):
-        run_pipeline(db_dir=tmp_path, db_poses_path=tmp_path / "p.txt", cameras_path=tmp_path / "c.txt",
-                     queries_dir=tmp_path, out_dir=tmp_path / "out", retrieval="random")
+def test_global_retrieval_without_a_preset_is_refused():
+    with pytest.raises(RunConfigError, match=r"needs extract.global_preset \(--global PRESET"):
+        RunConfig.of(mode="global")
+    with pytest.raises(RunConfigError, match="unknown retrieval mode 'random'"):
+        RunConfig.of(mode="random")
 
 
 def test_exhaustive_retrieval_refuses_large_sets(tmp_path, monkeypatch):

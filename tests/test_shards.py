@@ -86,7 +86,7 @@ def test_two_shard_processes_at_once_merge_to_the_single_process_content(scene):
     run_all([extract_args(scene / "images", out, "--shard", f"{k}/2") for k in range(2)])
     shard_files = [scene / f"sharded.shard-{k}-of-2.h5" for k in range(2)]
     assert all(list_entries(p) for p in shard_files)
-    assert main(["merge", str(out), *map(str, shard_files)]) == 0
+    assert main(["merge", "--out", str(out), *map(str, shard_files)]) == 0
     assert contents(out) == contents(scene / "single.h5")
 
     pairs, features = str(scene / "pairs.txt"), str(scene / "single.h5")
@@ -137,7 +137,7 @@ def test_merge_refuses_missing_overlapping_and_mixed_shards(tmp_path, capsys):
         merge_shards(tmp_path / "g.h5", [a, b, c])
     os.remove(c)
     write_shard(c, ["z.jpg"], producer="other")
-    assert main(["merge", str(tmp_path / "g.h5"), str(a), str(b), str(c)]) == 2
+    assert main(["merge", "--out", str(tmp_path / "g.h5"), str(a), str(b), str(c)]) == 2
     assert "rerun the shards with the same settings" in capsys.readouterr().err
     with pytest.raises(ShardError, match="not a shard file"):
         merge_shards(tmp_path / "g.h5", [tmp_path / "g.h5"])

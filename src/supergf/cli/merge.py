@@ -6,7 +6,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("out", help="hloc HDF5 to write (replaced if it exists)")
+    parser.add_argument("--out", required=True, help="hloc HDF5 to write (replaced if it exists)")
     parser.add_argument("shards", nargs="+", help="every OUT.shard-K-of-N.h5 of one run, K = 0..N-1")
 
 

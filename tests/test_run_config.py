@@ -1,0 +1,113 @@
+"""RunConfig (every setting of a run, in one place), run.json (the run's settings and artifacts on
+disk) and the CLI flags that build them."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from supergf.cli.main import main
+from supergf.cli.settings import FLAGS
+from supergf.pipeline.config import RunConfig, RunConfigError, read_config_file
+from supergf.pipeline.run import Run, RunError
+
+
+def test_overrides_are_section_keys_read_as_yaml():
+    config = RunConfig().with_overrides(["extract.max_keypoints=4096", "extract.global_preset=supergf-pair-xfeat",
+                                         "extract.global_scales=[1, 1.5]", "retrieval.top_k=3", "extract.fp16=true"])
+    assert config.extract.max_keypoints == 4096 and config.extract.global_scales == (1.0, 1.5)
+    assert config.retrieval.top_k == 3 and config.extract.fp16 is True
+    assert RunConfig().differing_keys(config) == ["extract.max_keypoints", "extract.fp16", "extract.global_preset",
+                                                  "extract.global_scales", "retrieval.top_k"]
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("extract.max_keypoint=5", r"extract.max_keypoint is not a run setting; extract has \['frontend'"),
+    ("features.max_keypoints=5", "'features.max_keypoints' is not a run setting"),
+    ("extract.max_keypoints=many", "extract.max_keypoints must be int, got 'many'"),
+    ("extract.max_keypoints=true", "extract.max_keypoints must be int, got True"),
+    ("extract.max_keypoints=0", "max_keypoints must be at least 1"),
+    ("localize.min_confidence=2", "is not a probability"),
+    ("localize.max_error_px=-1", "max_error_px must be a positive number"),
+    ("localize.min_inliers=0", "min_inliers must be at least 4"),
+    ("retrieval.mode=global", "needs extract.global_preset"),
+    ("max_keypoints", "is not key=value"),
+])
+def test_a_bad_override_is_refused_naming_it(override, message):
+    with pytest.raises(RunConfigError, match=message):
+        RunConfig().with_overrides([override])
+
+
+def test_each_key_belongs_to_one_section_so_of_can_name_it_alone():
+    keys = [key for section in fields(RunConfig) for key in section.default_factory().keys()]
+    assert len(keys) == len(set(keys))
+    assert RunConfig.of(frontend="sift", top_k=5) == RunConfig().with_overrides({"extract.frontend": "sift",
+                                                                                  "retrieval.top_k": 5})
+    with pytest.raises(RunConfigError, match=r"unknown run setting\(s\) \['topk'\]"):
+        RunConfig.of(topk=5)
+
+
+def test_every_flag_sets_a_run_setting_that_exists():
+    defaults = RunConfig()
+    for flag in FLAGS:
+        section, key = flag.key.split(".")
+        assert key in getattr(defaults, section).keys(), flag
+
+
+def test_run_json_round_trips_and_refuses_other_settings_of_a_resumed_section(tmp_path):
+    config = RunConfig.of(frontend="sift", max_keypoints=512, top_k=4)
+    run = Run.open(tmp_path).recorded([config.extract, config.retrieval], {"features": tmp_path / "f.h5"})
+    loaded = Run.load(tmp_path)
+    assert loaded.config.extract == config.extract and loaded.config.retrieval.top_k == 4
+    assert loaded.sections == ("extract", "retrieval") and loaded.artifacts == {"features": "f.h5"}
+    assert read_config_file(tmp_path / "run.json") == run.config
+    other = RunConfig.of(frontend="sift", max_keypoints=1024, top_k=8)
+    with pytest.raises(RunConfigError, match=r"other settings \(extract.max_keypoints=512\); this one has "
+                                             r"extract.max_keypoints=1024; write into another folder"):
+        loaded.recorded([other.extract], {})
+    assert loaded.recorded([other.retrieval], {}).config.retrieval.top_k == 8  # rerun whole: replaced
+
+
+def test_a_missing_or_damaged_run_json_is_named(tmp_path):
+    with pytest.raises(RunError, match="no run.json"):
+        Run.load(tmp_path)
+    (tmp_path / "run.json").write_text("{not json")
+    with pytest.raises(RunError, match="run.json: not a run file"):
+        Run.load(tmp_path)
+    (tmp_path / "run.json").write_text(json.dumps({"format": "supergf-run", "config": {"extract": {"max_kp": 1}}}))
+    with pytest.raises(RunConfigError, match="extract.max_kp is not a run setting"):
+        Run.load(tmp_path)
+    Run.open(tmp_path / "new").recorded([], {"model": tmp_path / "new" / "model"})
+    with pytest.raises(RunError, match="its model .* is gone"):
+        Run.load(tmp_path / "new").path("model")
+    with pytest.raises(RunError, match="records no map_global"):
+        Run.load(tmp_path / "new").path("map_global")
+
+
+def test_help_names_the_run_setting_of_each_flag(capsys):
+    with pytest.raises(SystemExit):
+        main(["extract", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "[extract.max_keypoints, default 2048]" in text and "[extract.resize_max, default 1024]" in text
+    assert "run settings: extract.frontend, extract.max_keypoints" in text
+
+
+def test_extract_records_its_settings_and_refuses_a_folder_of_other_settings(tmp_path, capsys):
+    images = tmp_path / "images"
+    images.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        Image.fromarray(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)).save(images / f"{i}.png")
+    out = tmp_path / "run"
+    args = ["extract", "--images", str(images), "--frontend", "sift", "--out", str(out / "f.h5")]
+    assert main([*args, "extract.max_keypoints=64"]) == 0
+    recorded = Run.load(out)
+    assert recorded.config.extract.max_keypoints == 64 and recorded.artifacts["features"] == "f.h5"
+    assert main(["extract", "--images", str(images), "--frontend", "sift", "--max-keypoints", "128",
+                 "--out", str(out / "g.h5")]) == 2
+    assert "extract.max_keypoints=64); this one has extract.max_keypoints=128" in capsys.readouterr().err
+    assert not (out / "g.h5").exists()
