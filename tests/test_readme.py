@@ -1,6 +1,6 @@
 """The README's tour runs as written: every ```bash block under its `## Tour` heading is executed,
 in order, with bash -euo pipefail in one empty folder, `supergf` taken from this interpreter's
-environment.
+environment, and every ```python block with this interpreter in the same folder.
 
 The default test makes one documented substitution to stay fast on a CPU: `--matcher lighterglue`
 becomes `--matcher nn-mutual` (LighterGlue has its own tests in tests/test_matching.py). The slow
@@ -20,20 +20,24 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 FAST = {"--matcher lighterglue": "--matcher nn-mutual"}
 
 
-def tour_blocks(text: str) -> list[str]:
-    """The ```bash blocks between `## Tour` and the next `## ` heading."""
+def tour_blocks(text: str, languages: tuple[str, ...] = ("bash",)) -> list[str]:
+    """The code blocks of `languages` between `## Tour` and the next `## ` heading, in order."""
+    return [block for language, block in tour_code(text) if language in languages]
+
+
+def tour_code(text: str) -> list[tuple[str, str]]:
     section = text.split("\n## Tour\n", 1)[1].split("\n## ", 1)[0]
-    return re.findall(r"```bash\n(.*?)```", section, flags=re.S)
+    return re.findall(r"```(bash|python)\n(.*?)```", section, flags=re.S)
 
 
 def run_tour(folder: Path, substitutions: dict[str, str]) -> list[str]:
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     outputs = []
-    for block in tour_blocks(README.read_text()):
+    for language, block in tour_code(README.read_text()):
         for old, new in substitutions.items():
             block = block.replace(old, new)
-        done = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=folder, env=env,
-                              capture_output=True, text=True)
+        command = ["bash", "-euo", "pipefail", "-c", block] if language == "bash" else [sys.executable, "-c", block]
+        done = subprocess.run(command, cwd=folder, env=env, capture_output=True, text=True)
         assert done.returncode == 0, f"README block failed:\n{block}\n{done.stdout[-2000:]}\n{done.stderr[-4000:]}"
         outputs.append(done.stdout)
     return outputs
