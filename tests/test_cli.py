@@ -45,8 +45,10 @@ def registry_options() -> dict[tuple[str, str], list]:
         parser = argparse.ArgumentParser()
         import_module(f"supergf.cli.{module}").add_arguments(parser)
         for action in parser._actions:
-            if action.dest in ("frontend", "matcher", "index"):
-                found[name, action.dest] = action.choices
+            dest = {"extract.frontend": "frontend", "match.matcher": "matcher", "retrieval.index": "index"}.get(
+                action.dest, action.dest)
+            if dest in ("frontend", "matcher", "index"):
+                found[name, dest] = action.choices
     return found
 
 
@@ -96,7 +98,7 @@ def test_pipeline_passes_denoise_above_to_extract(tmp_path, monkeypatch, given, 
         pass
 
     def extract_features(*args, **kwargs):
-        seen.append(kwargs["denoise_above"])
+        seen.append(args[2].denoise_above)
         raise Stop
 
     monkeypatch.setattr(extract, "extract_features", extract_features)

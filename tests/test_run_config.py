@@ -96,7 +96,7 @@ def test_help_names_the_run_setting_of_each_flag(capsys):
     assert "run settings: extract.frontend, extract.max_keypoints" in text
 
 
-def test_extract_records_its_settings_and_refuses_a_folder_of_other_settings(tmp_path, capsys):
+def test_extract_records_its_settings_and_a_resume_with_others_names_them(tmp_path, capsys):
     images = tmp_path / "images"
     images.mkdir()
     rng = np.random.default_rng(0)
@@ -107,7 +107,19 @@ def test_extract_records_its_settings_and_refuses_a_folder_of_other_settings(tmp
     assert main([*args, "extract.max_keypoints=64"]) == 0
     recorded = Run.load(out)
     assert recorded.config.extract.max_keypoints == 64 and recorded.artifacts["features"] == "f.h5"
-    assert main(["extract", "--images", str(images), "--frontend", "sift", "--max-keypoints", "128",
-                 "--out", str(out / "g.h5")]) == 2
-    assert "extract.max_keypoints=64); this one has extract.max_keypoints=128" in capsys.readouterr().err
-    assert not (out / "g.h5").exists()
+    assert main([*args, "--max-keypoints", "128"]) == 2
+    assert "(settings that differ: max_keypoints)" in capsys.readouterr().err
+    assert Run.load(out).config.extract.max_keypoints == 64  # the refused run recorded nothing
+
+
+def test_a_pipeline_rerun_with_other_features_is_refused_before_any_work(tmp_path):
+    from supergf.pipeline.steps import run_pipeline
+
+    (tmp_path / "q").mkdir()
+    Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(tmp_path / "q" / "a.png")
+    (tmp_path / "poses.txt").write_text("a.png 1 0 0 0 0 0 0\n")
+    Run.open(tmp_path / "out").recorded([RunConfig.of(max_keypoints=512).extract], {})
+    with pytest.raises(RunConfigError, match="extract.max_keypoints=512"):
+        run_pipeline(db_dir=tmp_path / "q", db_poses_path=tmp_path / "poses.txt", cameras_path=tmp_path / "c.txt",
+                     queries_dir=tmp_path / "q", out_dir=tmp_path / "out", config=RunConfig())
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["run.json"]

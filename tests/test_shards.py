@@ -91,8 +91,8 @@ def test_two_shard_processes_at_once_merge_to_the_single_process_content(scene):
 
     pairs, features = str(scene / "pairs.txt"), str(scene / "single.h5")
     single = scene / "matches.h5"
-    run_all([supergf("match", "--pairs", pairs, "--features", features, "--out", str(single))])
-    run_all([supergf("match", "--pairs", pairs, "--features", features, "--out", str(scene / "m.h5"),
+    run_all([supergf("match", "--matcher", "nn-mutual", "--pairs", pairs, "--features", features, "--out", str(single))])
+    run_all([supergf("match", "--matcher", "nn-mutual", "--pairs", pairs, "--features", features, "--out", str(scene / "m.h5"),
                      "--shard", f"{k}/2") for k in range(2)])
     merged = merge_shards(scene / "m.h5", [scene / f"m.shard-{k}-of-2.h5" for k in range(2)])
     assert contents(merged) == contents(single)

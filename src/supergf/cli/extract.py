@@ -39,8 +39,6 @@ def run(args: argparse.Namespace) -> int:
     if settings.global_preset and not args.global_out:
         print("supergf extract: --global needs --global-out FILE", file=sys.stderr)
         return 2
-    run = Run.open(Path(args.out).parent)
-    run.recorded([settings], {})  # refused before any work when the folder's run used other settings
     result = extract_features(
         args.images,
         args.out,
@@ -52,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
         shard=parse_shard(args.shard) if args.shard else None,
     )
     if args.shard is None:
-        run.recorded([settings], {"features": result.path, run.global_of(result.path): result.global_path})
+        run = Run.open(Path(args.out).parent)
+        run.recorded([settings], {"features": result.path, run.global_of(result.path): result.global_path},
+                     refuse_changes=False)
     print(f"{result.extracted} extracted, {result.skipped} already done, {len(result.failed)} failed -> {result.path}")
     if result.failed:
         print("failed images:", file=sys.stderr)

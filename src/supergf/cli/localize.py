@@ -58,7 +58,7 @@ def _localize_files(args: argparse.Namespace):
     out = localize(model_dir=args.model, queries_path=args.queries, features_path=args.features,
                    pairs_path=args.pairs, matches_path=args.matches, out_path=args.out, settings=settings,
                    estimate_focal=args.estimate_focal)
-    Run.open(Path(out).parent).recorded([settings], {"poses": out})
+    Run.open(Path(out).parent).recorded([settings], {"poses": out}, refuse_changes=False)
     return out
 
 

@@ -38,6 +38,6 @@ def run(args: argparse.Namespace) -> int:
     )
     run = Run.open(Path(args.out).parent)
     run.recorded([], {"model": out, "map_features": args.features,
-                      "map_global": run.optional_path(run.global_of(args.features))})
+                      "map_global": run.optional_path(run.global_of(args.features))}, refuse_changes=False)
     print(f"model -> {out}")
     return 0

@@ -28,8 +28,6 @@ def run(args: argparse.Namespace) -> int:
     from supergf.pipeline.run import Run
 
     settings = run_config(args).match
-    run = Run.open(Path(args.out).parent)
-    run.recorded([settings], {})  # refused before any work when the folder's run used other settings
     out = match_features(
         args.pairs,
         args.features,
@@ -39,5 +37,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         shard=parse_shard(args.shard) if args.shard else None,
     )
+    if args.shard is None:
+        Run.open(Path(args.out).parent).recorded([settings], {}, refuse_changes=False)
     print(f"matches -> {out}")
     return 0

@@ -41,7 +41,7 @@ def _matchers() -> list[str]:
 def _index_kinds() -> list[str]:
     from supergf.retrieval import INDEX_KINDS
 
-    return ["auto", *sorted(INDEX_KINDS)]
+    return sorted(INDEX_KINDS)
 
 
 FLAGS = [

@@ -64,11 +64,12 @@ class ExtractSettings(Settings):
                        upscale_to=self.upscale_to or None, global_resize_max=self.global_resize_max)
         check_denoise_above(self.denoise_above)
         if self.global_preset is None and (self.global_resize_max is not None or self.global_scales is not None):
-            raise SupergfError("global_resize_max and global_scales set a global head's passes; give global_preset too")
+            raise SupergfError("global_resize_max and global_scales (--global-resize-max, --global-scales) set a global "
+                               "head's passes; give global_preset too: give --global PRESET")
         if self.global_scales is not None:
             object.__setattr__(self, "global_scales", tuple(float(s) for s in self.global_scales))
         if self.global_weights is not None:
-            object.__setattr__(self, "global_weights", str(self.global_weights))
+            object.__setattr__(self, "global_weights", str(Path(self.global_weights).resolve()))
 
 
 @dataclass(frozen=True)

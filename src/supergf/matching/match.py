@@ -72,7 +72,7 @@ class MatchSettings(Settings):
         if not 0 < self.ratio <= 1:
             raise MatchError(f"ratio must be in (0, 1], got {self.ratio}; fix --ratio (Lowe's ratio, e.g. 0.8)")
         if self.weights is not None:
-            object.__setattr__(self, "weights", str(self.weights))
+            object.__setattr__(self, "weights", str(Path(self.weights).resolve()))
 
 
 def match_features(

@@ -5,9 +5,11 @@ its artifacts by role (the map, the features it was built from, their global des
 relative to the folder. Every stage command and `run_pipeline` record into the `run.json` of the
 folder they write to, so `Localizer.from_run(folder)` needs nothing but the folder.
 
-One folder holds one run's settings: a stage that would resume or add to artifacts made with other
-settings of a resumed section (`RESUMED_SECTIONS`) is refused, naming the keys that differ. The
-other sections' stages rewrite their output whole, so a new value replaces the recorded one.
+A pipeline run's folder holds one run's settings: a rerun that would resume its artifacts with
+other settings of a resumed section (`RESUMED_SECTIONS`) is refused, naming the keys that differ;
+the other sections' stages rewrite their output whole, so a new value replaces the recorded one.
+A stage command records its settings as the folder's latest (its own file records what made it,
+and a resume of that file with other settings is refused by the file's producer).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ RUN_FILE = "run.json"
 FORMAT = "supergf-run"
 # Sections whose artifacts are resumed (entries kept, new ones added): other values cannot join them.
 RESUMED_SECTIONS = ("extract", "match", "mapping")
+# Settings that change no artifact (whether an untrained head may run at all).
+UNRECORDED_KEYS = ("extract.allow_untrained",)
 # What each artifact role is, for the error that says which is missing.
 ROLES = {
     "model": "the COLMAP model (`supergf map` or `supergf pipeline`)",
@@ -90,12 +94,16 @@ class Run:
     def optional_path(self, role: str) -> Path | None:
         return self.path(role) if role in self.artifacts else None
 
-    def recorded(self, sections: list[Settings], artifacts: dict[str, str | os.PathLike | None]) -> Run:
-        """This run with `sections` and `artifacts` recorded, written to `run.json`. A resumed
-        section (`RESUMED_SECTIONS`) recorded before with other values is refused, naming the keys."""
+    def recorded(self, sections: list[Settings], artifacts: dict[str, str | os.PathLike | None], *,
+                 refuse_changes: bool = True) -> Run:
+        """This run with `sections` and `artifacts` recorded, written to `run.json`. With
+        `refuse_changes` (a run that resumes the folder's artifacts), a resumed section
+        (`RESUMED_SECTIONS`) recorded before with other values is refused, naming the keys; without
+        (a stage command, whose own file records what made it), the new values replace them."""
         for settings in sections:
-            changed = settings.differing_keys(getattr(self.config, settings.section))
-            if settings.section in RESUMED_SECTIONS and settings.section in self.sections and changed:
+            changed = [key for key in settings.differing_keys(getattr(self.config, settings.section))
+                       if key not in UNRECORDED_KEYS]
+            if refuse_changes and settings.section in RESUMED_SECTIONS and settings.section in self.sections and changed:
                 raise RunConfigError(
                     f"{self.file}: this folder's run used other settings ({self._values(changed)}); this one has "
                     f"{self._values(changed, settings)}; write into another folder (one folder holds one run's settings)"
