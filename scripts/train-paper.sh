@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# Trains the paper's configuration (supergf-sparse-xfeat-paper, supergf-dense-xfeat-paper: width 512,
-# 640x480; the sparse head 512 slots refined 6 times) with the three stages of the shipped XFeat heads
-# (docs/training.md): the training town, then the town beside views of real photographs, then the
-# closed-form last stage (the sparse head's slots readout, the dense head's token centring and
-# whitening). Then it runs the real-image checks and the validation town on each result. Made for a
+# Trains the shipped XFeat heads' architecture at the paper's sizes (supergf-sparse-xfeat-paper-sized,
+# supergf-dense-xfeat-paper-sized: width 512, 640x480; the sparse head 512 slots refined 6 times) with
+# the three stages of the shipped XFeat heads (docs/training.md): the training town, then the town
+# beside views of real photographs, then the closed-form last stage (the sparse head's slots
+# readout, the dense head's token centring and whitening). Then it runs the real-image checks and the validation town on each result. Made for a
 # GPU host (device=auto); it runs unchanged on a CPU, only slower.
 #
 #   scripts/train-paper.sh OUT [key=value ...]     the overrides go to every `supergf train`
@@ -15,7 +15,7 @@
 # OUT/photo-views-640  views of the texture pack's photographs (rendered unless VIEWS names them)
 # OUT/train-<preset>/, OUT/train-<preset>-photos/, OUT/train-<preset>-{slots,whiten}/
 #                      each stage's checkpoints, best.safetensors, metrics.jsonl, curves.png (a rerun
-#                      resumes); the last stage's best.safetensors is the candidate -paper file
+#                      resumes); the last stage's best.safetensors is the candidate -paper-sized file
 # OUT/real-<preset>/   real.txt: the real-image checks REAL_CHECKS (default: all; needs SHARED, default ../shared)
 # OUT/val-<preset>/    recall.txt and recall.json on the validation town
 # OUT/cache           the stages' feature caches (one file per dataset and head kind)
@@ -54,7 +54,7 @@ stage() {  # stage CONFIG RUN [key=value ...]: one `supergf train` into RUN, res
 
 town_only="dataset=$(yaml "$town")"
 both="dataset=[$(yaml "$town"), $(yaml "$views")]"
-for preset in supergf-sparse-xfeat-paper supergf-dense-xfeat-paper; do
+for preset in supergf-sparse-xfeat-paper-sized supergf-dense-xfeat-paper-sized; do
   case $preset in
     supergf-sparse-*) last=slots ;;
     *) last=whiten ;;

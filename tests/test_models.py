@@ -316,7 +316,7 @@ def test_loading_rejects_wrong_shapes(tmp_path):
 def test_every_preset_names_a_known_frontend_and_builds():
     for preset in PRESETS.values():
         assert preset.frontend in FRONTENDS, preset.name
-        if not preset.name.endswith("-paper"):  # paper sizes: built elsewhere
+        if "-paper" not in preset.name:  # paper sizes: built elsewhere
             assert load_global_model(preset.name, allow_untrained=True).dim == preset.out_dim
 
 
@@ -531,12 +531,12 @@ def test_whitened_head_saves_and_loads(tmp_path):
 
 
 def test_shipped_weights_match_the_registry_and_load_strictly():
-    from supergf.models.registry import TRAINED_SHA256
+    from supergf.models.registry import SHIPPED
     from supergf.weights import sha256_of
 
-    assert TRAINED_SHA256, "no preset ships weights"
+    assert SHIPPED, "no preset ships weights"
     total = 0
-    for name, sha in TRAINED_SHA256.items():
+    for name, sha in ((name, weights.sha256) for name, weights in SHIPPED.items()):
         spec = get_preset(name)
         assert sha256_of(spec.weight_file) == sha
         total += spec.weight_file.stat().st_size
@@ -669,19 +669,57 @@ def test_a_clustering_moves_only_between_readouts_of_one_body():
 
 def test_the_sparse_xfeat_presets_read_slots_of_one_length_and_the_others_the_papers_gem():
     lengths = set()
-    for name in ("supergf-sparse-xfeat", "supergf-sparse-xfeat-paper"):
+    for name in ("supergf-sparse-xfeat", "supergf-sparse-xfeat-paper-sized"):
         kwargs = get_preset(name).head_kwargs
         assert kwargs["readout"] == "slots"
         lengths.add(kwargs["slots"] * kwargs["slot_dim"])
     assert lengths == {4096}
-    for name in ("supergf-sparse-sift", "supergf-sparse-sift-paper"):
+    for name in ("supergf-sparse-sift", "supergf-sparse-sift-paper", "supergf-sparse-xfeat-paper"):
         assert get_preset(name).head_kwargs.get("readout", "gem") == "gem"
 
 
+def test_the_paper_presets_are_exactly_the_papers_architecture_and_sizes():
+    sizes = {"dim": 512, "depth": 3, "heads": 8, "mlp_dim": 1024, "out_dim": 1024, "whiten": False}
+    papers = [preset for name, preset in PRESETS.items() if name.endswith("-paper")]
+    assert {p.name for p in papers} >= {"supergf-sparse-xfeat-paper", "supergf-dense-xfeat-paper"}
+    for preset in papers:
+        kwargs = {k: v for k, v in preset.head_kwargs.items() if k not in ("in_dim", "desc_dim")}
+        extra = {"slots": 512, "iterations": 6} if preset.head == "SuperGFSparse" else {}
+        assert kwargs == {**sizes, **extra}, preset.name
+        assert (preset.resolution, preset.scales, preset.keypoints) == ((640, 480), (1.0,), None), preset.name
+
+
 def test_only_the_dense_xfeat_presets_centre_their_tokens_and_the_file_holds_fitted_means():
-    for name in ("supergf-dense-xfeat", "supergf-dense-xfeat-paper"):
+    for name in ("supergf-dense-xfeat", "supergf-dense-xfeat-paper-sized"):
         assert get_preset(name).head_kwargs["token_centring"] == 0.5
-    for name in ("supergf-dense-sift", "supergf-dense-sift-paper"):
+    for name in ("supergf-dense-sift", "supergf-dense-sift-paper", "supergf-dense-xfeat-paper"):
         assert "token_centring" not in get_preset(name).head_kwargs
     means = load_global_model("supergf-dense-xfeat").head.token_means
     assert torch.isfinite(means).all() and means.abs().max() > 0
+
+
+def test_models_json_lists_every_preset_with_its_passes_and_each_shipped_file_its_provenance(capsys):
+    import json
+
+    from supergf.cli.main import main
+    from supergf.models.registry import SHIPPED, WEIGHTS_DIR
+    from supergf.training.config import shipped_configs
+    from supergf.weights import sha256_of
+
+    assert main(["models", "--json"]) == 0
+    entries = {entry["name"]: entry for entry in json.loads(capsys.readouterr().out)}
+    assert set(entries) == set(PRESETS)
+    assert entries["supergf-dense-xfeat"]["passes"] == {
+        "resolution": [320, 240], "scales": [1.0, 2 ** 0.5], "upscale": True, "head_denoise_above": 4.0,
+        "upscale_side": 320}
+    assert entries["supergf-dense-sift"]["passes"]["upscale_side"] is None
+    shipped = {name: entry["weights"] for name, entry in entries.items() if entry["weights"]}
+    assert set(shipped) == set(SHIPPED) == {path.stem for path in WEIGHTS_DIR.glob("*.safetensors")}
+    configs = set(shipped_configs())
+    for name, weights in shipped.items():
+        assert sha256_of(WEIGHTS_DIR / weights["file"]) == weights["sha256"], name
+        provenance = weights["provenance"]
+        assert set(provenance["configs"]) <= configs and len(provenance["commit"]) == 40, name
+        assert provenance["command"].endswith(f"supergf train --config {provenance['configs'][-1]}"), name
+        assert set(provenance["figures"]["eval_real"]) == {"corridor", "corridor-night", "corridor-tiny",
+                                                           "photos-night"}, name

@@ -22,8 +22,8 @@ SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "train-paper.sh"
 
 
 def test_resolution_and_keypoints_come_from_the_preset():
-    config = load_config("supergf-sparse-xfeat-paper.yaml")
-    assert config.resolution == (640, 480) == get_preset("supergf-sparse-xfeat-paper").resolution
+    config = load_config("supergf-sparse-xfeat-paper-sized.yaml")
+    assert config.resolution == (640, 480) == get_preset("supergf-sparse-xfeat-paper-sized").resolution
     assert config.max_keypoints == 2048
     cpu = load_config("supergf-sparse-xfeat.yaml", ["resolution=null", "max_keypoints=null"])
     assert cpu.resolution == (320, 240) and cpu.max_keypoints == 512
@@ -40,21 +40,21 @@ def test_a_stage_of_the_preset_head_is_held_to_its_resolution():
     with pytest.raises(ConfigError, match="reads images at 320x240"):
         load_config("supergf-sparse-xfeat.yaml", ["resolution=[640, 480]"])
     with pytest.raises(ConfigError, match="reads images at 640x480"):
-        load_config("supergf-sparse-xfeat-paper-photos.yaml", ["resolution=[320, 240]"])
+        load_config("supergf-sparse-xfeat-paper-sized-photos.yaml", ["resolution=[320, 240]"])
 
 
 def test_a_fractional_keypoint_budget_is_refused():
     with pytest.raises(ConfigError, match="max_keypoints"):
-        load_config("supergf-sparse-xfeat-paper.yaml", ["max_keypoints=2.5"])
+        load_config("supergf-sparse-xfeat-paper-sized.yaml", ["max_keypoints=2.5"])
 
 
 def test_another_resolution_is_refused_for_the_preset_architecture():
     with pytest.raises(ConfigError, match="reads images at 640x480"):
-        load_config("supergf-dense-xfeat-paper.yaml", ["resolution=[320, 240]"])
+        load_config("supergf-dense-xfeat-paper-sized.yaml", ["resolution=[320, 240]"])
 
 
 def test_another_resolution_is_accepted_for_another_architecture():
-    config = load_config("supergf-dense-xfeat-paper.yaml", ["resolution=[160, 120]", "head_overrides={dim: 64}"])
+    config = load_config("supergf-dense-xfeat-paper-sized.yaml", ["resolution=[160, 120]", "head_overrides={dim: 64}"])
     assert config.resolution == (160, 120)
 
 
@@ -81,7 +81,7 @@ def test_train_paper_script_runs_its_three_stages_on_a_tiny_town(tmp_path, weigh
     result = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out"), *steps], env=env,
                             capture_output=True, text=True, timeout=1800)
     assert result.returncode == 0, result.stderr[-3000:]
-    for preset, last in (("supergf-sparse-xfeat-paper", "slots"), ("supergf-dense-xfeat-paper", "whiten")):
+    for preset, last in (("supergf-sparse-xfeat-paper-sized", "slots"), ("supergf-dense-xfeat-paper-sized", "whiten")):
         first, photos, final = (tmp_path / "out" / f"train-{preset}{stage}" for stage in ("", "-photos", f"-{last}"))
         for run, steps_taken in ((first, 2), (photos, 2), (final, 0)):
             metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]

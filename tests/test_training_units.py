@@ -312,29 +312,27 @@ def test_sparse_cache_holds_what_extract_gives_a_global_head(mixed_aspect_images
         torch.testing.assert_close(cache.descriptors[i, :n].float(), expected.descriptors[0], atol=2e-3, rtol=0)
 
 
-def test_an_xfeat_cache_upscales_small_images_as_extract_does_and_a_sift_cache_keeps_them(tmp_path, monkeypatch):
+def test_an_xfeat_cache_upscales_small_images_as_extract_does_and_a_sift_cache_keeps_them(tmp_path):
     from PIL import Image
 
-    from supergf.features import upscale_side
-    from supergf.training import cache
+    from supergf.models.registry import get_preset
     from supergf.training.cache import _frontend_input, cache_key
 
     small = _textured_image(120, 90, seed=0)
-    xfeat_side, sift_side = upscale_side("xfeat", (320, 240)), upscale_side("sift", (320, 240))
+    xfeat_side, sift_side = get_preset("supergf-dense-xfeat").upscale_side, get_preset("supergf-dense-sift").upscale_side
     assert _frontend_input(small, 320, xfeat_side, None).shape == (240, 320, 3)
     assert _frontend_input(small, 320, sift_side, None) is small
     assert _frontend_input(small, 320, xfeat_side, (320, 180)).shape == (180, 320, 3)  # a dense cache's size
     path = tmp_path / "a.png"
     Image.fromarray(small).save(path)
-    def key():
-        return cache_key(frontend="xfeat", resolution=(320, 240), max_keypoints=64, input_kind="sparse", paths=[path])
+    def key(upscale):
+        return cache_key(frontend="xfeat", resolution=(320, 240), upscale=upscale, max_keypoints=64,
+                         input_kind="sparse", paths=[path])
 
-    upscaled = key()
-    monkeypatch.setattr(cache, "upscale_side", lambda frontend, resolution: None)
-    assert key() != upscaled  # a cache of the other resize rule is never reused
+    assert key(False) != key(True)  # a cache of the other resize rule is never reused
 
 
-@pytest.mark.parametrize("preset", ["supergf-sparse-xfeat", "supergf-sparse-xfeat-paper"])
+@pytest.mark.parametrize("preset", ["supergf-sparse-xfeat", "supergf-sparse-xfeat-paper-sized"])
 def test_the_slots_readout_stage_fits_on_the_second_stage_without_a_step(preset):
     slots, photos = load_config(f"{preset}-slots.yaml"), load_config(f"{preset}-photos.yaml")
     assert slots.preset == photos.preset == preset
@@ -343,7 +341,7 @@ def test_the_slots_readout_stage_fits_on_the_second_stage_without_a_step(preset)
     assert photos.head_overrides == {"readout": "gem"} == load_config(f"{preset}.yaml").head_overrides
 
 
-@pytest.mark.parametrize("preset", ["supergf-dense-xfeat", "supergf-dense-xfeat-paper"])
+@pytest.mark.parametrize("preset", ["supergf-dense-xfeat", "supergf-dense-xfeat-paper-sized"])
 def test_the_dense_whitening_stage_refits_the_second_stage_on_every_image_without_a_step(preset):
     whiten, photos = load_config(f"{preset}-whiten.yaml"), load_config(f"{preset}-photos.yaml")
     assert whiten.preset == photos.preset == preset

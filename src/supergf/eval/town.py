@@ -24,7 +24,6 @@ import numpy as np
 from supergf.data.readers import open_dataset
 from supergf.eval.localization import evaluate_poses
 from supergf.eval.vpr import KS, ranked_indices, recall_at_k
-from supergf.features import upscale_side
 from supergf.features.extract import extract_features
 from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
@@ -101,7 +100,7 @@ def evaluate_town(
 def local_dir(work: Path, method: Method, resize_max: int, max_keypoints: int) -> Path:
     """Local features, matches and map of one frontend at one size, keypoint budget and upscaling
     (the side small images are upscaled to follows the method's preset)."""
-    upscale = upscale_side(method.frontend, get_preset(method.global_preset).resolution)
+    upscale = get_preset(method.global_preset).upscale_side
     return work / (f"local-{method.frontend}-{resize_max}px-{max_keypoints}kp" + (f"-up{upscale}" if upscale else ""))
 
 

@@ -14,18 +14,6 @@ FRONTENDS = {
     "superpoint": "supergf.features.superpoint:SuperPoint",
 }
 
-# Frontends whose small images are upscaled to a global head's resolution, and blurred first when
-# noisy (`PassInputs`): measured on XFeat (docs/results.md); on SIFT upscaling lowered netvlad-sift
-# and supergf-dense-sift, and ALIKED and SuperPoint have no trained head to measure either with.
-UPSCALED_FRONTENDS = frozenset({"xfeat"})
-
-
-def upscale_side(frontend: str, resolution: tuple[int, int]) -> int | None:
-    """The longer side that images of `frontend` are upscaled to for a head trained at `resolution`
-    (None: never upscaled)."""
-    return max(resolution) if frontend in UPSCALED_FRONTENDS else None
-
-
 def get_frontend(name: str, **kwargs) -> Frontend:
     """Build the frontend `name` (one of FRONTENDS) with its keyword arguments."""
     if name not in FRONTENDS:
@@ -33,4 +21,4 @@ def get_frontend(name: str, **kwargs) -> Frontend:
     return load_entry(FRONTENDS[name])(**kwargs)
 
 
-__all__ = ["FRONTENDS", "UPSCALED_FRONTENDS", "Frontend", "LocalFeatures", "get_frontend", "upscale_side"]
+__all__ = ["FRONTENDS", "Frontend", "LocalFeatures", "get_frontend"]

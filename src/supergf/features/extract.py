@@ -16,11 +16,11 @@ import numpy as np
 from tqdm import tqdm
 
 from supergf.errors import SupergfError
-from supergf.features import UPSCALED_FRONTENDS, get_frontend, upscale_side
+from supergf.features import get_frontend
 from supergf.io.h5 import H5Writer
 from supergf.io.hloc import NOISE_SIGMA
 from supergf.io.images import (
-    DENOISE_ABOVE, HEAD_DENOISE_ABOVE, HEAD_DENOISE_SIGMA, IMAGE_SUFFIXES, ImageReadError, denoised, list_images,
+    DENOISE_ABOVE, HEAD_DENOISE_SIGMA, IMAGE_SUFFIXES, ImageReadError, denoised, list_images,
     noise_sigma, noise_signal, read_image, resize_max, resized_size,
 )
 from supergf.io.shards import Shard, write_empty
@@ -72,16 +72,18 @@ class PassInputs:
            upscale_to: int | None, denoise_above: float | None) -> PassInputs:
         """The inputs `extract_features` uses: with a head (`global_model`, a `GlobalModel`; None: no
         head), its passes at `global_resize_max` or its resolution's longer side times each of its
-        `scales`, the local one at `resize_max` or that side, for XFeat small images upscaled to
-        that longer side unless `upscale_to` says otherwise (0: never), and noisy images blurred
-        above `denoise_above` (0: never; with it, for XFeat, the head's passes blur above HEAD_DENOISE_ABOVE)."""
+        `scales`, the local one at `resize_max` or that side, small images upscaled to the side
+        its preset's passes name (`ImagePasses.upscale_side`) unless `upscale_to` says otherwise
+        (0: never), and noisy images blurred above `denoise_above` (0: never; with it, the head's
+        passes also follow the preset's `head_denoise_above`). `frontend` is the frontend of the passes."""
         denoise_above = denoise_above or None
         if global_model is None:
             return cls(resize_max, None, upscale_to or None, denoise_above)
         head = global_resize_max or max(global_model.resolution)
+        rules = global_model.preset.passes
         if upscale_to is None:
-            upscale_to = upscale_side(frontend, global_model.resolution)
-        head_denoise_above = HEAD_DENOISE_ABOVE if denoise_above and frontend in UPSCALED_FRONTENDS else None
+            upscale_to = rules.upscale_side
+        head_denoise_above = rules.head_denoise_above if denoise_above else None
         passes = cls(resize_max or head, head, upscale_to or None, denoise_above, global_model.scales,
                      head_denoise_above)
         if min(passes.head_sides) < MIN_IMAGE_SIDE:
@@ -175,13 +177,13 @@ def extract_features(
     larger one: docs/localization.md has what matching at 640 px gives), its local features come
     from a second pass. For XFeat `upscale_to` defaults to the preset's longer side too: an image
     whose longer side is shorter is upscaled to it (bicubic, at most to each pass's size), the
-    scale the heads were trained at (`supergf.features.upscale_side`; docs/results.md has what it
+    scale the heads were trained at (the preset's `ImagePasses.upscale`; docs/results.md has what it
     gives on 160x120 and 64x48 images); `upscale_to=0` leaves small images as they are.
     `global_weights` replaces the preset's own file. Each pass's image whose estimated noise
     exceeds `denoise_above` grey levels (default DENOISE_ABOVE; 0 or None: never) is blurred
-    first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night); an
-    XFeat head's pass that reads an image at its own size or upscaled blurs it before upscaling
-    above HEAD_DENOISE_ABOVE instead (docs/retrieval.md, noisy images).
+    first (`supergf.io.images.denoised`; docs/localization.md has what it gives at night); a
+    head's pass that reads an image at its own size or upscaled blurs it before upscaling above
+    its preset's `head_denoise_above` instead, where it has one (the XFeat presets; docs/retrieval.md, noisy images).
     A sparse global head reads each image's best `global_keypoints` of the `max_keypoints` extracted
     (default: the preset's budget, `supergf models`; <= 0: all of them). With several
     `global_scales` (default: the preset's, `supergf models`), the head reads one pass per scale,

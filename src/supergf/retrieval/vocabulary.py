@@ -39,7 +39,6 @@ def fit_vlad(
     MAX_DESCRIPTORS of their descriptors, drawn with `seed`, feed k-means. Returns `out_path`, a
     .safetensors file for `--global-weights` with `--global preset`.
     """
-    from supergf.features import upscale_side
     from supergf.features.extract import extract_features
     from supergf.io.h5 import H5Reader
     from supergf.io.images import list_images
@@ -53,7 +52,7 @@ def fit_vlad(
     features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"),
                                 frontend=spec.frontend, image_list=image_list, max_keypoints=max_keypoints,
                                 resize_max=max(spec.resolution),
-                                upscale_to=upscale_side(spec.frontend, spec.resolution), progress=progress)
+                                upscale_to=spec.upscale_side, progress=progress)
     names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
     with H5Reader(features) as reader:
         descriptors = _sample_descriptors(reader, names, np.random.default_rng(seed))

@@ -6,7 +6,7 @@ image files (names, sizes, modification times). A change of any of these makes a
 In memory the cache is one padded fp16 tensor set, indexed by image number.
 
 Images are resized as `extract` resizes them for a global head (longer side at most
-max(resolution), aspect kept; for the frontends of `supergf.features.UPSCALED_FRONTENDS` smaller
+max(resolution), aspect kept; for a preset whose passes upscale, `ImagePasses.upscale`, smaller
 images upscaled to it), so a head trains on the maps it will read; unlike `extract`, noisy images
 are not blurred: the shipped files were trained so, and their closed-form last stages refitted on
 a cache blurred by `extract`'s rules lost on the real checks (docs/experiments.md). Dense maps
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from supergf.features import get_frontend, upscale_side
+from supergf.features import get_frontend
 from supergf.io.h5 import H5Reader, H5Writer
 from supergf.io.hloc import descriptors_of
 from supergf.io.images import image_size, read_image, resize_max, resized_size
@@ -67,9 +67,10 @@ class CachedFeatures:
         )
 
 
-def cache_key(*, frontend: str, resolution: tuple[int, int], max_keypoints: int, input_kind: str, paths: list[Path]) -> str:
+def cache_key(*, frontend: str, resolution: tuple[int, int], upscale: bool, max_keypoints: int, input_kind: str,
+              paths: list[Path]) -> str:
     files = [(str(p.resolve()), p.stat().st_size, int(p.stat().st_mtime)) for p in paths]
-    resize = RESIZE + (UPSCALE if upscale_side(frontend, resolution) else "")
+    resize = RESIZE + (UPSCALE if upscale else "")
     blob = json.dumps([frontend, list(resolution), max_keypoints, input_kind, resize, files])
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
@@ -82,10 +83,12 @@ def build_cache(
     resolution: tuple[int, int],
     max_keypoints: int,
     input_kind: str,
+    upscale: bool = False,
     progress: bool = True,
 ) -> CachedFeatures:
-    """Extract what is missing from the cache file, then load all of it."""
-    key = cache_key(frontend=frontend, resolution=resolution, max_keypoints=max_keypoints,
+    """Extract what is missing from the cache file, then load all of it; with `upscale`, images
+    smaller than max(resolution) are upscaled to it."""
+    key = cache_key(frontend=frontend, resolution=resolution, upscale=upscale, max_keypoints=max_keypoints,
                     input_kind=input_kind, paths=paths)
     cache_file = cache_dir / f"{frontend}-{input_kind}-{resolution[0]}x{resolution[1]}-{key}.h5"
     cache_dir.mkdir(parents=True, exist_ok=True)
@@ -93,7 +96,7 @@ def build_cache(
     with H5Writer(cache_file) as writer:
         todo = [i for i, name in enumerate(names) if name not in writer.done]
         extractor = get_frontend(frontend) if todo else None
-        min_side = upscale_side(frontend, resolution)
+        min_side = max(resolution) if upscale else None
         dense_size = _common_size(paths, max(resolution), min_side) if todo and input_kind == "dense" else None
         for i in tqdm(todo, desc=f"cache {frontend} features", unit="img", disable=not progress):
             image = _frontend_input(read_image(paths[i]), max(resolution), min_side, dense_size)

@@ -135,7 +135,7 @@ def _cached_features(config, data, rank, world, progress) -> CachedFeatures:
     """Rank 0 builds the cache; the others wait for it, then every rank loads it."""
     preset = get_preset(config.preset)
     kwargs = dict(frontend=preset.frontend, resolution=config.resolution, max_keypoints=config.max_keypoints,
-                  input_kind=preset.input_kind)
+                  input_kind=preset.input_kind, upscale=preset.passes.upscale)
     if rank == 0:
         features = build_cache(data.paths, config.cache_path, progress=progress, **kwargs)
     distributed.barrier(world)

@@ -1,12 +1,12 @@
-# Second stage of supergf-dense-xfeat-paper: the first stage's head (supergf-dense-xfeat-paper.yaml)
+# Second stage of supergf-dense-xfeat-paper-sized: the first stage's head (supergf-dense-xfeat-paper-sized.yaml)
 # fine-tuned on the training town and on real photographs side by side (supergf synth-views
 # --textures ../shared/textures --size 640x480), as supergf-dense-xfeat-photos.yaml does at 320x240.
 # Run by scripts/train-paper.sh (docs/training.md); threads and device are torch's defaults.
-preset: supergf-dense-xfeat-paper
+preset: supergf-dense-xfeat-paper-sized
 head_overrides: {token_centring: 0}
 dataset: [runs/town-train-640, runs/photo-views-640]
-init_weights: runs/train-supergf-dense-xfeat-paper/best.safetensors
-out_dir: runs/train-supergf-dense-xfeat-paper-photos
+init_weights: runs/train-supergf-dense-xfeat-paper-sized/best.safetensors
+out_dir: runs/train-supergf-dense-xfeat-paper-sized-photos
 epochs: 3
 steps_per_epoch: 50
 queries_per_step: 16

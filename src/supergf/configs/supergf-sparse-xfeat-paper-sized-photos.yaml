@@ -1,12 +1,12 @@
-# Second stage of supergf-sparse-xfeat-paper: the first stage's head (supergf-sparse-xfeat-paper.yaml)
+# Second stage of supergf-sparse-xfeat-paper-sized: the first stage's head (supergf-sparse-xfeat-paper-sized.yaml)
 # fine-tuned on the training town and on real photographs side by side (supergf synth-views
 # --textures ../shared/textures --size 640x480), as supergf-sparse-xfeat-photos.yaml does at 320x240.
 # Run by scripts/train-paper.sh (docs/training.md); threads and device are torch's defaults.
-preset: supergf-sparse-xfeat-paper
+preset: supergf-sparse-xfeat-paper-sized
 head_overrides: {readout: gem}
 dataset: [runs/town-train-640, runs/photo-views-640]
-init_weights: runs/train-supergf-sparse-xfeat-paper/best.safetensors
-out_dir: runs/train-supergf-sparse-xfeat-paper-photos
+init_weights: runs/train-supergf-sparse-xfeat-paper-sized/best.safetensors
+out_dir: runs/train-supergf-sparse-xfeat-paper-sized-photos
 epochs: 3
 steps_per_epoch: 50
 queries_per_step: 16

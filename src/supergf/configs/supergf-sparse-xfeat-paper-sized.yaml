@@ -1,12 +1,12 @@
-# First stage of the paper's configuration of supergf-sparse-xfeat (width 512, 640x480, 512 slots
+# First stage of supergf-sparse-xfeat-paper-sized (the shipped sparse XFeat head at the paper's sizes: width 512, 640x480, 512 slots
 # refined 6 times, every one of the 2048 extracted keypoints) with the recipe of
 # supergf-sparse-xfeat.yaml; resolution and keypoint budget come from the preset. It trains the
-# paper's readout; supergf-sparse-xfeat-paper-slots.yaml fits the preset's after the second stage.
+# paper's readout; supergf-sparse-xfeat-paper-sized-slots.yaml fits the preset's after the second stage.
 # Run by scripts/train-paper.sh (docs/training.md); threads and device are torch's defaults.
-preset: supergf-sparse-xfeat-paper
+preset: supergf-sparse-xfeat-paper-sized
 head_overrides: {readout: gem}
 dataset: runs/town-train-640
-out_dir: runs/train-supergf-sparse-xfeat-paper
+out_dir: runs/train-supergf-sparse-xfeat-paper-sized
 epochs: 9
 steps_per_epoch: 50
 queries_per_step: 16

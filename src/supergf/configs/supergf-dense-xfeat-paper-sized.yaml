@@ -1,11 +1,11 @@
-# First stage of the paper's configuration of supergf-dense-xfeat (width 512, 640x480) with the
+# First stage of supergf-dense-xfeat-paper-sized (the shipped dense XFeat head at the paper's sizes: width 512, 640x480) with the
 # recipe of supergf-dense-xfeat.yaml; resolution and keypoint budget come from the preset. It
-# trains without the token centring, which supergf-dense-xfeat-paper-whiten.yaml fits after the
+# trains without the token centring, which supergf-dense-xfeat-paper-sized-whiten.yaml fits after the
 # second stage. Run by scripts/train-paper.sh (docs/training.md); threads and device are torch's defaults.
-preset: supergf-dense-xfeat-paper
+preset: supergf-dense-xfeat-paper-sized
 head_overrides: {token_centring: 0}
 dataset: runs/town-train-640
-out_dir: runs/train-supergf-dense-xfeat-paper
+out_dir: runs/train-supergf-dense-xfeat-paper-sized
 epochs: 4
 steps_per_epoch: 50
 queries_per_step: 16
