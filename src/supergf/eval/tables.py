@@ -1,0 +1,95 @@
+"""Result tables of the docs, generated from the eval JSON kept beside them.
+
+A table in README.md or docs/*.md sits between `<!-- table:NAME -->` and `<!-- /table -->`; NAME
+names docs/results/NAME.json, the JSON an eval command wrote (`eval-real`'s real.json for
+`eval-real`), and the formatter in TABLES that turns it into markdown. `write_tables` rewrites
+each block from its JSON; `stale_tables` names the blocks that differ from it.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any, Callable
+
+from supergf.errors import SupergfError
+
+ROOT = Path(__file__).resolve().parents[3]
+RESULTS_DIR = ROOT / "docs" / "results"
+BLOCK = re.compile(r"(<!-- table:(?P<name>[a-z0-9-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
+KS = (1, 5, 10)
+
+
+class TableError(SupergfError):
+    pass
+
+
+def eval_real_table(results: dict[str, Any]) -> str:
+    """One row per preset, one R@1 / R@5 / R@10 cell per check (in %); the best R@1 of each check
+    among the presets of one frontend in bold."""
+    checks, recall = results["checks"], results["recall"]
+    best = {(_frontend(row), check): max(round(r[check]["R@1"], 1) for n, r in recall.items()
+                                         if _frontend(n) == _frontend(row))
+            for row in recall for check in checks}
+    lines = ["| preset | " + " | ".join(checks) + " |", "|---" * (len(checks) + 1) + "|"]
+    for row, per_check in recall.items():
+        cells = [_cell(per_check[check], best[_frontend(row), check]) for check in checks]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _frontend(row: str) -> str:
+    return row.partition("=")[0].rsplit("-", 1)[-1]
+
+
+def _cell(recall: dict[str, float], best: float) -> str:
+    values = [f"{recall[f'R@{k}']:.1f}" for k in KS]
+    if round(recall["R@1"], 1) == best:
+        values[0] = f"**{values[0]}**"
+    return " / ".join(values)
+
+
+TABLES: dict[str, Callable[[dict[str, Any]], str]] = {"eval-real": eval_real_table}
+
+
+def render(name: str, where: Path) -> str:
+    """The markdown of table `name` from docs/results/<name>.json (`where`: the file holding its marker)."""
+    if name not in TABLES:
+        raise TableError(f"{where}: unknown table marker {name!r}; use one of {sorted(TABLES)}")
+    path = RESULTS_DIR / f"{name}.json"
+    if not path.is_file():
+        raise TableError(f"{where}: table {name!r} needs {path}; copy the eval command's JSON there")
+    return TABLES[name](json.loads(path.read_text()))
+
+
+def documents(root: Path = ROOT) -> list[Path]:
+    """The files whose tables are generated: README.md and docs/*.md."""
+    return [path for path in [root / "README.md", *sorted((root / "docs").glob("*.md"))] if path.is_file()]
+
+
+def generated(text: str, where: Path) -> str:
+    """`text` with every table block replaced by the table generated from its JSON."""
+    return BLOCK.sub(lambda m: m.group(1) + render(m.group("name"), where) + m.group(4), text)
+
+
+def stale_tables(root: Path = ROOT) -> list[str]:
+    """`file: table` for every block that differs from the table its JSON generates."""
+    stale = []
+    for path in documents(root):
+        for match in BLOCK.finditer(path.read_text()):
+            if match.group("body") != render(match.group("name"), path):
+                stale.append(f"{path.relative_to(root)}: {match.group('name')}")
+    return stale
+
+
+def write_tables(root: Path = ROOT) -> list[Path]:
+    """Rewrite every table block from its JSON; returns the files that changed."""
+    changed = []
+    for path in documents(root):
+        text = path.read_text()
+        new = generated(text, path)
+        if new != text:
+            path.write_text(new)
+            changed.append(path)
+    return changed

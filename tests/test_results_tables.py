@@ -1,0 +1,58 @@
+"""The docs' result tables are the ones their kept eval JSON generates, and the shipped files still
+give the kept figures."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from supergf.eval.tables import RESULTS_DIR, TableError, documents, render, stale_tables, write_tables
+from supergf.models.registry import PRESETS
+
+MARKED = "intro\n<!-- table:eval-real -->\n{body}<!-- /table -->\nafter\n"
+
+
+def kept(name: str) -> dict:
+    return json.loads((RESULTS_DIR / f"{name}.json").read_text())
+
+
+def test_every_table_in_the_readme_and_docs_is_the_one_its_json_generates():
+    assert any("<!-- table:" in path.read_text() for path in documents())
+    assert stale_tables() == [], "run scripts/results_tables.py"
+
+
+def test_a_table_edited_by_hand_is_stale_and_rewritten(tmp_path):
+    (tmp_path / "docs").mkdir()
+    doc = tmp_path / "docs" / "x.md"
+    table = render("eval-real", doc)
+    doc.write_text(MARKED.format(body=table.replace("|---", "|-----", 1)))
+    assert stale_tables(tmp_path) == ["docs/x.md: eval-real"]
+    assert write_tables(tmp_path) == [doc]
+    assert doc.read_text() == MARKED.format(body=table) and stale_tables(tmp_path) == []
+
+
+def test_an_unknown_table_names_the_file_and_the_fix(tmp_path):
+    (tmp_path / "README.md").write_text("<!-- table:nothing -->\n<!-- /table -->\n")
+    with pytest.raises(TableError, match=r"README.md: unknown table marker 'nothing'; use one of"):
+        stale_tables(tmp_path)
+
+
+def test_the_registry_figures_are_the_kept_eval_real_r1():
+    recall = kept("eval-real")["recall"]
+    for name, per_check in recall.items():
+        weights = PRESETS[name].weights
+        if weights:
+            figures = weights.provenance.figures["eval_real"]
+            assert figures == {check: round(r["R@1"], 1) for check, r in per_check.items()}, name
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_the_shipped_sparse_head_keeps_its_corridor_r1(tmp_path, corridor_dir, weights_dir):
+    from supergf.eval.real import evaluate_real
+
+    preset = "supergf-sparse-xfeat"
+    path = evaluate_real(tmp_path, shared_dir=corridor_dir.parents[1], checks=["corridor"], presets=[preset])
+    measured = json.loads(path.read_text())["recall"][preset]["corridor"]["R@1"]
+    assert abs(measured - kept("eval-real")["recall"][preset]["corridor"]["R@1"]) <= 1.0
