@@ -34,7 +34,7 @@ WIDTH, HEIGHT = 640, 480
 KEYPOINTS = 2048
 REPEATS = 3
 AGGREGATORS = [
-    "supergf-dense-xfeat-paper", "supergf-dense-xfeat", "supergf-sparse-xfeat-paper", "supergf-sparse-xfeat",
+    "supergf-dense-xfeat-paper-sized", "supergf-dense-xfeat", "supergf-sparse-xfeat-paper-sized", "supergf-sparse-xfeat",
     "gem-xfeat", "netvlad-xfeat",
 ]
 FRONTENDS = ["xfeat", "superpoint", "aliked", "sift", "dsift"]
@@ -194,7 +194,7 @@ def measure_frontend(name: str) -> list[dict]:
     for preset in heads_for(name):
         model = load_untrained(preset)
         head_ms, head_gflop = timed(lambda model=model: model.describe([features]), repeats=2)
-        rows.append(row(f"  {name} + {preset.split('-', 2)[1]}{'-paper' if preset.endswith('paper') else ''}",
+        rows.append(row(f"  {name} + {preset.removeprefix('supergf-').replace(f'-{name}', '')}",
                         ms + head_ms, (gflop or 0) + head_gflop, model.head.num_parameters(),
                         peak_rss_mb() - before, f"aggregator {head_ms:.0f} ms"))
     return rows
@@ -251,7 +251,7 @@ def ratios(rows: list[dict]) -> str:
     ms = {r["name"].split(" ")[0]: r["ms"] for r in rows}
     netvlad = ms.get("NetVLAD-VGG16")
     lines = ["", "Latency relative to NetVLAD-VGG16 (paper Table 4, GPU: SuperGF-dense 4.4/15.5 = 0.28x, sparse 0.15x):"]
-    for name in ("supergf-dense-xfeat-paper", "supergf-dense-xfeat", "supergf-sparse-xfeat-paper", "supergf-sparse-xfeat",
+    for name in ("supergf-dense-xfeat-paper-sized", "supergf-dense-xfeat", "supergf-sparse-xfeat-paper-sized", "supergf-sparse-xfeat",
                  "ResNet50-GeM"):
         if netvlad and name in ms:
             lines.append(f"  {name:28s} {ms[name] / netvlad:5.2f}x")
