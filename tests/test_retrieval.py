@@ -232,3 +232,39 @@ def test_approximate_index_is_saved_and_reloaded_until_the_database_changes(tmp_
     retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "c.txt", index="ivf")
     (replaced,) = (tmp_path / "db.h5.index").glob("ivf-*.faiss")
     assert replaced != saved[0]
+
+
+@pytest.mark.parametrize("kind, damage", [
+    ("ivf", lambda data: data[:200] + bytes(b ^ 0xFF for b in data[200:264]) + data[264:]),
+    ("hnsw", lambda data: data[: len(data) // 2]),
+    ("hnsw", lambda data: data[:100] + b"\0" * (len(data) - 100)),
+])
+def test_a_damaged_saved_index_is_rebuilt_not_used(tmp_path, rng, caplog, kind, damage):
+    db = clustered(rng, 3000, 32, clusters=30)
+    write_globals(tmp_path / "db.h5", db, "db")
+    write_globals(tmp_path / "q.h5", db[:40] + 0.1 * rng.normal(size=(40, 32)), "q")
+    first = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "a.txt", index=kind))
+    (saved,) = (tmp_path / "db.h5.index").glob(f"{kind}-*.faiss")
+    saved.write_bytes(damage(saved.read_bytes()))
+    caplog.set_level("INFO")
+    again = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "b.txt", index=kind))
+    assert again == first
+    assert any("rebuilding it" in message and str(saved) in message for message in caplog.messages)
+    assert DescriptorIndex.load(saved, kind, saved.stem).kind == kind  # the rebuilt one verifies
+
+
+def test_a_saved_index_of_another_database_is_not_used(tmp_path, rng):
+    index = DescriptorIndex(8, kind="hnsw")
+    index.add(rng.normal(size=(50, 8)))
+    path = index.save(tmp_path / "hnsw-a.faiss", "hnsw-a")
+    with pytest.raises(retrieve_module.SavedIndexError, match="another database"):
+        DescriptorIndex.load(path, "hnsw", "hnsw-b")
+
+
+def test_ivf_pq_on_a_small_database_is_one_line(query_db, capsys):
+    root = query_db[0]
+    status = main(["retrieve", "--query", str(root / "q.h5"), "--db", str(root / "q.h5"), "--index", "ivf-pq",
+                   "--out", str(root / "p.txt")])
+    err = capsys.readouterr().err
+    assert status == 2 and "Traceback" not in err and "needs at least" in err and "--index flat" in err
+    assert not (root / "p.txt").exists()

@@ -10,6 +10,8 @@ product-quantised codes, its shortlist re-ranked exactly), "hnsw" (graph), and "
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
 import os
@@ -19,6 +21,7 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from supergf.errors import SupergfError
 from supergf.plugins import load_entry
 from supergf.retrieval import INDEX_KINDS
 
@@ -32,6 +35,13 @@ PCA_MIN_VARIANCE_KEPT = 0.8
 # IVF kinds and HNSW, at the settings measured, lost 0.7 to 10 % of them. Up to 100k flat takes
 # about 2 ms a query on the shared machine.
 AUTO_FLAT_MAX = 100_000
+
+# faiss trains 2**8 centroids per PQ sub-quantizer and fails on fewer training vectors.
+PQ_MIN_TRAINING = 256
+
+
+class SavedIndexError(SupergfError, RuntimeError):
+    """A saved index that cannot be trusted: unreadable, failing its checksum, or of another database."""
 
 
 def auto_kind(size: int) -> str:
@@ -122,11 +132,26 @@ class DescriptorIndex:
         self._wrap(load_entry(INDEX_KINDS[kind])(dim, size, settings))
 
     @classmethod
-    def load(cls, path: str | os.PathLike, kind: str) -> DescriptorIndex:
-        """An index `save` wrote, with the search settings it was saved with."""
+    def load(cls, path: str | os.PathLike, kind: str, database: str) -> DescriptorIndex:
+        """An index `save` wrote for `database`, with the search settings it was saved with; refuses
+        (SavedIndexError) one whose bytes fail the checksum `save` recorded beside it, that was saved
+        for another database, or that faiss cannot read."""
+        path = Path(path)
+        data = path.read_bytes()
+        try:
+            record = json.loads(_record_path(path).read_text())
+        except (OSError, ValueError) as err:
+            raise SavedIndexError(f"{path}: no readable checksum record ({err})") from err
+        if record.get("sha256") != hashlib.sha256(data).hexdigest():
+            raise SavedIndexError(f"{path}: fails its checksum, the file is damaged")
+        if record.get("database") != database or record.get("kind") != kind:
+            raise SavedIndexError(f"{path}: saved for another database or kind")
         self = cls.__new__(cls)
         self.kind = kind
-        self._wrap(faiss.read_index(str(path)))
+        try:
+            self._wrap(faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8)))
+        except RuntimeError as err:
+            raise SavedIndexError(f"{path}: faiss cannot read it ({str(err).splitlines()[0]})") from err
         self.dim = int(self.index.d)
         return self
 
@@ -135,13 +160,15 @@ class DescriptorIndex:
         self.index = index
         self.ivf = faiss.extract_index_ivf(index) if self.kind in ("ivf", "ivf-pq") else None
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the index to `path` atomically (a temporary file renamed over it)."""
+    def save(self, path: str | os.PathLike, database: str) -> Path:
+        """Write the index to `path` and, beside it (`PATH.json`), the sha256 of its bytes and the
+        identity of the `database` it indexes; each written to a temporary file and renamed."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        faiss.write_index(self.index, str(tmp))
-        os.replace(tmp, path)
+        data = faiss.serialize_index(self.index).tobytes()
+        record = {"sha256": hashlib.sha256(data).hexdigest(), "database": database, "kind": self.kind}
+        _write_atomic(path, data)
+        _write_atomic(_record_path(path), json.dumps(record).encode())
         return path
 
     @property
@@ -161,6 +188,9 @@ class DescriptorIndex:
     def train(self, sample: np.ndarray) -> None:
         """Fit the IVF coarse quantizer (and ivf-pq's codebooks) or the PCA on `sample` (M, D); a
         no-op for the other kinds."""
+        if self.kind == "ivf-pq" and len(sample) < PQ_MIN_TRAINING:
+            raise SupergfError(f"index ivf-pq trains {PQ_MIN_TRAINING} centroids per code and needs at least "
+                               f"that many database images, not {len(sample)}; use --index flat (exact)")
         if self.needs_training:
             self.index.train(self._checked(sample))
             if self.kind == "pca":
@@ -201,6 +231,16 @@ class DescriptorIndex:
         if descriptors.ndim != 2 or descriptors.shape[1] != self.dim:
             raise ValueError(f"descriptors must be (N, {self.dim}), got {descriptors.shape}")
         return l2_normalise(descriptors)
+
+
+def _record_path(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
 
 
 def ivf_list_count(size: int) -> int:

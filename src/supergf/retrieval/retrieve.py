@@ -3,7 +3,9 @@
 Memory stays bounded for any database size: database descriptors stream into the faiss index in
 chunks, and queries are searched a chunk at a time, so no (queries x database) matrix is built.
 An approximate index is saved beside the database file (`DB.index/KIND-KEY.faiss`, KEY a hash of
-the names and descriptor checksums) and reloaded while those are unchanged.
+the names and descriptor checksums) with the sha256 of its bytes and that key beside it
+(`KIND-KEY.faiss.json`), and reloaded while those are unchanged; a saved index failing either
+check, or one faiss cannot read, is rebuilt with a warning.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import write_pairs
-from supergf.retrieval.index import DescriptorIndex, auto_kind, pca_dims
+from supergf.retrieval.index import DescriptorIndex, SavedIndexError, auto_kind, pca_dims
 
 log = logging.getLogger(__name__)
 
@@ -98,12 +100,17 @@ def database_index(
         return build_index(database, names, kind=picked, chunk_size=chunk_size)
     path = saved_index_path(database, names, picked)
     if path.exists():
-        log.info("%s, loaded from %s", how, path)
-        return DescriptorIndex.load(path, picked)
+        try:
+            index = DescriptorIndex.load(path, picked, path.stem)
+        except SavedIndexError as err:
+            log.warning("%s; rebuilding it", err)
+        else:
+            log.info("%s, loaded from %s", how, path)
+            return index
     index = build_index(database, names, kind=picked, chunk_size=chunk_size)
-    for stale in path.parent.glob(f"{picked}-*.faiss"):  # of descriptors since changed
+    for stale in path.parent.glob(f"{picked}-*.faiss*"):  # of descriptors since changed, or damaged
         stale.unlink()
-    log.info("%s, built and saved to %s", how, index.save(path))
+    log.info("%s, built and saved to %s", how, index.save(path, path.stem))
     return index
 
 
