@@ -268,3 +268,16 @@ def test_ivf_pq_on_a_small_database_is_one_line(query_db, capsys):
     err = capsys.readouterr().err
     assert status == 2 and "Traceback" not in err and "needs at least" in err and "--index flat" in err
     assert not (root / "p.txt").exists()
+
+
+@pytest.mark.parametrize("db_producer", ["head=supergf-sparse-xfeat", ""])
+def test_descriptors_of_two_heads_are_not_ranked_against_each_other(tmp_path, rng, capsys, db_producer):
+    for path, producer in ((tmp_path / "q.h5", "head=supergf-dense-xfeat"), (tmp_path / "db.h5", db_producer)):
+        with H5Writer(path, producer=producer) as writer:
+            for i in range(5):
+                writer.add(f"{path.stem}/{i}.jpg", {"global_descriptor": rng.normal(size=16).astype(np.float32)})
+    status = main(["pairs", "--from-retrieval", "--query", str(tmp_path / "q.h5"), "--db", str(tmp_path / "db.h5"),
+                   "--out", str(tmp_path / "p.txt")])
+    err = capsys.readouterr().err
+    assert status == 2 and "made differently" in err and "supergf-dense-xfeat" in err and "Traceback" not in err
+    assert not (tmp_path / "p.txt").exists()

@@ -58,6 +58,7 @@ def retrieve(
         query_names = _names(queries, query_list)
         db_names = _names(database, db_list)
         _check_dims(queries, query_names, database, db_names)
+        _check_same_producer(queries, database)
         db_index = database_index(database, db_names, kind=index, chunk_size=chunk_size)
         same_file = Path(query_path).resolve() == Path(db_path).resolve()
         db_position = {name: i for i, name in enumerate(db_names)} if same_file else {}
@@ -177,6 +178,16 @@ def _check_dims(queries: H5Reader, query_names: list[str], database: H5Reader, d
         raise RetrievalError(
             f"global descriptors differ in size: {queries.path} has {dq}-d, {database.path} has {dd}-d; "
             "extract both with the same --global preset"
+        )
+
+
+def _check_same_producer(queries: H5Reader, database: H5Reader) -> None:
+    """Descriptors are comparable only when one head made both files with the same passes."""
+    if queries.producer != database.producer:
+        raise RetrievalError(
+            f"global descriptors made differently: {queries.path} by {queries.producer or 'an unrecorded producer'}, "
+            f"{database.path} by {database.producer or 'an unrecorded producer'}; extract both with the same --global "
+            "preset and settings"
         )
 
 
