@@ -211,12 +211,22 @@ def test_match_of_features_with_three_64_kib_blocks_overwritten_is_refused(tmp_p
     (["--ratio", "1.5", "--matcher", "nn-ratio"], None, ["ratio must be in (0, 1], got 1.5"]),
     ([], "", ["pairs.txt: no pairs"]),
     ([], "a.jpg c.jpg\n", ["f.h5: no local features for 'c.jpg'"]),
-], ids=["ratio", "empty-pairs", "unknown-name"])
+    ([], "a.jpg x/y.jpg\nb.jpg c.jpg\na.jpg x-y.jpg\n",
+     ["pairs.txt: images 'x/y.jpg' and 'x-y.jpg' get the same hloc pair key", "rename one"]),
+], ids=["ratio", "empty-pairs", "unknown-name", "pair-key-collision"])
 def test_match_refuses_bad_settings_and_pairs(match_inputs, capsys, extra, pairs, fragments):
     if pairs is not None:
         (match_inputs / "pairs.txt").write_text(pairs)
     _one_line_error(_match_argv(match_inputs, *extra), capsys, *fragments)
     assert not (match_inputs / "m.h5").exists()
+
+
+def test_rerank_refuses_names_sharing_a_pair_key(match_inputs, capsys):
+    (match_inputs / "pairs.txt").write_text("a.jpg x-y.jpg\na.jpg x/y.jpg\n")
+    _one_line_error(["rerank", "--pairs", str(match_inputs / "pairs.txt"), "--features", str(match_inputs / "f.h5"),
+                     "--matches", str(match_inputs / "m.h5"), "--out", str(match_inputs / "r.txt")], capsys,
+                    "'x-y.jpg' and 'x/y.jpg' get the same hloc pair key")
+    assert not (match_inputs / "r.txt").exists()
 
 
 def test_match_to_an_unwritable_out_is_one_line(match_inputs, capsys):

@@ -14,14 +14,32 @@ from __future__ import annotations
 
 import numpy as np
 
+from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
 
 NOISE_SIGMA = "noise_sigma"
 
 
+class HlocLayoutError(SupergfError, ValueError):
+    pass
+
+
 def names_to_pair(name0: str, name1: str) -> str:
     """hloc's group name of the pair (name0, name1): each name with `/` replaced by `-`, joined by `/`."""
     return name0.replace("/", "-") + "/" + name1.replace("/", "-")
+
+
+def check_pair_keys(names, source) -> None:
+    """Refuse two image names that `names_to_pair` flattens alike (`x/y.jpg` and `x-y.jpg`): their
+    pairs would share one matches group. `source`: the file the names come from, for the message."""
+    seen: dict[str, str] = {}
+    for name in names:
+        other = seen.setdefault(name.replace("/", "-"), name)
+        if other != name:
+            raise HlocLayoutError(
+                f"{source}: images {other!r} and {name!r} get the same hloc pair key (hloc writes '/' as '-'); "
+                "rename one of them"
+            )
 
 
 def feature_group(keypoints: np.ndarray, descriptors: np.ndarray, scores: np.ndarray, image_size,

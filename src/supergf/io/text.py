@@ -20,6 +20,7 @@ import numpy as np
 
 from supergf.errors import SupergfError
 from supergf.geometry import qvec_to_rotmat, rotmat_to_qvec
+from supergf.io.hloc import check_pair_keys
 
 # Number of parameters of each COLMAP camera model.
 CAMERA_MODELS = {
@@ -170,6 +171,7 @@ def read_pairs(path: str | os.PathLike) -> list[tuple[str, str]]:
         if len(fields) < 2:
             raise FormatError(f"{path}:{number}: expected `name0 name1`")
         pairs.append((fields[0], fields[1]))
+    check_pair_keys(dict.fromkeys(name for pair in pairs for name in pair), path)
     return pairs
 
 
