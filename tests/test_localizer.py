@@ -5,6 +5,8 @@ pose the pipeline's localize stage gave it, and that pose must be near the groun
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -200,3 +202,51 @@ def test_localizer_blurs_a_noisy_query(mapped_town, denoise_above):
     assert (seen[0] is noisy) == (denoise_above == 0)
     assert result.signals, result.reason  # a pose's confidence reads the noise before the blur, blurred or not
     assert result.signals["noise_sigma"] == pytest.approx(noise_sigma(noisy))
+
+
+@pytest.fixture(scope="module")
+def day_query(mapped_town):
+    town, out = mapped_town
+    name = sorted(read_poses(out / "poses.txt"))[0]
+    return read_image(town / "images" / "query_day" / name), read_cameras(out / "query-day-cameras.txt")[name], name
+
+
+def test_localizer_takes_gray_and_reversed_arrays_as_extract_takes_their_files(mapped_town, day_query):
+    town, out = mapped_town
+    image, camera, name = day_query
+    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5", **SETTINGS)
+    gray = image.mean(axis=2).astype(np.uint8)
+    from_gray = localizer.localize(gray, camera, name=name)
+    assert from_gray.status == "ok"
+    assert localizer.localize(np.repeat(gray[..., None], 3, axis=2), camera, name=name).num_inliers == from_gray.num_inliers
+    mirrored = localizer.localize(image[:, ::-1][:, ::-1], camera, name=name)  # a negative-stride view twice
+    assert mirrored.status == "ok" and np.allclose(mirrored.t, localizer.localize(image, camera, name=name).t)
+
+
+@pytest.mark.parametrize("make, fragment", [
+    (lambda image: image.transpose(2, 0, 1), "transpose it to (H, W, 3)"),
+    (lambda image: image[:0], "an empty array"),
+    (lambda image: image.astype(np.float32), "give uint8"),
+    (lambda image: image[:12, :16], "too small (16x12 px"),
+    (lambda image: image[:6, :8], "too small (8x6 px"),
+], ids=["chw", "empty", "float", "16x12", "8x6"])
+def test_localizer_refuses_the_arrays_extract_refuses(mapped_town, day_query, make, fragment):
+    from supergf.io.images import ImageReadError
+
+    town, out = mapped_town
+    image, camera, name = day_query
+    localizer = Localizer(out / "model", out / "features-db.h5", frontend="sift", matcher="nn-ratio")
+    with pytest.raises(ImageReadError, match=re.escape(f"{name}: ") + ".*" + re.escape(fragment)):
+        localizer.localize(make(image), None, name=name)
+
+
+@pytest.mark.parametrize("top_k", [0, -3])
+def test_localizer_refuses_a_top_k_below_one(mapped_town, day_query, top_k):
+    from supergf.errors import SupergfError
+
+    town, out = mapped_town
+    image, camera, name = day_query
+    localizer = Localizer(out / "model", out / "features-db.h5", global_descriptors_path=out / "global-db.h5",
+                          **{**SETTINGS, "top_k": top_k})
+    with pytest.raises(SupergfError, match=f"top_k must be at least 1, got {top_k}"):
+        localizer.localize(image, camera, name=name)

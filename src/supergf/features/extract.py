@@ -104,6 +104,17 @@ class PassInputs:
         """The head's own blur rule as the global producer records it ("" without one)."""
         return f"head_denoise_above={self.head_denoise_above:g}" if self.head_denoise_above else ""
 
+    def check_size(self, name: str, image: np.ndarray) -> None:
+        """Refuse (ImageReadError) an image with a side under MIN_IMAGE_SIDE px in any pass, before
+        upscaling: upscaling does not make up for it."""
+        height, width = image.shape[:2]
+        sides = [("--resize-max", self.local)] + [("the global head's size", side) for side in self.head_sides]
+        for option, max_side in sides:
+            side = min(resized_size((width, height), max_side))
+            if side < MIN_IMAGE_SIDE:
+                raise ImageReadError(name, f"too small ({width}x{height} px: {side} px a side after resizing to "
+                                           f"{option}); features need at least {MIN_IMAGE_SIDE} px a side")
+
     def prepare(self, image: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray | None, ...], float]:
         """The image of the local pass, those of the head's passes (None where the local pass
         serves one) and the local pass's `noise_signal` before any blur (a pose signal,
@@ -328,17 +339,11 @@ def _load_all(root: Path, names: list[str], passes: PassInputs, failed: dict[str
             return None
         try:
             image = read_image(root / name)
+            passes.check_size(name, image)
         except ImageReadError as err:
             failed[name] = err.reason
             return None
         height, width = image.shape[:2]
-        sides = [("--resize-max", passes.local)] + [("the global head's size", side) for side in passes.head_sides]
-        for option, max_side in sides:
-            side = min(resized_size((width, height), max_side))
-            if side < MIN_IMAGE_SIDE:  # upscaling does not make up for it
-                failed[name] = (f"too small ({width}x{height} px: {side} px a side after resizing to {option}); "
-                                f"features need at least {MIN_IMAGE_SIDE} px a side")
-                return None
         return _Loaded(name, *passes.prepare(image), (width, height))
 
     with ThreadPoolExecutor(max_workers=1) as pool:

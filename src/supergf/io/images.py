@@ -69,6 +69,24 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise ImageReadError(path, f"cannot decode ({type(err).__name__}: {err})") from None
 
 
+def as_rgb8(image: np.ndarray, name: str) -> np.ndarray:
+    """An in-memory image as `read_image` returns a file: RGB uint8 (H, W, 3), C-contiguous. Gray
+    (H, W) and (H, W, 1) arrays are converted, RGBA's alpha is dropped, any strides are accepted;
+    other shapes and dtypes raise ImageReadError naming `name`."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise ImageReadError(name, f"a {image.dtype} array; give uint8 values 0-255")
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
+        raise ImageReadError(name, f"an array of shape {image.shape}; give (H, W, 3) RGB, (H, W, 4) RGBA or (H, W) "
+                                   "gray (a (3, H, W) array: transpose it to (H, W, 3))")
+    if image.size == 0:
+        raise ImageReadError(name, f"an empty array of shape {image.shape}; give an image")
+    rgb = np.repeat(image, 3, axis=2) if image.shape[2] == 1 else image[..., :3]
+    return np.ascontiguousarray(rgb)
+
+
 def _to_rgb8(im: Image.Image) -> np.ndarray:
     if im.mode in ("I;16", "I;16B", "I;16L", "I"):
         array = np.asarray(im, dtype=np.float64)

@@ -14,7 +14,7 @@ import numpy as np
 
 from supergf.io.h5 import H5Reader
 from supergf.io.hloc import match_indices
-from supergf.io.images import DENOISE_ABOVE
+from supergf.io.images import DENOISE_ABOVE, as_rgb8
 from supergf.io.text import Camera
 from supergf.localization import colmap, verify
 from supergf.localization.inputs import LocalizationError
@@ -121,11 +121,14 @@ class Localizer:
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None
         guesses them (`guess_camera`) and estimates the focal length with the pose. The result's
-        time_s covers the whole call: features, retrieval, matching and pose."""
+        time_s covers the whole call: features, retrieval, matching and pose. A gray (H, W) or RGBA
+        array is converted; an image `supergf extract` refuses is refused (ImageReadError)."""
         from supergf.features.extract import extract_arrays
         from supergf.matching.match import match_pairs
 
         start = time.perf_counter()
+        image = as_rgb8(image, name)
+        self.passes.check_size(name, image)
         height, width = image.shape[:2]
         small, head_images, noise = self.passes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)

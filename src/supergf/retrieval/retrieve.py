@@ -52,8 +52,9 @@ def retrieve(
     index: a key of supergf.retrieval.INDEX_KINDS; "auto" picks by the database size.
     When query_path and db_path are the same file, an image is never paired with itself.
     """
-    if top_k < 1 or chunk_size < 1:
-        raise RetrievalError(f"--top-k and --chunk-size must be at least 1, got {top_k} and {chunk_size}")
+    check_top_k(top_k)
+    if chunk_size < 1:
+        raise RetrievalError(f"--chunk-size must be at least 1, got {chunk_size}")
     with H5Reader(query_path) as queries, H5Reader(db_path) as database:
         query_names = _names(queries, query_list)
         db_names = _names(database, db_list)
@@ -73,12 +74,18 @@ def retrieve(
     return write_pairs(out_path, pairs)
 
 
+def check_top_k(top_k: int) -> None:
+    if not top_k >= 1:
+        raise RetrievalError(f"top_k must be at least 1, got {top_k}; fix --top-k")
+
+
 def search_excluding(index: DescriptorIndex, queries: np.ndarray, k: int, exclude: np.ndarray) -> np.ndarray:
     """Database ids (Q, k) of the k best matches of each query, best first, -1 past the end.
 
     exclude: (Q,) the id each query must not get (its own entry when querying a database with
-    itself), -1 for none.
+    itself), -1 for none. k: at least 1 (`check_top_k`).
     """
+    check_top_k(k)
     extra = int((exclude >= 0).any())
     _, ids = index.search(queries, min(k + extra, len(index)))
     valid = (ids >= 0) & (ids != exclude[:, None])
