@@ -253,3 +253,18 @@ def _true_matches(num_points: int, count: int, rng) -> np.ndarray:
     matches0 = np.full(num_points, -1)
     matches0[chosen] = chosen
     return matches0
+
+
+def test_a_map_of_two_images_cannot_verify_a_pose(tmp_path, rng):
+    """Two views triangulate any pair of rays: a pose whose inlier points only two database images
+    see is rejected with the reason, however high its confidence."""
+    scene = make_scene(rng, num_images=8)
+    paths = scene.write(tmp_path, db=DB[:2], queries=QUERIES, rng=rng)
+    paths["model"] = build_map(features_path=paths["features"], pairs_path=paths["db_pairs"],
+                               matches_path=paths["matches"], cameras_path=paths["cameras"],
+                               db_poses_path=paths["db_poses"], out_dir=tmp_path / "model")
+    out = _localize(paths, tmp_path / "poses.txt")
+    assert read_poses(out) == {}
+    for record in _log(out).values():
+        assert record["status"] == "rejected" and record["confidence"] >= DEFAULT_MIN_CONFIDENCE
+        assert "seen by 2 database image(s)" in record["reason"] and "map more images" in record["reason"]

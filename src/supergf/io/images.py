@@ -83,8 +83,9 @@ def as_rgb8(image: np.ndarray, name: str) -> np.ndarray:
                                    "gray (a (3, H, W) array: transpose it to (H, W, 3))")
     if image.size == 0:
         raise ImageReadError(name, f"an empty array of shape {image.shape}; give an image")
-    rgb = np.repeat(image, 3, axis=2) if image.shape[2] == 1 else image[..., :3]
-    return np.ascontiguousarray(rgb)
+    if image.shape[2] != 3:
+        image = np.repeat(image, 3, axis=2) if image.shape[2] == 1 else image[..., :3]
+    return np.ascontiguousarray(image)
 
 
 def _to_rgb8(im: Image.Image) -> np.ndarray:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Iterator
 
@@ -269,6 +270,22 @@ class ReferenceModel:
     poses: dict[str, tuple[np.ndarray, np.ndarray]]
     points3D: np.ndarray
     point3D_index: dict[str, np.ndarray]
+
+    def observers(self, points: np.ndarray) -> int:
+        """How many registered images observe at least one of the rows `points` of points3D."""
+        point_of, image_of = self._observations
+        first, last = np.searchsorted(point_of, np.unique(points)), np.searchsorted(point_of, np.unique(points), "right")
+        return len(np.unique(np.concatenate([image_of[a:b] for a, b in zip(first, last)] + [np.zeros(0, np.int64)])))
+
+    @cached_property
+    def _observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(point row, image number) of every observation, sorted by point row."""
+        rows = [(index[index >= 0], np.full(int((index >= 0).sum()), i))
+                for i, index in enumerate(self.point3D_index.values())]
+        point_of = np.concatenate([r[0] for r in rows] + [np.zeros(0, np.int64)])
+        image_of = np.concatenate([r[1] for r in rows] + [np.zeros(0, np.int64)])
+        order = np.argsort(point_of, kind="stable")
+        return point_of[order], image_of[order]
 
 
 def load_model(model_dir: Path) -> ReferenceModel:

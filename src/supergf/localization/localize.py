@@ -3,8 +3,9 @@
 Each query keypoint matched to a database keypoint that has a 3D point gives a 2D-3D
 correspondence; pycolmap's absolute-pose LO-RANSAC with refinement turns them into a pose, and
 `verify.confidence` says how far to trust it. A query that fails is logged as failed and left out of
-the poses file: it never borrows a database pose. A pose below the minimum confidence is logged as
-rejected and left out too.
+the poses file: it never borrows a database pose. A pose below the minimum confidence, or one whose
+inlier 3D points fewer than MIN_OBSERVING_IMAGES database images see (a map too small to verify it),
+is logged as rejected and left out too.
 """
 
 from __future__ import annotations
@@ -31,12 +32,17 @@ from supergf.localization.inputs import (
 )
 
 
+# A pose whose inlier 3D points fewer database images see is not verifiable: two views triangulate any
+# pair of rays, and a two-image map gave poses tens of metres off at a confidence of 0.97.
+MIN_OBSERVING_IMAGES = 3
+
+
 @dataclass
 class QueryResult:
     """The outcome for one query; R, t are world-to-camera and None when it failed or was rejected.
 
     confidence: `verify.confidence` of the pose (0 when PnP failed); signals: what it was made of.
-    A rejected query's pose (below the minimum confidence) is only in its log line, as `pose`.
+    A rejected query's pose (`_rejection` says why) is only in its log line, as `pose`.
     """
 
     name: str
@@ -141,13 +147,25 @@ def localize_query(
     confidence = verify.confidence(signals)
     result = QueryResult(status="ok", reason="", num_inliers=pose.num_inliers, time_s=0.0, camera=pose.camera,
                          confidence=confidence, signals=signals, **counts)
-    if confidence < min_confidence:
-        result.status, result.reason = "rejected", f"confidence {confidence:.3f} < {min_confidence:g}"
+    reason = _rejection(confidence, min_confidence, pose.num_inliers, model.observers(point_idx[pose.inliers]))
+    if reason:
+        result.status, result.reason = "rejected", reason
         result.rejected_pose = (pose.R, pose.t)
     else:
         result.R, result.t = pose.R, pose.t
     result.time_s = time.perf_counter() - start
     return result
+
+
+def _rejection(confidence: float, min_confidence: float, num_inliers: int, observers: int) -> str:
+    """Why a PnP pose is not trusted ("" when it is): too low a confidence, or inlier 3D points seen
+    by fewer than MIN_OBSERVING_IMAGES database images."""
+    if confidence < min_confidence:
+        return f"confidence {confidence:.3f} < {min_confidence:g}"
+    if observers < MIN_OBSERVING_IMAGES:
+        return (f"its {num_inliers} inliers' 3D points are seen by {observers} database image(s) of the map; a pose "
+                f"is verified by at least {MIN_OBSERVING_IMAGES}: map more images of this place")
+    return ""
 
 
 def guess_camera(image_size: tuple[int, int]) -> Camera:
