@@ -121,3 +121,25 @@ def test_curve_without_a_log_names_the_missing_file(gt, tmp_path):
     write_poses(tmp_path / "poses.txt", {"q0": gt["q0"]})
     with pytest.raises(FileNotFoundError, match="poses.log.jsonl: no localize log"):
         evaluate_pose_files(tmp_path / "poses.txt", tmp_path / "gt.txt", curve_path=tmp_path / "curve.png")
+
+
+@pytest.mark.parametrize("poses, fragment", [
+    ({"query/q0": (np.eye(3), np.zeros(3))}, "names no query of"),
+    ({}, "holds no pose and no localize log"),
+], ids=["no-common-name", "empty"])
+def test_poses_naming_no_ground_truth_query_are_refused(gt, tmp_path, capsys, poses, fragment):
+    write_poses(tmp_path / "gt.txt", gt)
+    write_poses(tmp_path / "poses.txt", poses)
+    status = main(["eval-loc", "--poses", str(tmp_path / "poses.txt"), "--gt", str(tmp_path / "gt.txt")])
+    captured = capsys.readouterr()
+    assert status == 2 and fragment in captured.err and "Traceback" not in captured.err
+    assert "%" not in captured.out and "nan" not in captured.out
+    if poses:
+        assert "prepend_camera_name=True" in captured.err
+
+
+def test_all_queries_failed_is_a_zero_recall_not_an_error(gt, tmp_path):
+    write_poses(tmp_path / "gt.txt", gt)
+    write_poses(tmp_path / "poses.txt", {})
+    (tmp_path / "poses.log.jsonl").write_text("".join(json.dumps({"name": name, "status": "failed"}) + "\n" for name in gt))
+    assert evaluate_pose_files(tmp_path / "poses.txt", tmp_path / "gt.txt")["recall"]["5m,10deg"] == 0.0

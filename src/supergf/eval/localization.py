@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from supergf.data.readers.strecha import read_strecha_camera
+from supergf.errors import SupergfError
 from supergf.geometry import pose_error
 from supergf.geometry import qvec_to_rotmat
 from supergf.io.text import Camera, read_poses
@@ -25,6 +26,10 @@ from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
 DEFAULT_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 
 Poses = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+class EvaluationError(SupergfError, ValueError):
+    pass
 
 
 def evaluate_poses(
@@ -75,11 +80,13 @@ def evaluate_pose_files(
     (`poses.log.jsonl`), `num_rejected` counts the ground-truth queries rejected below the minimum
     confidence and `curve_path` (a PNG) gets the precision-recall curve over the confidence. The
     result is also written as JSON to out_path if given."""
-    ground_truth = read_poses(gt_path)
-    result = evaluate_poses(read_poses(poses_path), ground_truth, thresholds)
+    ground_truth, poses = read_poses(gt_path), read_poses(poses_path)
     log_path = log_path_for(poses_path)
+    logged = read_log(log_path) if log_path.is_file() else []
+    _check_common_names(poses_path, gt_path, [*poses, *(record["name"] for record in logged)], ground_truth)
+    result = evaluate_poses(poses, ground_truth, thresholds)
     if log_path.is_file():
-        records = [record for record in read_log(log_path) if record["name"] in ground_truth]
+        records = [record for record in logged if record["name"] in ground_truth]
         result["num_rejected"] = sum(record["status"] == "rejected" for record in records)
         if curve_path is not None:
             curves = confidence_curves(records, read_poses(poses_path), ground_truth, thresholds)
@@ -89,6 +96,22 @@ def evaluate_pose_files(
     if out_path is not None:
         Path(out_path).write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _check_common_names(poses_path, gt_path, names: list[str], ground_truth: Poses) -> None:
+    """The poses file (with its log) must name some ground-truth query, or every recall is a 0 that
+    says nothing about the poses."""
+    if not ground_truth:
+        raise EvaluationError(f"{gt_path}: holds no pose; give the ground-truth poses of the queries")
+    if not names:
+        raise EvaluationError(f"{poses_path}: holds no pose and no localize log names a query; give the poses file "
+                              "that `supergf localize` wrote")
+    if not set(names) & set(ground_truth):
+        raise EvaluationError(
+            f"{poses_path}: names no query of {gt_path} (it names e.g. {names[0]!r}, the ground truth "
+            f"{next(iter(ground_truth))!r}); name both alike (hloc's localize writes basenames unless "
+            "prepend_camera_name=True)"
+        )
 
 
 def read_log(log_path: str | os.PathLike) -> list[dict]:
