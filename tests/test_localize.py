@@ -237,14 +237,22 @@ def test_the_same_correspondences_from_a_noisy_image_are_trusted_less(mapped, tm
     assert sorted(read_poses(out)) == ["clean.jpg"]
 
 
-def test_features_without_noise_sigma_are_taken_as_noiseless_with_a_warning(mapped, tmp_path, rng, caplog):
+def test_features_without_noise_sigma_are_scored_no_higher_than_with_it(mapped, tmp_path, rng, caplog):
+    """hloc's layout records no noise: the confidence takes the fit's noisiest image, never noiseless,
+    so it is at most what the recorded noise of any image of the fit's range gives; the log says so."""
     scene, paths = mapped
-    _add_query(paths, "hloc.jpg", scene.keypoints["img05.jpg"], {DB[0]: _true_matches(len(scene.points), 45, rng)},
-               noise_sigma=None)  # hloc's layout
+    matches0 = _true_matches(len(scene.points), 45, rng)
+    for name, noise in (("hloc.jpg", None), ("night.jpg", 12.5), ("day.jpg", 2.0)):
+        _add_query(paths, name, scene.keypoints["img05.jpg"], {DB[0]: matches0}, noise_sigma=noise)
+    write_cameras(paths["queries"], {name: CAMERA for name in ("hloc.jpg", "night.jpg", "day.jpg")})
+    write_pairs(paths["query_pairs"], [(name, DB[0]) for name in ("hloc.jpg", "night.jpg", "day.jpg")])
     with caplog.at_level("WARNING"):
-        record = _log(_localize(paths, tmp_path / "poses.txt"))["hloc.jpg"]
+        log = _log(_localize(paths, tmp_path / "poses.txt"))
     assert "1 image(s) without noise_sigma, e.g. hloc.jpg" in caplog.text and "supergf extract" in caplog.text
-    assert record["signals"]["noise_sigma"] == 0.0 and record["status"] == "ok"
+    hloc, night, day = log["hloc.jpg"], log["night.jpg"], log["day.jpg"]
+    assert hloc["noise"] == "unknown" and night["noise"] == day["noise"] == "image"
+    assert hloc["signals"]["noise_sigma"] == verify.UNKNOWN_NOISE_SIGMA
+    assert hloc["num_inliers"] == night["num_inliers"] and hloc["confidence"] < night["confidence"] < day["confidence"]
 
 
 def _true_matches(num_points: int, count: int, rng) -> np.ndarray:

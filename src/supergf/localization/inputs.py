@@ -14,6 +14,7 @@ from supergf.io.h5 import H5Reader
 from supergf.io.hloc import read_keypoints, read_noise_sigma, read_pair_matches
 from supergf.io.text import Camera
 from supergf.localization.colmap import rescale_camera
+from supergf.localization.verify import UNKNOWN_NOISE_SIGMA
 
 
 log = logging.getLogger(__name__)
@@ -41,15 +42,16 @@ def keypoints_of(features: H5Reader, name: str) -> np.ndarray:
     return read_keypoints(features, name)
 
 
-def noise_sigmas(features: H5Reader, names: list[str]) -> dict[str, float]:
-    """Each image's recorded `noise_sigma` (a pose signal); 0 for images of a file that does not
+def noise_sigmas(features: H5Reader, names: list[str]) -> dict[str, float | None]:
+    """Each image's recorded `noise_sigma` (a pose signal); None for images of a file that does not
     record it (hloc's, or supergf's before it did), with a warning naming the fix."""
     recorded = {name: read_noise_sigma(features, name) for name in names if name in features}
     missing = [name for name, noise in recorded.items() if noise is None]
     if missing:
-        log.warning("%s: %d image(s) without noise_sigma, e.g. %s; their pose confidence takes them as noiseless "
-                    "(extract them again with `supergf extract` to record it)", features.path, len(missing), missing[0])
-    return {name: recorded.get(name) or 0.0 for name in names}
+        log.warning("%s: %d image(s) without noise_sigma, e.g. %s; their pose confidence takes the noisiest image "
+                    "of its fit (%g grey levels), a lower bound; extract them again with `supergf extract` to record "
+                    "it", features.path, len(missing), missing[0], UNKNOWN_NOISE_SIGMA)
+    return {name: recorded.get(name) for name in names}
 
 
 def camera_for_features(camera: Camera, features: H5Reader, name: str) -> Camera:

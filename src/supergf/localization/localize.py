@@ -41,7 +41,8 @@ MIN_OBSERVING_IMAGES = 3
 class QueryResult:
     """The outcome for one query; R, t are world-to-camera and None when it failed or was rejected.
 
-    confidence: `verify.confidence` of the pose (0 when PnP failed); signals: what it was made of.
+    confidence: `verify.confidence` of the pose (0 when PnP failed); signals: what it was made of;
+    noise: where the noise signal came from, "image" or "unknown" (`verify.UNKNOWN_NOISE_SIGMA` taken).
     A rejected query's pose (`_rejection` says why) is only in its log line, as `pose`.
     """
 
@@ -58,6 +59,7 @@ class QueryResult:
     confidence: float = 0.0
     signals: dict[str, float] = field(default_factory=dict)
     rejected_pose: tuple[np.ndarray, np.ndarray] | None = None
+    noise: str = "image"
 
     def log_line(self) -> str:
         record = {k: v for k, v in asdict(self).items() if k not in ("R", "t", "camera", "rejected_pose", "signals")}
@@ -106,14 +108,15 @@ def localize_query(
     keypoints: np.ndarray,
     camera: Camera,
     db_matches: dict[str, np.ndarray],
-    noise_sigma: float,
+    noise_sigma: float | None,
     max_error_px: float = 12.0,
     min_inliers: int = 12,
     estimate_focal: bool = False,
     min_confidence: float = verify.DEFAULT_MIN_CONFIDENCE,
 ) -> QueryResult:
     """Pose of one query from its keypoints (N, 2), its matches to database images and its image's
-    `noise_sigma` (`supergf.io.images.noise_sigma`, a signal of `verify.confidence`).
+    `noise_sigma` (`supergf.io.images.noise_sigma`, a signal of `verify.confidence`; None: not
+    known, `verify.UNKNOWN_NOISE_SIGMA` is taken).
 
     estimate_focal: the camera's focal length is a guess; estimate it with the pose.
     min_confidence: a pose of lower `verify.confidence` is rejected (status "rejected", no pose).
@@ -143,10 +146,11 @@ def localize_query(
             else "no retrieved database image in the pairs file"
         )
         return QueryResult(status="failed", reason=reason, num_inliers=0, time_s=time.perf_counter() - start, **counts)
-    signals = verify.pose_signals(pose, keypoints[query_idx], noise_sigma)
+    known = noise_sigma is not None
+    signals = verify.pose_signals(pose, keypoints[query_idx], noise_sigma if known else verify.UNKNOWN_NOISE_SIGMA)
     confidence = verify.confidence(signals)
     result = QueryResult(status="ok", reason="", num_inliers=pose.num_inliers, time_s=0.0, camera=pose.camera,
-                         confidence=confidence, signals=signals, **counts)
+                         confidence=confidence, signals=signals, noise="image" if known else "unknown", **counts)
     reason = _rejection(confidence, min_confidence, pose.num_inliers, model.observers(point_idx[pose.inliers]))
     if reason:
         result.status, result.reason = "rejected", reason

@@ -28,6 +28,10 @@ DEFAULT_MIN_CONFIDENCE = 0.65
 # confidence = 1 / (1 + exp(-(INTERCEPT + sum of weight * feature))), features as in `confidence`
 INTERCEPT = -12.458
 WEIGHTS = {"log_num_inliers": 2.158, "inlier_ratio": 11.258, "spread": 7.394, "noise_sigma": -0.248}
+# The noise taken for an image whose noise is not known (features without `noise_sigma`, as hloc
+# writes them): the fit town's noisiest query (docs/localization.md). The noise weight is negative,
+# so the confidence is then at most what the image's own noise, up to that value, would give.
+UNKNOWN_NOISE_SIGMA = 16.1
 
 
 def pose_signals(pose: colmap.AbsolutePose, keypoints: np.ndarray, noise_sigma: float) -> dict[str, float]:
