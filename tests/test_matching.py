@@ -223,3 +223,19 @@ def test_matches_of_features_extracted_another_way_are_refused(tmp_path, rng):
             writer.add(name, random_features(rng, 10))
     with pytest.raises(ProducerMismatchError, match="m.h5"):  # its indices point into the old keypoints
         match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
+
+
+def test_pairs_another_tool_appended_are_not_resumed_as_ours(tmp_path, rng):
+    """hloc appending to a supergf matches file keeps its producer attribute; the entries digest
+    the writer recorded no longer matches, so the resume refuses instead of trusting those pairs."""
+    import h5py
+
+    names = ["a.jpg", "b.jpg", "c.jpg"]
+    write_features(tmp_path / "f.h5", {n: random_features(rng, 20) for n in names})
+    write_pairs(tmp_path / "pairs.txt", [("a.jpg", "b.jpg")])
+    match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
+    with h5py.File(tmp_path / "m.h5", "a") as f:  # as hloc's match_features appends
+        f.create_group(names_to_pair("a.jpg", "c.jpg")).create_dataset("matches0", data=np.zeros(20, np.int32))
+    write_pairs(tmp_path / "all.txt", [("a.jpg", "b.jpg"), ("a.jpg", "c.jpg")])
+    with pytest.raises(ProducerMismatchError, match=r"m\.h5 holds 2 entries, not the set .* recorded writing"):
+        match_features(tmp_path / "all.txt", tmp_path / "f.h5", tmp_path / "m.h5")

@@ -20,6 +20,7 @@ kernel releases the lock when its owner dies, so the lock file a killed run leav
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import time
@@ -38,6 +39,9 @@ from supergf.io.lock import OutputLock
 ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0", "dense")
 PRODUCER_ATTR = "supergf_producer"
 CHECKSUM_ATTR = "crc32"
+# sha256 of the sorted entry names a supergf writer left in the file: entries another tool added
+# (or removed) since then do not match it, and a resume does not take them as its own.
+ENTRIES_ATTR = "supergf_entries"
 
 
 class ArtifactError(SupergfError, RuntimeError):
@@ -81,6 +85,17 @@ def _entries(f: h5py.File) -> list[str]:
 
     f.visititems(visit)
     return names
+
+
+def entries_digest(names: Iterable[str]) -> str:
+    return hashlib.sha256("\0".join(sorted(names)).encode()).hexdigest()
+
+
+def stamp(f: h5py.File, producer: str) -> None:
+    """Record `producer` (when given) and the digest of the file's entries, as a writer's last step."""
+    if producer:
+        f.attrs[PRODUCER_ATTR] = producer
+    f.attrs[ENTRIES_ATTR] = entries_digest(_entries(f))
 
 
 def read_entry(path: str | os.PathLike, name: str) -> dict[str, np.ndarray]:
@@ -248,8 +263,20 @@ class H5Writer:
                 entries = _entries(f)
                 if entries:
                     self._refuse_other_producer(path, f.attrs.get(PRODUCER_ATTR, ""))
+                if entries and self.producer and path == self.path:
+                    self._refuse_foreign_entries(entries, str(f.attrs.get(ENTRIES_ATTR, "")))
             names.update(entries)
         return names
+
+    def _refuse_foreign_entries(self, entries: list[str], recorded: str) -> None:
+        """The target must hold the entries its writer recorded, no more and no fewer."""
+        if recorded != entries_digest(entries):
+            raise ProducerMismatchError(
+                f"{self.path} holds {len(entries)} entries, not the set {self.producer} recorded writing (another tool "
+                f"added or removed some, or an older supergf wrote it); delete {self.path} (and {self.parts_dir}) "
+                "or write to another file",
+                self.path,
+            )
 
     def add(self, name: str, datasets: dict[str, np.ndarray]) -> None:
         if name in self.done:
@@ -272,7 +299,8 @@ class H5Writer:
         final = self.parts_dir / f"{index:06d}.h5"
         tmp = final.with_suffix(".tmp")
         with h5py.File(tmp, "w") as f:
-            self._stamp(f)
+            if self.producer:
+                f.attrs[PRODUCER_ATTR] = self.producer
             _write_groups(f, self._buffer)
         _atomic_replace(tmp, final)
         self._buffer.clear()
@@ -294,7 +322,6 @@ class H5Writer:
         if self.path.exists():
             shutil.copyfile(self.path, tmp)
         with h5py.File(tmp, "a") as out:
-            self._stamp(out)
             for part in parts:
                 with h5py.File(part, "r") as src:
                     for name in _entries(src):
@@ -303,13 +330,10 @@ class H5Writer:
                             if parent:
                                 out.require_group(parent)
                             src.copy(src[name], out, name=name)
+            stamp(out, self.producer)
         _atomic_replace(tmp, self.path)
         shutil.rmtree(self.parts_dir, ignore_errors=True)
         return self.path
-
-    def _stamp(self, f: h5py.File) -> None:
-        if self.producer:
-            f.attrs[PRODUCER_ATTR] = self.producer
 
     def __enter__(self) -> H5Writer:
         return self

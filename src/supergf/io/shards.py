@@ -24,7 +24,7 @@ from typing import Callable, Iterable, TypeVar
 import h5py
 
 from supergf.errors import SupergfError
-from supergf.io.h5 import PRODUCER_ATTR, _atomic_replace, _entries, _reading, open_h5
+from supergf.io.h5 import PRODUCER_ATTR, _atomic_replace, _entries, _reading, open_h5, stamp
 from supergf.io.lock import OutputLock
 
 T = TypeVar("T")
@@ -126,14 +126,13 @@ def _write(out: Path, owner: dict[str, Path], producer: str) -> None:
         sources: dict[Path, h5py.File] = {}
         try:
             with h5py.File(tmp, "w") as dst:
-                if producer:
-                    dst.attrs[PRODUCER_ATTR] = producer
                 for name in sorted(owner):
                     src = sources.get(owner[name]) or sources.setdefault(owner[name], open_h5(owner[name]))
                     parent = os.path.dirname(name)
                     if parent:
                         dst.require_group(parent)
                     src.copy(src[name], dst, name=name)
+                stamp(dst, producer)
         finally:
             for f in sources.values():
                 f.close()
@@ -149,6 +148,5 @@ def write_empty(path: str | os.PathLike, producer: str) -> None:
         return
     tmp = path.with_name(path.name + ".tmp")
     with h5py.File(tmp, "w") as f:
-        if producer:
-            f.attrs[PRODUCER_ATTR] = producer
+        stamp(f, producer)
     _atomic_replace(tmp, path)
