@@ -142,6 +142,12 @@ def test_merge_refuses_missing_overlapping_and_mixed_shards(tmp_path, capsys):
     with pytest.raises(ShardError, match="not a shard file"):
         merge_shards(tmp_path / "g.h5", [tmp_path / "g.h5"])
     assert not (tmp_path / "g.h5").exists()
+    os.remove(c)
+    write_shard(c, ["z.jpg"])
+    before = a.read_bytes()
+    with pytest.raises(ShardError, match="is one of the shards being merged"):
+        merge_shards(a, [a, b, c])
+    assert a.read_bytes() == before
 
 
 def test_a_shard_without_items_still_leaves_its_file(tmp_path):

@@ -77,6 +77,8 @@ def merge_shards(out: str | os.PathLike, shards: list[str | os.PathLike]) -> Pat
     """One hloc file `out` with the entries of every shard, in sorted name order; returns its path."""
     out = Path(out)
     paths = _checked_set([Path(p) for p in shards])
+    if any(path.resolve() == out.resolve() for path in paths):
+        raise ShardError(f"{out}: is one of the shards being merged; give the output another name")
     owner: dict[str, Path] = {}
     producers: dict[str, Path] = {}
     for path in paths:
