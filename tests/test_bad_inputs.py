@@ -492,6 +492,19 @@ def test_localize_without_a_model_is_one_line(tmp_path, capsys):
                     "nowhere: no COLMAP model", "supergf map")
 
 
+@pytest.mark.parametrize("option, value, fragment", [
+    ("--max-error", "-1", "max_error_px must be a positive number of pixels, got -1"),
+    ("--max-error", "nan", "max_error_px must be a positive number of pixels, got nan"),
+    ("--min-inliers", "0", "min_inliers must be at least 4"),
+    ("--min-inliers", "-5", "min_inliers must be at least 4"),
+])
+def test_localize_refuses_a_pose_setting_that_cannot_be_right(tmp_path, capsys, option, value, fragment):
+    _one_line_error(["localize", "--model", str(tmp_path / "nowhere"), "--queries", "q.txt", "--features", "f.h5",
+                     "--pairs", "p.txt", "--matches", "m.h5", "--out", str(tmp_path / "poses.txt"), option, value],
+                    capsys, fragment, f"fix {option}")
+    assert not (tmp_path / "poses.txt").exists()
+
+
 def test_a_failed_extract_releases_its_output_while_its_error_is_still_held(images, tmp_path, monkeypatch):
     import supergf.features.extract as extract
 

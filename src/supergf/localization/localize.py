@@ -121,8 +121,7 @@ def localize_query(
     estimate_focal: the camera's focal length is a guess; estimate it with the pose.
     min_confidence: a pose of lower `verify.confidence` is rejected (status "rejected", no pose).
     """
-    if not 0.0 <= min_confidence <= 1.0:
-        raise LocalizationError(f"min_confidence {min_confidence:g} is not a probability; give a value in [0, 1]")
+    check_pose_settings(max_error_px, min_inliers, min_confidence)
     start = time.perf_counter()
     query_idx, point_idx = lift_matches(model, db_matches)
     if len(query_idx) and query_idx.max() >= len(keypoints):
@@ -159,6 +158,18 @@ def localize_query(
         result.R, result.t = pose.R, pose.t
     result.time_s = time.perf_counter() - start
     return result
+
+
+def check_pose_settings(max_error_px: float, min_inliers: int, min_confidence: float) -> None:
+    """The RANSAC threshold must be a positive number of pixels, the inlier minimum at least the 4
+    points a pose needs, the minimum confidence a probability (NaN is refused by each)."""
+    if not max_error_px > 0 or not np.isfinite(max_error_px):
+        raise LocalizationError(f"max_error_px must be a positive number of pixels, got {max_error_px:g}; fix --max-error")
+    if not min_inliers >= 4:
+        raise LocalizationError(f"min_inliers must be at least 4 (a pose needs 4 points), got {min_inliers}; "
+                                "fix --min-inliers")
+    if not 0.0 <= min_confidence <= 1.0:
+        raise LocalizationError(f"min_confidence {min_confidence:g} is not a probability; give a value in [0, 1]")
 
 
 def _rejection(confidence: float, min_confidence: float, num_inliers: int, observers: int) -> str:
@@ -208,6 +219,7 @@ def localize(
     lengths are guesses (see `guess_camera`); estimate each with its pose. min_confidence: a query
     whose pose has a lower `verify.confidence` is logged as rejected and left out of the poses file.
     """
+    check_pose_settings(max_error_px, min_inliers, min_confidence)
     model = colmap.load_model(Path(model_dir))
     cameras = read_cameras(queries_path)
     names = list(cameras)
