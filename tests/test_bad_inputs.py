@@ -108,6 +108,57 @@ def test_extract_refuses_a_run_that_cannot_be_right(images, tmp_path, capsys, ch
     assert not (tmp_path / "f.h5").exists()
 
 
+@pytest.mark.parametrize("lines, fragment", [
+    ("0.png\n.//0.png\n", "'0.png' and './/0.png' name the same image"),
+    ("sub//0.png\nsub/0.png\n", "'sub//0.png' and 'sub/0.png' name the same image"),
+    ("0.png\n../secret.png\n", "'../secret.png' leads outside the image folder"),
+    ("/etc/hostname.png\n", "'/etc/hostname.png' leads outside the image folder"),
+], ids=["dot-slash", "double-slash", "dot-dot", "absolute"])
+def test_extract_refuses_an_image_list_naming_one_image_twice_or_outside(images, tmp_path, capsys, lines, fragment):
+    (tmp_path / "list.txt").write_text(lines)
+    _one_line_error(["extract", "--images", str(images), "--image-list", str(tmp_path / "list.txt"), "--frontend",
+                     "sift", "--out", str(tmp_path / "f.h5")], capsys, "list.txt", fragment)
+    assert not (tmp_path / "f.h5").exists()
+
+
+def test_the_folder_walk_follows_linked_folders_and_names_what_it_skips(images, tmp_path, caplog):
+    from supergf.io.images import list_images
+
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(images / "0.png", other / "linked.png")
+    (images / "sub").symlink_to(other)  # a linked subfolder: its images are listed
+    (images / "loop").symlink_to(images)  # a loop
+    (images / "gone.jpg").symlink_to(tmp_path / "nothing.jpg")
+    (images / "anim.gif").write_bytes(b"GIF89a")
+    (images / "photo.heic").write_bytes(b"\0")
+    (images / "x.jpg").mkdir()
+    with caplog.at_level("WARNING"):
+        names = list_images(images)
+    assert names == ["0.png", "1.png", "2.png", "sub/linked.png"]
+    for fragment in ("1 folder link(s) to a folder already listed", "loop", "1 link(s) to nothing", "gone.jpg",
+                     "2 image(s) of a format not read", "anim.gif", "photo.heic", "1 folder(s) named like an image",
+                     "x.jpg"):
+        assert fragment in caplog.text, fragment
+
+
+@pytest.mark.parametrize("reader, text", [
+    (read_poses, "a.jpg 1 0 0 0 0 0 0\n"),
+    (read_cameras, "a.jpg PINHOLE 640 480 500 500 320 240\n"),
+], ids=["poses", "cameras"])
+def test_a_byte_order_mark_is_read_as_the_editor_meant(tmp_path, reader, text):
+    path = tmp_path / "file.txt"
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert list(reader(path)) == ["a.jpg"]
+
+
+def test_a_pairs_file_with_a_byte_order_mark_is_read(tmp_path):
+    from supergf.io.text import read_pairs
+
+    (tmp_path / "pairs.txt").write_bytes(b"\xef\xbb\xbfa.jpg b.jpg\n")
+    assert read_pairs(tmp_path / "pairs.txt") == [("a.jpg", "b.jpg")]
+
+
 def test_extract_fails_bad_images_one_by_one_and_does_the_rest(images, tmp_path, capsys, monkeypatch, rng):
     Image.fromarray(_noise(rng, (300, 400))).save(images / "bomb.png")
     Image.fromarray(_noise(rng, (1, 1))).save(images / "dot.png")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import os
+import posixpath
 from pathlib import Path
 
 import cv2
@@ -12,8 +14,12 @@ from PIL import Image, ImageFile, ImageOps
 from supergf.errors import SupergfError
 from supergf.io.text import read_text
 
+log = logging.getLogger(__name__)
+
 EXIF_ORIENTATION = 0x0112  # values 5-8 turn the image by 90 degrees
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
+# Image formats a folder may hold that are not read (animations, HEIF and the like): named when skipped.
+UNSUPPORTED_SUFFIXES = {".gif", ".heic", ".heif", ".avif", ".jp2", ".jxl"}
 # Noise above which a frontend's input is blurred, in grey levels (docs/localization.md, noisy images):
 # 147 of each town's 150 night frames read over 10 at 640 px, its day and dusk frames at most 7.4,
 # and every image of the real checks at most 9.5 as the heads read them (320 px).
@@ -144,7 +150,10 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
 
 
 def list_images(root: str | os.PathLike, image_list: str | os.PathLike | None = None) -> list[str]:
-    """Image paths relative to `root`: those named in `image_list` (one per line), else all under root."""
+    """Image paths relative to `root`: those named in `image_list` (one per line, normalised:
+    `a//b.jpg` is `a/b.jpg`), else all under root, following symlinked folders; what the walk
+    skips (links to nothing, a folder linked inside itself, files of unsupported formats, folders
+    named like images) is logged as a warning with counts and names."""
     root = Path(root)
     if not root.is_dir():
         raise SupergfError(f"{root}: no such folder of images; check the path")
@@ -152,10 +161,55 @@ def list_images(root: str | os.PathLike, image_list: str | os.PathLike | None = 
         if not Path(image_list).is_file():
             raise SupergfError(f"{image_list}: no such image list; give a text file naming one image per line")
         lines = read_text(Path(image_list)).splitlines()
-        return [line.split()[0] for line in lines if line.strip() and not line.startswith("#")]
-    return sorted(
-        str(p.relative_to(root)) for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
-    )
+        return _listed_names(Path(image_list), [line.split()[0] for line in lines
+                                                if line.strip() and not line.startswith("#")])
+    names, skipped = _walk(root)
+    for reason, paths in skipped.items():
+        log.warning("%s: skipped %d %s, e.g. %s", root, len(paths), reason, ", ".join(sorted(paths)[:3]))
+    return sorted(names)
+
+
+def _listed_names(image_list: Path, names: list[str]) -> list[str]:
+    """Names of an image list, normalised; a name leading out of the image folder, or naming an
+    image another line names, is refused."""
+    seen: dict[str, str] = {}
+    for name in names:
+        normal = posixpath.normpath(name)
+        if posixpath.isabs(normal) or normal == ".." or normal.startswith("../"):
+            raise SupergfError(f"{image_list}: {name!r} leads outside the image folder; name images relative to it")
+        if normal in seen:
+            raise SupergfError(f"{image_list}: {seen[normal]!r} and {name!r} name the same image; list it once")
+        seen[normal] = name
+    return list(seen)
+
+
+def _walk(root: Path) -> tuple[list[str], dict[str, list[str]]]:
+    """Image names under root and, by reason, what was skipped."""
+    names: list[str] = []
+    skipped: dict[str, list[str]] = {}
+    visited = {os.path.realpath(root)}
+    for folder, dirs, files in os.walk(root, followlinks=True):
+        here = Path(folder)
+        for d in list(dirs):
+            path = here / d
+            if os.path.realpath(path) in visited:
+                skipped.setdefault("folder link(s) to a folder already listed (a loop?)", []).append(str(path))
+                dirs.remove(d)
+            else:
+                visited.add(os.path.realpath(path))
+                if path.suffix.lower() in IMAGE_SUFFIXES:
+                    skipped.setdefault("folder(s) named like an image", []).append(str(path))
+        for f in files:
+            path = here / f
+            suffix = path.suffix.lower()
+            if suffix in IMAGE_SUFFIXES and path.is_file():
+                names.append(path.relative_to(root).as_posix())
+            elif suffix in IMAGE_SUFFIXES:
+                skipped.setdefault("link(s) to nothing", []).append(str(path))
+            elif suffix in UNSUPPORTED_SUFFIXES:
+                skipped.setdefault(f"image(s) of a format not read ({', '.join(sorted(UNSUPPORTED_SUFFIXES))}; "
+                                   "convert them to JPEG or PNG)", []).append(str(path))
+    return names, skipped
 
 
 def write_image_list(path: str | os.PathLike, names: list[str]) -> Path:

@@ -71,9 +71,10 @@ class Camera:
 
 
 def read_text(path: Path) -> str:
-    """The text of a UTF-8 file; FormatError for a binary one (an image or HDF5 file given by mistake)."""
+    """The text of a UTF-8 file (a byte-order mark, as some editors write, is dropped); FormatError
+    for a binary one (an image or HDF5 file given by mistake)."""
     try:
-        return path.read_text()
+        return path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise FormatError(f"{path}: not a text file; give the text file this option expects") from None
 
