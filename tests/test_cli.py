@@ -11,11 +11,16 @@ from supergf.cli.main import COMMANDS, main
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))
-def test_every_command_has_a_module_with_arguments(name):
+def test_every_command_is_wired_to_its_module_and_its_arguments(name, capsys):
     module = import_module(f"supergf.cli.{COMMANDS[name][0]}")
     parser = argparse.ArgumentParser()
     module.add_arguments(parser)
-    assert callable(module.run)
+    with pytest.raises(SystemExit) as exited:
+        main([name, "--help"])
+    assert exited.value.code == 0
+    shown = capsys.readouterr().out
+    for action in parser._actions:
+        assert all(option in shown for option in action.option_strings), (name, action.option_strings)
 
 
 def test_help_lists_every_command(capsys):

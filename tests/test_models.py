@@ -329,8 +329,18 @@ def test_presets_have_the_brief_input_dims_and_resolutions():
     for name, dim in dims.items():
         assert get_preset(name).in_dim == dim and get_preset(name).resolution == (320, 240)
         assert get_preset(name + "-paper").in_dim == dim and get_preset(name + "-paper").resolution == (640, 480)
-    # one SIFT pass gives the keypoints for matching and the dense-SIFT map for the global head
-    assert get_preset("supergf-dense-sift").frontend == "sift"
+
+
+def test_one_sift_pass_gives_the_dense_sift_heads_input(rng):
+    """The keypoints for matching and the dense-SIFT map for the global head come from one pass."""
+    from supergf.features import get_frontend
+
+    model = load_global_model("supergf-dense-sift")
+    image = (rng.random((240, 320, 3)) * 255).astype(np.uint8)
+    (features,) = get_frontend(model.frontend).extract([image], max_keypoints=256, dense=model.uses_dense)
+    assert len(features.keypoints) > 0
+    (descriptor,) = model.describe_passes([[features]])
+    assert descriptor.shape == (model.dim,) and np.isclose(np.linalg.norm(descriptor), 1.0, atol=1e-3)
 
 
 def test_untrained_preset_refuses():

@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file
 
 from supergf.data.synthetic import render_town
@@ -140,9 +141,17 @@ def test_resume_under_another_config_is_refused(uninterrupted, town, cache_dir):
 def test_resume_on_another_device_setting_is_allowed(uninterrupted, town, cache_dir):
     from supergf.training.checkpoint import check_resumable
 
+    from supergf.training.checkpoint import CheckpointError
+
     _, out_dir = uninterrupted
+    checkpoint = out_dir / trainer.CHECKPOINT
+    with safe_open(str(checkpoint), framework="pt") as f:
+        assert json.loads(f.metadata()["config"])["device"] == "auto"
     moved = load_config("tiny.yaml", tiny_overrides(town, out_dir, cache_dir, epochs=3, device="cpu"))
-    check_resumable(out_dir / trainer.CHECKPOINT, moved)
+    check_resumable(checkpoint, moved)  # another device computes the same: resumed
+    other_lr = load_config("tiny.yaml", tiny_overrides(town, out_dir, cache_dir, epochs=3, device="cpu", lr=0.5))
+    with pytest.raises(CheckpointError, match=r"lr: 0\.0001 -> 0\.5"):  # the same check refuses what matters
+        check_resumable(checkpoint, other_lr)
 
 
 def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, town, cache_dir, tmp_path):
