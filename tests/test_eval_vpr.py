@@ -27,10 +27,11 @@ def test_recall_at_k_beyond_the_candidates_and_with_padding():
     assert recall_at_k(np.array([[1, 0, -1]]), [np.array([0])], ks=(1, 2, 20)) == {1: 0.0, 2: 100.0, 20: 100.0}
 
 
-def test_queries_without_positives_are_left_out():
+def test_queries_without_positives_count_as_misses():
+    """As VPR-methods-evaluation counts them: in the denominator, never recalled."""
     ranked = np.array([[0, 1], [0, 1], [1, 0]])
     positives = [np.array([0]), np.zeros(0, dtype=np.int64), np.array([0])]
-    assert recall_at_k(ranked, positives, ks=(1, 2)) == {1: 50.0, 2: 100.0}
+    assert recall_at_k(ranked, positives, ks=(1, 2)) == pytest.approx({1: 100 / 3, 2: 200 / 3})
     with pytest.raises(ValueError, match="no query has a positive"):
         recall_at_k(ranked, [np.zeros(0, dtype=np.int64)] * 3, ks=(1,))
 

@@ -1,7 +1,8 @@
 """Place-recognition evaluation (paper section 5): Recall@N of single-pass and two-stage retrieval.
 
 A query counts as recalled at N when one of its first N retrieved database images is a positive
-(within the format's distance threshold of the query, or in its ground-truth list).
+(within the format's distance threshold of the query, or in its ground-truth list); a query with no
+positive is a miss, and recall.txt says how many there are.
 """
 
 from __future__ import annotations
@@ -39,8 +40,8 @@ def recall_at_k(
 
     ranked_db_indices: (Q, K) int database indices per query, best first, -1 for no candidate.
     positives: Q arrays of the database indices that are correct for each query.
-    Queries without any positive are left out (they cannot be recalled), as in the MSLS and
-    VPR-methods-evaluation protocols; k larger than K counts the K candidates there are.
+    A query without any positive is a miss at every k, as VPR-methods-evaluation counts it (it stays
+    in the denominator); k larger than K counts the K candidates there are.
     """
     ranked = np.asarray(ranked_db_indices, dtype=np.int64).reshape(len(positives), -1)
     has_positive = np.array([len(p) > 0 for p in positives], dtype=bool)
@@ -54,7 +55,7 @@ def recall_at_k(
     )
     candidate_codes = np.arange(len(ranked))[:, None] * width + ranked
     hits = np.isin(candidate_codes, positive_codes) & (ranked >= 0)
-    first_hit = np.where(hits.any(axis=1), hits.argmax(axis=1), np.iinfo(np.int64).max)[has_positive]
+    first_hit = np.where(hits.any(axis=1), hits.argmax(axis=1), np.iinfo(np.int64).max)
     return {int(k): float(100.0 * np.mean(first_hit < k)) for k in ks}
 
 
@@ -200,7 +201,10 @@ def format_table(results: dict[str, dict[int, float]]) -> str:
 def _write_results(
     out_dir: Path, results: dict[str, dict[int, float]], *, dataset: VPRDataset, positives: list, info: dict
 ) -> Path:
-    (out_dir / "recall.txt").write_text(format_table(results))
+    unreachable = sum(len(p) == 0 for p in positives)
+    note = (f"{unreachable} of {len(positives)} queries have no positive database image: counted as misses\n"
+            if unreachable else "")
+    (out_dir / "recall.txt").write_text(format_table(results) + note)
     record = {
         "dataset": {
             "format": dataset.format,
