@@ -624,3 +624,26 @@ def test_a_map_killed_while_replacing_a_model_leaves_no_mix_of_two(tmp_path, rng
     with pytest.raises(ModelNotFoundError, match="no COLMAP model"):
         load_model(tmp_path / "model")  # the old model is gone and the new one is not whole yet
     assert len(load_model(run()).points3D) > 0.9 * len(scene.points)
+
+
+def test_garbage_in_a_global_descriptor_file_is_one_line_or_harmless(tmp_path, capsys, rng):
+    """Random bytes over the HDF5 structure (B-tree, heaps, headers) at offsets across the file:
+    retrieve gives the clean run's pairs or one line naming the file, never a traceback."""
+    with H5Writer(tmp_path / "g.h5", producer="head") as writer:
+        for i in range(40):
+            writer.add(f"db/{i}.jpg", {"global_descriptor": rng.normal(size=16).astype(np.float32)})
+    clean = tmp_path / "g.h5"
+    argv = lambda path, out: ["retrieve", "--query", str(path), "--db", str(path), "--out", str(out)]  # noqa: E731
+    assert main(argv(clean, tmp_path / "clean.txt")) == 0
+    data = clean.read_bytes()
+    for offset in [2048, *range(0, len(data), len(data) // 12)]:
+        damaged = bytearray(data)
+        damaged[offset:offset + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+        (tmp_path / "d.h5").write_bytes(bytes(damaged))
+        status, err = _run(argv(tmp_path / "d.h5", tmp_path / "d.txt"), capsys)
+        if status == 0:
+            assert (tmp_path / "d.txt").read_text() == (tmp_path / "clean.txt").read_text(), offset
+        else:
+            lines = [line for line in err.splitlines() if line.startswith("supergf ")]
+            assert status == 2 and len(lines) == 1 and "d.h5" in lines[0], (offset, err)
+        (tmp_path / "d.txt").unlink(missing_ok=True)

@@ -152,7 +152,19 @@ class H5Reader:
     @property
     def producer(self) -> str:
         """What made the entries (H5Writer's producer); empty for files that do not record it."""
-        return str(self.file.attrs.get(PRODUCER_ATTR, ""))
+        with _reading(self.path):
+            return str(self.file.attrs.get(PRODUCER_ATTR, ""))
+
+    def shape(self, name: str, key: str) -> tuple[int, ...]:
+        """The shape of one dataset, read from its header alone."""
+        with _reading(self.path):
+            return tuple(self.file[name][key].shape)
+
+    def checksum(self, name: str, key: str) -> int | None:
+        """The crc32 a supergf writer recorded for one dataset; None for a file that records none."""
+        with _reading(self.path):
+            value = self.file[name][key].attrs.get(CHECKSUM_ATTR)
+        return None if value is None else int(value)
 
     def __contains__(self, name: str) -> bool:
         with _reading(self.path):

@@ -205,7 +205,7 @@ def _cached_loader(reader: H5Reader) -> Callable[[str], dict]:
     # database images shared between neighbouring queries
     @lru_cache(maxsize=64)
     def load(name: str) -> dict:
-        if name not in reader or "keypoints" not in reader.file[name]:
+        if "keypoints" not in reader.keys(name):
             raise MatchError(f"{reader.path}: no local features for {name!r}; extract that image first")
         return reader.get(name)
 

@@ -126,10 +126,9 @@ def saved_index_path(database: H5Reader, names: list[str], kind: str) -> Path:
     """DB.index/KIND-KEY.faiss; KEY hashes the names and their descriptors' checksums (or bytes)."""
     digest = hashlib.sha256()
     for name in names:
-        dataset = database.file[name][DESCRIPTOR_KEY]
-        checksum = dataset.attrs.get("crc32")
-        digest.update(name.encode() + b"\0" + (str(int(checksum)).encode() if checksum is not None
-                                               else dataset[()].tobytes()) + b"\0")
+        checksum = database.checksum(name, DESCRIPTOR_KEY)
+        digest.update(name.encode() + b"\0" + (str(checksum).encode() if checksum is not None
+                                               else database.get(name, DESCRIPTOR_KEY).tobytes()) + b"\0")
     return database.path.with_name(database.path.name + ".index") / f"{kind}-{digest.hexdigest()[:16]}.faiss"
 
 
@@ -176,7 +175,7 @@ def _names(reader: H5Reader, image_list: str | os.PathLike | None) -> list[str]:
 
 
 def _dim(reader: H5Reader, name: str) -> int:
-    return int(reader.file[name][DESCRIPTOR_KEY].shape[-1])
+    return int(reader.shape(name, DESCRIPTOR_KEY)[-1])
 
 
 def _check_dims(queries: H5Reader, query_names: list[str], database: H5Reader, db_names: list[str]) -> None:
