@@ -647,3 +647,26 @@ def test_garbage_in_a_global_descriptor_file_is_one_line_or_harmless(tmp_path, c
             lines = [line for line in err.splitlines() if line.startswith("supergf ")]
             assert status == 2 and len(lines) == 1 and "d.h5" in lines[0], (offset, err)
         (tmp_path / "d.txt").unlink(missing_ok=True)
+
+
+@pytest.mark.parametrize("stage", ["part", "merge"])
+def test_a_full_disk_during_match_is_one_line_and_leaves_no_temporary_file(match_inputs, capsys, monkeypatch, stage):
+    """ENOSPC simulated in-process (a real small tmpfs needs a mount): the temporary file is removed,
+    so the rerun, with space again, finishes."""
+    import errno
+
+    import supergf.io.h5 as h5
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as patch:
+        if stage == "part":
+            patch.setattr(h5, "_write_groups", full)
+        else:
+            patch.setattr(h5, "stamp", full)
+        _one_line_error(_match_argv(match_inputs), capsys, "m.h5: writing", "no space left on device",
+                        "free disk space and rerun")
+    assert not list(match_inputs.glob("m.h5*.tmp")) and not list(match_inputs.glob("m.h5.parts/*.tmp"))
+    assert not (match_inputs / "m.h5").exists()
+    assert main(_match_argv(match_inputs)) == 0 and list_entries(match_inputs / "m.h5") == ["a.jpg/b.jpg"]

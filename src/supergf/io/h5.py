@@ -138,6 +138,20 @@ def _reading(path: Path) -> Iterator[None]:
         raise ArtifactError(f"{path}: damaged HDF5 file ({err}); delete it and rerun the stage that writes it") from err
 
 
+@contextmanager
+def _writing(target: Path, tmp: Path) -> Iterator[None]:
+    """A failed write of `tmp` (a full disk, an I/O error) as one ArtifactError naming `target`,
+    with `tmp` removed so it holds no space; the finished parts stay for the rerun."""
+    try:
+        yield
+    except (OSError, RuntimeError) as err:
+        tmp.unlink(missing_ok=True)
+        reason = " ".join(str(err).split())
+        reason = "no space left on device" if "errno = 28" in reason or "No space left" in reason else reason[:200]
+        raise ArtifactError(f"{target}: writing {tmp.name} failed ({reason}); free disk space and rerun: the work "
+                            "finished before is kept") from err
+
+
 class H5Reader:
     """Keeps one artifact open for many reads."""
 
@@ -310,11 +324,12 @@ class H5Writer:
         index = len(self._parts())
         final = self.parts_dir / f"{index:06d}.h5"
         tmp = final.with_suffix(".tmp")
-        with h5py.File(tmp, "w") as f:
-            if self.producer:
-                f.attrs[PRODUCER_ATTR] = self.producer
-            _write_groups(f, self._buffer)
-        _atomic_replace(tmp, final)
+        with _writing(self.path, tmp):
+            with h5py.File(tmp, "w") as f:
+                if self.producer:
+                    f.attrs[PRODUCER_ATTR] = self.producer
+                _write_groups(f, self._buffer)
+            _atomic_replace(tmp, final)
         self._buffer.clear()
         self._last_flush = time.monotonic()
 
@@ -331,19 +346,20 @@ class H5Writer:
         if not parts:  # nothing new: an existing file stays as it is, and no empty file is made
             return self.path
         tmp = self.path.with_name(self.path.name + ".tmp")
-        if self.path.exists():
-            shutil.copyfile(self.path, tmp)
-        with h5py.File(tmp, "a") as out:
-            for part in parts:
-                with h5py.File(part, "r") as src:
-                    for name in _entries(src):
-                        if name not in out:
-                            parent = os.path.dirname(name)
-                            if parent:
-                                out.require_group(parent)
-                            src.copy(src[name], out, name=name)
-            stamp(out, self.producer)
-        _atomic_replace(tmp, self.path)
+        with _writing(self.path, tmp):
+            if self.path.exists():
+                shutil.copyfile(self.path, tmp)
+            with h5py.File(tmp, "a") as out:
+                for part in parts:
+                    with h5py.File(part, "r") as src:
+                        for name in _entries(src):
+                            if name not in out:
+                                parent = os.path.dirname(name)
+                                if parent:
+                                    out.require_group(parent)
+                                src.copy(src[name], out, name=name)
+                stamp(out, self.producer)
+            _atomic_replace(tmp, self.path)
         shutil.rmtree(self.parts_dir, ignore_errors=True)
         return self.path
 
