@@ -108,6 +108,57 @@ def test_extract_refuses_a_run_that_cannot_be_right(images, tmp_path, capsys, ch
     assert not (tmp_path / "f.h5").exists()
 
 
+@pytest.mark.parametrize("lines, fragment", [
+    ("0.png\n.//0.png\n", "'0.png' and './/0.png' name the same image"),
+    ("sub//0.png\nsub/0.png\n", "'sub//0.png' and 'sub/0.png' name the same image"),
+    ("0.png\n../secret.png\n", "'../secret.png' leads outside the image folder"),
+    ("/etc/hostname.png\n", "'/etc/hostname.png' leads outside the image folder"),
+], ids=["dot-slash", "double-slash", "dot-dot", "absolute"])
+def test_extract_refuses_an_image_list_naming_one_image_twice_or_outside(images, tmp_path, capsys, lines, fragment):
+    (tmp_path / "list.txt").write_text(lines)
+    _one_line_error(["extract", "--images", str(images), "--image-list", str(tmp_path / "list.txt"), "--frontend",
+                     "sift", "--out", str(tmp_path / "f.h5")], capsys, "list.txt", fragment)
+    assert not (tmp_path / "f.h5").exists()
+
+
+def test_the_folder_walk_follows_linked_folders_and_names_what_it_skips(images, tmp_path, caplog):
+    from supergf.io.images import list_images
+
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(images / "0.png", other / "linked.png")
+    (images / "sub").symlink_to(other)  # a linked subfolder: its images are listed
+    (images / "loop").symlink_to(images)  # a loop
+    (images / "gone.jpg").symlink_to(tmp_path / "nothing.jpg")
+    (images / "anim.gif").write_bytes(b"GIF89a")
+    (images / "photo.heic").write_bytes(b"\0")
+    (images / "x.jpg").mkdir()
+    with caplog.at_level("WARNING"):
+        names = list_images(images)
+    assert names == ["0.png", "1.png", "2.png", "sub/linked.png"]
+    for fragment in ("1 folder link(s) to a folder already listed", "loop", "1 link(s) to nothing", "gone.jpg",
+                     "2 image(s) of a format not read", "anim.gif", "photo.heic", "1 folder(s) named like an image",
+                     "x.jpg"):
+        assert fragment in caplog.text, fragment
+
+
+@pytest.mark.parametrize("reader, text", [
+    (read_poses, "a.jpg 1 0 0 0 0 0 0\n"),
+    (read_cameras, "a.jpg PINHOLE 640 480 500 500 320 240\n"),
+], ids=["poses", "cameras"])
+def test_a_byte_order_mark_is_read_as_the_editor_meant(tmp_path, reader, text):
+    path = tmp_path / "file.txt"
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert list(reader(path)) == ["a.jpg"]
+
+
+def test_a_pairs_file_with_a_byte_order_mark_is_read(tmp_path):
+    from supergf.io.text import read_pairs
+
+    (tmp_path / "pairs.txt").write_bytes(b"\xef\xbb\xbfa.jpg b.jpg\n")
+    assert read_pairs(tmp_path / "pairs.txt") == [("a.jpg", "b.jpg")]
+
+
 def test_extract_fails_bad_images_one_by_one_and_does_the_rest(images, tmp_path, capsys, monkeypatch, rng):
     Image.fromarray(_noise(rng, (300, 400))).save(images / "bomb.png")
     Image.fromarray(_noise(rng, (1, 1))).save(images / "dot.png")
@@ -211,12 +262,22 @@ def test_match_of_features_with_three_64_kib_blocks_overwritten_is_refused(tmp_p
     (["--ratio", "1.5", "--matcher", "nn-ratio"], None, ["ratio must be in (0, 1], got 1.5"]),
     ([], "", ["pairs.txt: no pairs"]),
     ([], "a.jpg c.jpg\n", ["f.h5: no local features for 'c.jpg'"]),
-], ids=["ratio", "empty-pairs", "unknown-name"])
+    ([], "a.jpg x/y.jpg\nb.jpg c.jpg\na.jpg x-y.jpg\n",
+     ["pairs.txt: images 'x/y.jpg' and 'x-y.jpg' get the same hloc pair key", "rename one"]),
+], ids=["ratio", "empty-pairs", "unknown-name", "pair-key-collision"])
 def test_match_refuses_bad_settings_and_pairs(match_inputs, capsys, extra, pairs, fragments):
     if pairs is not None:
         (match_inputs / "pairs.txt").write_text(pairs)
     _one_line_error(_match_argv(match_inputs, *extra), capsys, *fragments)
     assert not (match_inputs / "m.h5").exists()
+
+
+def test_rerank_refuses_names_sharing_a_pair_key(match_inputs, capsys):
+    (match_inputs / "pairs.txt").write_text("a.jpg x-y.jpg\na.jpg x/y.jpg\n")
+    _one_line_error(["rerank", "--pairs", str(match_inputs / "pairs.txt"), "--features", str(match_inputs / "f.h5"),
+                     "--matches", str(match_inputs / "m.h5"), "--out", str(match_inputs / "r.txt")], capsys,
+                    "'x-y.jpg' and 'x/y.jpg' get the same hloc pair key")
+    assert not (match_inputs / "r.txt").exists()
 
 
 def test_match_to_an_unwritable_out_is_one_line(match_inputs, capsys):
@@ -482,6 +543,19 @@ def test_localize_without_a_model_is_one_line(tmp_path, capsys):
                     "nowhere: no COLMAP model", "supergf map")
 
 
+@pytest.mark.parametrize("option, value, fragment", [
+    ("--max-error", "-1", "max_error_px must be a positive number of pixels, got -1"),
+    ("--max-error", "nan", "max_error_px must be a positive number of pixels, got nan"),
+    ("--min-inliers", "0", "min_inliers must be at least 4"),
+    ("--min-inliers", "-5", "min_inliers must be at least 4"),
+])
+def test_localize_refuses_a_pose_setting_that_cannot_be_right(tmp_path, capsys, option, value, fragment):
+    _one_line_error(["localize", "--model", str(tmp_path / "nowhere"), "--queries", "q.txt", "--features", "f.h5",
+                     "--pairs", "p.txt", "--matches", "m.h5", "--out", str(tmp_path / "poses.txt"), option, value],
+                    capsys, fragment, f"fix {option}")
+    assert not (tmp_path / "poses.txt").exists()
+
+
 def test_a_failed_extract_releases_its_output_while_its_error_is_still_held(images, tmp_path, monkeypatch):
     import supergf.features.extract as extract
 
@@ -550,3 +624,49 @@ def test_a_map_killed_while_replacing_a_model_leaves_no_mix_of_two(tmp_path, rng
     with pytest.raises(ModelNotFoundError, match="no COLMAP model"):
         load_model(tmp_path / "model")  # the old model is gone and the new one is not whole yet
     assert len(load_model(run()).points3D) > 0.9 * len(scene.points)
+
+
+def test_garbage_in_a_global_descriptor_file_is_one_line_or_harmless(tmp_path, capsys, rng):
+    """Random bytes over the HDF5 structure (B-tree, heaps, headers) at offsets across the file:
+    retrieve gives the clean run's pairs or one line naming the file, never a traceback."""
+    with H5Writer(tmp_path / "g.h5", producer="head") as writer:
+        for i in range(40):
+            writer.add(f"db/{i}.jpg", {"global_descriptor": rng.normal(size=16).astype(np.float32)})
+    clean = tmp_path / "g.h5"
+    argv = lambda path, out: ["retrieve", "--query", str(path), "--db", str(path), "--out", str(out)]  # noqa: E731
+    assert main(argv(clean, tmp_path / "clean.txt")) == 0
+    data = clean.read_bytes()
+    for offset in [2048, *range(0, len(data), len(data) // 12)]:
+        damaged = bytearray(data)
+        damaged[offset:offset + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+        (tmp_path / "d.h5").write_bytes(bytes(damaged))
+        status, err = _run(argv(tmp_path / "d.h5", tmp_path / "d.txt"), capsys)
+        if status == 0:
+            assert (tmp_path / "d.txt").read_text() == (tmp_path / "clean.txt").read_text(), offset
+        else:
+            lines = [line for line in err.splitlines() if line.startswith("supergf ")]
+            assert status == 2 and len(lines) == 1 and "d.h5" in lines[0], (offset, err)
+        (tmp_path / "d.txt").unlink(missing_ok=True)
+
+
+@pytest.mark.parametrize("stage", ["part", "merge"])
+def test_a_full_disk_during_match_is_one_line_and_leaves_no_temporary_file(match_inputs, capsys, monkeypatch, stage):
+    """ENOSPC simulated in-process (a real small tmpfs needs a mount): the temporary file is removed,
+    so the rerun, with space again, finishes."""
+    import errno
+
+    import supergf.io.h5 as h5
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as patch:
+        if stage == "part":
+            patch.setattr(h5, "_write_groups", full)
+        else:
+            patch.setattr(h5, "stamp", full)
+        _one_line_error(_match_argv(match_inputs), capsys, "m.h5: writing", "no space left on device",
+                        "free disk space and rerun")
+    assert not list(match_inputs.glob("m.h5*.tmp")) and not list(match_inputs.glob("m.h5.parts/*.tmp"))
+    assert not (match_inputs / "m.h5").exists()
+    assert main(_match_argv(match_inputs)) == 0 and list_entries(match_inputs / "m.h5") == ["a.jpg/b.jpg"]

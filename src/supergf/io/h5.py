@@ -20,6 +20,7 @@ kernel releases the lock when its owner dies, so the lock file a killed run leav
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import time
@@ -38,6 +39,9 @@ from supergf.io.lock import OutputLock
 ENTRY_DATASETS = ("keypoints", "global_descriptor", "matches0", "dense")
 PRODUCER_ATTR = "supergf_producer"
 CHECKSUM_ATTR = "crc32"
+# sha256 of the sorted entry names a supergf writer left in the file: entries another tool added
+# (or removed) since then do not match it, and a resume does not take them as its own.
+ENTRIES_ATTR = "supergf_entries"
 
 
 class ArtifactError(SupergfError, RuntimeError):
@@ -98,6 +102,17 @@ def _entries(f: h5py.File) -> list[str]:
     return names
 
 
+def entries_digest(names: Iterable[str]) -> str:
+    return hashlib.sha256("\0".join(sorted(names)).encode()).hexdigest()
+
+
+def stamp(f: h5py.File, producer: str) -> None:
+    """Record `producer` (when given) and the digest of the file's entries, as a writer's last step."""
+    if producer:
+        f.attrs[PRODUCER_ATTR] = producer
+    f.attrs[ENTRIES_ATTR] = entries_digest(_entries(f))
+
+
 def read_entry(path: str | os.PathLike, name: str) -> dict[str, np.ndarray]:
     with H5Reader(path) as reader:
         return reader.get(name)
@@ -138,6 +153,20 @@ def _reading(path: Path) -> Iterator[None]:
         raise ArtifactError(f"{path}: damaged HDF5 file ({err}); delete it and rerun the stage that writes it") from err
 
 
+@contextmanager
+def _writing(target: Path, tmp: Path) -> Iterator[None]:
+    """A failed write of `tmp` (a full disk, an I/O error) as one ArtifactError naming `target`,
+    with `tmp` removed so it holds no space; the finished parts stay for the rerun."""
+    try:
+        yield
+    except (OSError, RuntimeError) as err:
+        tmp.unlink(missing_ok=True)
+        reason = " ".join(str(err).split())
+        reason = "no space left on device" if "errno = 28" in reason or "No space left" in reason else reason[:200]
+        raise ArtifactError(f"{target}: writing {tmp.name} failed ({reason}); free disk space and rerun: the work "
+                            "finished before is kept") from err
+
+
 class H5Reader:
     """Keeps one artifact open for many reads."""
 
@@ -152,7 +181,19 @@ class H5Reader:
     @property
     def producer(self) -> str:
         """What made the entries (H5Writer's producer); empty for files that do not record it."""
-        return str(self.file.attrs.get(PRODUCER_ATTR, ""))
+        with _reading(self.path):
+            return str(self.file.attrs.get(PRODUCER_ATTR, ""))
+
+    def shape(self, name: str, key: str) -> tuple[int, ...]:
+        """The shape of one dataset, read from its header alone."""
+        with _reading(self.path):
+            return tuple(self.file[name][key].shape)
+
+    def checksum(self, name: str, key: str) -> int | None:
+        """The crc32 a supergf writer recorded for one dataset; None for a file that records none."""
+        with _reading(self.path):
+            value = self.file[name][key].attrs.get(CHECKSUM_ATTR)
+        return None if value is None else int(value)
 
     def __contains__(self, name: str) -> bool:
         with _reading(self.path):
@@ -265,8 +306,20 @@ class H5Writer:
                 entries = _entries(f)
                 if entries:
                     self._refuse_other_producer(path, f.attrs.get(PRODUCER_ATTR, ""))
+                if entries and self.producer and path == self.path:
+                    self._refuse_foreign_entries(entries, str(f.attrs.get(ENTRIES_ATTR, "")))
             names.update(entries)
         return names
+
+    def _refuse_foreign_entries(self, entries: list[str], recorded: str) -> None:
+        """The target must hold the entries its writer recorded, no more and no fewer."""
+        if recorded != entries_digest(entries):
+            raise ProducerMismatchError(
+                f"{self.path} holds {len(entries)} entries, not the set {self.producer} recorded writing (another tool "
+                f"added or removed some, or an older supergf wrote it); delete {self.path} (and {self.parts_dir}) "
+                "or write to another file",
+                self.path,
+            )
 
     def add(self, name: str, datasets: dict[str, np.ndarray]) -> None:
         if name in self.done:
@@ -288,10 +341,12 @@ class H5Writer:
         index = len(self._parts())
         final = self.parts_dir / f"{index:06d}.h5"
         tmp = final.with_suffix(".tmp")
-        with h5py.File(tmp, "w") as f:
-            self._stamp(f)
-            _write_groups(f, self._buffer)
-        _atomic_replace(tmp, final)
+        with _writing(self.path, tmp):
+            with h5py.File(tmp, "w") as f:
+                if self.producer:
+                    f.attrs[PRODUCER_ATTR] = self.producer
+                _write_groups(f, self._buffer)
+            _atomic_replace(tmp, final)
         self._buffer.clear()
         self._last_flush = time.monotonic()
 
@@ -308,25 +363,22 @@ class H5Writer:
         if not parts:  # nothing new: an existing file stays as it is, and no empty file is made
             return self.path
         tmp = self.path.with_name(self.path.name + ".tmp")
-        if self.path.exists():
-            shutil.copyfile(self.path, tmp)
-        with h5py.File(tmp, "a") as out:
-            self._stamp(out)
-            for part in parts:
-                with h5py.File(part, "r") as src:
-                    for name in _entries(src):
-                        if name not in out:
-                            parent = os.path.dirname(name)
-                            if parent:
-                                out.require_group(parent)
-                            src.copy(src[name], out, name=name)
-        _atomic_replace(tmp, self.path)
+        with _writing(self.path, tmp):
+            if self.path.exists():
+                shutil.copyfile(self.path, tmp)
+            with h5py.File(tmp, "a") as out:
+                for part in parts:
+                    with h5py.File(part, "r") as src:
+                        for name in _entries(src):
+                            if name not in out:
+                                parent = os.path.dirname(name)
+                                if parent:
+                                    out.require_group(parent)
+                                src.copy(src[name], out, name=name)
+                stamp(out, self.producer)
+            _atomic_replace(tmp, self.path)
         shutil.rmtree(self.parts_dir, ignore_errors=True)
         return self.path
-
-    def _stamp(self, f: h5py.File) -> None:
-        if self.producer:
-            f.attrs[PRODUCER_ATTR] = self.producer
 
     def __enter__(self) -> H5Writer:
         return self

@@ -20,6 +20,7 @@ import numpy as np
 
 from supergf.errors import SupergfError
 from supergf.geometry import qvec_to_rotmat, rotmat_to_qvec
+from supergf.io.hloc import check_pair_keys
 
 # Number of parameters of each COLMAP camera model.
 CAMERA_MODELS = {
@@ -70,9 +71,10 @@ class Camera:
 
 
 def read_text(path: Path) -> str:
-    """The text of a UTF-8 file; FormatError for a binary one (an image or HDF5 file given by mistake)."""
+    """The text of a UTF-8 file (a byte-order mark, as some editors write, is dropped); FormatError
+    for a binary one (an image or HDF5 file given by mistake)."""
     try:
-        return path.read_text()
+        return path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
         raise FormatError(f"{path}: not a text file; give the text file this option expects") from None
 
@@ -170,6 +172,7 @@ def read_pairs(path: str | os.PathLike) -> list[tuple[str, str]]:
         if len(fields) < 2:
             raise FormatError(f"{path}:{number}: expected `name0 name1`")
         pairs.append((fields[0], fields[1]))
+    check_pair_keys(dict.fromkeys(name for pair in pairs for name in pair), path)
     return pairs
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from supergf.io.h5 import H5Reader, producer_differences
 from supergf.io.hloc import match_indices
+from supergf.io.images import as_rgb8
 from supergf.io.text import Camera
 from supergf.localization import colmap
 from supergf.localization.inputs import LocalizationError
@@ -100,22 +101,28 @@ class Localizer:
         return cls(run.path("model"), run.path("map_features"), config, global_descriptors_path=descriptors)
 
     def _load_features(self, features_path: Path) -> dict[str, dict]:
-        """The database images' features, refused when the file records other extract settings."""
+        """The database images' features, refused when the file holds none or records other extract
+        settings."""
         from supergf.features.extract import producers
 
         with H5Reader(features_path) as features:
-            expected, _ = producers(self.config.extract, self.passes, self.global_model)
-            if features.producer and features.producer != expected:
-                raise LocalizationError(
-                    f"{features_path}: features made with other settings "
-                    f"({', '.join(producer_differences(features.producer, expected))}: [{features.producer}], this "
-                    f"localizer's: [{expected}]); give the settings the map was extracted with, or use Localizer.from_run"
-                )
             missing = [n for n in self.db_names if n not in features]
             if missing:
                 raise LocalizationError(f"{features_path}: no features for database images {missing[:3]}; "
                                         "pass the features the model was built from")
-            return {n: features.get(n) for n in self.db_names}
+            db_features = {n: features.get(n) for n in self.db_names}
+            recorded = features.producer
+        if any("keypoints" not in feats or "descriptors" not in feats for feats in db_features.values()):
+            raise LocalizationError(f"{features_path}: holds no local features (keypoints and descriptors), e.g. global "
+                                    "descriptors; pass the local features the model was built from (features-db.h5)")
+        expected, _ = producers(self.config.extract, self.passes, self.global_model)
+        if recorded and recorded != expected:
+            raise LocalizationError(
+                f"{features_path}: features made with other settings "
+                f"({', '.join(producer_differences(recorded, expected))}: [{recorded}], this "
+                f"localizer's: [{expected}]); give the settings the map was extracted with, or use Localizer.from_run"
+            )
+        return db_features
 
     def _load_index(self, descriptors_path: Path, kind: str) -> None:
         from supergf.retrieval.retrieve import database_index
@@ -128,11 +135,14 @@ class Localizer:
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None
         guesses them (`guess_camera`) and estimates the focal length with the pose. The result's
-        time_s covers the whole call: features, retrieval, matching and pose."""
+        time_s covers the whole call: features, retrieval, matching and pose. A gray (H, W) or RGBA
+        array is converted; an image `supergf extract` refuses is refused (ImageReadError)."""
         from supergf.features.extract import extract_arrays
         from supergf.matching.match import match_pairs
 
         start = time.perf_counter()
+        image = as_rgb8(image, name)
+        self.passes.check_size(name, image)
         height, width = image.shape[:2]
         small, head_images, noise = self.passes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)

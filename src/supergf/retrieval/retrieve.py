@@ -3,7 +3,9 @@
 Memory stays bounded for any database size: database descriptors stream into the faiss index in
 chunks, and queries are searched a chunk at a time, so no (queries x database) matrix is built.
 An approximate index is saved beside the database file (`DB.index/KIND-KEY.faiss`, KEY a hash of
-the names and descriptor checksums) and reloaded while those are unchanged.
+the names and descriptor checksums) with the sha256 of its bytes and that key beside it
+(`KIND-KEY.faiss.json`), and reloaded while those are unchanged; a saved index failing either
+check, or one faiss cannot read, is rebuilt with a warning.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import write_pairs
-from supergf.retrieval.index import DescriptorIndex, auto_kind, pca_dims
+from supergf.retrieval.index import DescriptorIndex, SavedIndexError, auto_kind, pca_dims
 
 log = logging.getLogger(__name__)
 
@@ -50,12 +52,14 @@ def retrieve(
     index: a key of supergf.retrieval.INDEX_KINDS; "auto" picks by the database size.
     When query_path and db_path are the same file, an image is never paired with itself.
     """
-    if top_k < 1 or chunk_size < 1:
-        raise RetrievalError(f"--top-k and --chunk-size must be at least 1, got {top_k} and {chunk_size}")
+    check_top_k(top_k)
+    if chunk_size < 1:
+        raise RetrievalError(f"--chunk-size must be at least 1, got {chunk_size}")
     with H5Reader(query_path) as queries, H5Reader(db_path) as database:
         query_names = _names(queries, query_list)
         db_names = _names(database, db_list)
         _check_dims(queries, query_names, database, db_names)
+        _check_same_producer(queries, database)
         db_index = database_index(database, db_names, kind=index, chunk_size=chunk_size)
         same_file = Path(query_path).resolve() == Path(db_path).resolve()
         db_position = {name: i for i, name in enumerate(db_names)} if same_file else {}
@@ -70,12 +74,18 @@ def retrieve(
     return write_pairs(out_path, pairs)
 
 
+def check_top_k(top_k: int) -> None:
+    if not top_k >= 1:
+        raise RetrievalError(f"top_k must be at least 1, got {top_k}; fix --top-k")
+
+
 def search_excluding(index: DescriptorIndex, queries: np.ndarray, k: int, exclude: np.ndarray) -> np.ndarray:
     """Database ids (Q, k) of the k best matches of each query, best first, -1 past the end.
 
     exclude: (Q,) the id each query must not get (its own entry when querying a database with
-    itself), -1 for none.
+    itself), -1 for none. k: at least 1 (`check_top_k`).
     """
+    check_top_k(k)
     extra = int((exclude >= 0).any())
     _, ids = index.search(queries, min(k + extra, len(index)))
     valid = (ids >= 0) & (ids != exclude[:, None])
@@ -98,12 +108,17 @@ def database_index(
         return build_index(database, names, kind=picked, chunk_size=chunk_size)
     path = saved_index_path(database, names, picked)
     if path.exists():
-        log.info("%s, loaded from %s", how, path)
-        return DescriptorIndex.load(path, picked)
+        try:
+            index = DescriptorIndex.load(path, picked, path.stem)
+        except SavedIndexError as err:
+            log.warning("%s; rebuilding it", err)
+        else:
+            log.info("%s, loaded from %s", how, path)
+            return index
     index = build_index(database, names, kind=picked, chunk_size=chunk_size)
-    for stale in path.parent.glob(f"{picked}-*.faiss"):  # of descriptors since changed
+    for stale in path.parent.glob(f"{picked}-*.faiss*"):  # of descriptors since changed, or damaged
         stale.unlink()
-    log.info("%s, built and saved to %s", how, index.save(path))
+    log.info("%s, built and saved to %s", how, index.save(path, path.stem))
     return index
 
 
@@ -111,10 +126,9 @@ def saved_index_path(database: H5Reader, names: list[str], kind: str) -> Path:
     """DB.index/KIND-KEY.faiss; KEY hashes the names and their descriptors' checksums (or bytes)."""
     digest = hashlib.sha256()
     for name in names:
-        dataset = database.file[name][DESCRIPTOR_KEY]
-        checksum = dataset.attrs.get("crc32")
-        digest.update(name.encode() + b"\0" + (str(int(checksum)).encode() if checksum is not None
-                                               else dataset[()].tobytes()) + b"\0")
+        checksum = database.checksum(name, DESCRIPTOR_KEY)
+        digest.update(name.encode() + b"\0" + (str(checksum).encode() if checksum is not None
+                                               else database.get(name, DESCRIPTOR_KEY).tobytes()) + b"\0")
     return database.path.with_name(database.path.name + ".index") / f"{kind}-{digest.hexdigest()[:16]}.faiss"
 
 
@@ -161,7 +175,7 @@ def _names(reader: H5Reader, image_list: str | os.PathLike | None) -> list[str]:
 
 
 def _dim(reader: H5Reader, name: str) -> int:
-    return int(reader.file[name][DESCRIPTOR_KEY].shape[-1])
+    return int(reader.shape(name, DESCRIPTOR_KEY)[-1])
 
 
 def _check_dims(queries: H5Reader, query_names: list[str], database: H5Reader, db_names: list[str]) -> None:
@@ -170,6 +184,16 @@ def _check_dims(queries: H5Reader, query_names: list[str], database: H5Reader, d
         raise RetrievalError(
             f"global descriptors differ in size: {queries.path} has {dq}-d, {database.path} has {dd}-d; "
             "extract both with the same --global preset"
+        )
+
+
+def _check_same_producer(queries: H5Reader, database: H5Reader) -> None:
+    """Descriptors are comparable only when one head made both files with the same passes."""
+    if queries.producer != database.producer:
+        raise RetrievalError(
+            f"global descriptors made differently: {queries.path} by {queries.producer or 'an unrecorded producer'}, "
+            f"{database.path} by {database.producer or 'an unrecorded producer'}; extract both with the same --global "
+            "preset and settings"
         )
 
 
