@@ -65,6 +65,13 @@ def _check_results(folder: Path, outputs: list[str]) -> None:
         metres, degrees = pose_error(R, t, *truth[f"query_night/{name}"])
         assert metres < 10 and degrees < 10, name
     assert any("localized" in output for output in outputs) and (folder / "vpr" / "recall.json").is_file()
+    dusk = sorted(path.name for path in (folder / "town" / "images" / "query_dusk").iterdir())
+    assert len((folder / "dusk-poses.log.jsonl").read_text().splitlines()) == len(dusk)  # localize --run
+    for name, (R, t) in read_poses(folder / "dusk-poses.txt").items():
+        metres, degrees = pose_error(R, t, *truth[f"query_dusk/{name}"])
+        assert metres < 10 and degrees < 10, name
+    python_output = outputs[[language for language, _ in tour_code(README.read_text())].index("python")]
+    assert python_output.split()[0] in ("ok", "rejected", "failed")  # Localizer.from_run
     assert (folder / "vlad-db.safetensors").is_file() and (folder / "global-vlad.h5").is_file()
 
 
@@ -77,3 +84,13 @@ def test_readme_tour_runs(tmp_path, weights_dir):
 @pytest.mark.shared
 def test_readme_tour_runs_verbatim(tmp_path, weights_dir):
     _check_results(tmp_path, run_tour(tmp_path, {}))
+
+
+def test_the_readme_is_short_and_its_links_and_picture_exist():
+    text = README.read_text()
+    assert len(text.split()) < 1500
+    assert text.startswith("# supergf\n\n```\nmake demo") and "make test" in text.split("\n## ")[0]
+    targets = re.findall(r"\]\(([^)#]+)\)", text)
+    assert "docs/images/demo-map.png" in targets
+    for target in targets:
+        assert (README.parent / target).exists(), target
