@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from PIL import Image
 from _localization_scene import make_scene
 
 from supergf.geometry import camera_center
-from supergf.io.text import write_pairs
+from supergf.io.text import read_cameras, read_poses, write_pairs
 from supergf.localization.colmap import load_model
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.mapping import build_map
@@ -83,3 +84,39 @@ def test_covisible_pairs_from_poses():
     all_pairs = covisible_pairs(poses, num_neighbours=10)
     assert len(all_pairs) == 6 and not any("back" in pair for pair in all_pairs)
     assert covisible_pairs({"only": poses["c0"]}) == []
+
+
+def _uncalibrated(paths, out_dir, **kwargs):
+    return build_map(features_path=paths["features"], pairs_path=paths["db_pairs"], matches_path=paths["matches"],
+                     out_dir=out_dir, **kwargs)
+
+
+def test_sfm_without_cameras_refines_the_prior_focal_length(tmp_path, rng):
+    """COLMAP's prior (1.2 x 640 = 768 px) for a 500 px camera: bundle adjustment recovers it, and
+    the model's cameras and poses are written beside it."""
+    scene = make_scene(rng, num_images=8)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
+    model_dir = _uncalibrated(paths, tmp_path / "model")
+    cameras = read_cameras(model_dir / "db-cameras.txt")
+    assert sorted(cameras) == sorted(scene.poses) and sorted(read_poses(model_dir / "db-poses.txt")) == sorted(cameras)
+    assert all(c.model == "SIMPLE_RADIAL" and abs(c.params[0] - 500.0) < 5.0 for c in cameras.values())
+
+
+def test_sfm_registering_too_few_images_names_the_folder(tmp_path, rng):
+    scene = make_scene(rng, num_images=4)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], outlier_fraction=1.0, rng=rng)  # random matches
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in scene.poses:
+        Image.new("RGB", (640, 480)).save(images / name)
+    with pytest.raises(LocalizationError, match=r"images: SfM registered 0 of the 4 images \(at least 3 needed\); "
+                                                r"give more images that overlap each other, or their poses"):
+        _uncalibrated(paths, tmp_path / "model", image_dir=images)
+    assert not (tmp_path / "model" / "images.bin").exists()
+
+
+def test_known_poses_without_cameras_are_refused(tmp_path, rng):
+    scene = make_scene(rng, num_images=3)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
+    with pytest.raises(LocalizationError, match="db_poses.txt: known poses need known intrinsics; give --cameras"):
+        _uncalibrated(paths, tmp_path / "model", db_poses_path=paths["db_poses"])

@@ -82,3 +82,20 @@ def project(K: np.ndarray, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> tuple
     depth = cam[:, 2]
     uv = cam @ K.T
     return uv[:, :2] / np.where(np.abs(depth) < 1e-12, 1e-12, depth)[:, None], depth
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The similarity (s, R, t) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991), for stacks of
+    point sets: src, dst (..., N, 3) -> s (...,), R (..., 3, 3), t (..., 3). Degenerate sets (fewer
+    than 3 distinct, or collinear points) give an arbitrary rotation about their line, or NaN."""
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
+    mu_src, mu_dst = src.mean(axis=-2), dst.mean(axis=-2)
+    a, b = src - mu_src[..., None, :], dst - mu_dst[..., None, :]
+    U, D, Vt = np.linalg.svd(np.swapaxes(b, -1, -2) @ a / src.shape[-2])
+    signs = np.ones_like(D)
+    signs[..., 2] = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    R = U @ (signs[..., :, None] * Vt)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (D * signs).sum(axis=-1) / (a**2).sum(axis=(-1, -2)) * src.shape[-2]
+    t = mu_dst - s[..., None] * (R @ mu_src[..., :, None])[..., 0]
+    return s, R, t

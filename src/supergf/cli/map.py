@@ -8,12 +8,16 @@ import logging
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--db-poses", help="known world-to-camera poses `name qw qx qy qz tx ty tz`; without: incremental SfM")
-    parser.add_argument("--cameras", required=True, help="intrinsics `name MODEL W H params...` of each database image")
+    parser.add_argument("--cameras", help="intrinsics `name MODEL W H params...` of each database image; without "
+                                          "(SfM only): from the EXIF of --images or COLMAP's prior, refined by SfM "
+                                          "and written to OUT/db-cameras.txt")
+    parser.add_argument("--single-camera", action="store_true", help="without --cameras, every image shares one camera")
     parser.add_argument("--features", required=True, help="hloc features HDF5 of the database images")
     parser.add_argument("--pairs", required=True, help="database-database pairs to use")
     parser.add_argument("--matches", required=True, help="hloc matches HDF5 of those pairs")
     parser.add_argument("--out", required=True, help="folder for the COLMAP model (and its database.db)")
-    parser.add_argument("--images", help="the database images, only to colour the 3D points")
+    parser.add_argument("--images", help="the database images, to colour the 3D points (and, without --cameras, "
+                                         "to read their EXIF)")
     parser.add_argument("--max-epipolar-error", type=float, default=4.0,
                         help="with --db-poses, drop matches farther than this (px) from their epipolar line")
 
@@ -30,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
         out_dir=args.out,
         db_poses_path=args.db_poses,
         image_dir=args.images,
+        single_camera=args.single_camera,
         max_epipolar_error_px=args.max_epipolar_error,
     )
     print(f"model -> {out}")

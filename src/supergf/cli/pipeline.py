@@ -14,8 +14,13 @@ from supergf.matching import MATCHERS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--db", required=True, help="folder of the database images")
-    parser.add_argument("--db-poses", required=True, help="their world-to-camera poses `name qw qx qy qz tx ty tz`")
-    parser.add_argument("--cameras", required=True, help="their intrinsics `name MODEL W H params...`")
+    parser.add_argument("--db-poses", help="their world-to-camera poses `name qw qx qy qz tx ty tz`; without: every "
+                                           "image of --db, mapped by SfM (poses in OUT/model/db-poses.txt)")
+    parser.add_argument("--cameras", help="their intrinsics `name MODEL W H params...`; without (and without "
+                                          "--db-poses): from EXIF or COLMAP's prior, refined by SfM "
+                                          "(OUT/model/db-cameras.txt)")
+    parser.add_argument("--single-camera", action="store_true",
+                        help="without --cameras, every database image shares one camera")
     parser.add_argument("--queries", required=True, help="folder of the images to localize")
     parser.add_argument("--query-cameras", help="query intrinsics; without: guessed, and each focal length estimated")
     parser.add_argument("--out", required=True, help="output folder; poses.txt and every intermediate go there")
@@ -47,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         db_dir=args.db,
         db_poses_path=args.db_poses,
         cameras_path=args.cameras,
+        single_camera=args.single_camera,
         queries_dir=args.queries,
         query_cameras_path=args.query_cameras,
         out_dir=args.out,
@@ -64,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
         min_confidence=args.min_confidence,
         progress=True,
     )
+    if args.db_poses is None:
+        print(f"map (SfM) -> {poses.parent / 'model'}: its db-poses.txt and db-cameras.txt hold the estimated "
+              "database poses and intrinsics")
     print(f"poses -> {poses}")
     print(summary(log_path_for(poses)))
     return 0

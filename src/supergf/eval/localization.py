@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from supergf.data.readers.strecha import read_strecha_camera
-from supergf.geometry import pose_error
-from supergf.geometry import qvec_to_rotmat
+from supergf.eval.alignment import DEFAULT_MAX_ERROR, AlignmentError, Similarity, align_poses
+from supergf.geometry import pose_error, qvec_to_rotmat, rotmat_to_qvec
 from supergf.io.text import Camera, read_poses
 from supergf.localization.localize import log_path_for
 from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
@@ -70,25 +70,51 @@ def evaluate_pose_files(
     thresholds: tuple[tuple[float, float], ...] = DEFAULT_THRESHOLDS,
     out_path: str | os.PathLike | None = None,
     curve_path: str | os.PathLike | None = None,
+    align_path: str | os.PathLike | None = None,
+    align_gt_path: str | os.PathLike | None = None,
+    align_max_error: float = DEFAULT_MAX_ERROR,
 ) -> dict:
     """`evaluate_poses` on two poses files. With the localize log next to the poses file
     (`poses.log.jsonl`), `num_rejected` counts the ground-truth queries rejected below the minimum
     confidence and `curve_path` (a PNG) gets the precision-recall curve over the confidence. The
-    result is also written as JSON to out_path if given."""
-    ground_truth = read_poses(gt_path)
-    result = evaluate_poses(read_poses(poses_path), ground_truth, thresholds)
+    result is also written as JSON to out_path if given.
+
+    align_path, align_gt_path: poses of the database images in the frame of the map the queries
+    were localized in (an SfM model's `db-poses.txt`) and in the ground truth's: the poses are
+    first taken to the ground truth's frame by the similarity `align_poses` fits from the first to
+    the second; `result["alignment"]` describes it."""
+    ground_truth, poses = read_poses(gt_path), read_poses(poses_path)
+    alignment = None
+    if align_path is not None:
+        if align_gt_path is None:
+            raise AlignmentError(f"{align_path}: aligning needs the database images' ground truth; give --align-gt")
+        alignment = align_poses(read_poses(align_path), read_poses(align_gt_path), max_error=align_max_error,
+                                source=str(align_path))
+        poses = alignment.apply(poses)
+    result = evaluate_poses(poses, ground_truth, thresholds)
+    if alignment is not None:
+        result["alignment"] = alignment.summary()
     log_path = log_path_for(poses_path)
     if log_path.is_file():
-        records = [record for record in read_log(log_path) if record["name"] in ground_truth]
+        records = [_aligned(record, alignment) for record in read_log(log_path) if record["name"] in ground_truth]
         result["num_rejected"] = sum(record["status"] == "rejected" for record in records)
         if curve_path is not None:
-            curves = confidence_curves(records, read_poses(poses_path), ground_truth, thresholds)
+            curves = confidence_curves(records, poses, ground_truth, thresholds)
             plot_confidence_curves(curves, curve_path)
     elif curve_path is not None:
         raise FileNotFoundError(f"{log_path}: no localize log next to {poses_path}; the curve needs its confidences")
     if out_path is not None:
         Path(out_path).write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _aligned(record: dict, alignment: Similarity | None) -> dict:
+    """A log record with its pose (a rejected query's) taken to the ground truth's frame."""
+    if alignment is None or "pose" not in record:
+        return record
+    pose = np.asarray(record["pose"], dtype=np.float64)
+    ((R, t),) = alignment.apply({record["name"]: (qvec_to_rotmat(pose[:4]), pose[4:])}).values()
+    return {**record, "pose": [*rotmat_to_qvec(R), *t]}
 
 
 def read_log(log_path: str | os.PathLike) -> list[dict]:
@@ -161,7 +187,8 @@ def plot_confidence_curves(curves: dict[str, dict[str, np.ndarray]], path: str |
 
 def format_table(result: dict) -> str:
     """The recall, the precision and the medians as a plain-text table."""
-    lines = [f"{'threshold':>16}  recall  precision"]
+    lines = [format_alignment(result["alignment"])] if "alignment" in result else []
+    lines += [f"{'threshold':>16}  recall  precision"]
     lines += [f"{key:>16}  {value:6.1%}  {result['precision'][key]:9.1%}" for key, value in result["recall"].items()]
     rejected = f" ({result['num_rejected']} rejected below the minimum confidence)" if "num_rejected" in result else ""
     lines.append(
@@ -169,6 +196,11 @@ def format_table(result: dict) -> str:
         f"{result['median_position_error']:.3f} (map units), {result['median_rotation_error_deg']:.2f} deg"
     )
     return "\n".join(lines)
+
+
+def format_alignment(alignment: dict) -> str:
+    return (f"aligned the map to the ground truth with {alignment['num_used']} of {alignment['num_common']} database "
+            f"images: scale {alignment['scale']:.4g}, residual RMS {alignment['residual_rms']:.3f}")
 
 
 def read_strecha_cameras(camera_dir: str | os.PathLike, names: list[str], max_side: int | None = None) -> tuple[dict[str, Camera], Poses]:

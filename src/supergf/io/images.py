@@ -1,8 +1,10 @@
-"""Reading images of any common kind into RGB uint8, with errors that say what is wrong; writing JPEGs."""
+"""Reading images of any common kind into RGB uint8, with errors that say what is wrong; writing JPEGs;
+the camera an image's EXIF names."""
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -13,6 +15,11 @@ from supergf.errors import SupergfError
 from supergf.io.text import read_text
 
 EXIF_ORIENTATION = 0x0112  # values 5-8 turn the image by 90 degrees
+# EXIF tags of the camera (exif_camera): IFD0's make and model, the Exif IFD's focal lengths.
+_EXIF_IFD, _MAKE, _MODEL = 0x8769, 0x010F, 0x0110
+_FOCAL_LENGTH, _FOCAL_35MM, _PIXEL_X_DIMENSION = 0x920A, 0xA405, 0xA002
+_FOCAL_PLANE_X_RESOLUTION, _FOCAL_PLANE_RESOLUTION_UNIT = 0xA20E, 0xA210
+_RESOLUTION_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # inch, cm, mm, micrometre
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm"}
 # Noise above which a frontend's input is blurred, in grey levels (docs/localization.md, noisy images):
 # 147 of each town's 150 night frames read over 10 at 640 px, its day and dusk frames at most 7.4,
@@ -180,3 +187,49 @@ def denoised(image: np.ndarray, above: float | None, noise: float | None = None,
     if not above or (noise_sigma(image) if noise is None else noise) <= above:
         return image
     return cv2.GaussianBlur(image, (0, 0), sigma)
+
+
+@dataclass(frozen=True)
+class ExifCamera:
+    """What an image's EXIF says about its camera: make, model and focal length in pixels of the
+    upright image (None where the EXIF gives no way to it)."""
+
+    make: str = ""
+    model: str = ""
+    focal_px: float | None = None
+
+
+def exif_camera(path: str | os.PathLike) -> ExifCamera:
+    """The camera of the image at `path` from its EXIF. The focal length in pixels comes from
+    FocalLengthIn35mmFilm (the 36 mm side of a 35 mm frame spread over the longer image side), else
+    from FocalLength (mm) times FocalPlaneXResolution (sensor pixels per ResolutionUnit), scaled from
+    the sensor's width (PixelXDimension) to the file's. No EXIF gives an empty ExifCamera."""
+    try:
+        with Image.open(path) as im:
+            exif, width, height = im.getexif(), *im.size
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+        raise ImageReadError(path, f"not a readable image ({err})") from None
+    tags = {**exif, **exif.get_ifd(_EXIF_IFD)}
+    text = (str(tags.get(tag, "")).strip("\x00 ") for tag in (_MAKE, _MODEL))
+    return ExifCamera(*text, _exif_focal_px(tags, width, height))
+
+
+def _exif_focal_px(tags: dict, width: int, height: int) -> float | None:
+    focal_35 = _positive(tags.get(_FOCAL_35MM))
+    if focal_35 is not None:
+        return focal_35 / 36.0 * max(width, height)
+    focal_mm, per_unit = _positive(tags.get(_FOCAL_LENGTH)), _positive(tags.get(_FOCAL_PLANE_X_RESOLUTION))
+    unit_mm = _RESOLUTION_UNIT_MM.get(tags.get(_FOCAL_PLANE_RESOLUTION_UNIT, 2))
+    if focal_mm is None or per_unit is None or unit_mm is None:
+        return None
+    sensor_width = _positive(tags.get(_PIXEL_X_DIMENSION)) or width
+    return focal_mm * per_unit / unit_mm * width / sensor_width
+
+
+def _positive(value) -> float | None:
+    """An EXIF number (int or rational) as a float, None when absent, zero, negative or not finite."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return number if np.isfinite(number) and number > 0 else None

@@ -6,6 +6,7 @@ Poses are world-to-camera (R (3x3), t (3,)), as in supergf.geometry.
 
 from __future__ import annotations
 
+import shutil
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,21 +108,29 @@ def build_reconstruction(
     cameras: dict[str, Camera],
     keypoints: dict[str, np.ndarray],
     poses: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    groups: dict[str, tuple] | None = None,
+    guessed_focal: set[str] = frozenset(),
 ) -> pycolmap.Reconstruction:
     """A reconstruction without 3D points: one image per name of `keypoints`, in that order (ids 1..).
 
-    cameras:   {name: Camera}; images with identical intrinsics share one pycolmap camera.
+    cameras:   {name: Camera}; images with identical intrinsics (and the same `groups` key, if
+               given) share one pycolmap camera.
     keypoints: {name: (N, 2)} hloc pixel coordinates.
     poses:     {name: (R, t)} world-to-camera; None leaves the images unposed (for incremental SfM).
+    guessed_focal: images whose focal length is a guess: their camera has no prior focal length,
+               so verification estimates fundamental matrices and SfM the focal length.
     """
     reconstruction = pycolmap.Reconstruction()
     camera_ids: dict[tuple, int] = {}
     for image_id, (name, points) in enumerate(keypoints.items(), start=1):
         camera = cameras[name]
-        key = (camera.model, camera.width, camera.height, tuple(np.round(camera.params, 9)))
+        key = (camera.model, camera.width, camera.height, tuple(np.round(camera.params, 9)),
+               groups[name] if groups is not None else None)
         if key not in camera_ids:
             camera_ids[key] = len(camera_ids) + 1
-            reconstruction.add_camera_with_trivial_rig(to_pycolmap_camera(camera, camera_ids[key]))
+            pycolmap_camera = to_pycolmap_camera(camera, camera_ids[key])
+            pycolmap_camera.has_prior_focal_length = name not in guessed_focal
+            reconstruction.add_camera_with_trivial_rig(pycolmap_camera)
         image = pycolmap.Image(
             name=name, keypoints=to_colmap_pixels(points), camera_id=camera_ids[key], image_id=image_id
         )
@@ -178,8 +187,14 @@ def write_database(
 
 
 def _pipeline_options(*, image_dir: Path | None, random_seed: int, num_threads: int,
-                      two_view_tracks: bool = False) -> pycolmap.IncrementalPipelineOptions:
+                      two_view_tracks: bool = False, refine_focal: bool = True,
+                      refine_distortion: bool = True) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
+    # COLMAP's defaults refine the focal length and the distortion, not the principal point
+    # (ill-conditioned: it trades against the rotation).
+    options.ba_refine_focal_length = refine_focal
+    options.ba_refine_extra_params = refine_distortion
+    options.ba_refine_principal_point = False
     options.triangulation.ignore_two_view_tracks = not two_view_tracks
     options.extract_colors = image_dir is not None
     options.random_seed = int(random_seed)
@@ -234,24 +249,45 @@ def incremental_sfm(
     image_dir: Path | None = None,
     random_seed: int = 0,
     num_threads: int = -1,
+    refine_focal: bool = True,
+    refine_distortion: bool = True,
 ) -> pycolmap.Reconstruction | None:
     """Unknown poses: pycolmap's incremental mapping on a verified database; the model with the most
-    registered images is written to output_dir and returned (None when nothing could be registered)."""
+    registered images is written to output_dir and returned (None when nothing could be registered).
+    refine_focal, refine_distortion: bundle adjustment refines each camera's focal length, its
+    distortion parameters."""
     output_dir = Path(output_dir)
     work_dir = output_dir / "incremental"
-    work_dir.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(work_dir, ignore_errors=True)  # a previous run's models
+    work_dir.mkdir(parents=True)
     with _quiet():
         models = pycolmap.incremental_mapping(
             database_path,
             image_dir or work_dir,
             work_dir,
-            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads),
+            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
+                                      refine_focal=refine_focal, refine_distortion=refine_distortion),
         )
     if not models:
         return None
     largest = max(models.values(), key=lambda model: model.num_reg_images())
     largest.write(output_dir)
     return largest
+
+
+def has_bogus_intrinsics(reconstruction: pycolmap.Reconstruction, max_distortion: float = 1.0) -> bool:
+    """Whether a camera of the model has a distortion parameter above `max_distortion` in magnitude
+    or a focal length off by more than 10x from the image size (COLMAP's bogus-camera test)."""
+    return any(camera.has_bogus_params(0.1, 10.0, max_distortion) for camera in reconstruction.cameras.values())
+
+
+def registered_cameras_and_poses(
+    reconstruction: pycolmap.Reconstruction,
+) -> tuple[dict[str, Camera], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """{name: Camera} and {name: (R, t)} world-to-camera of the registered images of a model."""
+    images = [reconstruction.images[image_id] for image_id in reconstruction.reg_image_ids()]
+    return ({image.name: from_pycolmap_camera(image.camera) for image in images},
+            {image.name: _pose(image.cam_from_world()) for image in images})
 
 
 @dataclass
@@ -294,11 +330,10 @@ def load_model(model_dir: Path) -> ReferenceModel:
         dtype=np.int64,
     ).reshape(-1, 3)
     observations = observations[np.argsort(observations[:, 0], kind="stable")]
-    cameras, poses, point3D_index = {}, {}, {}
+    cameras, poses = registered_cameras_and_poses(reconstruction)
+    point3D_index = {}
     for image_id in reconstruction.reg_image_ids():
         image = reconstruction.images[image_id]
-        cameras[image.name] = from_pycolmap_camera(image.camera)
-        poses[image.name] = _pose(image.cam_from_world())
         index = np.full(image.num_points2D(), -1, dtype=np.int64)
         first, last = np.searchsorted(observations[:, 0], [image_id, image_id + 1])
         index[observations[first:last, 1]] = observations[first:last, 2]

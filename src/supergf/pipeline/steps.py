@@ -4,6 +4,8 @@ runs (`run_pipeline` here, `eval.town`, `eval.vpr`):
 - `retrieve_pairs`: the query and database names -> image lists beside the pairs file -> the
   retrieve stage's pairs, best first;
 - `map_from_poses`: database pairs from the known poses -> match -> triangulate the map;
+- `map_from_images`: unposed database images -> exhaustive or retrieved pairs -> match -> SfM
+  (the intrinsics too, when not given);
 - `match_first`: each query's first retrieved candidates -> match (the first step of the next two);
 - `two_stage`: `match_first` -> re-rank the candidates by homography inliers;
 - `localize_retrieved`: `match_first` -> PnP against the map.
@@ -15,8 +17,9 @@ the functions beneath these files (`extract_arrays`, `search_excluding`, `match_
 `run_pipeline` is the whole job in one call: a mapped area (database images with known poses) and
 new photos -> the photos' 6-DoF poses. Stages, each writing its artifact under `out_dir` (a rerun
 resumes the extract and match stages): extract database and queries (local features, and global
-descriptors with a global preset) -> `map_from_poses` -> query-database pairs (`retrieve_pairs`,
-or exhaustive) -> `localize_retrieved` -> `out_dir/poses.txt`.
+descriptors with a global preset) -> `map_from_poses` (or, without database poses,
+`map_from_images`) -> query-database pairs (`retrieve_pairs`, or exhaustive) ->
+`localize_retrieved` -> `out_dir/poses.txt`.
 """
 
 from __future__ import annotations
@@ -41,6 +44,9 @@ log = logging.getLogger(__name__)
 RETRIEVAL_MODES = ("global", "exhaustive")
 # Exhaustive query-database matching costs queries x database pairs; beyond this it is a mistake.
 MAX_EXHAUSTIVE_PAIRS = 5000
+# An unposed database of up to this many images is mapped from all its pairs (at most 435), which
+# lets SfM find every overlap; a larger one with a global preset from each image's nearest.
+MAX_EXHAUSTIVE_MAP_IMAGES = 30
 
 
 def retrieve_pairs(
@@ -89,6 +95,40 @@ def map_from_poses(
     matches = match(pairs, features_path, matches_path, matcher=matcher, features_db_path=None, progress=progress)
     return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
                      db_poses_path=db_poses_path, out_dir=model_dir, image_dir=image_dir)
+
+
+def map_from_images(
+    features_path: str | os.PathLike,
+    image_dir: str | os.PathLike,
+    *,
+    names: list[str],
+    pairs_path: str | os.PathLike,
+    matches_path: str | os.PathLike,
+    model_dir: str | os.PathLike,
+    matcher: str,
+    cameras_path: str | os.PathLike | None = None,
+    single_camera: bool = False,
+    global_path: str | os.PathLike | None = None,
+    neighbours: int = 10,
+    match=match_features,
+    progress: bool = False,
+) -> Path:
+    """The reference map of unposed database images `names` of `image_dir` by incremental SfM:
+    every pair of them (up to MAX_EXHAUSTIVE_MAP_IMAGES images, or without `global_path`), else
+    each image's `neighbours` nearest by the global descriptors of `global_path`, written to
+    `pairs_path`, matched into `matches_path` by `match`, mapped into `model_dir` (returned), whose
+    `db-poses.txt` and `db-cameras.txt` hold the estimated poses and intrinsics. Without
+    `cameras_path` the intrinsics start from EXIF or COLMAP's prior and are refined."""
+    if global_path is None or len(names) <= MAX_EXHAUSTIVE_MAP_IMAGES:
+        if len(names) * (len(names) - 1) // 2 > MAX_EXHAUSTIVE_PAIRS:
+            raise LocalizationError(f"{image_dir}: mapping {len(names)} images exhaustively is too many pairs; "
+                                    "give --global PRESET")
+        pairs = write_pairs(pairs_path, exhaustive_pairs(names))
+    else:
+        pairs = retrieve_pairs(global_path, global_path, pairs_path, query_names=names, db_names=names, top_k=neighbours)
+    matches = match(pairs, features_path, matches_path, matcher=matcher, features_db_path=None, progress=progress)
+    return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
+                     out_dir=model_dir, image_dir=image_dir, single_camera=single_camera)
 
 
 def match_first(
@@ -163,10 +203,11 @@ def localize_retrieved(
 def run_pipeline(
     *,
     db_dir: str | os.PathLike,
-    db_poses_path: str | os.PathLike,
-    cameras_path: str | os.PathLike,
+    db_poses_path: str | os.PathLike | None = None,
+    cameras_path: str | os.PathLike | None = None,
     queries_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
+    single_camera: bool = False,
     query_cameras_path: str | os.PathLike | None = None,
     frontend: str = "xfeat",
     global_preset: str | None = None,
@@ -187,7 +228,11 @@ def run_pipeline(
     `out_dir/poses.log.jsonl` says why).
 
     db_poses_path:      world-to-camera poses of the database images (they name the images used).
-    cameras_path:       intrinsics of the database images.
+                        None: every image of `db_dir` is a database image, mapped by
+                        `map_from_images` (SfM, in its own frame: `supergf eval-loc --align`).
+    cameras_path:       intrinsics of the database images. None (only without db_poses_path): SfM
+                        estimates them; `out_dir/model/db-cameras.txt` holds them.
+    single_camera:      without cameras_path, every database image shares one camera.
     query_cameras_path: intrinsics of the queries; without it each query gets `guess_camera` and
                         its focal length is estimated with its pose.
     retrieval:          "global" (the `top_k` nearest by `global_preset` descriptors) or
@@ -206,8 +251,7 @@ def run_pipeline(
     _check_retrieval(retrieval, global_preset)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    poses = read_poses(db_poses_path)
-    db_names = list(poses)
+    db_names = list(read_poses(db_poses_path)) if db_poses_path is not None else _image_names(db_dir)
     query_names = list_images(queries_dir)
     if not query_names:
         raise LocalizationError(f"{queries_dir}: no images to localize")
@@ -232,9 +276,13 @@ def run_pipeline(
     query_failed = {**unlisted, **query_extract.failed}
     _report_failed(query_failed, queries_dir, fatal=False)
 
-    model_dir = map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, pairs_path=out / "pairs-db.txt",
-                               matches_path=out / "matches-db.h5", model_dir=out / "model", matcher=matcher,
-                               neighbours=map_neighbours, image_dir=db_dir, progress=progress)
+    db_map = dict(pairs_path=out / "pairs-db.txt", matches_path=out / "matches-db.h5", model_dir=out / "model",
+                  matcher=matcher, neighbours=map_neighbours, progress=progress)
+    model_dir = (map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, image_dir=db_dir, **db_map)
+                 if db_poses_path is not None else
+                 map_from_images(out / "features-db.h5", db_dir, names=db_names, cameras_path=cameras_path,
+                                 single_camera=single_camera,
+                                 global_path=out / "global-db.h5" if retrieval == "global" else None, **db_map))
     query_names = [n for n in query_names if n not in query_failed]
     query_pairs = _query_pairs(retrieval, out, query_names, db_names, top_k)
     queries_path, estimate_focal = _query_cameras(query_cameras_path, out, query_names)
@@ -243,6 +291,17 @@ def run_pipeline(
                                     features_db_path=out / "features-db.h5", estimate_focal=estimate_focal,
                                     min_confidence=min_confidence, progress=progress)
     return append_results([unreadable_query(n, r) for n, r in query_failed.items()], poses_path)
+
+
+def _image_names(db_dir) -> list[str]:
+    """Every image of an unposed database folder; a name hloc's text files cannot hold is refused."""
+    names = list_images(db_dir)
+    spaced = [name for name in names if has_space(name)]
+    if spaced:
+        raise LocalizationError(f"{Path(db_dir) / spaced[0]}: {SPACE_IN_NAME}")
+    if len(names) < 3:
+        raise LocalizationError(f"{db_dir}: {len(names)} database image(s); SfM needs at least 3 that overlap")
+    return names
 
 
 def _check_retrieval(retrieval: str, global_preset: str | None) -> None:

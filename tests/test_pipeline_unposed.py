@@ -1,0 +1,79 @@
+"""The pipeline on unposed, uncalibrated database photos: SfM builds the map (poses and intrinsics),
+the queries are localized in it, and `eval-loc --align` takes them to the ground truth's frame."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from supergf.data.synthetic import render_town
+from supergf.eval.localization import evaluate_pose_files, read_strecha_cameras
+from supergf.io.text import read_cameras, read_poses, write_poses
+from supergf.pipeline.steps import run_pipeline
+
+SIFT = dict(frontend="sift", matcher="nn-ratio", max_keypoints=4096)
+NAMES = [f"{i:04d}.jpg" for i in range(11)]
+QUERIES = ["0003.jpg", "0007.jpg"]
+DATABASE = [n for n in NAMES if n not in QUERIES]
+
+
+def _link_images(source, target, names):
+    target.mkdir(parents=True)
+    for name in names:
+        (target / name).symlink_to(source / name)
+    return target
+
+
+def test_strecha_unposed_uncalibrated_pipeline_localizes_within_a_quarter_metre(strecha_dir, tmp_path):
+    """9 database photos without poses or intrinsics (no EXIF: COLMAP's 1.2 x 3072 px prior; GT f =
+    2759.5 px), 2 queries; after the alignment every query is within 0.25 m and 2 degrees."""
+    _, poses = read_strecha_cameras(strecha_dir / "gt_dense_cameras", NAMES)
+    gt = write_poses(tmp_path / "gt.txt", {n: poses[n] for n in QUERIES})
+    db_gt = write_poses(tmp_path / "db-gt.txt", {n: poses[n] for n in DATABASE})
+    start = time.perf_counter()
+    poses_path = run_pipeline(db_dir=_link_images(strecha_dir / "images", tmp_path / "db", DATABASE),
+                              queries_dir=_link_images(strecha_dir / "images", tmp_path / "queries", QUERIES),
+                              out_dir=tmp_path / "out", resize_max=1024, **SIFT)
+    result = evaluate_pose_files(poses_path, gt, align_path=tmp_path / "out" / "model" / "db-poses.txt",
+                                 align_gt_path=db_gt)
+    cameras = read_cameras(tmp_path / "out" / "model" / "db-cameras.txt")
+    print(f"{time.perf_counter() - start:.0f} s", result["alignment"], result["errors"],
+          {n: c.params.tolist() for n, c in cameras.items()})
+    assert sorted(cameras) == DATABASE  # every database image registered
+    assert all(abs(c.params[0] - 2759.48) / 2759.48 < 0.01 for c in cameras.values())  # refined from 3686 px
+    assert result["num_queries"] == len(QUERIES) and result["alignment"]["num_used"] == len(DATABASE)
+    assert result["alignment"]["residual_rms"] < 0.05
+    assert result["recall"]["0.25m,2deg"] == 1.0, result["errors"]
+
+
+def _town_ground_truth(poses_path, path, folder: str, prefix: str = ""):
+    """The poses of a town's image folder named as the pipeline names them: relative to the folder
+    (with `prefix`, so that no query has a database image's name)."""
+    poses = read_poses(poses_path)
+    return write_poses(path, {prefix + n.removeprefix(folder): p for n, p in poses.items() if n.startswith(folder)})
+
+
+@pytest.mark.slow  # 70-150 s on a shared 2-core machine: SIFT on 30 images upscaled to 640 px, 435 pairs
+def test_rendered_town_unposed_uncalibrated_pipeline_localizes_after_alignment(tmp_path):
+    """The 30 database images of town-tiny with neither poses nor intrinsics (GT f = 228.5 px, the
+    prior 384 px), the 4 day queries. 320x240 renders of a street corner make a weak SfM (measured:
+    all 30 registered, f 201-242 px, the alignment's inliers 16 of 30 at 0.19 m RMS, the queries
+    0.9 m and 5-6.5 deg off), so the bounds are the town's coarse threshold, 5 m and 10 degrees."""
+    town = render_town("town-tiny", tmp_path / "town", seed=0)
+    queries = tmp_path / "queries"
+    queries.mkdir()
+    for image in sorted((town / "images" / "query_day").iterdir()):
+        (queries / f"q{image.name}").symlink_to(image)
+    poses_path = run_pipeline(db_dir=town / "images" / "db_day", queries_dir=queries, out_dir=tmp_path / "out",
+                              frontend="sift", matcher="nn-ratio", upscale_to=640, max_keypoints=4096)
+    result = evaluate_pose_files(
+        poses_path, _town_ground_truth(town / "query_poses.txt", tmp_path / "gt.txt", "query_day/", "q"),
+        align_path=tmp_path / "out" / "model" / "db-poses.txt",
+        align_gt_path=_town_ground_truth(town / "db_poses.txt", tmp_path / "db-gt.txt", "db_day/"))
+    cameras = read_cameras(tmp_path / "out" / "model" / "db-cameras.txt")
+    print(result["alignment"], result["errors"], next(iter(cameras.values())).params.tolist())
+    assert len(cameras) >= 15 and result["alignment"]["num_used"] >= 10 and result["alignment"]["residual_rms"] < 0.3
+    assert all(abs(c.params[0] - 228.5) / 228.5 < 0.2 for c in cameras.values())
+    assert result["num_localized"] >= 2 and result["recall"]["5m,10deg"] >= 0.5
+    assert result["median_position_error"] < 2.0
