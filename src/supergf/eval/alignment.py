@@ -22,7 +22,9 @@ Poses = dict[str, tuple[np.ndarray, np.ndarray]]
 MIN_COMMON = 3  # a similarity needs three non-collinear centres
 MAX_TRIPLETS = 2000
 DEFAULT_MAX_ERROR = 0.5  # ground-truth units (metres): far above a good SfM's error, far below a wrong image's
-COLLINEAR = 1e-3  # the second over the first singular value of the centred centres below which they are a line
+# The second over the first singular value of the centred centres below which they are a line: 10
+# cameras along 45 m of a rendered street, 0.4 m off its axis, read 0.005 and aligned 118 m wrong.
+COLLINEAR = 0.02
 
 
 class AlignmentError(SupergfError, ValueError):
