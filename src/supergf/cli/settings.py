@@ -79,6 +79,8 @@ FLAGS = [
     Flag("--index", "retrieval.index", "faiss index kind (auto picks by the database size)", choices=_index_kinds),
     Flag("--map-neighbours", "mapping.neighbours", "with known poses, the pose neighbours matched per database image",
          int),
+    Flag("--single-camera", "mapping.single_camera", "without --cameras, every database image shares one camera "
+         "(else one per image size and EXIF camera)", switch=True),
     Flag("--max-error", "localize.max_error_px", "PnP RANSAC reprojection threshold (px)", float),
     Flag("--min-inliers", "localize.min_inliers", "fewer PnP inliers: the query failed", int),
     Flag("--min-confidence", "localize.min_confidence",

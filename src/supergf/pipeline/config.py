@@ -49,11 +49,14 @@ class RetrievalSettings(Settings):
 
 @dataclass(frozen=True)
 class MappingSettings(Settings):
-    """How the map of the database images is built. neighbours: with known poses, the database
-    images matched to each one (its nearest by pose)."""
+    """How the map of the database images is built. neighbours: the database images matched to
+    each one (with known poses its nearest by pose; unposed, a set too large for every pair, its
+    nearest by global descriptor); single_camera: without known intrinsics, every database image
+    shares one camera (else one per image size and EXIF camera)."""
 
     section = "mapping"
     neighbours: int = 10
+    single_camera: bool = False
 
     def __post_init__(self) -> None:
         if self.neighbours < 1:
