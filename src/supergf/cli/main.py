@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train a SuperGF aggregator"),
     "synth": ("synth", "render a synthetic town with exact ground truth"),
     "synth-views": ("synth_views", "place-recognition training views of real photographs"),
+    "serve": ("serve", "a visual positioning service (HTTP API and web page) over a finished run"),
     "bench": ("bench", "run the speed benchmarks"),
     "demo": ("demo", "the whole pipeline on a built-in synthetic scene"),
 }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -54,19 +55,31 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise ImageReadError(path, "file not found")
     if path.stat().st_size == 0:
         raise ImageReadError(path, "file is empty (0 bytes)")
+    return _decode(path, path)
+
+
+def decode_image(data: bytes, label: str = "upload") -> np.ndarray:
+    """The encoded image `data` (the bytes of a JPEG, PNG, ... file) as RGB uint8 (H, W, 3), as
+    `read_image` reads a file; ImageReadError names `label` and the reason. No file is touched."""
+    if not data:
+        raise ImageReadError(label, "empty (0 bytes)")
+    return _decode(io.BytesIO(data), label)
+
+
+def _decode(source, label) -> np.ndarray:
     ImageFile.LOAD_TRUNCATED_IMAGES = False
     try:
-        with Image.open(path) as im:
+        with Image.open(source) as im:
             im.load()
             return _to_rgb8(ImageOps.exif_transpose(im))
     except Image.UnidentifiedImageError:
-        raise ImageReadError(path, "not an image (unknown format)") from None
+        raise ImageReadError(label, "not an image (unknown format)") from None
     except Image.DecompressionBombError as err:
-        raise ImageReadError(path, f"too large to decode safely ({err}); downscale the file") from None
+        raise ImageReadError(label, f"too large to decode safely ({err}); downscale the file") from None
     except (OSError, SyntaxError, ValueError) as err:
-        raise ImageReadError(path, f"corrupt or truncated image ({err})") from None
+        raise ImageReadError(label, f"corrupt or truncated image ({err})") from None
     except Exception as err:  # a decoder crashing on a hostile file is that file's failure, not the run's
-        raise ImageReadError(path, f"cannot decode ({type(err).__name__}: {err})") from None
+        raise ImageReadError(label, f"cannot decode ({type(err).__name__}: {err})") from None
 
 
 def _to_rgb8(im: Image.Image) -> np.ndarray:

@@ -41,6 +41,9 @@ class QueryResult:
 
     confidence: `verify.confidence` of the pose (0 when PnP failed); signals: what it was made of.
     A rejected query's pose (below the minimum confidence) is only in its log line, as `pose`.
+    The `Localizer` also fills `db_images` (the database images matched), `chosen_by` (how they were
+    chosen: "retrieval", "all" or "previous pose") and `stage_times` (seconds per stage); the log
+    line leaves them out when empty.
     """
 
     name: str
@@ -56,9 +59,13 @@ class QueryResult:
     confidence: float = 0.0
     signals: dict[str, float] = field(default_factory=dict)
     rejected_pose: tuple[np.ndarray, np.ndarray] | None = None
+    db_images: tuple[str, ...] = ()
+    chosen_by: str = ""
+    stage_times: dict[str, float] = field(default_factory=dict)
 
     def log_line(self) -> str:
-        record = {k: v for k, v in asdict(self).items() if k not in ("R", "t", "camera", "rejected_pose", "signals")}
+        omitted = {"R", "t", "camera", "rejected_pose", "signals"} | {k for k in _FILLED_BY_LOCALIZER if not getattr(self, k)}
+        record = {k: v for k, v in asdict(self).items() if k not in omitted}
         record["time_s"] = round(self.time_s, 4)
         record["confidence"] = round(self.confidence, 4)
         record["signals"] = {k: round(v, 4) for k, v in self.signals.items()}
@@ -68,6 +75,9 @@ class QueryResult:
         if self.camera is not None:
             record["camera"] = [self.camera.model, self.camera.width, self.camera.height, *map(float, self.camera.params)]
         return json.dumps(record)
+
+
+_FILLED_BY_LOCALIZER = ("db_images", "chosen_by", "stage_times")
 
 
 @dataclass(frozen=True)

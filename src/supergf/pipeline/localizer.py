@@ -8,12 +8,14 @@ import os
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import replace
-from functools import lru_cache
+from contextlib import contextmanager
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from supergf.geometry import camera_center
 from supergf.io.h5 import H5Reader, producer_differences
 from supergf.io.hloc import match_indices
 from supergf.io.text import Camera
@@ -67,6 +69,8 @@ class Localizer:
             raise LocalizationError("give both extract.global_preset and global_descriptors_path, or neither (exhaustive)")
         self.model = colmap.load_model(Path(model_dir))
         self.db_names = list(self.model.poses)
+        self._db_centres = np.array([camera_center(R, t) for R, t in self.model.poses.values()]).reshape(-1, 3)
+        self._db_axes = np.array([R[2] for R, _ in self.model.poses.values()]).reshape(-1, 3)
         self.global_model = load_global(extract)
         self.passes = PassInputs.of(extract.frontend, self.global_model, resize_max=extract.resize_max,
                                    global_resize_max=extract.global_resize_max, upscale_to=extract.upscale_to,
@@ -125,36 +129,75 @@ class Localizer:
                                        self.passes.head_label, self.passes.head_denoise_label)
             self.index = database_index(reader, self.db_names, kind=kind)
 
-    def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query") -> QueryResult:
+    def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query",
+                 estimate_focal: bool | None = None, near: tuple[np.ndarray, np.ndarray] | None = None) -> QueryResult:
         """Pose of one RGB uint8 (H, W, 3) image. camera: its intrinsics at the array's size; None
-        guesses them (`guess_camera`) and estimates the focal length with the pose. The result's
-        time_s covers the whole call: features, retrieval, matching and pose."""
-        from supergf.features.extract import extract_arrays
-        from supergf.matching.match import match_pairs
-
+        guesses them (`guess_camera`). estimate_focal: estimate the focal length with the pose
+        (default: when the camera is guessed). near: a previous pose (R, t) of the same camera: the
+        database images nearest to it (`nearest`) are matched first, and retrieval only when they
+        give no accepted pose. The result's time_s covers the whole call, its stage_times each stage
+        (features, retrieval, matching, pose)."""
         start = time.perf_counter()
+        clock = _StageClock()
+        with clock("features"):
+            query, head_passes, first_head, noise = self._features(image)
+            query_input = self.pair_matcher.prepare(query)
+        height, width = image.shape[:2]
+        pose_of = partial(self._pose, name, query["keypoints"], query_input, noise, clock,
+                          camera if camera is not None else guess_camera((width, height)),
+                          camera is None if estimate_focal is None else estimate_focal)
+        near_names = self.nearest(*near) if near is not None else []
+        result = pose_of(near_names, "previous pose") if near_names else None
+        if result is None or result.status != "ok":
+            with clock("retrieval"):
+                db_names = self.retrieve(first_head, head_passes)
+            result = pose_of(db_names, "retrieval" if self.index is not None else "all")
+        return replace(result, time_s=time.perf_counter() - start, stage_times=clock.times)
+
+    def _features(self, image: np.ndarray) -> tuple[dict, list[list], np.ndarray, float]:
+        """The query's local features, the frontend's output of the head's passes, the head's first
+        pass image and the image's noise estimate."""
+        from supergf.features.extract import extract_arrays
+
         height, width = image.shape[:2]
         small, head_images, noise = self.passes.prepare(image)
         dense = bool(self.global_model is not None and self.global_model.uses_dense)
         head_passes, (query,) = extract_arrays(self.frontend, [small], [(width, height)],
                                                max_keypoints=self.config.extract.max_keypoints, dense=dense, head_images=[head_images])
-        query_input = self.pair_matcher.prepare(query)
         first_head = head_images[0] if head_images and head_images[0] is not None else small
-        db_names = self.retrieve(first_head, head_passes)
-        with match_pairs(self.pair_matcher, db_names, lambda db_name: (query_input, self._db_input(db_name)),
-                         lambda db_name: f"query {name} and database image {db_name}") as results:
-            matched = [matches0 for matches0, _ in results]
-        result = localize_query(
-            name,
-            model=self.model,
-            keypoints=query["keypoints"].astype(np.float64),
-            camera=camera if camera is not None else guess_camera((width, height)),
-            db_matches={db_name: match_indices(matches0) for db_name, matches0 in zip(db_names, matched)},
-            noise_sigma=noise,
-            settings=self.config.localize,
-            estimate_focal=camera is None,
-        )
-        return replace(result, time_s=time.perf_counter() - start)
+        return query, head_passes, first_head, noise
+
+    def _pose(self, name: str, keypoints: np.ndarray, query_input, noise: float, clock: _StageClock, camera: Camera, estimate_focal: bool,
+              db_names: list[str], chosen_by: str) -> QueryResult:
+        """The query matched to `db_names`, then PnP against the map."""
+        from supergf.matching.match import match_pairs
+
+        with clock("matching"):
+            with match_pairs(self.pair_matcher, db_names, lambda db_name: (query_input, self._db_input(db_name)),
+                             lambda db_name: f"query {name} and database image {db_name}") as results:
+                matched = [matches0 for matches0, _ in results]
+        with clock("pose"):
+            result = localize_query(
+                name,
+                model=self.model,
+                keypoints=keypoints.astype(np.float64),
+                camera=camera,
+                db_matches={db_name: match_indices(matches0) for db_name, matches0 in zip(db_names, matched)},
+                noise_sigma=noise,
+                settings=self.config.localize,
+                estimate_focal=estimate_focal,
+            )
+        return replace(result, db_images=tuple(db_names), chosen_by=chosen_by)
+
+    def nearest(self, R: np.ndarray, t: np.ndarray, max_angle_deg: float = 60.0) -> list[str]:
+        """The `retrieval.top_k` registered database images whose camera centres are nearest to the
+        pose (R, t)'s, among those whose viewing directions differ from its by at most
+        `max_angle_deg`; nearest first."""
+        centre, axis = camera_center(R, t), np.asarray(R)[2]
+        distance = np.linalg.norm(self._db_centres - centre, axis=1)
+        distance[self._db_axes @ axis < np.cos(np.radians(max_angle_deg))] = np.inf
+        order = np.argsort(distance, kind="stable")[: self.config.retrieval.top_k]
+        return [self.db_names[i] for i in order if np.isfinite(distance[i])]
 
     def retrieve(self, image: np.ndarray, head_passes: list[list]) -> list[str]:
         """Names of the database images to match: the `top_k` nearest by the global descriptor of
@@ -192,6 +235,21 @@ def localize_folder(run_dir: str | os.PathLike, images_dir: str | os.PathLike, o
             continue
         results.append(localizer.localize(image, None, name=name))
     return write_results(results, out_path)
+
+
+class _StageClock:
+    """Seconds spent in each named stage of one call, summed over its repeats."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - start
 
 
 def _check_descriptor_producer(path: Path, producer: str, identity: str, head_sides: str, head_denoise: str) -> None:
