@@ -50,6 +50,14 @@ def weights_dir() -> Path:
     return _require(Path(env))
 
 
+@pytest.fixture(scope="session")
+def served_town(tmp_path_factory) -> tuple[Path, Path]:
+    """A rendered tiny town and a finished SIFT run over it, shared by the service tests."""
+    from _serving import town_run
+
+    return town_run(tmp_path_factory.mktemp("served-town"))
+
+
 @pytest.fixture(autouse=True)
 def _no_network(monkeypatch):
     """Tests never touch the network: any download attempt fails the test."""

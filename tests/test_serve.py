@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import numpy as np
 import pytest
-from _serving import ThreadServer, free_port, start_cli, town_run, wait_healthy
+from _serving import ThreadServer, free_port, start_cli, wait_healthy
 
 from supergf.geometry import pose_error, qvec_to_rotmat
 from supergf.io.images import read_image
@@ -26,8 +26,8 @@ QUERY_DIR = "images/query_day"
 
 
 @pytest.fixture(scope="module")
-def town(tmp_path_factory):
-    return town_run(tmp_path_factory.mktemp("serve"))
+def town(served_town):
+    return served_town
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ PAGE = """<!doctype html>
 <title>supergf visual positioning</title>
 <style>
   body { font: 14px system-ui, sans-serif; margin: 0; display: flex; height: 100vh; }
-  #side { width: 360px; padding: 12px; overflow-y: auto; border-right: 1px solid #ccc; }
-  #plan { flex: 1; }
+  #side { flex: 0 0 360px; box-sizing: border-box; padding: 12px; overflow-y: auto; border-right: 1px solid #ccc; }
+  #plan { flex: 1; min-width: 0; height: 100vh; }
   #drop { border: 2px dashed #888; padding: 18px; text-align: center; margin-bottom: 10px; }
   #drop.over { background: #eef; }
   #queries li { margin: 6px 0; padding: 4px; border-left: 4px solid #999; list-style: none; }
