@@ -5,10 +5,15 @@ token get their status at once and leave the service answering good photos the s
 from __future__ import annotations
 
 import io
+import os
+import re
 import signal
+import subprocess
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -23,6 +28,7 @@ from supergf.serve.app import ServeSettings, create_app
 from supergf.serve.server import exposure_warning
 
 QUERY_DIR = "images/query_day"
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "serve.md"
 
 
 @pytest.fixture(scope="module")
@@ -286,6 +292,18 @@ def test_the_command_serves_with_a_token_and_finishes_requests_in_flight_on_sigt
             process.wait(timeout=30)
     output = process.stdout.read()
     assert "Finished server process" in output and "Traceback" not in output
+
+
+def test_the_quick_start_of_the_docs_runs_as_written(town, tmp_path):
+    town_dir, run = town
+    (tmp_path / "out").symlink_to(run)  # the README tour's names: out/ and town/
+    (tmp_path / "town").symlink_to(town_dir)
+    block = re.search(r"## Quick start\n.*?```bash\n(.*?)```", DOCS.read_text(), flags=re.S).group(1)
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    done = subprocess.run(["bash", "-euo", "pipefail", "-c", block.replace("8765", str(free_port()))], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.startswith("ok ") and "'center'" in done.stdout
 
 
 def test_listening_beyond_this_machine_without_a_token_warns():
