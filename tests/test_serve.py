@@ -306,6 +306,14 @@ def test_the_quick_start_of_the_docs_runs_as_written(town, tmp_path):
     assert done.stdout.startswith("ok ") and "'center'" in done.stdout
 
 
+@pytest.mark.parametrize("limits", [{"timeout_s": 0}, {"queue_size": -1}, {"max_upload_bytes": 0}, {"token": " "}])
+def test_limits_out_of_range_are_refused(limits):
+    from supergf.errors import SupergfError
+
+    with pytest.raises(SupergfError, match="give"):
+        ServeSettings(**limits)
+
+
 def test_listening_beyond_this_machine_without_a_token_warns():
     assert exposure_warning("127.0.0.1", None) is None and exposure_warning("::1", None) is None
     assert exposure_warning("localhost", None) is None and exposure_warning("0.0.0.0", "t") is None

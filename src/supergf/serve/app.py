@@ -27,6 +27,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from supergf.errors import SupergfError
 from supergf.geometry import camera_center, rotmat_to_qvec
 from supergf.io.images import ImageReadError, decode_image
 from supergf.io.text import Camera
@@ -52,6 +53,13 @@ class ServeSettings:
     retry_after_s: int = 1
     token: str | None = None
     max_sessions: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.max_upload_bytes < 1 or self.queue_size < 0 or not 0 < self.timeout_s < float("inf"):
+            raise SupergfError(f"serve limits out of range (upload {self.max_upload_bytes} bytes, queue {self.queue_size}, "
+                               f"timeout {self.timeout_s} s); give --max-upload-mb > 0, --queue >= 0 and --timeout > 0")
+        if self.token is not None and not self.token.strip():
+            raise SupergfError("--token is empty; give a non-empty token or leave --token out")
 
 
 class RequestError(Exception):

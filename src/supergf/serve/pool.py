@@ -21,7 +21,7 @@ class LocalizerPool:
         for localizer in localizers:
             self._free.put(localizer)
         self.workers = len(localizers)
-        self.capacity = self.workers + max(0, queue_size)
+        self.capacity = self.workers + queue_size
         self._executor = ThreadPoolExecutor(self.workers, thread_name_prefix="localizer")
         self._lock = threading.Lock()
         self._admitted = 0
