@@ -28,6 +28,11 @@ def _require(path: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    return _require(SHARED)
+
+
+@pytest.fixture(scope="session")
 def strecha_dir() -> Path:
     return _require(STRECHA)
 

@@ -2,14 +2,17 @@
 in order, with bash -euo pipefail in one empty folder, `supergf` taken from this interpreter's
 environment, and every ```python block with this interpreter in the same folder.
 
-The default test makes one documented substitution to stay fast on a CPU: `--matcher lighterglue`
-becomes `--matcher nn-mutual` (LighterGlue has its own tests in tests/test_matching.py). The slow
-test runs the blocks verbatim. Both need the XFeat weights (SUPERGF_WEIGHTS_DIR)."""
+Both tests point `../shared` at the shared folder (SUPERGF_SHARED_DIR) and the service's port at a
+free one. The default test makes one more documented substitution to stay fast on a CPU:
+`--matcher lighterglue` becomes `--matcher nn-mutual` (LighterGlue has its own tests in
+tests/test_matching.py); the slow test runs the blocks otherwise verbatim. Both need the XFeat weights (SUPERGF_WEIGHTS_DIR)."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -65,25 +68,39 @@ def _check_results(folder: Path, outputs: list[str]) -> None:
         metres, degrees = pose_error(R, t, *truth[f"query_night/{name}"])
         assert metres < 10 and degrees < 10, name
     assert any("localized" in output for output in outputs) and (folder / "vpr" / "recall.json").is_file()
-    dusk = sorted(path.name for path in (folder / "town" / "images" / "query_dusk").iterdir())
-    assert len((folder / "dusk-poses.log.jsonl").read_text().splitlines()) == len(dusk)  # localize --run
-    for name, (R, t) in read_poses(folder / "dusk-poses.txt").items():
-        metres, degrees = pose_error(R, t, *truth[f"query_dusk/{name}"])
+    day = sorted(path.name for path in (folder / "town" / "images" / "query_day").iterdir())
+    assert len((folder / "day-poses.log.jsonl").read_text().splitlines()) == len(day)  # localize --run
+    for name, (R, t) in read_poses(folder / "day-poses.txt").items():
+        metres, degrees = pose_error(R, t, *truth[f"query_day/{name}"])
         assert metres < 10 and degrees < 10, name
+    unposed = json.loads((folder / "sfm" / "poses.log.jsonl").read_text().splitlines()[0])
+    assert unposed["status"] == "ok"
+    assert "aligned the map to the ground truth with 9 of 9 database images" in "".join(outputs)
+    assert "0.25m,2deg  100.0%" in "".join(outputs)
+    serve_output = outputs[-1] if "kill -TERM" in tour_blocks(README.read_text())[-1] else ""
+    assert serve_output.split()[0] in ("ok", "rejected", "failed"), serve_output
     python_output = outputs[[language for language, _ in tour_code(README.read_text())].index("python")]
     assert python_output.split()[0] in ("ok", "rejected", "failed")  # Localizer.from_run
     assert (folder / "vlad-db.safetensors").is_file() and (folder / "global-vlad.h5").is_file()
 
 
+def _local(shared_dir: Path) -> dict[str, str]:
+    """The tour's two references to its machine: ../shared (beside the repository) and the port."""
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+    return {"../shared": str(shared_dir), "8765": str(port)}
+
+
 @pytest.mark.shared
-def test_readme_tour_runs(tmp_path, weights_dir):
-    _check_results(tmp_path, run_tour(tmp_path, FAST))
+def test_readme_tour_runs(tmp_path, weights_dir, shared_dir):
+    _check_results(tmp_path, run_tour(tmp_path, {**FAST, **_local(shared_dir)}))
 
 
 @pytest.mark.slow
 @pytest.mark.shared
-def test_readme_tour_runs_verbatim(tmp_path, weights_dir):
-    _check_results(tmp_path, run_tour(tmp_path, {}))
+def test_readme_tour_runs_verbatim(tmp_path, weights_dir, shared_dir):
+    _check_results(tmp_path, run_tour(tmp_path, _local(shared_dir)))
 
 
 def test_the_readme_is_short_and_its_links_and_picture_exist():
