@@ -194,25 +194,24 @@ def test_localizer_refuses_descriptors_of_another_head_size(mapped_town, tmp_pat
     shutil.copy(out / "global-db.h5", stale)
     with h5py.File(stale, "a") as f:  # what a pipeline run before the head read its own 320 px pass recorded
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("resize_max=320", "resize_max=1024")
-    with pytest.raises(LocalizationError, match="global-db.h5: descriptors made by .*resize_max=1024.* at 320 px"):
+    with pytest.raises(LocalizationError, match=r"global-db.h5: descriptors made with other settings \(resize_max: "):
         Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=stale)
 
 
-def test_localizer_warns_of_descriptors_made_with_another_blur_rule_for_the_heads(mapped_town, tmp_path, caplog):
+def test_localizer_refuses_descriptors_made_with_another_blur_rule_for_the_heads(mapped_town, tmp_path):
     import shutil
 
     import h5py
 
+    from supergf.localization.inputs import LocalizationError
+
     town, out = mapped_town
-    Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=out / "global-db.h5")
-    assert "blur rule" not in caplog.text
     other = tmp_path / "global-db.h5"
     shutil.copy(out / "global-db.h5", other)
     with h5py.File(other, "a") as f:  # as an XFeat extraction records its heads' rule; this SIFT one has none
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace("; ", " head_denoise_above=4; ", 1)
-    Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=other)
-    assert "global-db.h5: database descriptors made with the heads' blur rule [head_denoise_above=4], " \
-           "the queries get [none]" in caplog.text
+    with pytest.raises(LocalizationError, match=r"descriptors made with other settings \(head_denoise_above: "):
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=other)
 
 
 def test_localizer_reads_the_heads_passes_the_database_was_described_with(mapped_town, tmp_path):
@@ -227,7 +226,7 @@ def test_localizer_reads_the_heads_passes_the_database_was_described_with(mapped
     described = extract_features(town / "images", tmp_path / "f.h5", frontend="sift", image_list=tmp_path / "list.txt",
                                  global_preset=SETTINGS["global_preset"], global_out=tmp_path / "g.h5",
                                  global_scales=scales, progress=False).global_path
-    with pytest.raises(LocalizationError, match="at 320 px"):  # two passes' descriptors, one pass asked for
+    with pytest.raises(LocalizationError, match=r"other settings \(resize_max: "):  # two passes, one asked for
         Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS), global_descriptors_path=described)
     localizer = Localizer(out / "model", out / "features-db.h5", RunConfig.of(global_scales=scales, **SETTINGS), global_descriptors_path=described)
     seen = []

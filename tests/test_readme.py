@@ -17,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -68,11 +69,7 @@ def _check_results(folder: Path, outputs: list[str]) -> None:
         metres, degrees = pose_error(R, t, *truth[f"query_night/{name}"])
         assert metres < 10 and degrees < 10, name
     assert any("localized" in output for output in outputs) and (folder / "vpr" / "recall.json").is_file()
-    day = sorted(path.name for path in (folder / "town" / "images" / "query_day").iterdir())
-    assert len((folder / "day-poses.log.jsonl").read_text().splitlines()) == len(day)  # localize --run
-    for name, (R, t) in read_poses(folder / "day-poses.txt").items():
-        metres, degrees = pose_error(R, t, *truth[f"query_day/{name}"])
-        assert metres < 10 and degrees < 10, name
+    _check_localize_run(folder)
     unposed = json.loads((folder / "sfm" / "poses.log.jsonl").read_text().splitlines()[0])
     assert unposed["status"] == "ok"
     assert "aligned the map to the ground truth with 9 of 9 database images" in "".join(outputs)
@@ -90,6 +87,25 @@ def _local(shared_dir: Path) -> dict[str, str]:
         free.bind(("127.0.0.1", 0))
         port = free.getsockname()[1]
     return {"../shared": str(shared_dir), "8765": str(port)}
+
+
+def _check_localize_run(folder: Path) -> None:
+    """`localize --run` gives each photo what `Localizer.from_run` gives it (its accuracy with
+    estimated focal lengths is tests/test_localizer.py's)."""
+    import supergf
+    from supergf.io.images import read_image
+    from supergf.io.text import read_poses
+
+    localizer = supergf.Localizer.from_run(folder / "out")
+    logged = {record["name"]: record for record in map(json.loads, (folder / "day-poses.log.jsonl").open())}
+    written = read_poses(folder / "day-poses.txt")
+    day = sorted(path.name for path in (folder / "town" / "images" / "query_day").iterdir())
+    assert sorted(logged) == day
+    for name in day:
+        result = localizer.localize(read_image(folder / "town" / "images" / "query_day" / name), name=name)
+        assert result.status == logged[name]["status"], name
+        if result.status == "ok":
+            np.testing.assert_allclose(written[name][1], result.t, atol=1e-6)
 
 
 @pytest.mark.shared

@@ -49,10 +49,13 @@ def test_the_registry_figures_are_the_kept_eval_real_r1():
 
 @pytest.mark.slow
 @pytest.mark.shared
-def test_the_shipped_sparse_head_keeps_its_corridor_r1(tmp_path, corridor_dir, weights_dir):
+@pytest.mark.parametrize("preset", sorted(kept("eval-real")["recall"]))
+def test_a_shipped_preset_keeps_its_real_image_r1(tmp_path, corridor_dir, weights_dir, preset):
+    """Every R@1 of the kept eval-real JSON, measured again, within 1 point (about 5 min a preset)."""
     from supergf.eval.real import evaluate_real
 
-    preset = "supergf-sparse-xfeat"
-    path = evaluate_real(tmp_path, shared_dir=corridor_dir.parents[1], checks=["corridor"], presets=[preset])
-    measured = json.loads(path.read_text())["recall"][preset]["corridor"]["R@1"]
-    assert abs(measured - kept("eval-real")["recall"][preset]["corridor"]["R@1"]) <= 1.0
+    kept_recall = kept("eval-real")["recall"][preset]
+    path = evaluate_real(tmp_path, shared_dir=corridor_dir.parents[1], checks=list(kept_recall), presets=[preset])
+    measured = json.loads(path.read_text())["recall"][preset]
+    for check, recall in kept_recall.items():
+        assert abs(measured[check]["R@1"] - recall["R@1"]) <= 1.0, check

@@ -12,7 +12,7 @@ from PIL import Image
 
 from supergf.cli.main import main
 from supergf.cli.settings import FLAGS
-from supergf.pipeline.config import RunConfig, RunConfigError, read_config_file
+from supergf.pipeline.config import RunConfig, RunConfigError
 from supergf.pipeline.run import Run, RunError
 
 
@@ -64,7 +64,7 @@ def test_run_json_round_trips_and_refuses_other_settings_of_a_resumed_section(tm
     loaded = Run.load(tmp_path)
     assert loaded.config.extract == config.extract and loaded.config.retrieval.top_k == 4
     assert loaded.sections == ("extract", "retrieval") and loaded.artifacts == {"features": "f.h5"}
-    assert read_config_file(tmp_path / "run.json") == run.config
+    assert Run.load(tmp_path).config == run.config
     other = RunConfig.of(frontend="sift", max_keypoints=1024, top_k=8)
     with pytest.raises(RunConfigError, match=r"other settings \(extract.max_keypoints=512\); this one has "
                                              r"extract.max_keypoints=1024; write into another folder"):

@@ -1,8 +1,8 @@
 """Result tables of the docs, generated from the eval JSON kept beside them.
 
 A table in README.md or docs/*.md sits between `<!-- table:NAME -->` and `<!-- /table -->`; NAME
-names docs/results/NAME.json, the JSON an eval command wrote (`eval-real`'s real.json for
-`eval-real`), and the formatter in TABLES that turns it into markdown. `write_tables` rewrites
+names an entry of TABLES: the JSON of docs/results/ it reads, one an eval command wrote
+(`eval-real`'s real.json as eval-real.json), and the formatter that turns it into markdown. `write_tables` rewrites
 each block from its JSON; `stale_tables` names the blocks that differ from it.
 """
 
@@ -39,6 +39,15 @@ def eval_real_table(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def eval_real_r1_table(results: dict[str, Any]) -> str:
+    """The README's short form: R@1 (in %) per check, one row per preset."""
+    checks, recall = results["checks"], results["recall"]
+    lines = ["| preset | R@1: " + " / ".join(checks) + " |", "|---|---|"]
+    lines += [f"| `{row}` | " + " / ".join(f"{per_check[check]['R@1']:.1f}" for check in checks) + " |"
+              for row, per_check in recall.items()]
+    return "\n".join(lines) + "\n"
+
+
 def _frontend(row: str) -> str:
     return row.partition("=")[0].rsplit("-", 1)[-1]
 
@@ -50,17 +59,22 @@ def _cell(recall: dict[str, float], best: float) -> str:
     return " / ".join(values)
 
 
-TABLES: dict[str, Callable[[dict[str, Any]], str]] = {"eval-real": eval_real_table}
+# marker name -> (the JSON of docs/results/ it reads, its formatter)
+TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
+    "eval-real": ("eval-real", eval_real_table),
+    "eval-real-r1": ("eval-real", eval_real_r1_table),
+}
 
 
 def render(name: str, where: Path) -> str:
     """The markdown of table `name` from docs/results/<name>.json (`where`: the file holding its marker)."""
     if name not in TABLES:
         raise TableError(f"{where}: unknown table marker {name!r}; use one of {sorted(TABLES)}")
-    path = RESULTS_DIR / f"{name}.json"
+    source, formatter = TABLES[name]
+    path = RESULTS_DIR / f"{source}.json"
     if not path.is_file():
         raise TableError(f"{where}: table {name!r} needs {path}; copy the eval command's JSON there")
-    return TABLES[name](json.loads(path.read_text()))
+    return formatter(json.loads(path.read_text()))
 
 
 def documents(root: Path = ROOT) -> list[Path]:

@@ -8,10 +8,8 @@ field of one section, addressed as `section.key` (`extract.max_keypoints`), whic
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any
 
 import yaml
@@ -144,22 +142,6 @@ def parse_override(text: str) -> tuple[str, Any]:
         return key.strip(), yaml.safe_load(value)
     except yaml.YAMLError as err:
         raise RunConfigError(f"override {text!r}: its value is not YAML ({err.problem})") from err
-
-
-def read_config_file(path: str | Path) -> RunConfig:
-    """The configuration recorded in a `run.json` or written as YAML ({section: {key: value}})."""
-    path = Path(path)
-    try:
-        values = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as err:
-        raise RunConfigError(f"{path}: not JSON or YAML ({err}); fix or remove the file") from err
-    if isinstance(values, dict) and "config" in values:  # a run.json
-        values = values["config"]
-    return RunConfig.from_dict(values or {}, source=str(path))
-
-
-def config_json(config: RunConfig) -> str:
-    return json.dumps(config.to_dict(), indent=2, sort_keys=True)
 
 
 _TYPES = {"int": int, "float": (int, float), "str": str, "bool": bool, "dict": dict, "None": type(None),

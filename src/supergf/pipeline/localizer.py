@@ -3,7 +3,6 @@ new image (RGB array + camera) is localized without rebuilding or rereading anyt
 
 from __future__ import annotations
 
-import logging
 import os
 import time
 from collections.abc import Iterable, Mapping
@@ -24,8 +23,6 @@ from supergf.localization import colmap
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import QueryResult, guess_camera, localize_query
 from supergf.pipeline.config import RunConfig
-
-log = logging.getLogger(__name__)
 
 
 class Localizer:
@@ -61,7 +58,7 @@ class Localizer:
         global_descriptors_path: str | os.PathLike | None = None,
     ) -> None:
         from supergf.features import get_frontend
-        from supergf.features.extract import PassInputs, load_global
+        from supergf.features.extract import PassInputs, load_global, producers
         from supergf.matching.match import make_matcher
 
         self.config = config = config or RunConfig()
@@ -76,6 +73,8 @@ class Localizer:
         self.passes = PassInputs.of(extract.frontend, self.global_model, resize_max=extract.resize_max,
                                    global_resize_max=extract.global_resize_max, upscale_to=extract.upscale_to,
                                    denoise_above=extract.denoise_above)
+        # what the extract stage records with these settings: the map's files must record the same
+        self._producers = producers(extract, self.passes, self.global_model)
         self.db_features = self._load_features(Path(features_path))
         self.frontend = get_frontend(extract.frontend, **(extract.frontend_options or {}))
         _check_descriptor_size(self.frontend, self.db_features, Path(features_path))
@@ -107,8 +106,6 @@ class Localizer:
     def _load_features(self, features_path: Path) -> dict[str, dict]:
         """The database images' features, refused when the file holds none or records other extract
         settings."""
-        from supergf.features.extract import producers
-
         with H5Reader(features_path) as features:
             missing = [n for n in self.db_names if n not in features]
             if missing:
@@ -119,21 +116,14 @@ class Localizer:
         if any("keypoints" not in feats or "descriptors" not in feats for feats in db_features.values()):
             raise LocalizationError(f"{features_path}: holds no local features (keypoints and descriptors), e.g. global "
                                     "descriptors; pass the local features the model was built from (features-db.h5)")
-        expected, _ = producers(self.config.extract, self.passes, self.global_model)
-        if recorded and recorded != expected:
-            raise LocalizationError(
-                f"{features_path}: features made with other settings "
-                f"({', '.join(producer_differences(recorded, expected))}: [{recorded}], this "
-                f"localizer's: [{expected}]); give the settings the map was extracted with, or use Localizer.from_run"
-            )
+        _check_made_alike(features_path, "features", recorded, self._producers[0])
         return db_features
 
     def _load_index(self, descriptors_path: Path, kind: str) -> None:
         from supergf.retrieval.retrieve import database_index
 
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
-            _check_descriptor_producer(descriptors_path, reader.producer, self.global_model.identity,
-                                       self.passes.head_label, self.passes.head_denoise_label)
+            _check_made_alike(descriptors_path, "descriptors", reader.producer, self._producers[1])
             self.index = database_index(reader, self.db_names, kind=kind)
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query",
@@ -263,25 +253,15 @@ class _StageClock:
             self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - start
 
 
-def _check_descriptor_producer(path: Path, producer: str, identity: str, head_sides: str, head_denoise: str) -> None:
-    """The database descriptors must come from this head reading passes of `head_sides` px
-    (`PassInputs.head_label`; a file that records no producer, e.g. hloc's, is taken as it is).
-    Descriptors made with another of the heads' blur rules than the queries' (`head_denoise`,
-    `PassInputs.head_denoise_label`) are used with a warning: they differ only on noisy images."""
-    if not producer:
-        return
-    head_pass, _, made_by = producer.partition("; ")
-    if made_by != identity or f"resize_max={head_sides}" not in head_pass.split():
+def _check_made_alike(path: Path, what: str, recorded: str, expected: str) -> None:
+    """A file of the map must record the producer this localizer's settings give (a file that records
+    none, e.g. hloc's, is taken as it is), or its entries mean something else than the query's."""
+    if recorded and recorded != expected:
         raise LocalizationError(
-            f"{path}: descriptors made by [{producer}], not by [{identity}] reading images at {head_sides} px; "
-            "extract the database again with this head (`supergf extract --global ...`), or give the "
-            "global_resize_max and global_scales it was extracted with"
+            f"{path}: {what} made with other settings ({', '.join(producer_differences(recorded, expected))}: "
+            f"[{recorded}], this localizer's: [{expected}]); give the settings the map was extracted with, or use "
+            "Localizer.from_run"
         )
-    recorded = " ".join(token for token in head_pass.split() if token.startswith("head_denoise_above="))
-    if recorded != head_denoise:
-        log.warning("%s: database descriptors made with the heads' blur rule [%s], the queries get [%s]; noisy "
-                    "database images are described unlike the queries; extract the database again with the "
-                    "same --denoise-above to match", path, recorded or "none", head_denoise or "none")
 
 
 def _check_descriptor_size(frontend, db_features: dict[str, dict], features_path: Path) -> None:
