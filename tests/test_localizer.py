@@ -41,7 +41,7 @@ def _unrecorded(features_path, tmp_path):
     cannot check how it was made."""
     from supergf.io.h5 import PRODUCER_ATTR
 
-    copy = tmp_path / "unrecorded-features.h5"
+    copy = tmp_path / f"unrecorded-{features_path.name}"
     shutil.copy(features_path, copy)
     with h5py.File(copy, "r+") as f:
         del f.attrs[PRODUCER_ATTR]
@@ -244,7 +244,7 @@ def test_localizer_blurs_a_noisy_query(mapped_town, denoise_above, tmp_path):
 
     town, out = mapped_town
     localizer = Localizer(out / "model", _unrecorded(out / "features-db.h5", tmp_path), RunConfig.of(denoise_above=denoise_above, **SETTINGS),
-                          global_descriptors_path=out / "global-db.h5")
+                          global_descriptors_path=_unrecorded(out / "global-db.h5", tmp_path))
     name = localizer.db_names[0]
     image = read_image(town / "images" / name)
     noisy = np.clip(image + np.random.default_rng(0).normal(0, 25, image.shape), 0, 255).astype(np.uint8)
