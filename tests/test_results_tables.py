@@ -59,3 +59,13 @@ def test_a_shipped_preset_keeps_its_real_image_r1(tmp_path, corridor_dir, weight
     measured = json.loads(path.read_text())["recall"][preset]
     for check, recall in kept_recall.items():
         assert abs(measured[check]["R@1"] - recall["R@1"]) <= 1.0, check
+
+
+def test_eval_town_json_reads_back_into_the_same_tables():
+    from supergf.eval.town import MethodResult, markdown_tables, results_from_json, results_json
+
+    recall = {"dusk": {1: 78.0, 5: 90.7, 10: 92.7}, "night": {1: 33.3, 5: 64.0, 10: 73.3}}
+    poses = {"dusk": {"0.25m,2deg": 50.0, "0.5m,5deg": 70.0, "5m,10deg": 90.0}, "night": {"0.25m,2deg": 10.0}}
+    results = [MethodResult("A", recall, recall, poses, work_dir="/somewhere")]
+    assert markdown_tables(results_from_json(json.loads(results_json(results)))) == markdown_tables(results)
+    assert "work_dir" not in results_json(results)

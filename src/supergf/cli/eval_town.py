@@ -19,6 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resize-max", type=int, default=640,
                         help="longer image side of the local features (the global head reads its preset's resolution)")
     parser.add_argument("--markdown", help="also write the tables to this Markdown file")
+    parser.add_argument("--json", help="also write the results to this JSON file (the tables of docs/ are generated "
+                                       "from it: scripts/results_tables.py)")
     parser.add_argument("--allow-untrained", action="store_true")
 
 
@@ -32,7 +34,7 @@ def parse_method(text: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from supergf.eval.town import evaluate_town, markdown_tables
+    from supergf.eval.town import evaluate_town, markdown_tables, results_json
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     methods = [parse_method(m) for m in args.method]
@@ -43,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     print(tables)
     if args.markdown:
         Path(args.markdown).write_text(markdown_header(args) + tables)
+    if args.json:
+        Path(args.json).write_text(results_json(results))
     return 0
 
 

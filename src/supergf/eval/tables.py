@@ -59,10 +59,18 @@ def _cell(recall: dict[str, float], best: float) -> str:
     return " / ".join(values)
 
 
+def eval_town_tables(results: list[dict[str, Any]]) -> str:
+    """The paper's three tables of `eval-town --json` (`supergf.eval.town.markdown_tables`)."""
+    from supergf.eval.town import markdown_tables, results_from_json
+
+    return markdown_tables(results_from_json(results))
+
+
 # marker name -> (the JSON of docs/results/ it reads, its formatter)
-TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
+TABLES: dict[str, tuple[str, Callable[[Any], str]]] = {
     "eval-real": ("eval-real", eval_real_table),
     "eval-real-r1": ("eval-real", eval_real_r1_table),
+    "eval-town-val": ("eval-town-val", eval_town_tables),
 }
 
 

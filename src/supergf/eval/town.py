@@ -209,6 +209,18 @@ def _pose_recall_by_condition(dataset, poses_path: Path) -> dict[str, dict[str, 
     return out
 
 
+def results_json(results: list[MethodResult]) -> str:
+    """The results as JSON (`results_from_json` reads them back)."""
+    return json.dumps([{k: v for k, v in asdict(r).items() if k != "work_dir"} for r in results], indent=2) + "\n"
+
+
+def results_from_json(values: list[dict]) -> list[MethodResult]:
+    def by_k(table: dict) -> dict:
+        return {condition: {int(k): v for k, v in recall.items()} for condition, recall in table.items()}
+
+    return [MethodResult(r["name"], by_k(r["single_pass"]), by_k(r["two_stage"]), r["localization"]) for r in values]
+
+
 def markdown_tables(results: list[MethodResult]) -> str:
     """The three tables as Markdown, conditions as column groups (the paper's layout)."""
     conds = list(results[0].single_pass) if results else []
