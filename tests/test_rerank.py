@@ -108,3 +108,12 @@ def test_cli_match_then_rerank(scene):
     assert main(["match", *common, "--matcher", "nn-ratio", "--out", str(root / "cli.h5")]) == 0
     assert main(["rerank", *common, "--matches", str(root / "cli.h5"), "--top", "100", "--out", str(root / "cli.txt")]) == 0
     assert read_pairs(root / "cli.txt")[0] == ("q/query.jpg", "db/true.jpg")
+
+
+@pytest.mark.parametrize("options", [{"max_error_px": -1.0}, {"max_error_px": float("nan")}, {"top": 0}])
+def test_rerank_refuses_settings_that_cannot_be_right(scene, options):
+    from supergf.errors import SupergfError
+
+    root, _ = scene
+    with pytest.raises(SupergfError, match="positive finite --max-error and --top of at least 1"):
+        rerank(root / "pairs.txt", root / "features.h5", root / "matches.h5", root / "out.txt", **options)

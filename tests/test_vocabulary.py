@@ -81,3 +81,14 @@ def test_descriptor_sample_is_one_uniform_draw_read_image_by_image(monkeypatch, 
     everything = np.concatenate(list(per_image.values()))
     expected = everything[np.random.default_rng(0).choice(17, cap, replace=False)] if cap < 17 else everything
     assert np.array_equal(sample, expected)
+
+
+def test_a_vocabulary_holding_nan_is_blamed_on_itself(tmp_path, capsys):
+    from supergf.models.base import ModelFileError
+
+    model = load_global_model("vlad-xfeat", allow_untrained=True)
+    model.head.centroids.data[0, 0] = float("nan")
+    path = tmp_path / "nan.safetensors"
+    model.head.save_pretrained(path)
+    with pytest.raises(ModelFileError, match=r"nan.safetensors: \['centroids'\] hold NaN or inf; fit or train"):
+        load_global_model("vlad-xfeat", weights=path)

@@ -43,6 +43,9 @@ def rerank(
     matches_path: hloc matches of (at least) each query's first `top` pairs.
     max_error_px: RANSAC inlier threshold, in pixels of the images the keypoints refer to.
     """
+    if not 0 < max_error_px < float("inf") or top < 1:
+        raise SupergfError(f"rerank needs a positive finite --max-error and --top of at least 1, got {max_error_px} "
+                           f"and {top}; fix them")
     ranked = _group_by_query(read_pairs(pairs_path))
     db_features = features_db_path if features_db_path is not None else features_path
     with H5Reader(features_path) as queries, H5Reader(db_features) as database, H5Reader(matches_path) as matches:

@@ -171,5 +171,9 @@ def load_tensors_into(model: GlobalHead, path: Path) -> None:
             f"missing {missing[:5]}, unexpected {unexpected[:5]}, wrong shapes {wrong_shape[:5]}; "
             "use the file saved for this configuration (or the preset it was trained as)"
         )
+    not_finite = [k for k in sorted(expected) if stored[k].is_floating_point() and not stored[k].isfinite().all()]
+    if not_finite:
+        raise ModelFileError(f"{path}: {not_finite[:5]} hold NaN or inf; fit or train the file again (a VLAD "
+                             "vocabulary: `supergf fit-vlad` on images that give keypoints)")
     state = {k: stored[k].to(expected[k].dtype) for k in expected}
     model.load_state_dict(state, strict=True)
