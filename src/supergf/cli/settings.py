@@ -93,12 +93,9 @@ BY_FLAG = {flag.flag: flag for flag in FLAGS}
 def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: bool = True) -> None:
     """The named flags (each with its setting's default in its help) and, with `overrides`, the
     positional `section.key=value` words; the epilog lists the run settings the command sets."""
-    defaults = RunConfig()
     for name in flags:
         flag = BY_FLAG[name]
-        section, key = flag.key.split(".")
-        default = getattr(getattr(defaults, section), key)
-        help_text = f"{flag.help} [{flag.key}, default {default}]"
+        help_text = f"{flag.help} [{flag.key}, default {_default(flag)}]"
         if flag.switch:
             parser.add_argument(flag.flag, dest=flag.key, action="store_true", default=argparse.SUPPRESS, help=help_text)
             continue
@@ -115,13 +112,16 @@ def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: b
 def add_plain_flags(parser: argparse.ArgumentParser, *flags: str) -> None:
     """The named flags for a command that takes no run configuration (an evaluation): plain
     `args.<name>` attributes with the run settings' defaults."""
-    defaults = RunConfig()
     for name in flags:
         flag = BY_FLAG[name]
-        section, key = flag.key.split(".")
-        default = getattr(getattr(defaults, section), key)
+        default = _default(flag)
         parser.add_argument(flag.flag, type=flag.type, nargs=flag.nargs, default=default,
                             choices=flag.choices() if flag.choices else None, help=f"{flag.help} (default {default})")
+
+
+def _default(flag: Flag):
+    section, key = flag.key.split(".")
+    return getattr(getattr(RunConfig(), section), key)
 
 
 def run_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
