@@ -76,6 +76,30 @@ def test_same_matches_as_kornia(weights_dir, features, name, frontend, conf):
         np.testing.assert_allclose(scores[matches == expected], expected_scores[matches == expected], atol=2e-3)
 
 
+@pytest.mark.parametrize(
+    "name, frontend",
+    [("lighterglue", "xfeat"), pytest.param("lightglue", "aliked", marks=pytest.mark.slow)],
+)
+def test_bf16_keeps_the_fp32_matches(weights_dir, features, name, frontend):
+    """bf16 (weights converted once, rows padded to BF16_ROWS) runs on any CPU; its matches are
+    the fp32 path's but for a few near a threshold."""
+    from supergf.matching.lightglue import LightGlueMatcher
+
+    fp32, bf16 = (LightGlueMatcher.from_pretrained(name, precision=p) for p in ("fp32", "bf16"))
+    assert (fp32.precision, bf16.precision) == ("fp32", "bf16")
+    features = features(frontend)
+    for n0, n1 in FOUNTAIN_PAIRS + [("corridor", "0004.jpg")]:
+        args = [a for n in (n0, n1) for a in (features[n].keypoints.numpy(), features[n].descriptors.numpy(),
+                                              features[n].image_size)]
+        (expected, _), (matches, scores) = fp32.match(*args), bf16.match(*args)
+        assert matches.dtype == np.int64 and scores.dtype == np.float32 and matches.shape == expected.shape
+        kept = ((matches == expected) & (expected >= 0)).sum()
+        assert kept >= 0.9 * (expected >= 0).sum() and (matches >= 0).sum() <= 1.1 * (expected >= 0).sum() + 2
+    empty = bf16.match(np.zeros((0, 2), np.float32), np.zeros((0, fp32.descriptor_dim), np.float32), (640, 480),
+                       *args[3:])
+    assert empty[0].shape == (0,)
+
+
 def test_prepared_images_are_reused_unchanged(weights_dir, features):
     from supergf.matching.lightglue import LightGlueMatcher
 

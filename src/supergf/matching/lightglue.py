@@ -18,6 +18,7 @@ from kornia.feature import LightGlue as KorniaLightGlue
 
 from supergf.errors import SupergfError
 from supergf.matching.glue import GlueImage, GlueNet
+from supergf.precision import resolve_precision
 from supergf.weights import WeightsError, find_weights, load_state_dict
 
 
@@ -45,13 +46,19 @@ DERIVED_BUFFERS = ("confidence_thresholds",)
 
 class LightGlueMatcher:
     """A pretrained LightGlue network matching the keypoints of image pairs. `model` is kornia's
-    module; the pairs run through `supergf.matching.glue.GlueNet` over its weights (same matches)."""
+    module; the pairs run through `supergf.matching.glue.GlueNet` over its weights (in fp32, the same
+    matches; in bf16, most of them). precision: "fp32", "bf16" or "auto" (`supergf.precision`)."""
 
-    def __init__(self, model: KorniaLightGlue, preset: GluePreset, device: str = "cpu"):
+    def __init__(self, model: KorniaLightGlue, preset: GluePreset, device: str = "cpu", precision: str = "fp32"):
         self.model = model.eval().to(device)
         self.preset = preset
         self.device = torch.device(device)
-        self.net = GlueNet(self.model)
+        self.net = GlueNet(self.model, resolve_precision(precision, self.device))
+
+    @property
+    def precision(self) -> str:
+        """The precision the pairs run in, "fp32" or "bf16" ("auto" resolved)."""
+        return self.net.precision
 
     @property
     def descriptor_dim(self) -> int:
@@ -59,11 +66,13 @@ class LightGlueMatcher:
 
     @classmethod
     def from_pretrained(
-        cls, name: str = "lightglue", *, weights: str | os.PathLike | None = None, device: str = "cpu", **conf
+        cls, name: str = "lightglue", *, weights: str | os.PathLike | None = None, device: str = "cpu",
+        precision: str = "fp32", **conf
     ) -> LightGlueMatcher:
         """Build preset `name` ("lightglue" for ALIKED, "lighterglue" for XFeat) and load its weights strictly.
 
         weights: an explicit checkpoint path; by default found by supergf.weights.find_weights.
+        precision: "fp32", "bf16" or "auto" (`supergf.precision`).
         conf: overrides of kornia's tuning knobs (filter_threshold, depth_confidence, width_confidence).
         """
         if name not in PRESETS:
@@ -80,7 +89,7 @@ class LightGlueMatcher:
         except RuntimeError as err:
             raise WeightsError(f"{path} does not fit the {name} network ({preset.kornia_features}): "
                                f"{_mismatch(model.state_dict(), state)}; give a {name} checkpoint") from err
-        return cls(model, preset, device)
+        return cls(model, preset, device, precision)
 
     def prepare(self, keypoints: np.ndarray, descriptors: np.ndarray, size: tuple[int, int]) -> GlueImage:
         """One image's input to `match_prepared`: computed once, reused in every pair of the image.
