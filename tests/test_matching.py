@@ -223,3 +223,35 @@ def test_matches_of_features_extracted_another_way_are_refused(tmp_path, rng):
             writer.add(name, random_features(rng, 10))
     with pytest.raises(ProducerMismatchError, match="m.h5"):  # its indices point into the old keypoints
         match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
+
+
+def test_a_resume_in_another_precision_is_refused(tmp_path, rng, weights_dir):
+    """bf16 matches are recorded as such; fp32 keeps the producer of the files made before the setting."""
+    names = ["a.jpg", "b.jpg"]
+    with H5Writer(tmp_path / "f.h5", producer="xfeat") as writer:
+        for name in names:
+            writer.add(name, random_features(rng, 40, dim=64))
+    write_pairs(tmp_path / "pairs.txt", [tuple(names)])
+    args = (tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
+    match_features(*args, matcher="lighterglue", precision="bf16")
+    with H5Reader(tmp_path / "m.h5") as reader:
+        assert reader.producer == "lighterglue precision=bf16 on [xfeat]"
+    match_features(*args, matcher="lighterglue", precision="bf16")  # same precision: resumes
+    with pytest.raises(ProducerMismatchError, match="m.h5"):
+        match_features(*args, matcher="lighterglue", precision="fp32")
+    fp32 = tmp_path / "fp32.h5"
+    match_features(*args[:2], fp32, matcher="lighterglue", precision="fp32")
+    with H5Reader(fp32) as reader:
+        assert reader.producer == "lighterglue on [xfeat]"
+
+
+def test_auto_precision_follows_the_hardware(monkeypatch):
+    from supergf import precision
+    from supergf.matching.match import MatchSettings
+
+    for units, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(precision, "has_bf16_units", lambda device, units=units: units)
+        assert precision.resolve_precision("auto") == expected
+        assert precision.resolve_precision("fp32") == "fp32" and precision.resolve_precision("bf16") == "bf16"
+    with pytest.raises(precision.PrecisionError, match="--precision"):
+        MatchSettings(precision="fp16")

@@ -7,6 +7,8 @@ import argparse
 import logging
 from pathlib import Path
 
+from supergf.cli.settings import add_plain_flags
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--town", required=True, help="a folder written by `supergf synth`")
@@ -20,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="longer image side of the local features (the global head reads its preset's resolution)")
     parser.add_argument("--markdown", help="also write the tables to this Markdown file")
     parser.add_argument("--allow-untrained", action="store_true")
+    add_plain_flags(parser, "--precision")
 
 
 def parse_method(text: str):
@@ -38,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     methods = [parse_method(m) for m in args.method]
     results = evaluate_town(args.town, args.work, methods, top_k=args.top_k, rerank_top=args.rerank_top,
                             max_keypoints=args.max_keypoints, resize_max=args.resize_max,
-                            allow_untrained=args.allow_untrained)
+                            allow_untrained=args.allow_untrained, precision=args.precision)
     tables = markdown_tables(results)
     print(tables)
     if args.markdown:

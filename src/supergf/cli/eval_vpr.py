@@ -23,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--matcher", default="nn-mutual", choices=sorted(MATCHERS), help="matcher of the re-ranking")
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--resize-max", type=int, help="longer image side (default: the preset's resolution)")
-    add_plain_flags(parser, "--upscale-to", "--denoise-above")
+    add_plain_flags(parser, "--upscale-to", "--denoise-above", "--precision")
     parser.add_argument("--index", default="flat", choices=sorted(INDEX_KINDS))
     parser.add_argument("--allow-untrained", action="store_true", help="let an untrained preset run (timing only)")
     parser.add_argument("--out", required=True, help="folder for the artifacts and recall.txt / recall.json")
@@ -41,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
         positive_dist=args.positive_dist,
         rerank_top=args.rerank,
         matcher=args.matcher,
+        precision=args.precision,
         max_keypoints=args.max_keypoints,
         resize_max=args.resize_max,
         upscale_to=args.upscale_to,

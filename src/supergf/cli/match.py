@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shard", metavar="K/N",
                         help="only the pairs of shard K of N (K = 0..N-1) into OUT.shard-K-of-N.h5; "
                              "`supergf merge` joins the N files")
-    add_setting_flags(parser, "--matcher", "--ratio", "--weights")
+    add_setting_flags(parser, "--matcher", "--ratio", "--weights", "--precision")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -73,6 +73,8 @@ FLAGS = [
     Flag("--matcher", "match.matcher", "local-feature matcher", choices=_matchers),
     Flag("--ratio", "match.ratio", "Lowe's ratio of nn-ratio", float),
     Flag("--weights", "match.weights", "explicit LightGlue checkpoint (default: looked up by name)"),
+    Flag("--precision", "match.precision", "arithmetic of the LightGlue matchers: auto (bf16 where the hardware has "
+         "bf16 units), fp32 or bf16", choices=lambda: ["auto", "fp32", "bf16"]),
     Flag("--retrieval", "retrieval.mode", "global (with --global) or exhaustive (every database image; small sets "
          "only)", choices=lambda: ["global", "exhaustive"]),
     Flag("--top-k", "retrieval.top_k", "database images retrieved per query", int),

@@ -30,7 +30,9 @@ from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
 from supergf.pipeline.steps import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
+from supergf.matching import NETWORK_MATCHERS
 from supergf.matching.match import MatchSettings, match_features
+from supergf.precision import resolve_precision
 from supergf.models.registry import get_preset
 from supergf.retrieval.pairs import covisible_pairs
 
@@ -70,6 +72,7 @@ def evaluate_town(
     positive_dist: float | None = None,
     allow_untrained: bool = False,
     map_neighbours: int = 10,
+    precision: str = "auto",
     progress: bool = True,
 ) -> list[MethodResult]:
     """Run every method on the town at `town_dir` (from `supergf synth`) and score it.
@@ -81,6 +84,7 @@ def evaluate_town(
     positive_dist: metres for a retrieval to count as correct (default: the reader's, 25 m).
     map_neighbours: database images each one is matched with to triangulate the map (its nearest
     camera centres among those looking the same way, `covisible_pairs`).
+    precision: the LightGlue matchers' (`supergf.precision`).
     """
     town = Path(town_dir)
     dataset = open_dataset(town, format="synthetic")
@@ -93,7 +97,7 @@ def evaluate_town(
         results.append(_evaluate_method(method, dataset, town, work, image_list, top_k=top_k, rerank_top=rerank_top,
                                         max_keypoints=max_keypoints, resize_max=resize_max, positive_dist=positive_dist,
                                         allow_untrained=allow_untrained, map_neighbours=map_neighbours,
-                                        progress=progress))
+                                        precision=precision, progress=progress))
     (work / "results.json").write_text(json.dumps([asdict(r) for r in results], indent=2))
     return results
 
@@ -115,7 +119,8 @@ def method_dir(work: Path, method: Method) -> Path:
 
 
 def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_top, max_keypoints, resize_max,
-                     positive_dist, allow_untrained, map_neighbours, progress) -> MethodResult:
+                     positive_dist, allow_untrained, map_neighbours, precision, progress) -> MethodResult:
+    match_settings = MatchSettings(matcher=method.matcher, precision=precision)
     local = local_dir(work, method, resize_max, max_keypoints)
     own = method_dir(work, method)
     own.mkdir(parents=True, exist_ok=True)
@@ -131,16 +136,16 @@ def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_t
     pairs = retrieve_pairs(own / "global.h5", own / "global.h5", own / "pairs-retrieved.txt",
                            query_names=[q.name for q in dataset.queries], db_names=[d.name for d in dataset.database],
                            top_k=depth)
-    matches = local / f"matches-{method.matcher}.h5"
+    matches = local / f"matches-{_match_tag(match_settings)}.h5"
     reranked = two_stage(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top,
-                         match_settings=MatchSettings(matcher=method.matcher), match=match_replacing_stale,
+                         match_settings=match_settings, match=match_replacing_stale,
                          progress=progress)
     result = MethodResult(method.name, work_dir=str(own))
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
-    model = _reference_map(dataset, town, local, features, method.matcher, map_neighbours, progress)
+    model = _reference_map(dataset, town, local, features, match_settings, map_neighbours, progress)
     poses = localize_retrieved(model, _query_cameras(dataset, own), features, pairs, matches, own / "poses.txt",
-                               top_k=top_k, match_settings=MatchSettings(matcher=method.matcher),
+                               top_k=top_k, match_settings=match_settings,
                                match=match_replacing_stale, progress=progress)
     result.localization = _pose_recall_by_condition(dataset, poses)
     return result
@@ -171,15 +176,22 @@ def match_replacing_stale(pairs: Path, features: Path, matches: Path, **options)
     return replacing_stale_artifacts(lambda: match_features(pairs, features, matches, **options), {matches: matches})
 
 
-def _reference_map(dataset, town, local_dir, features, matcher, neighbours, progress) -> Path:
-    model_dir = local_dir / f"model-{matcher}"
+def _match_tag(settings: MatchSettings) -> str:
+    """The matcher's name in the file names of its matches and map, with its precision where not fp32."""
+    precision = resolve_precision(settings.precision) if settings.matcher in NETWORK_MATCHERS else "fp32"
+    return settings.matcher + ("" if precision == "fp32" else f"-{precision}")
+
+
+def _reference_map(dataset, town, local_dir, features, match_settings, neighbours, progress) -> Path:
+    tag = _match_tag(match_settings)
+    model_dir = local_dir / f"model-{tag}"
     pairs = covisible_pairs({d.name: d.pose for d in dataset.database}, num_neighbours=neighbours)
     db_pairs = local_dir / "pairs-db.txt"
     if (model_dir / "points3D.bin").exists() and db_pairs.exists() and read_pairs(db_pairs) == pairs:
         return model_dir  # points3D.bin is written last: a complete model of these pairs
     return map_from_poses(features, town / "db_poses.txt", town / "db_with_intrinsics.txt", pairs_path=db_pairs,
-                          matches_path=local_dir / f"matches-db-{matcher}.h5", model_dir=model_dir,
-                          match_settings=MatchSettings(matcher=matcher), neighbours=neighbours, match=match_replacing_stale, progress=progress)
+                          matches_path=local_dir / f"matches-db-{tag}.h5", model_dir=model_dir,
+                          match_settings=match_settings, neighbours=neighbours, match=match_replacing_stale, progress=progress)
 
 
 def _query_cameras(dataset, method_dir: Path) -> Path:

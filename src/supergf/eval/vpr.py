@@ -109,6 +109,7 @@ def evaluate_vpr(
     positive_dist: float | None = None,
     rerank_top: int | None = None,
     matcher: str = "nn-mutual",
+    precision: str = "auto",
     max_keypoints: int = 2048,
     resize_max: int | None = None,
     upscale_to: int | None = None,
@@ -175,7 +176,7 @@ def evaluate_vpr(
         start = time.perf_counter()
         reranked = read_pairs(two_stage(pairs_path, features, out_dir / f"matches-{matcher}.h5",
                                         out_dir / f"reranked-{matcher}.txt", top=rerank_top,
-                                        match_settings=MatchSettings(matcher=matcher)))
+                                        match_settings=MatchSettings(matcher=matcher, precision=precision)))
         seconds["match+rerank"] = time.perf_counter() - start
         results["two-stage"] = recall_at_k(ranked_indices(reranked, query_names, db_names, depth), positives, ks)
     info = {

@@ -1,7 +1,7 @@
 """Matching local features between images.
 
 MATCHERS is the registry of matchers (the style of `supergf.plugins`): each name maps to the
-factory `(name, *, ratio, weights, device) -> PairMatcher` in `matching/match.py`, imported only
+factory `(name, *, ratio, weights, device, precision) -> PairMatcher` in `matching/match.py`, imported only
 when that matcher is built (`match.make_matcher`), so listing the matchers imports no torch.
 """
 
@@ -11,5 +11,6 @@ MATCHERS = {
     "lightglue": "supergf.matching.match:glue_matcher",
     "lighterglue": "supergf.matching.match:glue_matcher",
 }
+NETWORK_MATCHERS = ("lightglue", "lighterglue")  # the matchers that run in the `precision` setting's precision
 
-__all__ = ["MATCHERS"]
+__all__ = ["MATCHERS", "NETWORK_MATCHERS"]

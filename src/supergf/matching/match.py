@@ -4,7 +4,8 @@ Each pair (n0, n1) becomes the group `names_to_pair(n0, n1)` with `matches0` (N0
 of each keypoint's match in n1 or -1, and `matching_scores0` (N0,) float32. The output is written
 with H5Writer, so an interrupted run resumes where it stopped; a pair listed both ways, or already
 in the output either way, is matched once. The output records its producer (the matcher, its
-settings and the features' own producers): matches index keypoints, so resuming them after the
+settings, the precision of a network matcher when it is not fp32, and the features' own
+producers): matches index keypoints, so resuming them after the
 features were extracted another way is refused instead of mixing indices of two extractions.
 """
 
@@ -27,10 +28,11 @@ from supergf.io.h5 import H5Reader, H5Writer
 from supergf.io.hloc import descriptors_of, names_to_pair
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import read_pairs
-from supergf.matching import MATCHERS
+from supergf.matching import MATCHERS, NETWORK_MATCHERS
 from supergf.matching.nn import nn_match
 from supergf.matching.workers import pair_workers
 from supergf.plugins import load_entry
+from supergf.precision import check_precision, resolve_precision
 from supergf.settings import Settings
 from supergf.weights import sha256_of
 
@@ -61,14 +63,18 @@ class MatchError(SupergfError, ValueError):
 class MatchSettings(Settings):
     """The settings that decide a pair's matches, declared once: the `match` section of a run's
     configuration. matcher: a key of `supergf.matching.MATCHERS`; ratio: Lowe's ratio for
-    "nn-ratio"; weights: an explicit LightGlue checkpoint (default: looked up by name)."""
+    "nn-ratio"; weights: an explicit LightGlue checkpoint (default: looked up by name); precision:
+    the LightGlue networks' arithmetic, "auto" (bf16 where the hardware has bf16 units), "fp32" or
+    "bf16" (`supergf.precision`)."""
 
     section = "match"
     matcher: str = "nn-mutual"
     ratio: float = 0.8
     weights: str | None = None
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
+        check_precision(self.precision)
         if not 0 < self.ratio <= 1:
             raise MatchError(f"ratio must be in (0, 1], got {self.ratio}; fix --ratio (Lowe's ratio, e.g. 0.8)")
         if self.weights is not None:
@@ -97,7 +103,8 @@ def match_features(
     """
     settings = (settings or MatchSettings()).with_overrides(**overrides)
     matcher, ratio, weights = settings.matcher, settings.ratio, settings.weights
-    pair_matcher = make_matcher(matcher, ratio=ratio, weights=weights, device=device)
+    precision = resolve_precision(settings.precision, device) if matcher in NETWORK_MATCHERS else "fp32"
+    pair_matcher = make_matcher(matcher, ratio=ratio, weights=weights, device=device, precision=precision)
     pairs = read_pairs(pairs_path)
     if not pairs:
         raise MatchError(f"{pairs_path}: no pairs; write one `name0 name1` per line (e.g. with `supergf retrieve`)")
@@ -106,7 +113,7 @@ def match_features(
         out_path = shard.path(out_path)
     with H5Reader(features_path) as features0, _db_reader(features_path, features_db_path) as features1:
         load0, load1 = _cached_loader(features0), _cached_loader(features1)
-        producer = matches_producer(matcher, ratio, weights, features0, features1)
+        producer = matches_producer(matcher, ratio, weights, features0, features1, precision=precision)
         prepared0, prepared1 = (lru_cache(maxsize=64)(lambda name, load=load: pair_matcher.prepare(load(name)))
                                 for load in (load0, load1))
 
@@ -157,34 +164,41 @@ def match_pairs(
         yield map_(match, pairs)
 
 
-def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader) -> str:
-    """What determines a matches file: the matcher, its settings and the features it indexes."""
+def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader, precision: str = "fp32") -> str:
+    """What determines a matches file: the matcher, its settings and the features it indexes.
+    precision: the resolved one ("fp32" or "bf16"); fp32, that of the files made before the
+    setting, is not named, so those files resume."""
     settings = [matcher]
     if matcher == "nn-ratio":
         settings.append(f"ratio={ratio}")
     if weights is not None:
         settings.append(f"weights=sha256:{sha256_of(Path(weights))}")
+    if precision != "fp32":
+        settings.append(f"precision={precision}")
     sources = dict.fromkeys(f.producer or f"unrecorded features {f.path.name}" for f in features)
     return f"{' '.join(settings)} on [{' | '.join(sources)}]"
 
 
-def make_matcher(name: str, *, ratio: float = 0.8, weights=None, device: str = "cpu") -> PairMatcher:
-    """The pair matcher `name`, a key of supergf.matching.MATCHERS."""
+def make_matcher(name: str, *, ratio: float = 0.8, weights=None, device: str = "cpu",
+                 precision: str = "fp32") -> PairMatcher:
+    """The pair matcher `name`, a key of supergf.matching.MATCHERS; precision: a network matcher's
+    (`supergf.precision`; the nn matchers compute in fp32)."""
     if name not in MATCHERS:
         raise MatchError(f"unknown matcher {name!r}; choose one of {sorted(MATCHERS)}")
-    return load_entry(MATCHERS[name])(name, ratio=ratio, weights=weights, device=device)
+    return load_entry(MATCHERS[name])(name, ratio=ratio, weights=weights, device=device,
+                                      precision=check_precision(precision))
 
 
-def nn_matcher(name: str, *, ratio: float, weights, device: str) -> PairMatcher:
+def nn_matcher(name: str, *, ratio: float, weights, device: str, precision: str) -> PairMatcher:
     """Mutual nearest neighbours of unit descriptors; "nn-ratio" adds Lowe's ratio test."""
     return PairMatcher(_unit_descriptors, partial(_nn, ratio=ratio if name == "nn-ratio" else None))
 
 
-def glue_matcher(name: str, *, ratio: float, weights, device: str) -> PairMatcher:
+def glue_matcher(name: str, *, ratio: float, weights, device: str, precision: str) -> PairMatcher:
     """The LightGlue preset `name` (supergf.matching.lightglue), `weights` an explicit checkpoint."""
     from supergf.matching.lightglue import LightGlueMatcher
 
-    glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device)
+    glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device, precision=precision)
     return PairMatcher(lambda f: glue.prepare(f["keypoints"], descriptors_of(f), tuple(f["image_size"])),
                        glue.match_prepared)
 

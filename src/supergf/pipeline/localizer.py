@@ -74,7 +74,9 @@ class Localizer:
         self.db_features = self._load_features(Path(features_path))
         self.frontend = get_frontend(extract.frontend, **(extract.frontend_options or {}))
         _check_descriptor_size(self.frontend, self.db_features, Path(features_path))
-        self.pair_matcher = make_matcher(config.match.matcher, ratio=config.match.ratio, weights=config.match.weights)
+        match = config.match
+        self.pair_matcher = make_matcher(match.matcher, ratio=match.ratio, weights=match.weights,
+                                         precision=match.precision)
         # each database image's matcher input, kept for the next queries that retrieve it
         self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
         self.index = None
