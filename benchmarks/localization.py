@@ -11,7 +11,9 @@ Scenes:
   preset and matcher (for the validation town: `docs/results.md`), and `--town-queries` of its
   queries, evenly spread.
 Each query is localized end to end by `supergf.Localizer` (local features, global descriptor,
-retrieval, matching of the top-k, PnP) and timed.
+retrieval, matching of the top-k, PnP) and timed. The SuperGF pipeline runs twice: with the
+default settings (`match.precision` auto: bf16 where the CPU has bf16 units) and with
+`precision=fp32`; the last line gives the default's time as a share of the fp32 one's.
 
 The SuperGF pipeline retrieves with the trained SuperGF head (`--preset`, default the shipped
 supergf-sparse-xfeat). No trained NetVLAD-VGG16 exists here: the separate network has RANDOM
@@ -236,13 +238,17 @@ def main() -> int:
         ours = SuperGFLocalizer(scene.model, scene.features_db, RunConfig.of(global_preset=args.preset, **common),
                                 global_descriptors_path=scene.global_db)
         separate = SeparateNetworkLocalizer(scene.model, scene.features_db, RunConfig.of(**common))
-        ours.prepare()
-        separate.prepare()
+        fp32 = SuperGFLocalizer(scene.model, scene.features_db,
+                                RunConfig.of(global_preset=args.preset, precision="fp32", **common),
+                                global_descriptors_path=scene.global_db)
+        for localizer in (ours, fp32, separate):
+            localizer.prepare()
         db_images = [Path(args.town) / "images" / n for n in separate.db_names] if args.town else \
             [STRECHA / "images" / n for n in separate.db_names]
         separate.use_network(full_network("NetVLAD-VGG16"), db_images, ours)
         rows = time_queries({f"SuperGF, one network ({args.preset})": ours,
-                             "separate NetVLAD-VGG16 (random weights)": separate}, scene, args.repeats)
+                             "separate NetVLAD-VGG16 (random weights)": separate,
+                             "SuperGF, match.precision=fp32": fp32}, scene, args.repeats)
     print(f"{scene.name}: {len(ours.db_names)} db images in the map, {len(scene.queries)} queries "
           f"x {args.repeats}; {args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints "
           f"at {scene.resize_max} px; "
@@ -256,8 +262,9 @@ def main() -> int:
         rest = r["ms_per_query"] - r["features_ms"] - r["retrieval_ms"]
         print(f"{name:<48} {r['ms_per_query']:>9.0f} {r['qps']:>10.3f} {r['features_ms']:>12.0f}"
               f" {r['retrieval_ms']:>13.0f} {rest:>13.0f}  {r['recall']}")
-    one, other = rows.values()
-    print(f"medians per query; whole-query speed-up of SuperGF {other['ms_per_query'] / one['ms_per_query']:.2f}x")
+    one, other, in_fp32 = (r["ms_per_query"] for r in rows.values())
+    print(f"medians per query; whole-query speed-up of SuperGF {other / one:.2f}x; the default path takes "
+          f"{one / in_fp32:.2f}x the fp32 path's time")
     return 0
 
 

@@ -9,13 +9,17 @@ Implementations, interleaved round by round so that a busy machine slows them al
 - `kornia` (LightGlue, LighterGlue) / `per pair` (nn-*): one `kornia.feature.LightGlue` call per
   pair on torch's threads, or the nn matcher called on each pair's two feature sets, as the match
   stage ran before; the `vs first` column divides its time by each row's.
-- `supergf`: what the match stage does now: each image prepared once (`PairMatcher.prepare`), the
-  pairs in single-threaded workers, one per core (`match_pairs` on `pair_workers`).
-- `supergf depth`: the same with LightGlue's early stopping (depth_confidence 0.95), which the
+- `supergf fp32`: what the match stage does in fp32: each image prepared once
+  (`PairMatcher.prepare`), the pairs in single-threaded workers, one per core (`match_pairs` on
+  `pair_workers`).
+- `supergf bf16`: the same in bf16 (`precision="bf16"`, the default where the CPU has bf16 units).
+- `supergf depth`: fp32 with LightGlue's early stopping (depth_confidence 0.95), which the
   LighterGlue preset turns off; it changes the matches (docs/benchmarks.md says by how much).
-ms/pair is the wall time of a set of pairs divided by its size (the median over rounds), pairs/s its
-inverse. Beside them: a plain fp32 matmul's GFLOP/s and the time a full-depth, unpruned forward of
-the network would take at that rate (its FLOPs counted from the architecture).
+ms/pair is the wall time of a set of pairs divided by its size (the median over rounds, the
+fastest and slowest round beside it), pairs/s its inverse; `same` is the share of the fp32 path's
+matches that a row finds too (the same keypoint matched to the same keypoint). Beside them: a
+plain fp32 matmul's GFLOP/s and the time a full-depth, unpruned forward of the network would take
+at that rate (its FLOPs counted from the architecture).
 
 Run: .venv/bin/python benchmarks/matching.py [--sizes 512 1024 2048] [--pairs 8] [--rounds 3]
 """
@@ -101,7 +105,7 @@ def stage_pairs(matcher):
 def implementations(name: str) -> dict:
     if name in ("nn-mutual", "nn-ratio"):
         matcher = make_matcher(name)
-        return {"per pair": plain_pairs(matcher), "supergf": stage_pairs(matcher)}
+        return {"per pair": plain_pairs(matcher), "supergf fp32": stage_pairs(matcher)}
     from supergf.matching.lightglue import LightGlueMatcher
     from supergf.matching.match import PairMatcher
 
@@ -112,7 +116,9 @@ def implementations(name: str) -> dict:
         return PairMatcher(prepare, glue.match_prepared)
 
     glue = LightGlueMatcher.from_pretrained(name)
-    runs = {"kornia": kornia_pairs(glue), "supergf": stage_pairs(pair_matcher(glue))}
+    bf16 = LightGlueMatcher.from_pretrained(name, precision="bf16")
+    runs = {"kornia": kornia_pairs(glue), "supergf fp32": stage_pairs(pair_matcher(glue)),
+            "supergf bf16": stage_pairs(pair_matcher(bf16))}
     if glue.model.conf.depth_confidence <= 0:
         runs["supergf depth"] = stage_pairs(pair_matcher(LightGlueMatcher.from_pretrained(name, depth_confidence=0.95)))
     return runs
@@ -144,18 +150,26 @@ def bench(name: str, sets: dict, rounds: int) -> list[dict]:
     rows = []
     for kind, pairs in sets.items():
         seconds = {impl: [] for impl in runs}
-        matches = {}
+        outs = {}
         for _ in range(rounds):
             for impl, run in runs.items():
                 start = time.perf_counter()
-                out = run(pairs)
+                outs[impl] = run(pairs)
                 seconds[impl].append((time.perf_counter() - start) / len(pairs))
-                matches[impl] = np.mean([(m >= 0).sum() for m in out])
         base = statistics.median(next(iter(seconds.values())))
         for impl in runs:
             ms = statistics.median(seconds[impl])
-            rows.append({"kind": kind, "impl": impl, "ms": 1000 * ms, "speedup": base / ms, "matches": matches[impl]})
+            rows.append({"kind": kind, "impl": impl, "ms": 1000 * ms, "spread": [1000 * min(seconds[impl]),
+                         1000 * max(seconds[impl])], "speedup": base / ms,
+                         "matches": np.mean([(m >= 0).sum() for m in outs[impl]]),
+                         "same": same_share(outs[impl], outs["supergf fp32"])})
     return rows
+
+
+def same_share(matches: list[np.ndarray], reference: list[np.ndarray]) -> float:
+    """The share of the reference's matches (over all pairs) that `matches` holds too."""
+    found = sum(int(((m == r) & (r >= 0)).sum()) for m, r in zip(matches, reference))
+    return found / max(1, sum(int((r >= 0).sum()) for r in reference))
 
 
 def main() -> None:
@@ -171,9 +185,9 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores; "
           f"fp32 matmul (2048^3): {limit:.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f} at start; "
           f"{time.strftime('%Y-%m-%d %H:%M')}")
-    print("| matcher | keypoints | pairs | implementation | ms / pair | pairs / s | vs first | matches / pair "
-          "| full forward at matmul rate, ms |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| matcher | keypoints | pairs | implementation | ms / pair (min-max) | pairs / s | vs first | matches / pair "
+          "| same | full forward at matmul rate, ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.matchers:
         for budget in args.sizes:
             sets = pair_sets(FRONTENDS[name], photos, budget, args.pairs)
@@ -184,8 +198,10 @@ def main() -> None:
 
                 floor = f"{1000 * full_forward_gflop(LightGlueMatcher.from_pretrained(name).model, budget) / limit:.0f}"
             for row in bench(name, sets, args.rounds):
-                print(f"| {name} | {budget} (min {n}) | {row['kind']} | {row['impl']} | {row['ms']:.1f} | "
-                      f"{1000 / row['ms']:.1f} | {row['speedup']:.2f}x | {row['matches']:.0f} | {floor} |", flush=True)
+                low, high = row["spread"]
+                print(f"| {name} | {budget} (min {n}) | {row['kind']} | {row['impl']} | {row['ms']:.1f} ({low:.0f}-"
+                      f"{high:.0f}) | {1000 / row['ms']:.1f} | {row['speedup']:.2f}x | {row['matches']:.0f} | "
+                      f"{100 * row['same']:.0f} % | {floor} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -113,9 +113,10 @@ def test_sift_pipeline_without_query_intrinsics(strecha_dir, tmp_path):
 
 @pytest.mark.slow  # about 2 min of CPU for LighterGlue on 52 pairs, several minutes on a shared machine
 @pytest.mark.skipif(_xfeat_available() is not None, reason=f"SKIPPED LOUDLY: {_xfeat_available()}")
-def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_path):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_xfeat_lighterglue_pipeline_localizes_held_out_images(strecha_dir, tmp_path, precision):
     result, log, poses_path = _strecha_run(
-        strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue"
+        strecha_dir, tmp_path, with_query_cameras=True, frontend="xfeat", matcher="lighterglue", precision=precision
     )
     _assert_localized(result, log, poses_path)
 
