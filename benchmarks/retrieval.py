@@ -1,5 +1,7 @@
 """Retrieval at scale: faiss flat (exact), PCA-reduced search re-ranked exactly, IVF-Flat, IVF-PQ
-re-ranked exactly, and HNSW on descriptors shaped like a shipped head's; prints a table.
+re-ranked exactly, and HNSW on descriptors shaped like a shipped head's; prints a table. Beside
+faiss flat, two exact searches over a bf16 copy of the database: faiss's scalar quantizer in
+bf16 and one torch matmul (bf16 units where the CPU has them) followed by top-k.
 
 The database is the real database descriptors of the given global-descriptor files (`supergf
 extract --global ...`; entries whose name contains "query" are the queries) plus generated ones up
@@ -27,6 +29,7 @@ from pathlib import Path
 import faiss
 import h5py
 import numpy as np
+import torch
 
 from matching import matmul_gflops
 from supergf.retrieval.index import DescriptorIndex, l2_normalise, pca_dims
@@ -134,6 +137,45 @@ def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int, single: in
     return ids, batched, (time.perf_counter() - start) / max(single, 1)
 
 
+class FaissBf16Flat:
+    """Exact inner-product search over a bf16 copy of the database (faiss's scalar quantizer)."""
+
+    def __init__(self, chunks) -> None:
+        self.index = faiss.IndexScalarQuantizer(chunks.dim, faiss.ScalarQuantizer.QT_bf16, faiss.METRIC_INNER_PRODUCT)
+        for chunk in chunks.make():
+            if not self.index.is_trained:
+                self.index.train(chunk)
+            self.index.add(chunk)
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.index.search(queries, k)
+
+
+class TorchBf16Flat:
+    """Exact inner-product search over a bf16 copy of the database: one torch matmul, its top
+    SHORTLIST * k re-scored in fp32 (the matmul's bf16 output rounds near neighbours into ties)."""
+
+    SHORTLIST = 4
+
+    def __init__(self, chunks) -> None:
+        self.db = torch.cat([torch.from_numpy(chunk).bfloat16() for chunk in chunks.make()])
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        q = torch.from_numpy(queries)
+        shortlist = (q.bfloat16() @ self.db.T).topk(self.SHORTLIST * k, dim=1).indices  # (Q, 4k)
+        scores = (self.db[shortlist].float() * q[:, None]).sum(-1)
+        best = scores.topk(k, dim=1)
+        return best.values.numpy(), shortlist.gather(1, best.indices).numpy()
+
+
+def timed_bf16_build(make, chunks) -> tuple[object, float, float]:
+    gc.collect()
+    before, start = rss_mb(), time.perf_counter()
+    index = make(chunks)
+    gc.collect()
+    return index, time.perf_counter() - start, rss_mb() - before
+
+
 class Chunks:
     def __init__(self, real_db, mixture, size):
         self.real_db, self.mixture, self.size, self.dim = real_db, mixture, size, real_db.shape[1]
@@ -181,6 +223,12 @@ def main() -> None:
         print(f"{size:>10} {'flat':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} {'(exact)':>17} "
               f"{memory:>10.0f}", flush=True)
         del flat
+        for label, make in (("flat bf16 (faiss SQ)", FaissBf16Flat), ("flat bf16 (torch, rescored)", TorchBf16Flat)):
+            index, build, memory = timed_bf16_build(make, chunks)
+            found, batched, single = timed_search(index, queries, args.top_k, args.single, args.repeats)
+            print(f"{size:>10} {label:<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
+                  f"{100 * np.mean(found[:, 0] == truth[:, 0]):>16.1f}% {memory:>10.0f}", flush=True)
+            del index
         for kind in args.kinds:
             index, build, memory = timed_build(kind, size, chunks)
             for label in sweep(index, args):

@@ -171,9 +171,11 @@ def replacing_stale_artifacts(make, derived: dict[Path, Path]):
     return make()
 
 
-def match_replacing_stale(pairs: Path, features: Path, matches: Path, **options) -> Path:
+def match_replacing_stale(pairs: Path, features: Path, matches: Path, settings: MatchSettings | None = None,
+                          **options) -> Path:
     """`match_features`, recomputing a matches file made from other features (the pipeline layer's `match`)."""
-    return replacing_stale_artifacts(lambda: match_features(pairs, features, matches, **options), {matches: matches})
+    return replacing_stale_artifacts(lambda: match_features(pairs, features, matches, settings, **options),
+                                     {matches: matches})
 
 
 def _match_tag(settings: MatchSettings) -> str:
