@@ -41,8 +41,10 @@ import numpy as np
 import torch
 
 from supergf.eval.localization import evaluate_poses, read_strecha_cameras
+from supergf.features import upscale_side
 from supergf.io.images import read_image
 from supergf.io.text import Camera, write_cameras, write_poses
+from supergf.models.registry import get_preset
 from supergf.pipeline.localizer import Localizer
 from supergf.pipeline.config import RunConfig
 from supergf.pipeline.steps import run_pipeline
@@ -237,7 +239,9 @@ def main() -> int:
                       max_keypoints=args.max_keypoints, resize_max=scene.resize_max)
         ours = SuperGFLocalizer(scene.model, scene.features_db, RunConfig.of(global_preset=args.preset, **common),
                                 global_descriptors_path=scene.global_db)
-        separate = SeparateNetworkLocalizer(scene.model, scene.features_db, RunConfig.of(**common))
+        # the map's features were upscaled as the SuperGF preset's head asks; the separate pipeline reads them alike
+        upscale = upscale_side(args.frontend, get_preset(args.preset).resolution)
+        separate = SeparateNetworkLocalizer(scene.model, scene.features_db, RunConfig.of(upscale_to=upscale, **common))
         fp32 = SuperGFLocalizer(scene.model, scene.features_db,
                                 RunConfig.of(global_preset=args.preset, precision="fp32", **common),
                                 global_descriptors_path=scene.global_db)
