@@ -222,8 +222,8 @@ def test_concurrent_extract_processes_one_refused_result_complete(images, tmp_pa
 # --- match -------------------------------------------------------------------------------------------
 
 def _match_argv(tmp_path, *extra: str) -> list[str]:
-    return ["match", "--pairs", str(tmp_path / "pairs.txt"), "--features", str(tmp_path / "f.h5"),
-            "--out", str(tmp_path / "m.h5"), *extra]
+    return ["match", "--matcher", "nn-mutual", "--pairs", str(tmp_path / "pairs.txt"), "--features",
+            str(tmp_path / "f.h5"), "--out", str(tmp_path / "m.h5"), *extra]
 
 
 @pytest.fixture
