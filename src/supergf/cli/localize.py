@@ -63,16 +63,10 @@ def _localize_files(args: argparse.Namespace):
 
 
 def _localize_photos(args: argparse.Namespace):
+    from supergf.cli.settings import setting_overrides
     from supergf.pipeline.localizer import localize_folder
 
-    overrides = {flag_key: getattr(args, flag_key) for flag_key in vars(args) if "." in flag_key}
-    return localize_folder(args.run, args.images, args.out, overrides={**overrides, **_words(args.overrides)})
-
-
-def _words(words: list[str]) -> dict:
-    from supergf.pipeline.config import parse_override
-
-    return dict(parse_override(word) for word in words)
+    return localize_folder(args.run, args.images, args.out, overrides=setting_overrides(args))
 
 
 def summary(log_path) -> str:

@@ -23,14 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from supergf.pipeline.config import parse_override
+    from supergf.cli.settings import setting_overrides
     from supergf.serve.app import ServeSettings
     from supergf.serve.server import serve
 
     logging.basicConfig(level=logging.INFO, format="supergf serve: %(message)s")
     settings = ServeSettings(max_upload_bytes=int(args.max_upload_mb * 1024 * 1024), queue_size=args.queue,
                              timeout_s=args.timeout, token=args.token)
-    overrides = {key: getattr(args, key) for key in vars(args) if "." in key}
-    overrides.update(parse_override(word) for word in args.overrides)
-    serve(args.run, host=args.host, port=args.port, workers=args.workers, settings=settings, overrides=overrides)
+    serve(args.run, host=args.host, port=args.port, workers=args.workers, settings=settings,
+          overrides=setting_overrides(args))
     return 0

@@ -12,7 +12,7 @@ import argparse
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from supergf.pipeline.config import RunConfig
+from supergf.pipeline.config import RunConfig, parse_override
 
 
 @dataclass(frozen=True)
@@ -126,10 +126,15 @@ def _default(flag: Flag):
     return getattr(getattr(RunConfig(), section), key)
 
 
-def run_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
-    """`base` (default: `RunConfig()`) with the flags given, then the `key=value` words."""
+def setting_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The run settings the command line gives, by `section.key`: its flags, then its `key=value`
+    words (a word wins over a flag of the same key)."""
     given = {flag.key: getattr(args, flag.key) for flag in FLAGS if hasattr(args, flag.key)}
     if "extract.global_scales" in given:
         given["extract.global_scales"] = tuple(given["extract.global_scales"])
-    config = (base or RunConfig()).with_overrides(given, source="command line")
-    return config.with_overrides(getattr(args, "overrides", None) or [], source="command line")
+    return {**given, **dict(map(parse_override, getattr(args, "overrides", None) or []))}
+
+
+def run_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """`base` (default: `RunConfig()`) with the settings the command line gives."""
+    return (base or RunConfig()).with_overrides(setting_overrides(args), source="command line")
