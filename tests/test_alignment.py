@@ -1,5 +1,5 @@
 """`eval-loc --align`: the similarity from an SfM model's frame to the ground truth's, recovered
-exactly from the database cameras, robust to a wrong one, refused with too few or collinear ones."""
+exactly from the database cameras, robust to a wrong one, refused with too few or all at one place."""
 
 from __future__ import annotations
 
@@ -51,9 +51,21 @@ def test_too_few_common_images_name_the_file(rng):
         align_poses(model, gt, source="out/model/db-poses.txt")
 
 
-def test_collinear_cameras_are_refused():
-    gt = {f"{i}.jpg": (np.eye(3), -np.array([float(i), 0.0, 0.0])) for i in range(5)}
-    with pytest.raises(AlignmentError, match="lie on a line"):
+def test_cameras_along_one_line_align_by_their_orientations(rng):
+    """A map of one straight street: the centres fix the scale and the line, the cameras'
+    orientations the rotation about it."""
+    gt = {f"{i}.jpg": (R, -R @ np.array([float(i), 0.0, 0.0]))
+          for i, (R, _) in enumerate(_random_poses(rng, 6).values())}
+    model = _to_model_frame(gt, *SIMILARITY)
+    alignment = align_poses(model, gt)
+    assert alignment.scale == pytest.approx(SIMILARITY[0], rel=1e-9)
+    assert np.allclose(alignment.R, SIMILARITY[1], atol=1e-9) and np.allclose(alignment.t, SIMILARITY[2], atol=1e-9)
+    assert len(alignment.used) == 6
+
+
+def test_cameras_at_one_place_are_refused():
+    gt = {f"{i}.jpg": (qvec_to_rotmat(np.array([1.0, 0.1 * i, 0.0, 0.0])), np.zeros(3)) for i in range(5)}
+    with pytest.raises(AlignmentError, match="share one centre"):
         align_poses(gt, gt)
 
 

@@ -4,7 +4,9 @@ built without known poses (`supergf eval-loc --align`).
 
 RANSAC over triplets of centres (every triplet of a small set, else a fixed-seed sample), scored by
 the centres within `max_error` of their ground truth after the similarity, then Umeyama's least
-squares on those inliers, twice.
+squares on those inliers, twice. Centres along one line (a map of one straight street) leave the
+rotation about the line unknown; there the rotation is the mean of the one each inlier camera's
+orientation gives, and the scale and translation the least squares of the centres under it.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ MIN_COMMON = 3  # a similarity needs three non-collinear centres
 MAX_TRIPLETS = 2000
 DEFAULT_MAX_ERROR = 0.5  # ground-truth units (metres): far above a good SfM's error, far below a wrong image's
 # The second over the first singular value of the centred centres below which they are a line: 10
-# cameras along 45 m of a rendered street, 0.4 m off its axis, read 0.005 and aligned 118 m wrong.
+# cameras along 45 m of a rendered street, 0.4 m off its axis, read 0.005 and aligned 118 m wrong
+# from their centres alone.
 COLLINEAR = 0.02
 
 
@@ -68,13 +71,15 @@ def align_poses(model: Poses, ground_truth: Poses, *, max_error: float = DEFAULT
         )
     src = np.array([camera_center(*model[name]) for name in names])
     dst = np.array([camera_center(*ground_truth[name]) for name in names])
+    if min(np.ptp(src, axis=0).max(), np.ptp(dst, axis=0).max()) == 0:
+        raise AlignmentError(f"{source}: the database cameras share one centre, so the scale is unknown; "
+                             "align with images taken from different places")
     inliers = _ransac_inliers(src, dst, max_error, seed)
     for _ in range(2):
         if inliers.sum() < MIN_COMMON:
             raise AlignmentError(f"{source}: fewer than {MIN_COMMON} of its {len(names)} camera centres agree with "
                                  f"the ground truth within {max_error:g}; check the files, or raise --align-max-error")
-        _check_not_collinear(dst[inliers], source)
-        s, R, t = umeyama(src[inliers], dst[inliers])
+        s, R, t = _similarity([model[n] for n in names], [ground_truth[n] for n in names], src, dst, inliers)
         errors = np.linalg.norm(s * src @ R.T + t - dst, axis=1)
         inliers = errors < max_error
     used = errors < max_error
@@ -95,8 +100,24 @@ def _ransac_inliers(src: np.ndarray, dst: np.ndarray, max_error: float, seed: in
     return errors[np.argmax(score)] < max_error
 
 
-def _check_not_collinear(centres: np.ndarray, source: str) -> None:
+def _similarity(model: list, ground_truth: list, src: np.ndarray, dst: np.ndarray, inliers: np.ndarray):
+    """(s, R, t) from the inlier centres; from their orientations too where the centres are a line."""
+    if not _collinear(dst[inliers]):
+        return umeyama(src[inliers], dst[inliers])
+    # X_gt = s R X_model + t turns a world-to-camera rotation R_model into R_model R^T = R_gt.
+    per_camera = [R_gt.T @ R_model for (R_model, _), (R_gt, _), keep in zip(model, ground_truth, inliers) if keep]
+    R = _mean_rotation(np.array(per_camera))
+    a, b = src[inliers] - src[inliers].mean(axis=0), dst[inliers] - dst[inliers].mean(axis=0)
+    s = float(np.sum(b * (a @ R.T)) / np.sum(a**2))
+    return s, R, dst[inliers].mean(axis=0) - s * R @ src[inliers].mean(axis=0)
+
+
+def _collinear(centres: np.ndarray) -> bool:
     singular = np.linalg.svd(centres - centres.mean(axis=0), compute_uv=False)
-    if singular[1] <= COLLINEAR * singular[0]:
-        raise AlignmentError(f"{source}: the database cameras lie on a line, so the rotation about it is unknown; "
-                             "align with images off that line")
+    return bool(singular[1] <= COLLINEAR * singular[0])
+
+
+def _mean_rotation(rotations: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius) to the mean of (N, 3, 3) rotations."""
+    U, _, Vt = np.linalg.svd(rotations.mean(axis=0))
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
