@@ -143,3 +143,36 @@ def test_all_queries_failed_is_a_zero_recall_not_an_error(gt, tmp_path):
     write_poses(tmp_path / "poses.txt", {})
     (tmp_path / "poses.log.jsonl").write_text("".join(json.dumps({"name": name, "status": "failed"}) + "\n" for name in gt))
     assert evaluate_pose_files(tmp_path / "poses.txt", tmp_path / "gt.txt")["recall"]["5m,10deg"] == 0.0
+
+
+def test_rejection_table_replays_each_minimum_confidence(gt):
+    """q0 right (0.95), q1 6 m off (0.8), q2 right but rejected (0.3), q3 failed, q4 right and
+    confident but rejected for its map: no minimum writes it."""
+    from supergf.eval.localization import rejection_table
+
+    truth = {**gt, "q4": (np.eye(3), np.array([0.0, 0.0, 4.0]))}
+    poses = {"q0": truth["q0"], "q1": _shifted(*truth["q1"], 6.0, 1.0)}
+    records = [json.loads(line) for line in (
+        _record("q0", "ok", 0.95) + _record("q1", "ok", 0.8) + _record("q2", "rejected", 0.3, truth["q2"])
+        + _record("q3", "failed", 0.0) + _record("q4", "rejected", 0.99, truth["q4"])).splitlines()]
+    records[1]["num_inliers"] = 40
+    records[2]["reason"] = "confidence 0.300 < 0.65"
+    records[4]["reason"] = "its 50 inliers' 3D points are seen by 2 database image(s) of the map"
+    table = rejection_table(records, poses, truth, minima=(0.0, 0.65, 0.9))
+    assert (table["threshold"], table["num_queries"], table["num_posed"]) == ("5m,10deg", 5, 4)
+    rows = [(r["min_confidence"], r["written"], r["wrong"], r["rejected_right"]) for r in table["minima"]]
+    assert rows == [(0.0, 3, 1, 1), (0.65, 2, 1, 2), (0.9, 1, 0, 2)]
+    assert [r["precision"] for r in table["minima"]] == pytest.approx([200 / 3, 50.0, 100.0])
+    assert [r["recall"] for r in table["minima"]] == pytest.approx([40.0, 20.0, 20.0])
+    (wrong,) = table["minima"][1]["wrong_poses"]
+    assert wrong["name"] == "q1" and wrong["num_inliers"] == 40 and wrong["confidence"] == 0.8
+    assert (wrong["position"], wrong["rotation_deg"]) == pytest.approx((6.0, 1.0))
+    assert table["minima"][2]["wrong_poses"] == []
+
+
+def test_rejection_table_with_nothing_written_has_no_precision(gt):
+    from supergf.eval.localization import rejection_table
+
+    records = [json.loads(_record("q0", "rejected", 0.2, gt["q0"]))]
+    (row,) = rejection_table(records, {}, gt, minima=(0.5,))["minima"]
+    assert row["written"] == 0 and math.isnan(row["precision"]) and row["recall"] == 0.0 and row["rejected_right"] == 1

@@ -69,3 +69,41 @@ def test_eval_town_json_reads_back_into_the_same_tables():
     results = [MethodResult("A", recall, recall, poses, work_dir="/somewhere")]
     assert markdown_tables(results_from_json(json.loads(results_json(results)))) == markdown_tables(results)
     assert "work_dir" not in results_json(results)
+
+
+def _rejection(written: list[int], wrong_poses: list[dict], num_posed: int = 9) -> dict:
+    """A town's `rejection` entry of 10 queries: `written` poses at minima 0, 0.65 and 0.9, the
+    wrong ones only at 0.65, the recall stated as if all were right."""
+    rows = []
+    for minimum, n in zip((0.0, 0.65, 0.9), written):
+        wrong = wrong_poses if minimum == 0.65 else []
+        rows.append({"min_confidence": minimum, "written": n, "wrong": len(wrong), "rejected_right": 9 - n,
+                     "precision": 100.0 * (n - len(wrong)) / n if n else float("nan"), "recall": 10.0 * n,
+                     "wrong_poses": wrong})
+    return {"threshold": "5m,10deg", "num_queries": 10, "num_posed": num_posed, "minima": rows}
+
+
+def test_rejection_tables_give_a_row_per_minimum_and_what_the_default_writes():
+    from supergf.eval.tables import rejection_tables
+
+    wrong = [{"name": "n/1.jpg", "position": 5.61, "rotation_deg": 18.2, "num_inliers": 189, "confidence": 0.73},
+             {"name": "n/2.jpg", "position": 152.4, "rotation_deg": 179.0, "num_inliers": 230, "confidence": 0.995}]
+    results = [{"name": "A", "rejection": {"dusk": _rejection([9, 8, 0], []), "night": _rejection([9, 6, 5], wrong, 8)}}]
+    lines = rejection_tables(results).splitlines()
+    assert lines[0] == "| retrieval | minimum confidence | dusk precision | dusk recall | night precision | night recall |"
+    assert lines[2:5] == ["| A | 0 (every PnP pose written) | 100.0 | 90.0 | 100.0 | 90.0 |",
+                          "| A | **0.65 (the default)** | 100.0 | 80.0 | 66.7 | 60.0 |",
+                          "| A | 0.9 | – | 0.0 | 100.0 | 50.0 |"]
+    assert lines[-1] == ("- A: dusk 8 of 10 poses written, none wrong, 1 right ones rejected, 1 queries without a PnP "
+                         "pose; night 6 of 10 poses written, 2 wrong (5.6 to 152 m and 18 to 179° off, 189 to 230 "
+                         "inliers, confidence 0.730 to 0.995), 3 right ones rejected, 2 queries without a PnP pose.")
+
+
+def test_eval_town_json_keeps_the_rejection_tables():
+    from supergf.eval.town import MethodResult, results_from_json, results_json
+
+    recall = {"dusk": {1: 78.0, 5: 90.7, 10: 92.7}}
+    rejection = {"dusk": _rejection([9, 8, 0], [])}
+    result = MethodResult("A", recall, recall, {"dusk": {"5m,10deg": 80.0}}, rejection)
+    (back,) = results_from_json(json.loads(results_json([result])))
+    assert back.rejection["dusk"]["minima"][1] == rejection["dusk"]["minima"][1]

@@ -2,7 +2,8 @@
 
 Render (or reuse) a town -> one-pass extraction of local features and SuperGF global descriptors
 -> retrieval -> homography re-ranking -> reference map from the database's known poses ->
-localization -> the paper's three tables -> demo-output/report.html.
+localization -> the paper's three tables -> demo-output/report.html, and the results as JSON in
+demo-output/demo.json (`eval-town --json`'s form; docs/results.md's demo tables are generated from it).
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import numpy as np
 from supergf.data.readers import open_dataset
 from supergf.data.synthetic import render_town
 from supergf.eval.report import map_figure, match_figure, retrieval_examples, write_html
-from supergf.eval.town import Method, evaluate_town, local_dir, markdown_tables
+from supergf.eval.town import Method, evaluate_town, local_dir, markdown_tables, match_tag, results_json
+from supergf.matching.match import MatchSettings
 from supergf.models.registry import get_preset
 from supergf.weights import WeightsError, find_weights
 
@@ -81,6 +83,7 @@ def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", see
                             progress=progress)
     tables = markdown_tables(results)
     print(tables)
+    (out / "demo.json").write_text(results_json(results))
     figures = _figures(town, out, methods[0], results[0], local_dir(out / "work", methods[0], resize_max, max_keypoints))
     notes.append(f"total time {time.perf_counter() - started:.0f} s")
     report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
@@ -94,7 +97,8 @@ def _figures(town: Path, out: Path, method: Method, result, local: Path) -> list
 
     dataset = open_dataset(town, format="synthetic")
     work = Path(result.work_dir)
-    matches = local / f"matches-{method.matcher}.h5"
+    tag = match_tag(MatchSettings(matcher=method.matcher))
+    matches = local / f"matches-{tag}.h5"
     figures_dir = out / "figures"
     figures_dir.mkdir(parents=True, exist_ok=True)
     figures = [("Retrieval examples (green: correct place, red: wrong)",
@@ -104,7 +108,7 @@ def _figures(town: Path, out: Path, method: Method, result, local: Path) -> list
         figures.append((f"A night query matched to a retrieved database image ({method.matcher}; the pair with the most matches)",
                         match_figure(dataset, *pair, local / "features.h5", matches, figures_dir / "matches.png")))
     figures.append(("Map points with ground-truth and estimated query cameras",
-                    map_figure(load_model(local / f"model-{method.matcher}").points3D, dataset, work / "poses.txt",
+                    map_figure(load_model(local / f"model-{tag}").points3D, dataset, work / "poses.txt",
                                figures_dir / "map.png")))
     return figures
 

@@ -173,6 +173,48 @@ def posed_records(records: list[dict], poses: Poses, ground_truth: Poses) -> tup
     return [r for r, _ in posed], np.array(errors, dtype=np.float64).reshape(-1, 2)
 
 
+REJECTION_MINIMA = (0.0, DEFAULT_MIN_CONFIDENCE, 0.9)
+
+
+def rejection_table(records: list[dict], poses: Poses, ground_truth: Poses, *,
+                    minima: tuple[float, ...] = REJECTION_MINIMA, threshold: tuple[float, float] = (5.0, 10.0)) -> dict:
+    """Precision and recall within `threshold` had only the poses of at least each minimum
+    confidence been written (minimum 0: every PnP pose the map verifies), from a localize log's
+    records, written and rejected, against the ground truth.
+
+    Returns a JSON-ready dict: `threshold` (its key), `num_queries`, `num_posed` (queries with a PnP
+    pose) and `minima`, one row per minimum: `min_confidence`, `written`, `wrong` (written, not
+    within the threshold), `rejected_right` (within it, not written), `precision` and `recall` (in
+    %, precision NaN when nothing is written) and `wrong_poses` (name, errors, inliers, confidence
+    of each wrong written pose)."""
+    posed, errors = posed_records(records, poses, ground_truth)
+    confidence = np.array([r["confidence"] for r in posed], dtype=np.float64)
+    verified = np.array([not _unverified(r) for r in posed], dtype=bool)
+    right = _within(errors, *threshold)
+    rows = []
+    for minimum in minima:
+        written = verified & (confidence >= minimum)
+        wrong = np.flatnonzero(written & ~right)
+        num_right = int(np.sum(written & right))
+        rows.append({
+            "min_confidence": minimum, "written": int(written.sum()), "wrong": len(wrong),
+            "rejected_right": int(np.sum(~written & right)),
+            "precision": float(100.0 * num_right / written.sum()) if written.any() else float("nan"),
+            "recall": 100.0 * num_right / len(ground_truth),
+            "wrong_poses": [{"name": posed[i]["name"], "position": float(errors[i, 0]),
+                             "rotation_deg": float(errors[i, 1]), "num_inliers": posed[i].get("num_inliers"),
+                             "confidence": posed[i]["confidence"]} for i in wrong],
+        })
+    return {"threshold": threshold_key(*threshold), "num_queries": len(ground_truth), "num_posed": len(posed),
+            "minima": rows}
+
+
+def _unverified(record: dict) -> bool:
+    """Whether the localize stage rejected the pose for its map (too few database images see its
+    inliers, `localize._rejection`) rather than for its confidence: no minimum writes it."""
+    return record["status"] == "rejected" and not record.get("reason", "confidence").startswith("confidence")
+
+
 def _pose_of(record: dict, poses: Poses) -> tuple[np.ndarray, np.ndarray] | None:
     """The pose of a log record: from the poses file when written, from the record when rejected."""
     if record["status"] != "rejected":

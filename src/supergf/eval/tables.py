@@ -2,7 +2,8 @@
 
 A table in README.md or docs/*.md sits between `<!-- table:NAME -->` and `<!-- /table -->`; NAME
 names an entry of TABLES: the JSON of docs/results/ it reads, one an eval command wrote
-(`eval-real`'s real.json as eval-real.json), and the formatter that turns it into markdown. `write_tables` rewrites
+(`eval-real`'s real.json as eval-real.json or eval-real-sift.json, `eval-town --json`, the demo's
+demo.json), and the formatter that turns it into markdown. `write_tables` rewrites
 each block from its JSON; `stale_tables` names the blocks that differ from it.
 """
 
@@ -66,11 +67,71 @@ def eval_town_tables(results: list[dict[str, Any]]) -> str:
     return markdown_tables(results_from_json(results))
 
 
+def rejection_tables(results: list[dict[str, Any]]) -> str:
+    """Precision and recall (in %) at each minimum confidence of a town's `eval-town --json` (or the
+    demo's demo.json), one row per method and minimum, then what the default writes and rejects."""
+    from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
+
+    conds = list(results[0]["rejection"])
+    header = ["retrieval", "minimum confidence"] + [f"{c} {measure}" for c in conds for measure in ("precision", "recall")]
+    lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    for result in results:
+        tables = [result["rejection"][c] for c in conds]
+        for rows in zip(*(table["minima"] for table in tables)):
+            cells = [_percent(row[measure]) for row in rows for measure in ("precision", "recall")]
+            lines.append(f"| {result['name']} | {_minimum(rows[0]['min_confidence'], DEFAULT_MIN_CONFIDENCE)} | "
+                         + " | ".join(cells) + " |")
+    threshold = results[0]["rejection"][conds[0]]["threshold"]
+    lines += ["", f"At the default minimum {DEFAULT_MIN_CONFIDENCE:g}, within {threshold} (wrong: a written pose "
+                  "outside it; right: within it):", ""]
+    for result in results:
+        clauses = [_default_clause(c, result["rejection"][c], DEFAULT_MIN_CONFIDENCE) for c in conds]
+        lines.append(f"- {result['name']}: " + "; ".join(clauses) + ".")
+    return "\n".join(lines) + "\n"
+
+
+def _minimum(value: float, default: float) -> str:
+    if value == 0:
+        return "0 (every PnP pose written)"
+    return f"**{value:g} (the default)**" if value == default else f"{value:g}"
+
+
+def _percent(value: float) -> str:
+    return "–" if value != value else f"{value:.1f}"  # NaN: nothing written
+
+
+def _default_clause(condition: str, table: dict[str, Any], default: float) -> str:
+    """What the default minimum writes of one condition's queries, and the wrong poses among them."""
+    (row,) = [row for row in table["minima"] if row["min_confidence"] == default]
+    wrong = row["wrong_poses"]
+    described = "none wrong" if not wrong else (
+        f"{len(wrong)} wrong ({_span([w['position'] for w in wrong], _unit)} m and "
+        f"{_span([w['rotation_deg'] for w in wrong], _unit)}° off, {_span([w['num_inliers'] for w in wrong], str)} "
+        f"inliers, confidence {_span([w['confidence'] for w in wrong], '{:.3f}'.format)})")
+    return (f"{condition} {row['written']} of {table['num_queries']} poses written, {described}, "
+            f"{row['rejected_right']} right ones rejected, {table['num_queries'] - table['num_posed']} queries "
+            "without a PnP pose")
+
+
+def _span(values: list, text: Callable[[Any], str]) -> str:
+    low, high = text(min(values)), text(max(values))
+    return low if low == high else f"{low} to {high}"
+
+
+def _unit(value: float) -> str:
+    """Metres or degrees to two significant figures, at least to the unit."""
+    return f"{value:.1f}" if value < 10 else f"{value:.0f}"
+
+
 # marker name -> (the JSON of docs/results/ it reads, its formatter)
 TABLES: dict[str, tuple[str, Callable[[Any], str]]] = {
     "eval-real": ("eval-real", eval_real_table),
     "eval-real-r1": ("eval-real", eval_real_r1_table),
+    "eval-real-sift": ("eval-real-sift", eval_real_table),
     "eval-town-val": ("eval-town-val", eval_town_tables),
+    "eval-town-val-rejection": ("eval-town-val", rejection_tables),
+    "demo": ("demo", eval_town_tables),
+    "demo-rejection": ("demo", rejection_tables),
 }
 
 

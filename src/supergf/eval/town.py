@@ -22,12 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from supergf.data.readers import open_dataset
-from supergf.eval.localization import evaluate_poses
+from supergf.eval.localization import evaluate_poses, read_log, rejection_table
 from supergf.eval.vpr import KS, ranked_indices, recall_at_k
 from supergf.features.extract import extract_features
 from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
+from supergf.localization.localize import log_path_for
 from supergf.pipeline.steps import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
 from supergf.matching import NETWORK_MATCHERS
 from supergf.matching.match import MatchSettings, match_features
@@ -56,6 +57,7 @@ class MethodResult:
     single_pass: dict[str, dict[int, float]] = field(default_factory=dict)  # condition -> {k: recall %}
     two_stage: dict[str, dict[int, float]] = field(default_factory=dict)
     localization: dict[str, dict[str, float]] = field(default_factory=dict)  # condition -> {"0.25m,2deg": %}
+    rejection: dict[str, dict] = field(default_factory=dict)  # condition -> `rejection_table`
     work_dir: str = ""
 
 
@@ -135,7 +137,7 @@ def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_t
     pairs = retrieve_pairs(own / "global.h5", own / "global.h5", own / "pairs-retrieved.txt",
                            query_names=[q.name for q in dataset.queries], db_names=[d.name for d in dataset.database],
                            top_k=depth)
-    matches = local / f"matches-{_match_tag(match_settings)}.h5"
+    matches = local / f"matches-{match_tag(match_settings)}.h5"
     reranked = two_stage(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top,
                          match_settings=match_settings, match=match_replacing_stale,
                          progress=progress)
@@ -147,6 +149,7 @@ def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_t
                                top_k=top_k, match_settings=match_settings,
                                match=match_replacing_stale, progress=progress)
     result.localization = _pose_recall_by_condition(dataset, poses)
+    result.rejection = _rejection_by_condition(dataset, poses)
     return result
 
 
@@ -177,14 +180,14 @@ def match_replacing_stale(pairs: Path, features: Path, matches: Path, settings: 
                                      {matches: matches})
 
 
-def _match_tag(settings: MatchSettings) -> str:
+def match_tag(settings: MatchSettings) -> str:
     """The matcher's name in the file names of its matches and map, with its precision where not fp32."""
     precision = resolve_precision(settings.precision) if settings.matcher in NETWORK_MATCHERS else "fp32"
     return settings.matcher + ("" if precision == "fp32" else f"-{precision}")
 
 
 def _reference_map(dataset, town, local_dir, features, match_settings, neighbours, progress) -> Path:
-    tag = _match_tag(match_settings)
+    tag = match_tag(match_settings)
     model_dir = local_dir / f"model-{tag}"
     pairs = covisible_pairs({d.name: d.pose for d in dataset.database}, num_neighbours=neighbours)
     db_pairs = local_dir / "pairs-db.txt"
@@ -213,13 +216,28 @@ def _recall_by_condition(dataset, pairs_path: Path, depth: int, positive_dist) -
 
 
 def _pose_recall_by_condition(dataset, poses_path: Path) -> dict[str, dict[str, float]]:
-    estimated = read_poses(poses_path) if Path(poses_path).stat().st_size else {}
+    estimated = _written_poses(poses_path)
     out = {}
-    for condition, idx in conditions(dataset).items():
-        truth = {dataset.queries[i].name: dataset.queries[i].pose for i in idx}
+    for condition, truth in _truth_by_condition(dataset).items():
         scores = evaluate_poses(estimated, truth, POSE_THRESHOLDS)
         out[condition] = {k: 100.0 * v for k, v in scores["recall"].items()}
     return out
+
+
+def _rejection_by_condition(dataset, poses_path: Path) -> dict[str, dict]:
+    """`rejection_table` of each condition, from the localize log beside the poses."""
+    records, estimated = read_log(log_path_for(poses_path)), _written_poses(poses_path)
+    return {condition: rejection_table(records, estimated, truth)
+            for condition, truth in _truth_by_condition(dataset).items()}
+
+
+def _written_poses(poses_path: Path):
+    return read_poses(poses_path) if Path(poses_path).stat().st_size else {}
+
+
+def _truth_by_condition(dataset) -> dict[str, dict]:
+    """{condition: {query name: ground-truth pose}}."""
+    return {c: {dataset.queries[i].name: dataset.queries[i].pose for i in idx} for c, idx in conditions(dataset).items()}
 
 
 def results_json(results: list[MethodResult]) -> str:
@@ -231,7 +249,8 @@ def results_from_json(values: list[dict]) -> list[MethodResult]:
     def by_k(table: dict) -> dict:
         return {condition: {int(k): v for k, v in recall.items()} for condition, recall in table.items()}
 
-    return [MethodResult(r["name"], by_k(r["single_pass"]), by_k(r["two_stage"]), r["localization"]) for r in values]
+    return [MethodResult(r["name"], by_k(r["single_pass"]), by_k(r["two_stage"]), r["localization"], r.get("rejection", {}))
+            for r in values]
 
 
 def markdown_tables(results: list[MethodResult]) -> str:
