@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from supergf.eval.demo import run_demo
+from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -42,6 +43,13 @@ def test_demo_writes_tables_and_figures(report):
                                     read_poses(report.parent / "town" / "query_poses.txt"))
     day = np.array([r["name"].startswith("query_day/") for r in records])
     assert ((errors[day, 0] < 5.0) & (errors[day, 1] < 10.0)).any()
+    # demo.json: the same results in eval-town --json's form, the rejection replay agreeing with
+    # the localization table at the default minimum
+    kept = json.loads((report.parent / "demo.json").read_text())
+    assert [r["name"] for r in kept] == [r["name"] for r in results] and "work_dir" not in kept[0]
+    for result in kept:
+        default = next(row for row in result["rejection"]["day"]["minima"] if row["min_confidence"] == DEFAULT_MIN_CONFIDENCE)
+        assert default["recall"] == pytest.approx(result["localization"]["day"]["5m,10deg"])
     page = report.read_text()
     for heading in ["Single-pass retrieval", "Two-stage retrieval", "Localization recall"]:
         assert heading in page

@@ -94,9 +94,10 @@ def test_rejection_tables_give_a_row_per_minimum_and_what_the_default_writes():
     assert lines[2:5] == ["| A | 0 (every PnP pose written) | 100.0 | 90.0 | 100.0 | 90.0 |",
                           "| A | **0.65 (the default)** | 100.0 | 80.0 | 66.7 | 60.0 |",
                           "| A | 0.9 | – | 0.0 | 100.0 | 50.0 |"]
-    assert lines[-1] == ("- A: dusk 8 of 10 poses written, none wrong, 1 right ones rejected, 1 queries without a PnP "
-                         "pose; night 6 of 10 poses written, 2 wrong (5.6 to 152 m and 18 to 179° off, 189 to 230 "
-                         "inliers, confidence 0.730 to 0.995), 3 right ones rejected, 2 queries without a PnP pose.")
+    assert lines[-3] == "At the default minimum 0.65 (wrong: a written pose not within 5 m / 10°; right: a PnP pose within it):"
+    assert lines[-1] == ("- A: dusk 8 of 10 written, none wrong, rejected 1 right, 1 without a PnP pose; night 6 of 10 "
+                         "written, 2 wrong (5.6 to 152 m and 18 to 179° off, 189 to 230 inliers, confidence 0.730 to "
+                         "0.995), rejected 3 right, 2 without a PnP pose.")
 
 
 def test_eval_town_json_keeps_the_rejection_tables():
@@ -107,3 +108,15 @@ def test_eval_town_json_keeps_the_rejection_tables():
     result = MethodResult("A", recall, recall, {"dusk": {"5m,10deg": 80.0}}, rejection)
     (back,) = results_from_json(json.loads(results_json([result])))
     assert back.rejection["dusk"]["minima"][1] == rejection["dusk"]["minima"][1]
+
+
+def test_single_pass_table_is_the_first_of_the_three():
+    from supergf.eval.tables import single_pass_table
+    from supergf.eval.town import MethodResult, markdown_tables, results_json
+
+    recall = {"dusk": {1: 78.0, 5: 90.7, 10: 92.7}, "night": {1: 33.3, 5: 64.0, 10: 73.3}}
+    poses = {"dusk": {"5m,10deg": 90.0}, "night": {"5m,10deg": 40.0}}
+    results = [MethodResult("A", recall, recall, poses), MethodResult("B", recall, recall, poses)]
+    table = single_pass_table(json.loads(results_json(results)))
+    assert table.splitlines()[2] == "| A | 78.0 / 90.7 / 92.7 | 33.3 / 64.0 / 73.3 |"
+    assert table in markdown_tables(results)

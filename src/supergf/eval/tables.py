@@ -67,6 +67,17 @@ def eval_town_tables(results: list[dict[str, Any]]) -> str:
     return markdown_tables(results_from_json(results))
 
 
+def single_pass_table(results: list[dict[str, Any]]) -> str:
+    """The single-pass retrieval of `eval-town --json` alone: one row per method, R@1 / R@5 / R@10
+    (in %) per condition."""
+    conds = list(results[0]["single_pass"])
+    lines = ["| method | " + " | ".join(conds) + " |", "|---" * (len(conds) + 1) + "|"]
+    for result in results:
+        cells = [" / ".join(f"{result['single_pass'][c][str(k)]:.1f}" for k in KS) for c in conds]
+        lines.append(f"| {result['name']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def rejection_tables(results: list[dict[str, Any]]) -> str:
     """Precision and recall (in %) at each minimum confidence of a town's `eval-town --json` (or the
     demo's demo.json), one row per method and minimum, then what the default writes and rejects."""
@@ -81,9 +92,9 @@ def rejection_tables(results: list[dict[str, Any]]) -> str:
             cells = [_percent(row[measure]) for row in rows for measure in ("precision", "recall")]
             lines.append(f"| {result['name']} | {_minimum(rows[0]['min_confidence'], DEFAULT_MIN_CONFIDENCE)} | "
                          + " | ".join(cells) + " |")
-    threshold = results[0]["rejection"][conds[0]]["threshold"]
-    lines += ["", f"At the default minimum {DEFAULT_MIN_CONFIDENCE:g}, within {threshold} (wrong: a written pose "
-                  "outside it; right: within it):", ""]
+    metres, _, degrees = results[0]["rejection"][conds[0]]["threshold"].partition("m,")  # "5m,10deg"
+    lines += ["", f"At the default minimum {DEFAULT_MIN_CONFIDENCE:g} (wrong: a written pose not within "
+                  f"{metres} m / {degrees.removesuffix('deg')}°; right: a PnP pose within it):", ""]
     for result in results:
         clauses = [_default_clause(c, result["rejection"][c], DEFAULT_MIN_CONFIDENCE) for c in conds]
         lines.append(f"- {result['name']}: " + "; ".join(clauses) + ".")
@@ -108,9 +119,8 @@ def _default_clause(condition: str, table: dict[str, Any], default: float) -> st
         f"{len(wrong)} wrong ({_span([w['position'] for w in wrong], _unit)} m and "
         f"{_span([w['rotation_deg'] for w in wrong], _unit)}° off, {_span([w['num_inliers'] for w in wrong], str)} "
         f"inliers, confidence {_span([w['confidence'] for w in wrong], '{:.3f}'.format)})")
-    return (f"{condition} {row['written']} of {table['num_queries']} poses written, {described}, "
-            f"{row['rejected_right']} right ones rejected, {table['num_queries'] - table['num_posed']} queries "
-            "without a PnP pose")
+    return (f"{condition} {row['written']} of {table['num_queries']} written, {described}, rejected "
+            f"{row['rejected_right']} right, {table['num_queries'] - table['num_posed']} without a PnP pose")
 
 
 def _span(values: list, text: Callable[[Any], str]) -> str:
@@ -119,7 +129,7 @@ def _span(values: list, text: Callable[[Any], str]) -> str:
 
 
 def _unit(value: float) -> str:
-    """Metres or degrees to two significant figures, at least to the unit."""
+    """Metres or degrees: one decimal below 10, whole units above."""
     return f"{value:.1f}" if value < 10 else f"{value:.0f}"
 
 
@@ -129,6 +139,7 @@ TABLES: dict[str, tuple[str, Callable[[Any], str]]] = {
     "eval-real-r1": ("eval-real", eval_real_r1_table),
     "eval-real-sift": ("eval-real-sift", eval_real_table),
     "eval-town-val": ("eval-town-val", eval_town_tables),
+    "eval-town-val-single-pass": ("eval-town-val", single_pass_table),
     "eval-town-val-rejection": ("eval-town-val", rejection_tables),
     "demo": ("demo", eval_town_tables),
     "demo-rejection": ("demo", rejection_tables),
