@@ -66,10 +66,14 @@ def test_cli_choices_are_the_registry_keys():
     options = registry_options()
     assert {("extract", "frontend"), ("pipeline", "frontend"), ("match", "matcher"), ("pipeline", "matcher"),
             ("eval-vpr", "matcher"), ("retrieve", "index"), ("pairs", "index"), ("eval-vpr", "index")} <= set(options)
-    # the demo offers the two frontends whose towns it knows how to match
-    assert set(options.pop(("demo", "frontend"))) < set(FRONTENDS)
     for (command, dest), choices in options.items():
         assert set(choices) == set(registries[dest]), f"supergf {command} --{dest}"
+
+
+def test_the_demo_refuses_a_frontend_it_has_no_rows_for(tmp_path, capsys):
+    """The demo's rows are XFeat's (LighterGlue) or SIFT's (nn-ratio); another frontend is one line."""
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--town", "town-tiny", "--frontend", "aliked"]) == 2
+    assert "the demo runs xfeat or sift features, not aliked" in capsys.readouterr().err
 
 
 def test_every_registered_matcher_builds():

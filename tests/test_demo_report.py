@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from supergf.eval.demo import run_demo
+from supergf.eval.demo import DEMO_CONFIG, run_demo
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -26,7 +26,8 @@ PROBE = """<script>window.addEventListener('load', () => {
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    return run_demo(tmp_path_factory.mktemp("demo"), town_preset="town-tiny", seed=3, frontend="sift", progress=False)
+    return run_demo(tmp_path_factory.mktemp("demo"), DEMO_CONFIG.with_overrides({"extract.frontend": "sift"}),
+                    town_preset="town-tiny", seed=3, progress=False)
 
 
 def test_demo_writes_tables_and_figures(report):

@@ -24,12 +24,12 @@ def db_images(tmp_path, corridor_dir):
 
 @pytest.mark.shared
 def test_fitted_vocabulary_describes_like_the_preset(tmp_path, db_images, weights_dir):
-    path = fit_vlad(db_images, tmp_path / "vocab.safetensors", preset="vlad-xfeat", progress=False)
+    path = fit_vlad(db_images, tmp_path / "vocab.safetensors", global_preset="vlad-xfeat", progress=False)
     model = load_global_model("vlad-xfeat", weights=path)
     centroids = model.head.centroids.float().numpy()
     assert centroids.shape == (64, 64) and bool(model.head.fitted)
     assert np.allclose(np.linalg.norm(centroids, axis=1), 1, atol=0.2)  # k-means of unit descriptors
-    again = fit_vlad(db_images, tmp_path / "again.safetensors", preset="vlad-xfeat", progress=False)
+    again = fit_vlad(db_images, tmp_path / "again.safetensors", global_preset="vlad-xfeat", progress=False)
     assert np.array_equal(load_global_model("vlad-xfeat", weights=again).head.centroids.numpy(),
                           model.head.centroids.numpy())  # seeded
 
@@ -50,13 +50,13 @@ def test_fit_vlad_then_extract_from_the_command_line(tmp_path, db_images, weight
 
 def test_fit_vlad_refuses_a_head_that_is_not_vlad(tmp_path):
     with pytest.raises(VocabularyError, match="not VLAD"):
-        fit_vlad(tmp_path, tmp_path / "v.safetensors", preset="netvlad-xfeat")
+        fit_vlad(tmp_path, tmp_path / "v.safetensors", global_preset="netvlad-xfeat")
 
 
 @pytest.mark.shared
 def test_too_few_descriptors_for_the_vocabulary(tmp_path, db_images, weights_dir):
     with pytest.raises(VocabularyError, match="fewer than the 64 centres"):
-        fit_vlad(db_images, tmp_path / "v.safetensors", preset="vlad-xfeat", max_keypoints=4, progress=False)
+        fit_vlad(db_images, tmp_path / "v.safetensors", global_preset="vlad-xfeat", max_keypoints=4, progress=False)
 
 
 class _Features:

@@ -2,17 +2,18 @@
 
 Each flag that sets a run setting is declared here once, with the setting it sets; a command adds
 the flags of the settings it reads (`add_setting_flags`), its `--help` says which keys they are,
-and `run_config(args)` builds the configuration: `RunConfig`'s defaults, then the flags given, then
-the `key=value` words.
+and `run_config(args)` builds the configuration: `RunConfig`'s defaults (or the command's own, e.g.
+an evaluation's), then the flags given, then the `key=value` words.
 """
 
 from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any, Callable
 
-from supergf.pipeline.config import RunConfig, parse_override
+from supergf.pipeline.config import RunConfig, RunConfigError, parse_override
 
 
 @dataclass(frozen=True)
@@ -92,12 +93,14 @@ FLAGS = [
 BY_FLAG = {flag.flag: flag for flag in FLAGS}
 
 
-def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: bool = True) -> None:
-    """The named flags (each with its setting's default in its help) and, with `overrides`, the
-    positional `section.key=value` words; the epilog lists the run settings the command sets."""
+def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: bool = True,
+                      base: RunConfig | None = None, recorded: str = "in run.json beside the output") -> None:
+    """The named flags (each with its setting's default in `base`, default `RunConfig()`, in its
+    help) and, with `overrides`, the positional `section.key=value` words; the epilog lists the run
+    settings the command sets and where they are `recorded`."""
     for name in flags:
         flag = BY_FLAG[name]
-        help_text = f"{flag.help} [{flag.key}, default {_default(flag)}]"
+        help_text = f"{flag.help} [{flag.key}, default {_default(flag, base or RunConfig())}]"
         if flag.switch:
             parser.add_argument(flag.flag, dest=flag.key, action="store_true", default=argparse.SUPPRESS, help=help_text)
             continue
@@ -107,23 +110,12 @@ def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: b
         parser.add_argument("overrides", nargs="*", metavar="section.key=value",
                             help="any other run setting, e.g. extract.max_keypoints=4096 (values are YAML)")
     keys = ", ".join(BY_FLAG[name].key for name in flags)
-    parser.epilog = f"run settings: {keys}; `section.key=value` sets any of them. They are recorded in run.json " \
-                    "beside the output."
+    parser.epilog = f"run settings: {keys}; `section.key=value` sets any of them. They are recorded {recorded}."
 
 
-def add_plain_flags(parser: argparse.ArgumentParser, *flags: str) -> None:
-    """The named flags for a command that takes no run configuration (an evaluation): plain
-    `args.<name>` attributes with the run settings' defaults."""
-    for name in flags:
-        flag = BY_FLAG[name]
-        default = _default(flag)
-        parser.add_argument(flag.flag, type=flag.type, nargs=flag.nargs, default=default,
-                            choices=flag.choices() if flag.choices else None, help=f"{flag.help} (default {default})")
-
-
-def _default(flag: Flag):
+def _default(flag: Flag, base: RunConfig):
     section, key = flag.key.split(".")
-    return getattr(getattr(RunConfig(), section), key)
+    return getattr(getattr(base, section), key)
 
 
 def setting_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -135,6 +127,12 @@ def setting_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return {**given, **dict(map(parse_override, getattr(args, "overrides", None) or []))}
 
 
-def run_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
-    """`base` (default: `RunConfig()`) with the settings the command line gives."""
-    return (base or RunConfig()).with_overrides(setting_overrides(args), source="command line")
+def run_config(args: argparse.Namespace, base: RunConfig | None = None, *,
+               set_by: Mapping[str, str] | None = None) -> RunConfig:
+    """`base` (default: `RunConfig()`) with the settings the command line gives. `set_by` names the
+    keys the command sets itself (key -> what sets them): one given is refused, naming that."""
+    given = setting_overrides(args)
+    for key, source in (set_by or {}).items():
+        if key in given:
+            raise RunConfigError(f"command line: {key} is set by {source}; remove {key}")
+    return (base or RunConfig()).with_overrides(given, source="command line")

@@ -17,17 +17,25 @@ import numpy as np
 from supergf.data.readers import open_dataset
 from supergf.data.synthetic import render_town
 from supergf.eval.report import map_figure, match_figure, retrieval_examples, write_html
-from supergf.eval.town import Method, evaluate_town, local_dir, markdown_tables
+from supergf.eval.town import TOWN_CONFIG, Method, evaluate_town, local_dir, markdown_tables
+from supergf.errors import SupergfError
 from supergf.models.registry import get_preset
+from supergf.pipeline.config import RunConfig
 from supergf.weights import WeightsError, find_weights
 
 log = logging.getLogger(__name__)
+# short settings, as docs/results.md uses on the validation town: the map matches each database
+# image with its 5 nearest covisible ones (eval-town: 10)
+DEMO_CONFIG = TOWN_CONFIG.with_overrides({"mapping.neighbours": 5})
+DEMO_FRONTENDS = {"xfeat": "lighterglue", "sift": "nn-ratio"}  # the frontends the demo runs, with their matcher
 
 
 def choose_methods(frontend: str) -> tuple[list[Method], list[str]]:
-    """The demo's rows for `frontend`: each SuperGF head that is trained (the others are said so),
-    and the GeM baseline."""
-    matcher = "lighterglue" if frontend == "xfeat" else "nn-ratio"
+    """The demo's rows for `frontend` (one of DEMO_FRONTENDS): each SuperGF head that is trained
+    (the others are said so), and the GeM baseline."""
+    if frontend not in DEMO_FRONTENDS:
+        raise SupergfError(f"the demo runs {' or '.join(DEMO_FRONTENDS)} features, not {frontend}; fix --frontend")
+    matcher = DEMO_FRONTENDS[frontend]
     notes = []
     methods = []
     for kind in ("sparse", "dense"):
@@ -58,30 +66,29 @@ def textures_dir() -> Path | None:
     return candidate if candidate is not None and (candidate / "index.csv").is_file() else None
 
 
-def run_demo(out_dir: str | os.PathLike, *, town_preset: str = "town-small", seed: int = 0,
-             frontend: str | None = None, top_k: int = 10, rerank_top: int = 10, max_keypoints: int = 1024,
-             resize_max: int = 640, map_neighbours: int = 5, progress: bool = True) -> Path:
-    """Run the demo into `out_dir`; returns the report's path. Short settings, as docs/results.md
-    uses on the validation town: the first `rerank_top` candidates are re-ranked (the ones matched
-    to localize, so each query's pairs are matched once) and the map matches each database image
-    with its `map_neighbours` nearest covisible ones (eval-town: 25 and 10)."""
+def run_demo(out_dir: str | os.PathLike, config: RunConfig | None = None, *, town_preset: str = "town-small",
+             seed: int = 0, rerank_top: int = 10, progress: bool = True) -> Path:
+    """Run the demo into `out_dir` with the settings of `config` (default: `DEMO_CONFIG` with the
+    frontend `pick_frontend` picks; the methods' frontend is `extract.frontend`); returns the
+    report's path. The first `rerank_top` candidates are re-ranked (eval-town: 25), the ones
+    matched to localize, so each query's pairs are matched once."""
     started = time.perf_counter()
     out = Path(out_dir)
     textures = textures_dir()
     notes = [f"town: {town_preset}, seed {seed}, textures: {textures or 'procedural (no photo textures found)'}"]
-    town = render_town(town_preset, out / "town", seed=seed, textures=textures)
-    if frontend is None:
+    if config is None:
         frontend, reason = pick_frontend()
+        config = DEMO_CONFIG.with_overrides({"extract.frontend": frontend})
         notes.append(reason)
-    methods, method_notes = choose_methods(frontend)
+    methods, method_notes = choose_methods(config.extract.frontend)
     notes += method_notes
+    town = render_town(town_preset, out / "town", seed=seed, textures=textures)
     print("\n".join(notes))
-    results = evaluate_town(town, out / "work", methods, top_k=top_k, rerank_top=rerank_top,
-                            max_keypoints=max_keypoints, resize_max=resize_max, map_neighbours=map_neighbours,
-                            progress=progress)
+    results = evaluate_town(town, out / "work", methods, config, rerank_top=rerank_top, progress=progress)
     tables = markdown_tables(results)
     print(tables)
-    figures = _figures(town, out, methods[0], results[0], local_dir(out / "work", methods[0], resize_max, max_keypoints))
+    figures = _figures(town, out, methods[0], results[0],
+                       local_dir(out / "work", methods[0], config.extract.resize_max, config.extract.max_keypoints))
     notes.append(f"total time {time.perf_counter() - started:.0f} s")
     report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
                         results=results, figures=figures)

@@ -13,7 +13,8 @@ shared/data (docs/results.md, "Real-image checks"):
   synth-views`), so no check photograph, nor one by the same artists, is trained on.
 
 The photometric and perspective changes are synthetic, the images and what they show are real.
-Every preset is run through `evaluate_vpr`, the code path of `supergf eval-vpr`, with its defaults.
+Every preset is run through `evaluate_vpr`, the code path of `supergf eval-vpr`, by default with its
+defaults.
 """
 
 from __future__ import annotations
@@ -30,8 +31,10 @@ import numpy as np
 
 from supergf.data.synthetic.photo_views import perspective_view
 from supergf.errors import SupergfError
-from supergf.eval.vpr import evaluate_vpr
+from supergf.eval.vpr import VPR_CONFIG, evaluate_vpr
+from supergf.features.extract import ExtractSettings
 from supergf.io.images import read_image, write_jpeg
+from supergf.pipeline.config import RunConfig
 
 CORRIDOR = Path("data/corridor")
 TEXTURES = Path("textures")
@@ -42,6 +45,8 @@ PHOTO_SIZE = (320, 240)
 DEFAULT_PRESETS = ("supergf-sparse-xfeat", "supergf-dense-xfeat", "supergf-pair-xfeat", "netvlad-xfeat", "gem-xfeat",
                    "vlad-xfeat")
 KS = (1, 5, 10)
+# the settings each row of --presets sets (the preset, its weights and so its frontend)
+ROW_KEYS = ("frontend", "global_preset", "global_weights")
 # (image (H, W, 3) uint8, generator) -> image: how a check changes one side of a set
 Transform = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
@@ -150,6 +155,7 @@ def build_check(name: str, shared: Path, out_dir: Path) -> Path:
 
 def evaluate_real(
     out_dir: str | os.PathLike,
+    config: RunConfig = VPR_CONFIG,
     *,
     shared_dir: str | os.PathLike,
     checks: Sequence[str] = tuple(CHECKS),
@@ -157,9 +163,11 @@ def evaluate_real(
 ) -> Path:
     """Every preset on every check; writes real.txt (the table) and real.json, whose path is returned.
 
+    config: the settings of every run (`evaluate_vpr`'s), each row's preset and weights replaced.
     presets: names from `supergf models`, each optionally `NAME=FILE.safetensors` to use a trained
     file of that preset's architecture. VLAD presets take their vocabulary from each check's
-    database images (`supergf fit-vlad`, no labels used).
+    database images (`supergf fit-vlad`, no labels used). real.json records the settings shared by
+    the rows (`config`); each run's folder holds its own run.json.
     """
     from supergf.data.readers import open_dataset
     from supergf.models.registry import get_preset
@@ -171,14 +179,23 @@ def evaluate_real(
         for row in presets:
             preset, _, weights = row.partition("=")
             run_dir = out_dir / "runs" / check / _slug(row)
+            extract = config.extract.with_overrides(global_preset=preset)
             if not weights and get_preset(preset).head == "VLAD":
-                weights = _vlad_weights(dataset, preset, run_dir)
-            recall = evaluate_vpr(dataset, run_dir, global_preset=preset, global_weights=weights or None, ks=KS)
+                weights = _vlad_weights(dataset, extract, run_dir)
+            row_config = config.replaced(extract.with_overrides(global_weights=weights or None))
+            recall = evaluate_vpr(dataset, run_dir, row_config, ks=KS)
             results.setdefault(row, {})[check] = json.loads(recall.read_text())["recall"]["single-pass"]
     (out_dir / "real.txt").write_text(format_real_table(results, list(checks)))
     path = out_dir / "real.json"
-    path.write_text(json.dumps({"checks": list(checks), "recall": results}, indent=2) + "\n")
+    path.write_text(json.dumps({"checks": list(checks), "config": shared_settings(config), "recall": results},
+                               indent=2) + "\n")
     return path
+
+
+def shared_settings(config: RunConfig) -> dict[str, dict]:
+    """The sections the runs read ({section: {key: value}}), less the keys each row sets."""
+    extract = {key: value for key, value in config.extract.to_dict().items() if key not in ROW_KEYS}
+    return {"extract": extract, "retrieval": {"index": config.retrieval.index}}
 
 
 def format_real_table(results: dict[str, dict[str, dict[str, float]]], checks: list[str]) -> str:
@@ -191,8 +208,9 @@ def format_real_table(results: dict[str, dict[str, dict[str, float]]], checks: l
     return "\n".join(lines) + "\n"
 
 
-def _vlad_weights(dataset, preset: str, run_dir: Path) -> Path:
-    """A VLAD vocabulary fitted on the check's database images (`supergf fit-vlad`)."""
+def _vlad_weights(dataset, settings: ExtractSettings, run_dir: Path) -> Path:
+    """A VLAD vocabulary of preset `settings.global_preset` fitted on the check's database images
+    (`supergf fit-vlad`); a rerun with other settings is refused by the run folder's run.json."""
     from supergf.retrieval.vocabulary import fit_vlad
 
     path = run_dir / "vocabulary.safetensors"
@@ -201,7 +219,7 @@ def _vlad_weights(dataset, preset: str, run_dir: Path) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     db_list = run_dir / "vocabulary-images.txt"
     db_list.write_text("".join(item.name + "\n" for item in dataset.database))
-    return fit_vlad(dataset.image_dir, path, preset=preset, image_list=db_list, progress=False)
+    return fit_vlad(dataset.image_dir, path, settings, image_list=db_list, progress=False)
 
 
 def _slug(row: str) -> str:

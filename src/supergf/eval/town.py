@@ -5,7 +5,8 @@ Every method runs the real stages on the town's images: extraction (local featur
 descriptor; the head reads the images at its preset's resolution), retrieval, matching,
 re-ranking, the reference map triangulated from the database's known poses, and localization.
 Artifacts land under `work_dir/<method>/`; the map is built once per frontend and matcher and
-shared by the methods that use them.
+shared by the methods that use them. Each method runs with the run's settings (`RunConfig`,
+default `TOWN_CONFIG`), its frontend, preset, weights and matcher its own (`method_config`).
 """
 
 from __future__ import annotations
@@ -31,12 +32,17 @@ from supergf.io.text import read_pairs, read_poses, write_cameras
 from supergf.pipeline.steps import localize_retrieved, map_from_poses, retrieve_pairs, two_stage
 from supergf.matching import NETWORK_MATCHERS
 from supergf.matching.match import MatchSettings, match_features
+from supergf.pipeline.config import RunConfig
+from supergf.pipeline.run import Run
 from supergf.precision import resolve_precision
 from supergf.models.registry import get_preset
 from supergf.retrieval.pairs import covisible_pairs
 
 log = logging.getLogger(__name__)
 POSE_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # RobotCar Seasons' (m, deg), as in Table 3
+# the town's settings: the run's, with the local features (matching, re-ranking, the map) of the
+# paper's 640 px images and 1024 keypoints
+TOWN_CONFIG = RunConfig.of(max_keypoints=1024, resize_max=640)
 
 
 @dataclass(frozen=True)
@@ -57,33 +63,30 @@ class MethodResult:
     two_stage: dict[str, dict[int, float]] = field(default_factory=dict)
     localization: dict[str, dict[str, float]] = field(default_factory=dict)  # condition -> {"0.25m,2deg": %}
     work_dir: str = ""
+    config: dict[str, dict] = field(default_factory=dict)  # the settings it ran with, {section: {key: value}}
 
 
 def evaluate_town(
     town_dir: str | os.PathLike,
     work_dir: str | os.PathLike,
     methods: list[Method],
+    config: RunConfig = TOWN_CONFIG,
     *,
-    top_k: int = 10,
     rerank_top: int = 25,
-    max_keypoints: int = 1024,
-    resize_max: int = 640,
     positive_dist: float | None = None,
-    allow_untrained: bool = False,
-    map_neighbours: int = 10,
-    precision: str = "auto",
     progress: bool = True,
 ) -> list[MethodResult]:
     """Run every method on the town at `town_dir` (from `supergf synth`) and score it.
 
-    top_k: database images matched per query for localization (the paper's top-n).
+    config: the settings of every method (`method_config`): `retrieval.top_k` database images
+    matched per query for localization (the paper's top-n); `extract.max_keypoints` and
+    `extract.resize_max` the local features' (matching, re-ranking and the map; 640 px is the
+    paper's image size; the global head reads its own pass at its preset's resolution);
+    `mapping.neighbours` the database images each one is matched with to triangulate the map (its
+    nearest camera centres among those looking the same way, `covisible_pairs`); `match.precision`
+    the LightGlue matchers' (`supergf.precision`); `localize` the poses'.
     rerank_top: candidates re-ranked by homography inliers (the paper uses 100 on large databases).
-    max_keypoints, resize_max: the local features' (matching, re-ranking and the map); 640 px is
-    the paper's image size. The global head reads its own pass at its preset's resolution.
     positive_dist: metres for a retrieval to count as correct (default: the reader's, 25 m).
-    map_neighbours: database images each one is matched with to triangulate the map (its nearest
-    camera centres among those looking the same way, `covisible_pairs`).
-    precision: the LightGlue matchers' (`supergf.precision`).
     """
     town = Path(town_dir)
     dataset = open_dataset(town, format="synthetic")
@@ -93,12 +96,19 @@ def evaluate_town(
     results = []
     for method in methods:
         log.info("evaluating %s", method.name)
-        results.append(_evaluate_method(method, dataset, town, work, image_list, top_k=top_k, rerank_top=rerank_top,
-                                        max_keypoints=max_keypoints, resize_max=resize_max, positive_dist=positive_dist,
-                                        allow_untrained=allow_untrained, map_neighbours=map_neighbours,
-                                        precision=precision, progress=progress))
+        results.append(_evaluate_method(method, method_config(config, method), dataset, town, work, image_list,
+                                        rerank_top=rerank_top, positive_dist=positive_dist, progress=progress))
     (work / "results.json").write_text(json.dumps([asdict(r) for r in results], indent=2))
     return results
+
+
+def method_config(config: RunConfig, method: Method) -> RunConfig:
+    """`config` with the method's frontend, global preset, weights and matcher."""
+    return config.replaced(
+        config.extract.with_overrides(frontend=method.frontend, global_preset=method.global_preset,
+                                      global_weights=method.global_weights),
+        config.match.with_overrides(matcher=method.matcher),
+    )
 
 
 def local_dir(work: Path, method: Method, resize_max: int, max_keypoints: int) -> Path:
@@ -117,34 +127,33 @@ def method_dir(work: Path, method: Method) -> Path:
     return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}"
 
 
-def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_top, max_keypoints, resize_max,
-                     positive_dist, allow_untrained, map_neighbours, precision, progress) -> MethodResult:
-    match_settings = MatchSettings(matcher=method.matcher, precision=precision)
-    local = local_dir(work, method, resize_max, max_keypoints)
+def _evaluate_method(method, config: RunConfig, dataset, town, work, image_list, *, rerank_top, positive_dist,
+                     progress) -> MethodResult:
+    extract, match_settings = config.extract, config.match
+    local = local_dir(work, method, extract.resize_max, extract.max_keypoints)
     own = method_dir(work, method)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"
     extraction = replacing_stale_artifacts(lambda: extract_features(
-        town / "images", features, frontend=method.frontend, image_list=image_list, max_keypoints=max_keypoints,
-        resize_max=resize_max, global_preset=method.global_preset, global_out=own / "global.h5",
-        global_weights=method.global_weights, allow_untrained=allow_untrained, progress=progress,
+        town / "images", features, extract, image_list=image_list, global_out=own / "global.h5", progress=progress,
     ), {features: local, own / "global.h5": own})
     if extraction.failed:
         raise RuntimeError(f"{town / 'images'}: could not read {sorted(extraction.failed)[:3]}")
+    top_k = config.retrieval.top_k
     depth = max(top_k, rerank_top)
     pairs = retrieve_pairs(own / "global.h5", own / "global.h5", own / "pairs-retrieved.txt",
                            query_names=[q.name for q in dataset.queries], db_names=[d.name for d in dataset.database],
-                           top_k=depth)
+                           top_k=depth, index=config.retrieval.index)
     matches = local / f"matches-{_match_tag(match_settings)}.h5"
     reranked = two_stage(pairs, features, matches, own / "pairs-reranked.txt", top=rerank_top,
                          match_settings=match_settings, match=match_replacing_stale,
                          progress=progress)
-    result = MethodResult(method.name, work_dir=str(own))
+    result = MethodResult(method.name, work_dir=str(own), config=config.to_dict())
     result.single_pass = _recall_by_condition(dataset, pairs, depth, positive_dist)
     result.two_stage = _recall_by_condition(dataset, reranked, depth, positive_dist)
-    model = _reference_map(dataset, town, local, features, match_settings, map_neighbours, progress)
+    model = _reference_map(dataset, town, local, features, config, progress)
     poses = localize_retrieved(model, _query_cameras(dataset, own), features, pairs, matches, own / "poses.txt",
-                               top_k=top_k, match_settings=match_settings,
+                               top_k=top_k, match_settings=match_settings, localize_settings=config.localize,
                                match=match_replacing_stale, progress=progress)
     result.localization = _pose_recall_by_condition(dataset, poses)
     return result
@@ -183,16 +192,35 @@ def _match_tag(settings: MatchSettings) -> str:
     return settings.matcher + ("" if precision == "fp32" else f"-{precision}")
 
 
-def _reference_map(dataset, town, local_dir, features, match_settings, neighbours, progress) -> Path:
-    tag = _match_tag(match_settings)
+def _reference_map(dataset, town, local_dir, features, config: RunConfig, progress) -> Path:
+    """The map of the database's known poses, reused when complete, of the same pairs and made with
+    the same `match` and `mapping` settings (recorded in its run.json); else (re)built."""
+    tag = _match_tag(config.match)
     model_dir = local_dir / f"model-{tag}"
+    neighbours = config.mapping.neighbours
     pairs = covisible_pairs({d.name: d.pose for d in dataset.database}, num_neighbours=neighbours)
     db_pairs = local_dir / "pairs-db.txt"
+    made_with = [config.match, config.mapping]
     if (model_dir / "points3D.bin").exists() and db_pairs.exists() and read_pairs(db_pairs) == pairs:
-        return model_dir  # points3D.bin is written last: a complete model of these pairs
-    return map_from_poses(features, town / "db_poses.txt", town / "db_with_intrinsics.txt", pairs_path=db_pairs,
-                          matches_path=local_dir / f"matches-db-{tag}.h5", model_dir=model_dir,
-                          match_settings=match_settings, neighbours=neighbours, match=match_replacing_stale, progress=progress)
+        changed = stale_keys(model_dir, made_with)  # points3D.bin is written last: a complete model
+        if not changed:
+            return model_dir
+        log.warning("%s was made with other settings (%s); rebuilding it", model_dir, ", ".join(changed))
+    model = map_from_poses(features, town / "db_poses.txt", town / "db_with_intrinsics.txt", pairs_path=db_pairs,
+                           matches_path=local_dir / f"matches-db-{tag}.h5", model_dir=model_dir,
+                           match_settings=config.match, neighbours=neighbours, match=match_replacing_stale,
+                           progress=progress)
+    Run.open(model).recorded(made_with, {}, refuse_changes=False)
+    return model
+
+
+def stale_keys(folder: Path, sections: list) -> list[str]:
+    """The keys of `sections` (`Settings`) whose values differ from those the folder's run.json
+    records; a section it does not record (a folder of an older supergf) is named whole."""
+    run = Run.open(folder)
+    return [key for settings in sections
+            for key in (settings.differing_keys(getattr(run.config, settings.section))
+                        if settings.section in run.sections else [settings.section])]
 
 
 def _query_cameras(dataset, method_dir: Path) -> Path:

@@ -18,8 +18,11 @@ import numpy as np
 from supergf.data.readers import FORMAT_ALIASES, VPRDataset, open_dataset
 from supergf.errors import SupergfError
 from supergf.io.h5 import list_entries
-from supergf.io.images import DENOISE_ABOVE, write_image_list
+from supergf.features.extract import ExtractSettings
+from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs
+from supergf.matching.match import MatchSettings
+from supergf.pipeline.config import RetrievalSettings, RunConfig
 
 KS = (1, 5, 10, 20)
 # readers whose database and query folders can be named (as --database / --queries)
@@ -27,6 +30,10 @@ FOLDER_OPTIONS = {
     "vpr-folder": ("database_folder", "queries_folder"),
     "nordland": ("database_folder", "query_folder"),
 }
+# eval-vpr's settings: the stage functions' own (the local features from the head's pass, nn-mutual
+# re-ranking, which matches any frontend's features) and exact search, so that recall measures the
+# descriptors alone
+VPR_CONFIG = RunConfig(extract=ExtractSettings(), match=MatchSettings(), retrieval=RetrievalSettings(index="flat"))
 
 
 class VPREvalError(SupergfError, ValueError):
@@ -104,61 +111,48 @@ def load_dataset(
 def evaluate_vpr(
     dataset: VPRDataset,
     out_dir: str | os.PathLike,
+    config: RunConfig = VPR_CONFIG,
     *,
-    global_preset: str,
-    global_weights: str | os.PathLike | None = None,
     positive_dist: float | None = None,
     rerank_top: int | None = None,
-    matcher: str = "nn-mutual",
-    precision: str = "auto",
-    max_keypoints: int = 2048,
-    resize_max: int | None = None,
-    upscale_to: int | None = None,
-    denoise_above: float | None = DENOISE_ABOVE,
-    index: str = "flat",
     ks: Sequence[int] = KS,
-    allow_untrained: bool = False,
 ) -> Path:
     """Extract, retrieve (and, with `rerank_top`, match and re-rank), then write Recall@ks.
 
-    Writes into out_dir: features.h5, global.h5, pairs.txt (and matches.h5, reranked.txt),
-    recall.txt (the table) and recall.json, whose path is returned. A rerun reuses finished work.
-    global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
-    resize_max, upscale_to: image sizes for the frontend, the local features' pass and the head's
-    first (default: the preset's resolution; a preset with several scales adds a pass at each
-    multiple of it, see `extract_features`); denoise_above as there.
+    config: the run's settings (`RunConfig`; default `VPR_CONFIG`): the `extract` section names
+    the global preset (`global_preset`, `global_weights`: a .safetensors file for it, default its
+    own trained weights) and the passes (by default the preset's resolution, the local features
+    read in the head's pass; a preset with several scales adds a pass at each multiple of it, see
+    `extract_features`), whose frontend is the preset's; `match` the re-ranking's matcher;
+    `retrieval.index` the index kind. Each query's max(ks, rerank_top) nearest are retrieved.
+    Writes into out_dir: features.h5, global.h5, pairs.txt (and matches-<matcher>.h5,
+    reranked-<matcher>.txt), recall.txt (the table), recall.json, whose path is returned, and
+    run.json (the settings). A rerun reuses finished work; one with other extract settings is
+    refused, naming the keys.
     """
     from supergf.features.extract import extract_features
-    from supergf.matching.match import MatchSettings
+    from supergf.pipeline.run import Run
     from supergf.pipeline.steps import retrieve_pairs, two_stage
-    from supergf.models.registry import get_preset
 
+    if not config.extract.global_preset:
+        raise VPREvalError("no global preset to evaluate: give --global PRESET (`supergf models` lists them)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     query_names, db_names = [q.name for q in dataset.queries], [d.name for d in dataset.database]
     if not query_names or not db_names:
         raise VPREvalError(f"{dataset.root}: {len(query_names)} queries and {len(db_names)} database images")
     positives = dataset.all_positives(dist=positive_dist)
-    preset = get_preset(global_preset)
+    extract = config.extract.with_preset_frontend()
+    depth = max(max(ks), rerank_top or 0)
+    retrieval = config.retrieval.with_overrides(top_k=depth)
+    features, global_path = out_dir / "features.h5", out_dir / "global.h5"
+    run = Run.open(out_dir)
+    run = run.recorded([extract, retrieval], {"features": features, run.global_of(features): global_path})
     seconds: dict[str, float] = {}
 
     start = time.perf_counter()
-    features, global_path = out_dir / "features.h5", out_dir / "global.h5"
-    extract_features(
-        dataset.image_dir,
-        features,
-        frontend=preset.frontend,
-        image_list=write_image_list(out_dir / "images.txt", query_names + db_names),
-        max_keypoints=max_keypoints,
-        resize_max=resize_max,
-        upscale_to=upscale_to,
-        denoise_above=denoise_above,
-        global_preset=global_preset,
-        global_resize_max=resize_max,
-        global_out=global_path,
-        global_weights=global_weights,
-        allow_untrained=allow_untrained,
-    )
+    extract_features(dataset.image_dir, features, extract, global_out=global_path,
+                     image_list=write_image_list(out_dir / "images.txt", query_names + db_names))
     seconds["extract"] = time.perf_counter() - start
 
     # an image without a global descriptor (no keypoint for a sparse head, unreadable) is never
@@ -166,23 +160,25 @@ def evaluate_vpr(
     described = set(list_entries(global_path))
     described_queries = [n for n in query_names if n in described]
     described_db = [n for n in db_names if n in described]
-    depth = max(max(ks), rerank_top or 0)
     start = time.perf_counter()
     pairs_path = retrieve_pairs(global_path, global_path, out_dir / "pairs.txt", query_names=described_queries,
-                                db_names=described_db, top_k=depth, index=index)
+                                db_names=described_db, top_k=depth, index=retrieval.index)
     seconds["retrieve"] = time.perf_counter() - start
     pairs = read_pairs(pairs_path)
     results = {"single-pass": recall_at_k(ranked_indices(pairs, query_names, db_names, depth), positives, ks)}
+    matcher = config.match.matcher
     if rerank_top:
+        # each matcher has its own matches file, so a second matcher joins the folder's run
+        run.recorded([config.match], {}, refuse_changes=False)
         start = time.perf_counter()
         reranked = read_pairs(two_stage(pairs_path, features, out_dir / f"matches-{matcher}.h5",
                                         out_dir / f"reranked-{matcher}.txt", top=rerank_top,
-                                        match_settings=MatchSettings(matcher=matcher, precision=precision)))
+                                        match_settings=config.match))
         seconds["match+rerank"] = time.perf_counter() - start
         results["two-stage"] = recall_at_k(ranked_indices(reranked, query_names, db_names, depth), positives, ks)
     info = {
-        "preset": global_preset,
-        "global_weights": str(global_weights) if global_weights else None,
+        "preset": extract.global_preset,
+        "global_weights": extract.global_weights,
         "matcher": matcher if rerank_top else None,
         "rerank_top": rerank_top,
         "positive_dist": positive_dist,

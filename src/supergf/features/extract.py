@@ -71,6 +71,13 @@ class ExtractSettings(Settings):
         if self.global_weights is not None:
             object.__setattr__(self, "global_weights", str(Path(self.global_weights).resolve()))
 
+    def with_preset_frontend(self) -> ExtractSettings:
+        """A copy whose frontend is the one its global preset aggregates (for the commands that
+        name a preset alone: the evaluations, `fit-vlad`)."""
+        from supergf.models.registry import get_preset
+
+        return self.with_overrides(frontend=get_preset(self.global_preset).frontend)
+
 
 @dataclass(frozen=True)
 class ExtractResult:

@@ -37,6 +37,7 @@ ROLES = {
     "map_global": "the global descriptors of the model's images (`supergf extract --global`)",
     "features": "the latest `supergf extract` output (global:FEATURES: the global descriptors extracted beside it)",
     "poses": "the latest poses file",
+    "vocabulary": "the VLAD vocabulary of `supergf fit-vlad`",
 }
 
 

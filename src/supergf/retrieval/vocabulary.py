@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from supergf.errors import SupergfError
+from supergf.features.extract import ExtractSettings
 
 MAX_DESCRIPTORS = 200_000  # k-means sample: enough for 64 centres, bounded for a city-sized database
 
@@ -25,19 +26,23 @@ class VocabularyError(SupergfError, ValueError):
 def fit_vlad(
     images_dir: str | os.PathLike,
     out_path: str | os.PathLike,
+    settings: ExtractSettings | None = None,
     *,
-    preset: str,
     image_list: str | os.PathLike | None = None,
-    max_keypoints: int = 2048,
     seed: int = 0,
     progress: bool = True,
+    **overrides,
 ) -> Path:
-    """Fit the vocabulary of VLAD preset `preset` to the images under `images_dir` and save it.
+    """Fit the vocabulary of the VLAD preset `settings.global_preset` to the images under
+    `images_dir` and save it (`overrides` replace fields of `settings` by name, e.g.
+    `global_preset="vlad-xfeat"`).
 
-    The local features are extracted as `extract --global preset` extracts them (the preset's
-    frontend and resolution) into `<out_path>.features.h5`, which a rerun resumes; at most
-    MAX_DESCRIPTORS of their descriptors, drawn with `seed`, feed k-means. Returns `out_path`, a
-    .safetensors file for `--global-weights` with `--global preset`.
+    The local features are extracted as the preset's head reads them (its frontend and
+    resolution, small images upscaled as `upscale_to` says, default the preset's side; the
+    settings' `max_keypoints`, `denoise_above`, `fp16` and `frontend_options`) into
+    `<out_path>.features.h5`, which a rerun resumes; at most MAX_DESCRIPTORS of their descriptors,
+    drawn with `seed`, feed k-means. Returns `out_path`, a .safetensors file for
+    `--global-weights` with `--global preset`.
     """
     from supergf.features.extract import extract_features
     from supergf.io.h5 import H5Reader
@@ -45,14 +50,18 @@ def fit_vlad(
     from supergf.models.base import head_class
     from supergf.models.registry import get_preset
 
-    spec = get_preset(preset)
+    settings = (settings or ExtractSettings()).with_overrides(**overrides)
+    if not settings.global_preset:
+        raise VocabularyError("no VLAD preset to fit: give --global vlad-* (`supergf models` lists them)")
+    spec = get_preset(settings.global_preset)
     if spec.head != "VLAD":
-        raise VocabularyError(f"{preset} is a {spec.head} head, not VLAD; pick a vlad-* preset (`supergf models`)")
+        raise VocabularyError(f"{spec.name} is a {spec.head} head, not VLAD; pick a vlad-* preset (`supergf models`)")
     out_path = Path(out_path)
-    features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"),
-                                frontend=spec.frontend, image_list=image_list, max_keypoints=max_keypoints,
-                                resize_max=max(spec.resolution),
-                                upscale_to=spec.upscale_side, progress=progress)
+    local = settings.with_preset_frontend().with_overrides(
+        resize_max=max(spec.resolution), upscale_to=spec.upscale_side if settings.upscale_to is None else settings.upscale_to,
+        global_preset=None, global_weights=None, global_resize_max=None, global_keypoints=None, global_scales=None)
+    features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"), local,
+                                image_list=image_list, progress=progress)
     names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
     with H5Reader(features) as reader:
         descriptors = _sample_descriptors(reader, names, np.random.default_rng(seed))
