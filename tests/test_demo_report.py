@@ -36,6 +36,9 @@ def test_demo_writes_tables_and_figures(report):
 
     results = json.loads((report.parent / "work" / "results.json").read_text())
     assert results[0]["single_pass"]["day"]["10"] > 0 and "5m,10deg" in results[0]["localization"]["day"]
+    config = results[0]["config"]  # the settings each method ran with
+    assert (config["extract"]["frontend"], config["match"]["matcher"], config["mapping"]["neighbours"]) == (
+        "sift", "nn-ratio", 5)
     # PnP found right day poses; SIFT's few inliers on the tiny town may fall under the confidence
     # minimum fitted to XFeat + LighterGlue, so written and rejected poses both count
     work = Path(results[0]["work_dir"])

@@ -89,6 +89,9 @@ def test_eval_real_compares_presets_side_by_side(tmp_path, small_shared, weights
                          presets=("gem-xfeat", "vlad-xfeat"))
     record = json.loads(path.read_text())
     assert record["checks"] == ["corridor", "photos-night"]
+    assert record["config"]["extract"]["max_keypoints"] == 2048 and "global_preset" not in record["config"]["extract"]
+    run = json.loads((tmp_path / "out" / "runs" / "corridor" / "vlad-xfeat" / "run.json").read_text())
+    assert run["config"]["extract"]["global_weights"].endswith("vocabulary.safetensors")
     assert set(record["recall"]) == {"gem-xfeat", "vlad-xfeat"}
     for per_check in record["recall"].values():
         for recall in per_check.values():

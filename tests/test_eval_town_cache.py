@@ -52,3 +52,18 @@ def test_stale_matches_file_alone_is_rebuilt(tmp_path):
     assert replacing_stale_artifacts(match, {matches: matches}) == "matched"
     assert read_entry(matches, "a.jpg")["global_descriptor"][0] == 1.0
     assert features.exists()
+
+
+def test_a_cached_map_names_the_settings_it_was_made_with(tmp_path):
+    """The town's map is reused only when its run.json records the same match and mapping settings."""
+    from supergf.eval.town import stale_keys
+    from supergf.matching.match import MatchSettings
+    from supergf.pipeline.config import MappingSettings
+    from supergf.pipeline.run import Run
+
+    made_with = [MatchSettings(matcher="nn-ratio"), MappingSettings(neighbours=5)]
+    assert stale_keys(tmp_path, made_with) == ["match", "mapping"]  # an older supergf's map: unknown settings
+    Run.open(tmp_path).recorded(made_with, {}, refuse_changes=False)
+    assert stale_keys(tmp_path, made_with) == []
+    assert stale_keys(tmp_path, [MatchSettings(matcher="nn-ratio", ratio=0.9), MappingSettings(neighbours=10)]) == [
+        "match.ratio", "mapping.neighbours"]

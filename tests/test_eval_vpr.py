@@ -97,6 +97,30 @@ def test_two_stage_evaluation_on_real_images(tmp_path, corridor_dir, capsys):
     assert two["R@1"] >= single["R@1"]
 
 
+
+def test_eval_vpr_records_its_settings_and_refuses_a_resume_with_others(tmp_path, corridor_dir, capsys):
+    """run.json beside recall.json; a rerun into the folder with other extract settings (here a
+    `key=value` word) stops before any work, naming the key."""
+    from supergf.cli.main import main
+    from supergf.pipeline.run import Run
+
+    database, queries = vpr_folder_from_corridor(corridor_dir, tmp_path / "set", 4)
+    args = ["eval-vpr", "--database", str(database), "--queries", str(queries), "--global", "gem-xfeat",
+            "--out", str(tmp_path / "out")]
+    assert main([*args, "extract.max_keypoints=256"]) == 0
+    recorded = Run.load(tmp_path / "out")
+    assert recorded.config.extract.max_keypoints == 256 and recorded.config.extract.frontend == "xfeat"
+    assert recorded.config.retrieval.top_k == 20 and recorded.config.retrieval.index == "flat"
+    assert recorded.artifacts["features"] == "features.h5"
+    capsys.readouterr()
+    assert main([*args, "--max-keypoints", "512"]) == 2
+    err = capsys.readouterr().err
+    assert "extract.max_keypoints=256" in err and "this one has extract.max_keypoints=512" in err
+    assert Run.load(tmp_path / "out").config.extract.max_keypoints == 256
+    assert main([*args, "retrieval.top_k=5"]) == 2
+    assert "retrieval.top_k is set by the evaluation" in capsys.readouterr().err
+
+
 def test_eval_vpr_offers_every_dataset_reader():
     import argparse
 

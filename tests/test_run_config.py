@@ -123,3 +123,74 @@ def test_a_pipeline_rerun_with_other_features_is_refused_before_any_work(tmp_pat
         run_pipeline(db_dir=tmp_path / "q", db_poses_path=tmp_path / "poses.txt", cameras_path=tmp_path / "c.txt",
                      queries_dir=tmp_path / "q", out_dir=tmp_path / "out", config=RunConfig())
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["run.json"]
+
+
+@pytest.mark.parametrize(("command", "shown"), [
+    ("eval-vpr", ["[extract.global_preset, default None]", "[extract.max_keypoints, default 2048]",
+                  "[extract.resize_max, default None]", "[retrieval.index, default flat]",
+                  "[match.matcher, default nn-mutual]"]),
+    ("eval-real", ["[extract.max_keypoints, default 2048]", "[retrieval.index, default flat]"]),
+    ("eval-town", ["[extract.max_keypoints, default 1024]", "[extract.resize_max, default 640]",
+                   "[retrieval.top_k, default 10]", "[match.precision, default auto]"]),
+    ("demo", ["[extract.frontend, default xfeat]"]),
+    ("fit-vlad", ["[extract.global_preset, default vlad-xfeat]", "[extract.max_keypoints, default 2048]"]),
+])
+def test_each_evaluation_names_its_keys_with_its_own_defaults(command, shown, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")  # no word broken at a hyphen
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for key in shown:
+        assert key in text, (command, key)
+    assert "section.key=value" in text
+
+
+class Captured(Exception):
+    pass
+
+
+def capture(monkeypatch, module, name: str) -> dict:
+    """Replace `module.name` with a function that keeps its arguments and stops the command."""
+    seen = {}
+
+    def keep(*args, **kwargs):
+        seen.update(args=args, kwargs=kwargs)
+        raise Captured
+
+    monkeypatch.setattr(module, name, keep)
+    return seen
+
+
+def test_flags_and_words_reach_eval_town_and_a_methods_key_is_refused(tmp_path, monkeypatch, capsys):
+    from supergf.eval import town
+
+    seen = capture(monkeypatch, town, "evaluate_town")
+    args = ["eval-town", "--town", str(tmp_path), "--work", str(tmp_path / "work"),
+            "--method", "GeM:sift:gem-sift:nn-ratio"]
+    with pytest.raises(Captured):
+        main([*args, "--max-keypoints", "256", "mapping.neighbours=4", "localize.min_inliers=20"])
+    config = seen["args"][3]
+    assert (config.extract.max_keypoints, config.extract.resize_max) == (256, 640)
+    assert config.mapping.neighbours == 4 and config.localize.min_inliers == 20
+    assert town.method_config(config, seen["args"][2][0]).match.matcher == "nn-ratio"
+    assert main([*args, "match.matcher=lightglue"]) == 2
+    assert "match.matcher is set by each --method row" in capsys.readouterr().err
+
+
+def test_words_reach_eval_real_and_the_demo(tmp_path, monkeypatch):
+    from supergf.eval import demo, real
+
+    seen = capture(monkeypatch, real, "evaluate_real")
+    with pytest.raises(Captured):
+        main(["eval-real", "--out", str(tmp_path), "--shared", str(tmp_path), "--max-keypoints", "300",
+              "extract.upscale_to=0"])
+    config = seen["args"][1]
+    assert (config.extract.max_keypoints, config.extract.upscale_to, config.retrieval.index) == (300, 0, "flat")
+    seen = capture(monkeypatch, demo, "run_demo")
+    with pytest.raises(Captured):
+        main(["demo", "--out", str(tmp_path), "--frontend", "sift", "retrieval.top_k=5"])
+    config = seen["args"][1]
+    assert (config.extract.frontend, config.retrieval.top_k, config.mapping.neighbours) == ("sift", 5, 5)
+    with pytest.raises(Captured):
+        main(["demo", "--out", str(tmp_path)])
+    assert seen["args"][1] is None  # no setting given: the demo's own, XFeat when its weights are found

@@ -48,6 +48,19 @@ def test_fit_vlad_then_extract_from_the_command_line(tmp_path, db_images, weight
     assert len({d.tobytes() for d in descriptors}) == 8
 
 
+@pytest.mark.shared
+def test_a_word_reaches_fit_vlad_and_its_settings_are_recorded(tmp_path, db_images, weights_dir, capsys):
+    from supergf.pipeline.run import Run
+
+    args = ["fit-vlad", "--images", str(db_images), "--out"]
+    assert main([*args, str(tmp_path / "few.safetensors"), "extract.max_keypoints=4"]) == 2
+    assert "fewer than the 64 centres" in capsys.readouterr().err
+    assert main([*args, str(tmp_path / "vocab" / "v.safetensors"), "--max-keypoints", "512"]) == 0
+    recorded = Run.load(tmp_path / "vocab")
+    assert recorded.config.extract.max_keypoints == 512 and recorded.config.extract.global_preset == "vlad-xfeat"
+    assert recorded.artifacts["vocabulary"] == "v.safetensors"
+
+
 def test_fit_vlad_refuses_a_head_that_is_not_vlad(tmp_path):
     with pytest.raises(VocabularyError, match="not VLAD"):
         fit_vlad(tmp_path, tmp_path / "v.safetensors", global_preset="netvlad-xfeat")
