@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from supergf.eval.demo import run_demo
+from supergf.eval.demo import DEMO_CONFIG, run_demo
 from supergf.localization.verify import DEFAULT_MIN_CONFIDENCE
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -27,7 +27,8 @@ PROBE = """<script>window.addEventListener('load', () => {
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    return run_demo(tmp_path_factory.mktemp("demo"), town_preset="town-tiny", seed=3, frontend="sift", progress=False)
+    return run_demo(tmp_path_factory.mktemp("demo"), DEMO_CONFIG.with_overrides({"extract.frontend": "sift"}),
+                    town_preset="town-tiny", seed=3, progress=False)
 
 
 def test_demo_writes_tables_and_figures(report):
@@ -36,6 +37,9 @@ def test_demo_writes_tables_and_figures(report):
 
     results = json.loads((report.parent / "work" / "results.json").read_text())
     assert results[0]["single_pass"]["day"]["10"] > 0 and "5m,10deg" in results[0]["localization"]["day"]
+    config = results[0]["config"]  # the settings each method ran with
+    assert (config["extract"]["frontend"], config["match"]["matcher"], config["mapping"]["neighbours"]) == (
+        "sift", "nn-ratio", 5)
     # PnP found right day poses; SIFT's few inliers on the tiny town may fall under the confidence
     # minimum fitted to XFeat + LighterGlue, so written and rejected poses both count
     work = Path(results[0]["work_dir"])

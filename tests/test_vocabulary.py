@@ -24,12 +24,12 @@ def db_images(tmp_path, corridor_dir):
 
 @pytest.mark.shared
 def test_fitted_vocabulary_describes_like_the_preset(tmp_path, db_images, weights_dir):
-    path = fit_vlad(db_images, tmp_path / "vocab.safetensors", preset="vlad-xfeat", progress=False)
+    path = fit_vlad(db_images, tmp_path / "vocab.safetensors", global_preset="vlad-xfeat", progress=False)
     model = load_global_model("vlad-xfeat", weights=path)
     centroids = model.head.centroids.float().numpy()
     assert centroids.shape == (64, 64) and bool(model.head.fitted)
     assert np.allclose(np.linalg.norm(centroids, axis=1), 1, atol=0.2)  # k-means of unit descriptors
-    again = fit_vlad(db_images, tmp_path / "again.safetensors", preset="vlad-xfeat", progress=False)
+    again = fit_vlad(db_images, tmp_path / "again.safetensors", global_preset="vlad-xfeat", progress=False)
     assert np.array_equal(load_global_model("vlad-xfeat", weights=again).head.centroids.numpy(),
                           model.head.centroids.numpy())  # seeded
 
@@ -48,15 +48,28 @@ def test_fit_vlad_then_extract_from_the_command_line(tmp_path, db_images, weight
     assert len({d.tobytes() for d in descriptors}) == 8
 
 
+@pytest.mark.shared
+def test_a_word_reaches_fit_vlad_and_its_settings_are_recorded(tmp_path, db_images, weights_dir, capsys):
+    from supergf.pipeline.run import Run
+
+    args = ["fit-vlad", "--images", str(db_images), "--out"]
+    assert main([*args, str(tmp_path / "few.safetensors"), "extract.max_keypoints=4"]) == 2
+    assert "fewer than the 64 centres" in capsys.readouterr().err
+    assert main([*args, str(tmp_path / "vocab" / "v.safetensors"), "--max-keypoints", "512"]) == 0
+    recorded = Run.load(tmp_path / "vocab")
+    assert recorded.config.extract.max_keypoints == 512 and recorded.config.extract.global_preset == "vlad-xfeat"
+    assert recorded.artifacts["vocabulary"] == "v.safetensors"
+
+
 def test_fit_vlad_refuses_a_head_that_is_not_vlad(tmp_path):
     with pytest.raises(VocabularyError, match="not VLAD"):
-        fit_vlad(tmp_path, tmp_path / "v.safetensors", preset="netvlad-xfeat")
+        fit_vlad(tmp_path, tmp_path / "v.safetensors", global_preset="netvlad-xfeat")
 
 
 @pytest.mark.shared
 def test_too_few_descriptors_for_the_vocabulary(tmp_path, db_images, weights_dir):
     with pytest.raises(VocabularyError, match="fewer than the 64 centres"):
-        fit_vlad(db_images, tmp_path / "v.safetensors", preset="vlad-xfeat", max_keypoints=4, progress=False)
+        fit_vlad(db_images, tmp_path / "v.safetensors", global_preset="vlad-xfeat", max_keypoints=4, progress=False)
 
 
 class _Features:
