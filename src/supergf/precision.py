@@ -5,6 +5,7 @@ without bf16 units it is only slower."""
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from supergf.errors import SupergfError
 
@@ -36,3 +37,16 @@ def has_bf16_units(device: torch.device) -> bool:
     if device.type != "cpu":
         return False
     return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, keys: int | None = None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d_head)) v (..., M, d_head) of q (..., M, d_head), k and v (..., N, d_head),
+    over the first `keys` keys (None: all; the others are padding): torch's fused kernel in fp32
+    (never padded), explicit matmuls in bf16, where on CPU the fused kernel is no faster than in
+    fp32 and the explicit form 2-3x faster than it."""
+    if q.dtype == torch.float32:
+        return F.scaled_dot_product_attention(q, k, v)
+    sim = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)
+    if keys is not None:
+        sim[..., keys:] = -torch.inf
+    return torch.softmax(sim, -1) @ v

@@ -6,6 +6,8 @@ import argparse
 import os
 from pathlib import Path
 
+from supergf.cli.settings import add_plain_flags
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from supergf.eval.real import CHECKS, DEFAULT_PRESETS
@@ -16,6 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checks", nargs="+", default=list(CHECKS), choices=sorted(CHECKS), help="checks to run")
     parser.add_argument("--presets", nargs="+", default=list(DEFAULT_PRESETS), metavar="PRESET[=FILE]",
                         help="presets to compare; PRESET=FILE uses a trained .safetensors of that preset")
+    add_plain_flags(parser, "--precision")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -24,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.shared:
         raise RealCheckError("no shared folder: pass --shared DIR (holding data/corridor and textures/) "
                              "or set SUPERGF_SHARED_DIR")
-    path = evaluate_real(args.out, shared_dir=Path(args.shared), checks=args.checks, presets=args.presets)
+    path = evaluate_real(args.out, shared_dir=Path(args.shared), checks=args.checks, presets=args.presets,
+                         precision=args.precision)
     print(path.with_name("real.txt").read_text(), end="")
     print(f"-> {path}")
     return 0

@@ -24,6 +24,11 @@ class Flag:
     nargs: str | None = None
     choices: Callable[[], list[str]] | None = None
     switch: bool = False  # a store_true flag
+    also: tuple[str, ...] = ()  # further settings it sets to the same value
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        return (self.key, *self.also)
 
 
 def _frontends() -> list[str]:
@@ -73,8 +78,9 @@ FLAGS = [
     Flag("--matcher", "match.matcher", "local-feature matcher", choices=_matchers),
     Flag("--ratio", "match.ratio", "Lowe's ratio of nn-ratio", float),
     Flag("--weights", "match.weights", "explicit LightGlue checkpoint (default: looked up by name)"),
-    Flag("--precision", "match.precision", "arithmetic of the LightGlue matchers: auto (bf16 where the hardware has "
-         "bf16 units), fp32 or bf16", choices=lambda: ["auto", "fp32", "bf16"]),
+    Flag("--precision", "extract.precision", "arithmetic of the networks (XFeat, the SuperGF heads, the LightGlue "
+         "matchers): auto (bf16 where the hardware has bf16 units), fp32 or bf16", choices=lambda: ["auto", "fp32", "bf16"],
+         also=("match.precision",)),
     Flag("--retrieval", "retrieval.mode", "global (with --global) or exhaustive (every database image; small sets "
          "only)", choices=lambda: ["global", "exhaustive"]),
     Flag("--top-k", "retrieval.top_k", "database images retrieved per query", int),
@@ -97,7 +103,7 @@ def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: b
     positional `section.key=value` words; the epilog lists the run settings the command sets."""
     for name in flags:
         flag = BY_FLAG[name]
-        help_text = f"{flag.help} [{flag.key}, default {_default(flag)}]"
+        help_text = f"{flag.help} [{', '.join(flag.keys)}, default {_default(flag)}]"
         if flag.switch:
             parser.add_argument(flag.flag, dest=flag.key, action="store_true", default=argparse.SUPPRESS, help=help_text)
             continue
@@ -106,7 +112,7 @@ def add_setting_flags(parser: argparse.ArgumentParser, *flags: str, overrides: b
     if overrides:
         parser.add_argument("overrides", nargs="*", metavar="section.key=value",
                             help="any other run setting, e.g. extract.max_keypoints=4096 (values are YAML)")
-    keys = ", ".join(BY_FLAG[name].key for name in flags)
+    keys = ", ".join(key for name in flags for key in BY_FLAG[name].keys)
     parser.epilog = f"run settings: {keys}; `section.key=value` sets any of them. They are recorded in run.json " \
                     "beside the output."
 
@@ -129,7 +135,7 @@ def _default(flag: Flag):
 def setting_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The run settings the command line gives, by `section.key`: its flags, then its `key=value`
     words (a word wins over a flag of the same key)."""
-    given = {flag.key: getattr(args, flag.key) for flag in FLAGS if hasattr(args, flag.key)}
+    given = {key: getattr(args, flag.key) for flag in FLAGS if hasattr(args, flag.key) for key in flag.keys}
     if "extract.global_scales" in given:
         given["extract.global_scales"] = tuple(given["extract.global_scales"])
     return {**given, **dict(map(parse_override, getattr(args, "overrides", None) or []))}

@@ -154,12 +154,14 @@ def evaluate_real(
     shared_dir: str | os.PathLike,
     checks: Sequence[str] = tuple(CHECKS),
     presets: Sequence[str] = DEFAULT_PRESETS,
+    precision: str = "auto",
 ) -> Path:
     """Every preset on every check; writes real.txt (the table) and real.json, whose path is returned.
 
     presets: names from `supergf models`, each optionally `NAME=FILE.safetensors` to use a trained
     file of that preset's architecture. VLAD presets take their vocabulary from each check's
-    database images (`supergf fit-vlad`, no labels used).
+    database images (`supergf fit-vlad`, no labels used). precision: the networks'
+    (`supergf.precision`, `evaluate_vpr`).
     """
     from supergf.data.readers import open_dataset
     from supergf.models.registry import get_preset
@@ -173,7 +175,8 @@ def evaluate_real(
             run_dir = out_dir / "runs" / check / _slug(row)
             if not weights and get_preset(preset).head == "VLAD":
                 weights = _vlad_weights(dataset, preset, run_dir)
-            recall = evaluate_vpr(dataset, run_dir, global_preset=preset, global_weights=weights or None, ks=KS)
+            recall = evaluate_vpr(dataset, run_dir, global_preset=preset, global_weights=weights or None, ks=KS,
+                                  precision=precision)
             results.setdefault(row, {})[check] = json.loads(recall.read_text())["recall"]["single-pass"]
     (out_dir / "real.txt").write_text(format_real_table(results, list(checks)))
     path = out_dir / "real.json"

@@ -83,7 +83,7 @@ def evaluate_town(
     positive_dist: metres for a retrieval to count as correct (default: the reader's, 25 m).
     map_neighbours: database images each one is matched with to triangulate the map (its nearest
     camera centres among those looking the same way, `covisible_pairs`).
-    precision: the LightGlue matchers' (`supergf.precision`).
+    precision: the networks' (XFeat, the SuperGF heads, the LightGlue matchers; `supergf.precision`).
     """
     town = Path(town_dir)
     dataset = open_dataset(town, format="synthetic")
@@ -101,33 +101,39 @@ def evaluate_town(
     return results
 
 
-def local_dir(work: Path, method: Method, resize_max: int, max_keypoints: int) -> Path:
-    """Local features, matches and map of one frontend at one size, keypoint budget and upscaling
-    (the side small images are upscaled to follows the method's preset)."""
+def local_dir(work: Path, method: Method, resize_max: int, max_keypoints: int, precision: str = "auto") -> Path:
+    """Local features, matches and map of one frontend at one size, keypoint budget, upscaling
+    (the side small images are upscaled to follows the method's preset) and precision."""
     upscale = get_preset(method.global_preset).upscale_side
-    return work / (f"local-{method.frontend}-{resize_max}px-{max_keypoints}kp" + (f"-up{upscale}" if upscale else ""))
+    return work / (f"local-{method.frontend}-{resize_max}px-{max_keypoints}kp" + (f"-up{upscale}" if upscale else "")
+                   + _precision_tag(precision))
 
 
-def method_dir(work: Path, method: Method) -> Path:
-    """A method's own artifacts, named by its preset and weights file. Descriptors made another way
-    (the package's weights changed since) are caught by the file's producer and rebuilt."""
+def method_dir(work: Path, method: Method, precision: str = "auto") -> Path:
+    """A method's own artifacts, named by its preset, weights file and precision. Descriptors made
+    another way (the package's weights changed since) are caught by the file's producer and rebuilt."""
     weights = Path(method.global_weights) if method.global_weights else None
     stamp = [method.global_preset, str(weights.resolve()), weights.stat().st_mtime_ns] if weights else [method.global_preset]
     key = hashlib.sha1(json.dumps(stamp).encode()).hexdigest()[:8]
-    return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}"
+    return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}{_precision_tag(precision)}"
+
+
+def _precision_tag(precision: str) -> str:
+    """"-bf16" in the names of the folders made in bf16, "" in fp32 (the folders made before the setting)."""
+    return "" if resolve_precision(precision) == "fp32" else f"-{resolve_precision(precision)}"
 
 
 def _evaluate_method(method, dataset, town, work, image_list, *, top_k, rerank_top, max_keypoints, resize_max,
                      positive_dist, allow_untrained, map_neighbours, precision, progress) -> MethodResult:
     match_settings = MatchSettings(matcher=method.matcher, precision=precision)
-    local = local_dir(work, method, resize_max, max_keypoints)
-    own = method_dir(work, method)
+    local = local_dir(work, method, resize_max, max_keypoints, precision)
+    own = method_dir(work, method, precision)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"
     extraction = replacing_stale_artifacts(lambda: extract_features(
         town / "images", features, frontend=method.frontend, image_list=image_list, max_keypoints=max_keypoints,
         resize_max=resize_max, global_preset=method.global_preset, global_out=own / "global.h5",
-        global_weights=method.global_weights, allow_untrained=allow_untrained, progress=progress,
+        global_weights=method.global_weights, allow_untrained=allow_untrained, precision=precision, progress=progress,
     ), {features: local, own / "global.h5": own})
     if extraction.failed:
         raise RuntimeError(f"{town / 'images'}: could not read {sorted(extraction.failed)[:3]}")

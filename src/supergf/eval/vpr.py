@@ -126,7 +126,8 @@ def evaluate_vpr(
     global_weights: a .safetensors file for the preset (default: the preset's own trained weights).
     resize_max, upscale_to: image sizes for the frontend, the local features' pass and the head's
     first (default: the preset's resolution; a preset with several scales adds a pass at each
-    multiple of it, see `extract_features`); denoise_above as there.
+    multiple of it, see `extract_features`); denoise_above as there. precision: the networks' (the
+    frontend, the head and a LightGlue matcher; `supergf.precision`).
     """
     from supergf.features.extract import extract_features
     from supergf.matching.match import MatchSettings
@@ -158,6 +159,7 @@ def evaluate_vpr(
         global_out=global_path,
         global_weights=global_weights,
         allow_untrained=allow_untrained,
+        precision=precision,
     )
     seconds["extract"] = time.perf_counter() - start
 

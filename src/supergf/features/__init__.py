@@ -14,11 +14,16 @@ FRONTENDS = {
     "superpoint": "supergf.features.superpoint:SuperPoint",
 }
 
-def get_frontend(name: str, **kwargs) -> Frontend:
-    """Build the frontend `name` (one of FRONTENDS) with its keyword arguments."""
+def frontend_class(name: str) -> type[Frontend]:
+    """The class of the frontend `name` (one of FRONTENDS)."""
     if name not in FRONTENDS:
         raise SupergfError(f"unknown frontend {name!r}; choose one of {sorted(FRONTENDS)}")
-    return load_entry(FRONTENDS[name])(**kwargs)
+    return load_entry(FRONTENDS[name])
 
 
-__all__ = ["FRONTENDS", "Frontend", "LocalFeatures", "get_frontend"]
+def get_frontend(name: str, **kwargs) -> Frontend:
+    """Build the frontend `name` (one of FRONTENDS) with its keyword arguments."""
+    return frontend_class(name)(**kwargs)
+
+
+__all__ = ["FRONTENDS", "Frontend", "LocalFeatures", "frontend_class", "get_frontend"]

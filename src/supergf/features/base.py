@@ -22,13 +22,14 @@ def empty_features(image_size: tuple[int, int], descriptor_dim: int) -> LocalFea
 class Frontend:
     """A local-feature extractor.
 
-    Subclasses set `name`, `descriptor_dim` (sparse D) and `dense_dim` (D' of the dense map, 0 when
-    the frontend has none) and implement `extract`.
+    Subclasses set `name`, `descriptor_dim` (sparse D), `dense_dim` (D' of the dense map, 0 when
+    the frontend has none) and, with a bf16 path, `precisions`, and implement `extract`.
     """
 
     name: str = ""
     descriptor_dim: int = 0
     dense_dim: int = 0
+    precisions: tuple[str, ...] = ("fp32",)  # the precisions of its network; with bf16, it takes `precision=`
 
     def extract(self, images: list[np.ndarray], max_keypoints: int = 2048, dense: bool = False) -> list[LocalFeatures]:
         """Features of each image.

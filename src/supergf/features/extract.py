@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from supergf.errors import SupergfError
-from supergf.features import get_frontend
+from supergf.features import Frontend, frontend_class, get_frontend
 from supergf.io.h5 import H5Writer
 from supergf.io.hloc import NOISE_SIGMA
 from supergf.io.images import (
@@ -26,6 +26,7 @@ from supergf.io.images import (
 from supergf.io.shards import Shard, write_empty
 from supergf.io.text import SPACE_IN_NAME, has_space
 from supergf.local_features import LocalFeatures
+from supergf.precision import check_precision, resolve_precision
 from supergf.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -56,8 +57,10 @@ class ExtractSettings(Settings):
     global_keypoints: int | None = None
     global_scales: tuple[float, ...] | None = None
     allow_untrained: bool = False
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
+        check_precision(self.precision)
         if self.resize_max == 0:  # 0: the head's side with a global head, else the image's own size
             object.__setattr__(self, "resize_max", None)
         check_settings(max_keypoints=self.max_keypoints, resize_max=self.resize_max,
@@ -259,7 +262,7 @@ def extract_features(
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
     failed: dict[str, str] = {}
     with local_writer, (global_writer or nullcontext()):
-        extractor = get_frontend(settings.frontend, **(settings.frontend_options or {})) if todo else None
+        extractor = make_frontend(settings) if todo else None
         batches = _batches(_load_all(images_dir, todo, passes, failed), batch_size)
         dense = bool(global_model and global_model.uses_dense)
         with tqdm(total=len(todo), desc=f"extract {settings.frontend}", unit="img", disable=not progress) as bar:
@@ -331,25 +334,46 @@ def check_denoise_above(value: float | None) -> None:
 
 def producers(settings: ExtractSettings, passes: PassInputs, global_model) -> tuple[str, str]:
     """What the local-features file and (with `global_model`) the global-descriptor file record as
-    their producer: the settings that determine an entry, so a resume never mixes two."""
+    their producer: the settings that determine an entry, so a resume never mixes two. A file
+    whose networks (the frontend; for descriptors, it or the head) ran in bf16 records
+    `precision=bf16`; fp32, the precision of the files made before the setting, is not named."""
     identity = dict(max_keypoints=settings.max_keypoints, upscale_to=passes.upscale_to,
                     denoise_above=passes.denoise_above, fp16=settings.fp16, options=settings.frontend_options)
+    frontend = frontend_precision(settings)
     # `records=`: the dataset its entries hold beside hloc's; a file made before it lacks it and is refused
-    local = f"{local_identity(settings.frontend, resize_max=passes.local, **identity)} records={NOISE_SIGMA}"
+    local = (f"{local_identity(settings.frontend, resize_max=passes.local, precision=frontend, **identity)} "
+             f"records={NOISE_SIGMA}")
     if global_model is None:
         return local, ""
-    head_pass = " ".join(filter(None, (local_identity(settings.frontend, resize_max=passes.head_label, **identity),
+    precision = "bf16" if "bf16" in (frontend, global_model.precision) else "fp32"
+    head_pass = " ".join(filter(None, (local_identity(settings.frontend, resize_max=passes.head_label,
+                                                      precision=precision, **identity),
                                        passes.head_denoise_label)))
     return local, f"{head_pass}; {global_model.identity}"
 
 
 def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | str | None, upscale_to: int | None,
-                   denoise_above: float | None, fp16: bool, options: dict | None) -> str:
+                   denoise_above: float | None, fp16: bool, options: dict | None, precision: str = "fp32") -> str:
     """The settings that determine a local-feature entry, as `key=value` words after the frontend."""
     upscale = f" upscale_to={upscale_to}" if upscale_to else ""
     denoise = f" denoise_above={denoise_above:g}" if denoise_above else ""
+    bf16 = f" precision={precision}" if precision != "fp32" else ""
     return (f"{frontend} max_keypoints={max_keypoints} resize_max={resize_max}{upscale}{denoise} fp16={fp16} "
-            f"options={json.dumps(options or {}, sort_keys=True)}")
+            f"options={json.dumps(options or {}, sort_keys=True)}{bf16}")
+
+
+def frontend_precision(settings: ExtractSettings) -> str:
+    """The precision the frontend of `settings` computes in: `settings.precision` resolved where it
+    has that precision (`Frontend.precisions`: XFeat's bf16), else fp32."""
+    precision = resolve_precision(settings.precision)
+    return precision if precision in frontend_class(settings.frontend).precisions else "fp32"
+
+
+def make_frontend(settings: ExtractSettings) -> Frontend:
+    """The frontend of `settings`, with its options, in `frontend_precision`."""
+    precision = frontend_precision(settings)
+    options = {"precision": precision} if precision != "fp32" else {}
+    return get_frontend(settings.frontend, **(settings.frontend_options or {}), **options)
 
 
 def load_global(settings: ExtractSettings):
@@ -360,7 +384,7 @@ def load_global(settings: ExtractSettings):
 
     model = load_global_model(settings.global_preset, weights=settings.global_weights,
                               keypoints=settings.global_keypoints, scales=settings.global_scales,
-                              allow_untrained=settings.allow_untrained)
+                              allow_untrained=settings.allow_untrained, precision=settings.precision)
     if model.frontend != settings.frontend:
         raise SupergfError(
             f"global preset {settings.global_preset!r} aggregates {model.frontend!r} features, but the frontend is "

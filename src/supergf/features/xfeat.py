@@ -5,12 +5,14 @@ The module names mirror the layout of the upstream `xfeat.pt`, so that file load
 
 from __future__ import annotations
 
+import copy
 import os
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from supergf.features.base import Frontend, LocalFeatures, to_gray_float
 from supergf.features.sampling import (
@@ -21,6 +23,7 @@ from supergf.features.sampling import (
     space_to_depth_probabilities,
     top_k,
 )
+from supergf.precision import DTYPES, resolve_precision
 from supergf.weights import WeightsError, find_weights, load_state_dict
 
 WEIGHTS_FILE = "xfeat.pt"
@@ -41,6 +44,12 @@ class BasicLayer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layer(x)
+
+    def fold_batch_norm(self) -> None:
+        """The eval-mode BatchNorm folded into the convolution's weights and bias (bf16 BatchNorm
+        is slow on CPU)."""
+        conv, norm, relu = self.layer
+        self.layer = nn.Sequential(fuse_conv_bn_eval(conv, norm), relu)
 
 
 def _fine_matcher() -> nn.Sequential:
@@ -92,7 +101,13 @@ class XFeatNet(nn.Module):
         self.fine_matcher = _fine_matcher()
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every output in fp32; in a bf16 net (`to_precision`) the backbone and the reliability
+        head compute in bf16."""
         x = self.norm(image)
+        keypoint_logits = self.keypoint_head(F.pixel_unshuffle(x, CELL))
+        dtype = self.block1[0].layer[0].weight.dtype
+        if dtype != torch.float32:
+            x = x.to(dtype).contiguous(memory_format=torch.channels_last)
         x2 = self.block2(self.block1(x) + self.skip1(x))
         x3 = self.block3(x2)
         x4 = self.block4(x3)
@@ -101,8 +116,22 @@ class XFeatNet(nn.Module):
         fused = x3 + F.interpolate(x4, size, mode="bilinear") + F.interpolate(x5, size, mode="bilinear")
         features = self.block_fusion(fused)
         reliability = self.heatmap_head(features).sigmoid()
-        keypoint_logits = self.keypoint_head(F.pixel_unshuffle(x, CELL))
-        return F.normalize(features, dim=1), reliability, keypoint_logits
+        return F.normalize(features.float(), dim=1), reliability.float(), keypoint_logits
+
+    def to_precision(self, precision: str) -> XFeatNet:
+        """This net, converted in place: in "bf16" every layer but the keypoint head to bf16, its
+        BatchNorms folded into the convolutions, in channels_last, oneDNN's fast layout for bf16
+        convolutions. The keypoint head reads the normalised image itself, not the backbone: in
+        fp32 it finds the same keypoints as the fp32 net."""
+        if precision == "fp32":
+            return self
+        keypoint_head = copy.deepcopy(self.keypoint_head)  # `to` converts in place
+        for layer in self.modules():
+            if isinstance(layer, BasicLayer):
+                layer.fold_batch_norm()
+        self.to(DTYPES[precision], memory_format=torch.channels_last)
+        self.keypoint_head = keypoint_head
+        return self
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike | None = None) -> XFeatNet:
@@ -134,6 +163,7 @@ class XFeat(Frontend):
     name = "xfeat"
     descriptor_dim = 64
     dense_dim = 64
+    precisions = ("fp32", "bf16")
 
     def __init__(
         self,
@@ -142,8 +172,11 @@ class XFeat(Frontend):
         detection_threshold: float = 0.05,
         nms_radius: int = 2,
         device: str | torch.device = "cpu",
+        precision: str = "fp32",
     ):
-        self.net = XFeatNet.from_pretrained(weights).to(device)
+        """precision: "fp32", "bf16" or "auto" (`supergf.precision`; `XFeatNet.to_precision`)."""
+        self.precision = resolve_precision(precision, device)
+        self.net = XFeatNet.from_pretrained(weights).to(device).to_precision(self.precision)
         self.detection_threshold = detection_threshold
         self.nms_radius = nms_radius
         self.device = torch.device(device)

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from kornia.feature import LightGlue as KorniaLightGlue
 
-from supergf.precision import DTYPES
+from supergf.precision import DTYPES, attention
 
 BF16_ROWS = 64  # bf16 rows are padded to a multiple of this (fp32 rows never are)
 
@@ -117,7 +117,7 @@ class GlueNet:
         block = self.self_blocks[i]
         rows, d = x.shape
         q, k, v = block.qkv(x).view(1, rows, 3, block.heads, d // block.heads).permute(2, 0, 3, 1, 4)
-        context = _attend(_rotate(q, cos, sin), _rotate(k, cos, sin), v.contiguous(), n)
+        context = attention(_rotate(q, cos, sin), _rotate(k, cos, sin), v.contiguous(), n)
         return x + block.ffn(torch.cat([x, block.out(_flat(context))], -1))
 
     def _cross_attention(self, i: int, x0: torch.Tensor, x1: torch.Tensor, n0: int, n1: int
@@ -126,8 +126,8 @@ class GlueNet:
         block = self.body.transformers[i].cross_attn
         qk0, qk1 = (self._heads(block.to_qk(x)) for x in (x0, x1))
         v0, v1 = (self._heads(block.to_v(x)) for x in (x0, x1))
-        m0 = block.to_out(_flat(_attend(qk0, qk1, v1, n1)))
-        m1 = block.to_out(_flat(_attend(qk1, qk0, v0, n0)))
+        m0 = block.to_out(_flat(attention(qk0, qk1, v1, n1)))
+        m1 = block.to_out(_flat(attention(qk1, qk0, v0, n0)))
         return x0 + block.ffn(torch.cat([x0, m0], -1)), x1 + block.ffn(torch.cat([x1, m1], -1))
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
@@ -201,17 +201,6 @@ def _transformer(model: KorniaLightGlue, dtype: torch.dtype) -> torch.nn.Module:
         return model
     parts = {name: getattr(model, name) for name in ("input_proj", "transformers", "token_confidence")}
     return torch.nn.ModuleDict(copy.deepcopy(parts)).to(dtype).eval()
-
-
-def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, keys: int) -> torch.Tensor:
-    """softmax(q k^T / sqrt(d_head)) v (1, H, M, d_head) of q (1, H, M, d_head), k and v (1, H, N, d_head)
-    over the first `keys` keys (the others are padding): torch's fused kernel in fp32 (never
-    padded), explicit matmuls in bf16 (where the fused kernel is no faster than in fp32)."""
-    if q.dtype == torch.float32:
-        return F.scaled_dot_product_attention(q, k, v)
-    sim = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)
-    sim[..., keys:] = -torch.inf
-    return torch.softmax(sim, -1) @ v
 
 
 def _rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ from torch import nn
 
 from supergf.errors import SupergfError
 from supergf.plugins import load_entry
+from supergf.precision import DTYPES
 
 InputKind = Literal["dense", "sparse", "both"]
 
@@ -55,6 +56,9 @@ class GlobalHead(nn.Module):
 
     input_kind: InputKind
     config: dict[str, Any]
+    # the submodules a bf16 head computes in bf16 (a head among them: its own bf16 parts); the rest
+    # (pooling, whitening, a tokenizer that thresholds) stays fp32, each part casting its input
+    bf16_parts: tuple[str, ...] = ()
 
     @property
     def in_dim(self) -> int:
@@ -75,6 +79,16 @@ class GlobalHead(nn.Module):
         """The optional learned whitening (supergf.models.whitening) of pooled descriptors."""
         whitening = getattr(self, "whitening", None)
         return pooled if whitening is None else whitening(pooled)
+
+    def to_precision(self, precision: str) -> GlobalHead:
+        """This head, converted in place: its `bf16_parts` to `precision` ("fp32" or "bf16")."""
+        for name in self.bf16_parts:
+            part = getattr(self, name, None)
+            if isinstance(part, GlobalHead):
+                part.to_precision(precision)
+            elif part is not None:
+                part.to(DTYPES[precision])
+        return self
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

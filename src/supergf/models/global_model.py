@@ -16,6 +16,7 @@ from supergf.local_features import LocalFeatures
 from supergf.models.base import GlobalHead, ModelFileError, config_of, head_class, read_header
 from supergf.models.inputs import PairBatch, SparseBatch
 from supergf.models.registry import Preset, get_preset
+from supergf.precision import resolve_precision
 from supergf.weights import sha256_of
 
 
@@ -28,14 +29,19 @@ class GlobalModel:
     which local features to extract; describe() turns them into global descriptors."""
 
     def __init__(self, *, preset: Preset, head: GlobalHead, weights: str, batch_size: int = 8,
-                 keypoints: int | None = None, scales: tuple[float, ...] | None = None) -> None:
+                 keypoints: int | None = None, scales: tuple[float, ...] | None = None,
+                 precision: str = "fp32") -> None:
         """weights: what the head's parameters are ("sha256:<hex>" of the file, "training-free" or
         "random"); with the preset it names the producer of the descriptors (see `identity`).
         keypoints: a sparse head reads each image's `keypoints` best (default: the preset's
         budget; <= 0: all of them). Dense heads ignore it. scales: the passes `describe_passes`
-        joins, multiples of the resolution's longer side (default: the preset's)."""
+        joins, multiples of the resolution's longer side (default: the preset's). precision: "fp32",
+        "bf16" or "auto" (`supergf.precision`); a head without bf16 parts (`GlobalHead.bf16_parts`)
+        computes in fp32 whatever it says, and `precision` is then "fp32"."""
         self.preset = preset
-        self.head = head.eval()
+        resolved = resolve_precision(precision)
+        self.precision = resolved if head.bf16_parts else "fp32"
+        self.head = head.eval().to_precision(self.precision)
         self.weights = weights
         self.batch_size = batch_size
         self.scales = tuple(preset.scales if scales is None else scales)
@@ -120,7 +126,7 @@ class GlobalModel:
 
 def load_global_model(
     preset: str, *, allow_untrained: bool = False, weights: str | os.PathLike | None = None,
-    keypoints: int | None = None, scales: tuple[float, ...] | None = None,
+    keypoints: int | None = None, scales: tuple[float, ...] | None = None, precision: str = "fp32",
 ) -> GlobalModel:
     """The GlobalModel of `preset` (see `supergf models`).
 
@@ -128,11 +134,12 @@ def load_global_model(
     architecture must be the preset's. allow_untrained: accept a preset with no trained weights
     and use random ones (for tests and timing only: its descriptors mean nothing). keypoints:
     replaces a sparse preset's keypoint budget (<= 0: every extracted keypoint); scales, the
-    preset's passes (`GlobalModel.describe_passes`).
+    preset's passes (`GlobalModel.describe_passes`); precision, the head's (`GlobalModel`).
     """
     spec = get_preset(preset)
     head, source = _head_and_weights(spec, weights, allow_untrained)
-    return GlobalModel(preset=spec, head=head, weights=source, keypoints=keypoints, scales=scales)
+    return GlobalModel(preset=spec, head=head, weights=source, keypoints=keypoints, scales=scales,
+                       precision=precision)
 
 
 def _head_and_weights(spec: Preset, weights: str | os.PathLike | None, allow_untrained: bool) -> tuple[GlobalHead, str]:

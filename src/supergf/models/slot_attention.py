@@ -71,11 +71,12 @@ class SlotClustering(nn.Module):
         return weights * weights.shape[1] / weights.sum(dim=(1, 2), keepdim=True).clamp(min=1e-8)
 
     def forward(self, tokens: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """tokens (B, M, in_dim), mask (B, M) -> clusters zeta^L (B, slots, dim), alpha (B, slots, M)."""
-        normed = self.norm_input(tokens)
+        """tokens (B, M, in_dim), mask (B, M) -> clusters zeta^L (B, slots, dim), alpha (B, slots, M),
+        in the dtype of its weights."""
+        normed = self.norm_input(tokens.to(self.templates.dtype))
         keys, values = self.to_k(normed), self.to_v(normed)
         slots = self.templates.repeat(tokens.shape[0], 1, 1)  # a copy, not a view: safe under no_grad hooks
-        alpha = tokens.new_zeros(tokens.shape[0], slots.shape[1], tokens.shape[1])
+        alpha = slots.new_zeros(tokens.shape[0], slots.shape[1], tokens.shape[1])
         for _ in range(self.iterations):
             alpha = self.attention(self.to_q(self.norm_slots(slots)), keys, mask)
             psi = alpha @ values + slots

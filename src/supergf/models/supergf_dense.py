@@ -33,6 +33,7 @@ class SuperGFDense(GlobalHead):
     """
 
     input_kind: InputKind = "dense"
+    bf16_parts = ("encoder",)  # the tokenizer stays fp32 (`tokens`), so do GeM and the whitening
 
     def __init__(
         self,

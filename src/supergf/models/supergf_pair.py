@@ -19,6 +19,7 @@ class SuperGFPair(GlobalHead):
     """
 
     input_kind: InputKind = "both"
+    bf16_parts = ("sparse", "dense")
 
     def __init__(self, *, sparse: GlobalHead, dense: GlobalHead) -> None:
         super().__init__()

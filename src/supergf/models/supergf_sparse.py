@@ -29,7 +29,8 @@ class PositionalEncoding(nn.Module):
         nn.init.zeros_(self.mlp[-1].bias)
 
     def forward(self, keypoints: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
-        return self.mlp(torch.cat([keypoints, scores.unsqueeze(-1)], dim=-1))
+        """In the dtype of its weights."""
+        return self.mlp(torch.cat([keypoints, scores.unsqueeze(-1)], dim=-1).to(self.mlp[0].weight.dtype))
 
 
 READOUTS = ("gem", "slots")
@@ -95,6 +96,7 @@ class SuperGFSparse(GlobalHead):
     READOUT_KEYS = ("readout", "slot_dim", "whiten")  # what a trained clustering may be loaded under (load_body_from)
 
     input_kind: InputKind = "sparse"
+    bf16_parts = ("positional", "clustering", "encoder", "slot_readout")  # GeM and the whitening stay fp32
 
     def __init__(
         self,

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from supergf.precision import attention
 
 
 class MultiHeadSelfAttention(nn.Module):
@@ -20,7 +21,7 @@ class MultiHeadSelfAttention(nn.Module):
         """x (B, T, dim) -> (B, T, dim)."""
         b, t, d = x.shape
         q, k, v = self.qkv(x).view(b, t, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v)
+        out = attention(q, k, v)
         return self.proj(out.transpose(1, 2).reshape(b, t, d))
 
 
@@ -53,7 +54,8 @@ class SkipEncoder(nn.Module):
         self.head = nn.Sequential(nn.Linear(dim, out_dim), nn.GELU(), nn.Linear(out_dim, out_dim))
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        """tokens (B, T, dim) -> T_out (B, T, out_dim)."""
+        """tokens (B, T, dim) -> T_out (B, T, out_dim), in the dtype of the encoder's weights."""
+        tokens = tokens.to(self.norm.weight.dtype)
         for layer in self.layers:
             tokens = tokens + layer(tokens)
         return self.head(self.norm(tokens))

@@ -57,8 +57,7 @@ class Localizer:
         *,
         global_descriptors_path: str | os.PathLike | None = None,
     ) -> None:
-        from supergf.features import get_frontend
-        from supergf.features.extract import PassInputs, load_global, producers
+        from supergf.features.extract import PassInputs, load_global, make_frontend, producers
         from supergf.matching.match import make_matcher
 
         self.config = config = config or RunConfig()
@@ -76,7 +75,7 @@ class Localizer:
         # what the extract stage records with these settings: the map's files must record the same
         self._producers = producers(extract, self.passes, self.global_model)
         self.db_features = self._load_features(Path(features_path))
-        self.frontend = get_frontend(extract.frontend, **(extract.frontend_options or {}))
+        self.frontend = make_frontend(extract)
         _check_descriptor_size(self.frontend, self.db_features, Path(features_path))
         match = config.match
         self.pair_matcher = make_matcher(match.matcher, ratio=match.ratio, weights=match.weights,
