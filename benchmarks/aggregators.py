@@ -9,7 +9,10 @@ image and the achieved GFLOP/s, for
     skipped with a note when the frontend or its weights are missing;
   - NetVLAD-VGG16 and ResNet50-GeM full networks, defined below with RANDOM weights (timing only);
   - a plain fp32 matmul, the CPU's practical GFLOP/s limit.
-Each case runs in its own process, so peak memory is its own. Run: python benchmarks/aggregators.py
+Each case runs in its own process, so peak memory is its own. A head or frontend with a bf16 path
+(`extract.precision`: XFeat, the SuperGF heads) also gets a bf16 row, measured in the same
+process with the calls of the two precisions interleaved (its memory: both models together).
+Run: python benchmarks/aggregators.py
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -114,16 +118,25 @@ def peak_rss_mb() -> float:
 
 def timed(fn, repeats: int = REPEATS) -> tuple[float, float]:
     """(median ms of `repeats` calls after one warm-up, GFLOP of one call)."""
-    # Counted with autograd on: the counter's module hooks trip over parameter views made under no_grad.
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    with torch.no_grad():
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
+    return timed_together({"": fn}, repeats)[""]
+
+
+def timed_together(fns: dict[str, Callable], repeats: int = REPEATS) -> dict[str, tuple[float, float]]:
+    """`timed` of each function, their calls interleaved round by round: their ratios hold on a busy machine."""
+    gflop = {}
+    for name, fn in fns.items():
+        # Counted with autograd on: the counter's module hooks trip over parameter views made under no_grad.
+        with FlopCounterMode(display=False) as counter:
             fn()
-            times.append(1000 * (time.perf_counter() - start))
-    return statistics.median(times), counter.get_total_flops() / 1e9
+        gflop[name] = counter.get_total_flops() / 1e9
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    with torch.no_grad():
+        for _ in range(repeats):
+            for name, fn in fns.items():
+                start = time.perf_counter()
+                fn()
+                times[name].append(1000 * (time.perf_counter() - start))
+    return {name: (statistics.median(times[name]), gflop[name]) for name in fns}
 
 
 def row(name: str, ms: float, gflop: float | None, params: int | None, peak_mb: float, note: str = "") -> dict:
@@ -143,25 +156,38 @@ def head_input(model, *, generator: torch.Generator):
     )
 
 
-def load_untrained(preset: str):
+def load_untrained(preset: str, precision: str = "fp32"):
     import warnings
 
     from supergf.models.global_model import load_global_model
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return load_global_model(preset, allow_untrained=True)
+        return load_global_model(preset, allow_untrained=True, precision=precision)
+
+
+def head_precisions(preset: str) -> list[str]:
+    """fp32, and bf16 for a head with a bf16 path."""
+    return ["fp32", "bf16"] if load_untrained(preset, "bf16").precision == "bf16" else ["fp32"]
+
+
+def precision_label(label: str, precision: str, precisions: list[str]) -> str:
+    return label if len(precisions) == 1 else f"{label}, {precision}"
 
 
 def measure_aggregator(preset: str) -> list[dict]:
-    model = load_untrained(preset)
+    precisions = head_precisions(preset)
+    models = {precision: load_untrained(preset, precision) for precision in precisions}
     if preset.startswith("netvlad"):
-        model.head.initialise(torch.randn(4096, model.head.in_dim))
-    inputs = head_input(model, generator=torch.Generator().manual_seed(0))
+        models["fp32"].head.initialise(torch.randn(4096, models["fp32"].head.in_dim))
+    inputs = head_input(models["fp32"], generator=torch.Generator().manual_seed(0))
     before = peak_rss_mb()
-    ms, gflop = timed(lambda: model.head(inputs))
-    label = f"{preset} (aggregator alone)" + ("" if model.uses_dense else f", {KEYPOINTS} kp")
-    return [row(label, ms, gflop, model.head.num_parameters(), peak_rss_mb() - before)]
+    timings = timed_together({p: (lambda model=model: model.head(inputs)) for p, model in models.items()})
+    label = f"{preset} (aggregator alone)" + ("" if models["fp32"].uses_dense else f", {KEYPOINTS} kp")
+    fp32_ms = timings["fp32"][0]
+    return [row(precision_label(label, p, precisions), ms, gflop, models[p].head.num_parameters(), peak_rss_mb() - before,
+                "" if p == "fp32" else f"{fp32_ms / ms:.2f}x fp32's speed")
+            for p, (ms, gflop) in timings.items()]
 
 
 def benchmark_image() -> tuple[np.ndarray, str]:
@@ -177,26 +203,31 @@ def benchmark_image() -> tuple[np.ndarray, str]:
 
 
 def measure_frontend(name: str) -> list[dict]:
-    from supergf.features import get_frontend
+    from supergf.features import frontend_class, get_frontend
 
+    precisions = list(frontend_class(name).precisions)
     try:
-        frontend = get_frontend(name)
+        frontends = {p: get_frontend(name, **({"precision": p} if p != "fp32" else {})) for p in precisions}
         image, source = benchmark_image()
-        dense = frontend.dense_dim > 0
-        features = frontend.extract([image], max_keypoints=KEYPOINTS, dense=dense)[0]
+        dense = frontends["fp32"].dense_dim > 0
+        features = {p: frontend.extract([image], max_keypoints=KEYPOINTS, dense=dense)[0] for p, frontend in frontends.items()}
     except Exception as err:  # a missing module or weight file: report and go on
         return [row(f"{name} frontend", float("nan"), None, None, float("nan"), f"skipped: {type(err).__name__}: {err}"[:160])]
     before = peak_rss_mb()
-    ms, gflop = timed(lambda: frontend.extract([image], max_keypoints=KEYPOINTS, dense=dense))
+    timings = timed_together({p: (lambda f=f: f.extract([image], max_keypoints=KEYPOINTS, dense=dense))
+                              for p, f in frontends.items()})
+    frontend = frontends["fp32"]
     params = sum(p.numel() for m in vars(frontend).values() if isinstance(m, nn.Module) for p in m.parameters()) or None
-    rows = [row(f"{name} frontend alone", ms, gflop, params, peak_rss_mb() - before,
-                f"{features.num_keypoints} kp on {source}")]
+    rows = [row(precision_label(f"{name} frontend alone", p, precisions), ms, gflop, params, peak_rss_mb() - before,
+                f"{features[p].num_keypoints} kp on {source}") for p, (ms, gflop) in timings.items()]
     for preset in heads_for(name):
-        model = load_untrained(preset)
-        head_ms, head_gflop = timed(lambda model=model: model.describe([features]), repeats=2)
-        rows.append(row(f"  {name} + {preset.removeprefix('supergf-').replace(f'-{name}', '')}",
-                        ms + head_ms, (gflop or 0) + head_gflop, model.head.num_parameters(),
-                        peak_rss_mb() - before, f"aggregator {head_ms:.0f} ms"))
+        models = {p: load_untrained(preset, p) for p in precisions}
+        heads = timed_together({p: (lambda m=m, p=p: m.describe([features[p]])) for p, m in models.items()}, repeats=2)
+        for p, (head_ms, head_gflop) in heads.items():
+            ms, gflop = timings[p]
+            label = f"  {name} + {preset.removeprefix('supergf-').replace(f'-{name}', '')}"
+            rows.append(row(precision_label(label, p, precisions), ms + head_ms, (gflop or 0) + head_gflop,
+                            models[p].head.num_parameters(), peak_rss_mb() - before, f"aggregator {head_ms:.0f} ms"))
     return rows
 
 
@@ -237,18 +268,18 @@ def run_case(case: str) -> list[dict]:
 
 
 def format_rows(rows: list[dict]) -> str:
-    header = f"{'case':58s} {'ms/img':>9s} {'params':>8s} {'peak MB':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s}  note"
+    header = f"{'case':64s} {'ms/img':>9s} {'params':>8s} {'peak MB':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s}  note"
     lines = [header, "-" * len(header)]
     for r in rows:
         rate = r["gflop"] / (r["ms"] / 1000) if r["gflop"] and r["ms"] == r["ms"] else float("nan")
         params = f"{r['params'] / 1e6:.2f}M" if r["params"] else "-"
         gflop = f"{r['gflop']:.2f}" if r["gflop"] is not None else "-"
-        lines.append(f"{r['name']:58s} {r['ms']:9.1f} {params:>8s} {r['peak_mb']:8.0f} {gflop:>7s} {rate:8.1f}  {r['note']}")
+        lines.append(f"{r['name']:64s} {r['ms']:9.1f} {params:>8s} {r['peak_mb']:8.0f} {gflop:>7s} {rate:8.1f}  {r['note']}")
     return "\n".join(lines)
 
 
 def ratios(rows: list[dict]) -> str:
-    ms = {r["name"].split(" ")[0]: r["ms"] for r in rows}
+    ms = {r["name"].split(" ")[0]: r["ms"] for r in rows if not r["name"].endswith(", bf16")}
     netvlad = ms.get("NetVLAD-VGG16")
     lines = ["", "Latency relative to NetVLAD-VGG16 (paper Table 4, GPU: SuperGF-dense 4.4/15.5 = 0.28x, sparse 0.15x):"]
     for name in ("supergf-dense-xfeat-paper-sized", "supergf-dense-xfeat", "supergf-sparse-xfeat-paper-sized", "supergf-sparse-xfeat",

@@ -4,9 +4,12 @@
 
 Each frontend runs in its own subprocess. Time: median (and min) wall time of `extract([image])`
 over --runs calls after --warmup calls, and the median CPU time of the process per call (all
-threads; less distorted than wall time on a shared machine). Memory: the growth of the process's peak resident set
+threads; less distorted than wall time on a shared machine). A frontend with a bf16 path (XFeat,
+`extract.precision`) runs in fp32 and in bf16 in the same subprocess, the calls interleaved, so
+their ratio holds on a busy machine. Memory: the growth of the process's peak resident set
 (getrusage ru_maxrss) from after the imports to after the runs: the model, its weights and its
-largest pass (torch's allocations included, which tracemalloc cannot see).
+largest pass (torch's allocations included, which tracemalloc cannot see); for a frontend run in
+both precisions, the two models together.
 SuperPoint runs with random weights (same network and cost; its weight files are not shipped).
 """
 
@@ -43,12 +46,13 @@ def benchmark_image() -> tuple[np.ndarray, str]:
     return cv2.GaussianBlur(noise, (0, 0), 2.0), "blurred noise (../shared missing)"
 
 
-def build(name: str):
-    """The frontend `name`, and a note on its weights."""
+def build(name: str, precision: str):
+    """The frontend `name` in `precision`, and a note on its weights."""
     from supergf.features import get_frontend
 
     if name != "superpoint":
-        return get_frontend(name), "pretrained" if name in ("xfeat", "aliked") else "-"
+        options = {"precision": precision} if precision != "fp32" else {}
+        return get_frontend(name, **options), "pretrained" if name in ("xfeat", "aliked") else "-"
     import torch
 
     from supergf.features.superpoint import SuperPointNet
@@ -59,42 +63,47 @@ def build(name: str):
     return get_frontend(name, weights=path), "RANDOM weights"
 
 
-def measure(name: str, image_file: Path, runs: int, warmup: int, threads: int | None, dense: bool) -> dict:
-    """Runs in the worker subprocess: time and memory of one frontend on the image saved in `image_file`."""
+def measure(name: str, image_file: Path, runs: int, warmup: int, threads: int | None, dense: bool) -> list[dict]:
+    """Runs in the worker subprocess: time and memory of one frontend, in each of its precisions, on
+    the image saved in `image_file`."""
     import torch
 
-    import supergf.features  # noqa: F401  (imports counted in the baseline, not in the frontend's memory)
+    from supergf.features import frontend_class
 
     if threads:
         torch.set_num_threads(threads)
     # the parent decoded the photo: its full-size decode would otherwise set the peak to beat
     image = np.load(image_file)
     baseline_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    frontend, weights = build(name)
-    dense = dense and frontend.dense_dim > 0
-    for _ in range(warmup):
-        frontend.extract([image], dense=dense)
-    times_ms, cpu_ms = [], []
+    built = {precision: build(name, precision) for precision in frontend_class(name).precisions}
+    dense = dense and next(iter(built.values()))[0].dense_dim > 0
+    for frontend, _ in built.values():
+        for _ in range(warmup):
+            frontend.extract([image], dense=dense)
+    times_ms = {precision: [] for precision in built}
+    cpu_ms = {precision: [] for precision in built}
+    features = {}
     for _ in range(runs):
-        start, cpu_start = time.perf_counter(), time.process_time()
-        features = frontend.extract([image], dense=dense)[0]
-        times_ms.append((time.perf_counter() - start) * 1e3)
-        cpu_ms.append((time.process_time() - cpu_start) * 1e3)
+        for precision, (frontend, _) in built.items():
+            start, cpu_start = time.perf_counter(), time.process_time()
+            features[precision] = frontend.extract([image], dense=dense)[0]
+            times_ms[precision].append((time.perf_counter() - start) * 1e3)
+            cpu_ms[precision].append((time.process_time() - cpu_start) * 1e3)
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {
-        "frontend": name,
+    return [{
+        "frontend": name if len(built) == 1 else f"{name} {precision}",
         "weights": weights,
-        "median_ms": statistics.median(times_ms),
-        "min_ms": min(times_ms),
-        "cpu_ms": statistics.median(cpu_ms),
-        "keypoints": features.num_keypoints,
-        "dense": "x".join(map(str, features.dense.shape)) if features.dense is not None else "-",
+        "median_ms": statistics.median(times_ms[precision]),
+        "min_ms": min(times_ms[precision]),
+        "cpu_ms": statistics.median(cpu_ms[precision]),
+        "keypoints": features[precision].num_keypoints,
+        "dense": "x".join(map(str, features[precision].dense.shape)) if features[precision].dense is not None else "-",
         "peak_rss_mib": (peak_kib - baseline_kib) / 1024,
         "torch_threads": torch.get_num_threads(),
-    }
+    } for precision, (_, weights) in built.items()]
 
 
-def run_worker(name: str, image_file: Path, args: argparse.Namespace) -> dict:
+def run_worker(name: str, image_file: Path, args: argparse.Namespace) -> list[dict]:
     command = [sys.executable, __file__, "--worker", name, "--image-file", str(image_file)]
     command += ["--runs", str(args.runs), "--warmup", str(args.warmup)]
     command += ["--threads", str(args.threads)] if args.threads else []
@@ -105,7 +114,7 @@ def run_worker(name: str, image_file: Path, args: argparse.Namespace) -> dict:
     done = subprocess.run(command, capture_output=True, text=True, env=env)
     if done.returncode != 0:
         reason = (done.stderr.strip().splitlines() or ["no output"])[-1]
-        return {"frontend": name, "error": reason}
+        return [{"frontend": name, "error": reason}]
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -116,17 +125,17 @@ def print_table(rows: list[dict], source: str, args: argparse.Namespace) -> None
         print(f"torch threads: {ok[0]['torch_threads']}; ", end="")
     print(f"CPUs: {os.cpu_count()}; {args.runs} runs after {args.warmup} warm-up; dense={args.dense}")
     header = (
-        f"{'frontend':<11} {'weights':<15} {'median ms':>10} {'min ms':>8} {'CPU ms':>8} {'keypoints':>9} "
+        f"{'frontend':<12} {'weights':<15} {'median ms':>10} {'min ms':>8} {'CPU ms':>8} {'keypoints':>9} "
         f"{'dense':>11} {'peak RSS +MiB':>14}"
     )
     print(header)
     print("-" * len(header))
     for r in rows:
         if "error" in r:
-            print(f"{r['frontend']:<11} FAILED: {r['error']}")
+            print(f"{r['frontend']:<12} FAILED: {r['error']}")
             continue
         print(
-            f"{r['frontend']:<11} {r['weights']:<15} {r['median_ms']:>10.1f} {r['min_ms']:>8.1f} {r['cpu_ms']:>8.1f} "
+            f"{r['frontend']:<12} {r['weights']:<15} {r['median_ms']:>10.1f} {r['min_ms']:>8.1f} {r['cpu_ms']:>8.1f} "
             f"{r['keypoints']:>9} {r['dense']:>11} {r['peak_rss_mib']:>14.0f}"
         )
 
@@ -148,7 +157,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as folder:
         image_file = Path(folder) / "image.npy"
         np.save(image_file, image)
-        rows = [run_worker(name, image_file, args) for name in args.only]
+        rows = [row for name in args.only for row in run_worker(name, image_file, args)]
     print_table(rows, source, args)
     return 1 if any("error" in r for r in rows) else 0
 

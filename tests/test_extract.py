@@ -529,3 +529,34 @@ def test_extract_describes_a_noisy_small_image_as_its_blurred_copy_and_records_t
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace(rule, "")
     with pytest.raises(ArtifactError, match=rule):  # a resume never mixes descriptors made without it
         extract_features(given, tmp_path / "f.h5", global_out=tmp_path / "g.h5", **kwargs)
+
+
+def test_the_producers_name_bf16_and_a_resume_in_another_precision_is_refused(image_dir, tmp_path):
+    from supergf.io.h5 import H5Reader
+
+    xfeat = dict(frontend="xfeat", max_keypoints=256, progress=False)
+    extract_features(image_dir, tmp_path / "x.h5", precision="bf16", **xfeat)
+    with H5Reader(tmp_path / "x.h5") as reader:
+        assert " precision=bf16 " in reader.producer
+    assert extract_features(image_dir, tmp_path / "x.h5", precision="bf16", **xfeat).extracted == 0
+    with pytest.raises(ArtifactError, match=r"x\.h5 holds entries made by .*settings that differ: precision"):
+        extract_features(image_dir, tmp_path / "x.h5", precision="fp32", **xfeat)
+    extract_features(image_dir, tmp_path / "x32.h5", precision="fp32", **xfeat)
+    with H5Reader(tmp_path / "x32.h5") as reader:  # fp32, the files made before the setting: not named
+        assert "precision" not in reader.producer
+    # SIFT has no bf16 path: its features are the same in both; the sparse SIFT head's descriptors are not
+    sift = dict(frontend="sift", max_keypoints=64, global_preset="supergf-sparse-sift", global_out=tmp_path / "g.h5",
+                progress=False)
+    extract_features(image_dir, tmp_path / "s.h5", precision="bf16", **sift)
+    with H5Reader(tmp_path / "s.h5") as local, H5Reader(tmp_path / "g.h5") as descriptors:
+        assert "precision" not in local.producer and " precision=bf16; " in descriptors.producer
+    with pytest.raises(ArtifactError, match=r"g\.h5 holds entries made by .*settings that differ: precision"):
+        extract_features(image_dir, tmp_path / "s.h5", precision="fp32", **sift)
+
+
+def test_an_unknown_precision_is_refused_naming_the_flag():
+    from supergf.features.extract import ExtractSettings
+    from supergf.precision import PrecisionError
+
+    with pytest.raises(PrecisionError, match=r"unknown precision 'fp16'.*--precision"):
+        ExtractSettings(precision="fp16")

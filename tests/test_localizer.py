@@ -110,6 +110,18 @@ def test_localizer_refuses_local_feature_settings_other_than_the_maps(mapped_tow
                   global_descriptors_path=out / "global-db.h5")
 
 
+def test_localizer_refuses_descriptors_made_in_another_precision(mapped_town):
+    """The map's sparse SIFT head ran in `auto`'s precision; the other one describes queries otherwise."""
+    from supergf.localization.inputs import LocalizationError
+    from supergf.precision import resolve_precision
+
+    _, out = mapped_town
+    other = "fp32" if resolve_precision("auto") == "bf16" else "bf16"
+    with pytest.raises(LocalizationError, match=r"global-db.h5: descriptors made with other settings \(precision: "):
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS, precision=other),
+                  global_descriptors_path=out / "global-db.h5")
+
+
 def test_from_run_reads_every_setting_back_and_localizes_like_the_explicit_localizer(mapped_town):
     town, out = mapped_town
     recorded = json.loads((out / "run.json").read_text())
@@ -124,7 +136,7 @@ def test_from_run_reads_every_setting_back_and_localizes_like_the_explicit_local
     assert Localizer.from_run(out, {"retrieval.top_k": 2}).config.retrieval.top_k == 2
 
 
-@pytest.mark.parametrize("override", ["extract.resize_max=640", "extract.frontend=xfeat"])
+@pytest.mark.parametrize("override", ["extract.resize_max=640", "extract.frontend=xfeat", "extract.precision=fp32"])
 def test_from_run_refuses_an_override_of_what_the_features_mean(mapped_town, override):
     from supergf.localization.inputs import LocalizationError
 

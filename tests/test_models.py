@@ -733,3 +733,40 @@ def test_models_json_lists_every_preset_with_its_passes_and_each_shipped_file_it
         assert provenance["command"].endswith(f"supergf train --config {provenance['configs'][-1]}"), name
         assert set(provenance["figures"]["eval_real"]) == {"corridor", "corridor-night", "corridor-tiny",
                                                            "photos-night"}, name
+
+
+@pytest.fixture(scope="module")
+def fountain_xfeat(weights_dir, strecha_dir) -> list[LocalFeatures]:
+    """XFeat features (with dense maps) of two fountain photos at the shipped heads' 320 px."""
+    from supergf.features import get_frontend
+    from supergf.io.images import read_image, resize_max
+
+    images = [resize_max(read_image(path), 320) for path in sorted((strecha_dir / "images").glob("*.jpg"))[:2]]
+    return get_frontend("xfeat", precision="fp32").extract(images, max_keypoints=2048, dense=True)
+
+
+@pytest.mark.parametrize("preset", ["supergf-sparse-xfeat", "supergf-dense-xfeat", "supergf-pair-xfeat"])
+def test_a_bf16_head_gives_the_fp32_descriptor(fountain_xfeat, preset):
+    fp32, bf16 = load_global_model(preset, precision="fp32"), load_global_model(preset, precision="bf16")
+    assert (fp32.precision, bf16.precision) == ("fp32", "bf16")
+    first, second = fp32.describe(fountain_xfeat), bf16.describe(fountain_xfeat)
+    assert second.dtype == np.float32
+    assert_unit_rows(torch.from_numpy(second))
+    assert (first * second).sum(axis=1).min() > 0.999
+    # the two photos stay as far apart as in fp32
+    assert abs(float(first[0] @ first[1]) - float(second[0] @ second[1])) < 0.01
+
+
+def test_a_bf16_head_keeps_its_pooling_and_whitening_in_fp32():
+    head = load_global_model("supergf-pair-xfeat", precision="bf16").head
+    sparse, dense = head.sparse, head.dense
+    assert sparse.clustering.to_k.weight.dtype == torch.bfloat16 and sparse.slot_readout.components.dtype == torch.bfloat16
+    assert dense.encoder.norm.weight.dtype == torch.bfloat16
+    assert {sparse.whitening.linear.weight.dtype, dense.whitening.linear.weight.dtype, dense.gem.p.dtype,
+            dense.tokenizer.weight.dtype, dense.token_means.dtype} == {torch.float32}
+
+
+def test_a_head_without_a_bf16_path_computes_in_fp32_whatever_the_precision():
+    model = load_global_model("netvlad-xfeat", precision="bf16")
+    assert model.precision == "fp32"
+    assert {p.dtype for p in model.head.parameters()} == {torch.float32}

@@ -42,9 +42,11 @@ def test_a_bad_override_is_refused_naming_it(override, message):
         RunConfig().with_overrides([override])
 
 
-def test_each_key_belongs_to_one_section_so_of_can_name_it_alone():
+def test_of_names_a_key_alone_and_a_shared_key_sets_every_section_of_it():
     keys = [key for section in fields(RunConfig) for key in section.default_factory().keys()]
-    assert len(keys) == len(set(keys))
+    assert sorted({key for key in keys if keys.count(key) > 1}) == ["precision"]
+    assert RunConfig.of(precision="fp32") == RunConfig().with_overrides({"extract.precision": "fp32",
+                                                                          "match.precision": "fp32"})
     assert RunConfig.of(frontend="sift", top_k=5) == RunConfig().with_overrides({"extract.frontend": "sift",
                                                                                   "retrieval.top_k": 5})
     with pytest.raises(RunConfigError, match=r"unknown run setting\(s\) \['topk'\]"):
@@ -123,3 +125,23 @@ def test_a_pipeline_rerun_with_other_features_is_refused_before_any_work(tmp_pat
         run_pipeline(db_dir=tmp_path / "q", db_poses_path=tmp_path / "poses.txt", cameras_path=tmp_path / "c.txt",
                      queries_dir=tmp_path / "q", out_dir=tmp_path / "out", config=RunConfig())
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["run.json"]
+
+
+def test_the_precision_flag_sets_every_networks_precision_and_a_rerun_in_another_is_refused(tmp_path):
+    import argparse
+
+    from supergf.cli.settings import add_setting_flags, run_config
+    from supergf.pipeline.steps import run_pipeline
+
+    parser = argparse.ArgumentParser()
+    add_setting_flags(parser, "--precision")
+    config = run_config(parser.parse_args(["--precision", "fp32"]))
+    assert (config.extract.precision, config.match.precision) == ("fp32", "fp32")
+    assert run_config(parser.parse_args(["--precision", "bf16", "match.precision=fp32"])).match.precision == "fp32"
+    (tmp_path / "q").mkdir()
+    Image.fromarray(np.zeros((64, 64, 3), np.uint8)).save(tmp_path / "q" / "a.png")
+    (tmp_path / "poses.txt").write_text("a.png 1 0 0 0 0 0 0\n")
+    Run.open(tmp_path / "out").recorded([RunConfig.of(precision="bf16").extract], {})
+    with pytest.raises(RunConfigError, match="other settings \\(extract.precision='bf16'\\)"):
+        run_pipeline(db_dir=tmp_path / "q", db_poses_path=tmp_path / "poses.txt", cameras_path=tmp_path / "c.txt",
+                     queries_dir=tmp_path / "q", out_dir=tmp_path / "out", config=config)

@@ -171,3 +171,20 @@ def test_tiny_image_and_empty_list(xfeat, rng):
     assert features.dense.shape == (64, 4, 4)
     assert features.num_keypoints <= 10
     assert xfeat.extract([]) == []
+
+
+def test_bf16_network_finds_the_fp32_keypoints_with_the_same_descriptors(xfeat, weights_dir, fountain_images):
+    bf16 = XFeat.from_pretrained(weights_dir / "xfeat.pt", precision="bf16")
+    assert bf16.precision == "bf16" and bf16.net.keypoint_head[-1].weight.dtype == torch.float32
+    image = fountain_images[0][:480, :640]
+    # a budget above the detections: the keypoint head runs in fp32, so the sets are the same
+    (exact,), (fast,) = xfeat.extract([image], max_keypoints=20000, dense=True), bf16.extract([image], max_keypoints=20000, dense=True)
+    index = {tuple(point): i for i, point in enumerate(exact.keypoints.tolist())}
+    assert len(index) == fast.num_keypoints == exact.num_keypoints > 1000
+    order = torch.tensor([index[tuple(point)] for point in fast.keypoints.tolist()])
+    cosine = torch.nn.functional.cosine_similarity(exact.descriptors[order], fast.descriptors, dim=1)
+    assert cosine.min() > 0.99 and cosine.mean() > 0.9995
+    assert (exact.scores[order] - fast.scores).abs().max() < 0.03
+    assert fast.descriptors.dtype == fast.dense.dtype == torch.float32
+    cells = torch.nn.functional.cosine_similarity(exact.dense, fast.dense, dim=0)
+    assert cells.min() > 0.98 and cells.mean() > 0.999

@@ -10,7 +10,8 @@ import sys
 from supergf.cli.settings import add_setting_flags
 
 EXTRACT_FLAGS = ("--frontend", "--max-keypoints", "--resize-max", "--upscale-to", "--denoise-above", "--fp16", "--global",
-                 "--global-weights", "--global-resize-max", "--global-keypoints", "--global-scales", "--allow-untrained")
+                 "--global-weights", "--global-resize-max", "--global-keypoints", "--global-scales", "--allow-untrained",
+                 "--precision")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -80,13 +80,17 @@ class RunConfig:
 
     @classmethod
     def of(cls, **settings: Any) -> RunConfig:
-        """The default configuration with settings named by their key alone (each key belongs to
-        one section): `RunConfig.of(frontend="sift", top_k=5)`."""
-        sections = {key: f.name for f in fields(cls) for key in f.default_factory().keys()}
+        """The default configuration with settings named by their key alone: `RunConfig.of(frontend="sift",
+        top_k=5)`. A key of several sections sets it in each (`precision`: extract's and match's)."""
+        sections: dict[str, list[str]] = {}
+        for f in fields(cls):
+            for key in f.default_factory().keys():
+                sections.setdefault(key, []).append(f.name)
         unknown = sorted(set(settings) - set(sections))
         if unknown:
             raise RunConfigError(f"unknown run setting(s) {unknown}; known: {sorted(sections)}")
-        return cls().with_overrides({f"{sections[key]}.{key}": value for key, value in settings.items()})
+        return cls().with_overrides({f"{section}.{key}": value for key, value in settings.items()
+                                     for section in sections[key]})
 
     @property
     def retrieval_mode(self) -> str:
