@@ -98,3 +98,10 @@ def test_train_paper_script_runs_its_three_stages_on_a_tiny_town(tmp_path, weigh
     assert caches == ["dense", "dense", "sparse", "sparse"]  # the town, and the town beside the views
     assert not list((tmp_path / "out").glob("train-*/cache"))
     shutil.rmtree(tmp_path / "out")
+
+
+def test_the_paper_sized_stages_with_gradient_steps_train_in_bf16():
+    for name in shipped_configs():
+        config = load_config(name)
+        if "paper-sized" in name:
+            assert config.precision == ("bf16" if config.epochs else "fp32"), name

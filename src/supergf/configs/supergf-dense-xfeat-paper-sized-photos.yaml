@@ -22,3 +22,4 @@ whitening: closed-form
 in_batch_lists: true
 val_fraction: 0.2
 seed: 0
+precision: bf16  # the gradient steps under bf16 autocast (docs/training.md has the speed it gives)

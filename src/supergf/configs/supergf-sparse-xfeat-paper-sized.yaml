@@ -23,3 +23,4 @@ in_batch_lists: true
 decorrelation_weight: 0.1
 val_fraction: 0.2
 seed: 0
+precision: bf16  # the gradient steps under bf16 autocast (docs/training.md has the speed it gives)
