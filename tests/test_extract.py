@@ -560,3 +560,17 @@ def test_an_unknown_precision_is_refused_naming_the_flag():
 
     with pytest.raises(PrecisionError, match=r"unknown precision 'fp16'.*--precision"):
         ExtractSettings(precision="fp16")
+
+
+def test_a_head_without_a_bf16_path_reads_fp32_features(image_dir, tmp_path, weights_dir):
+    from supergf.io.h5 import H5Reader
+
+    kwargs = dict(frontend="xfeat", max_keypoints=256, progress=False)
+    extract_features(image_dir, tmp_path / "n.h5", global_preset="netvlad-xfeat", global_out=tmp_path / "g.h5",
+                     precision="bf16", **kwargs)
+    extract_features(image_dir, tmp_path / "x.h5", precision="fp32", **kwargs)
+    with H5Reader(tmp_path / "n.h5") as local, H5Reader(tmp_path / "g.h5") as descriptors:
+        assert "precision" not in local.producer and "precision" not in descriptors.producer
+    for name in ("00.jpg", "sub/01.jpg"):
+        np.testing.assert_array_equal(read_entry(tmp_path / "n.h5", name)["descriptors"],
+                                      read_entry(tmp_path / "x.h5", name)["descriptors"])

@@ -262,7 +262,7 @@ def extract_features(
     todo = [n for n in names if n not in local_writer.done or (global_writer and n not in global_writer.done)]
     failed: dict[str, str] = {}
     with local_writer, (global_writer or nullcontext()):
-        extractor = make_frontend(settings) if todo else None
+        extractor = make_frontend(settings, global_model) if todo else None
         batches = _batches(_load_all(images_dir, todo, passes, failed), batch_size)
         dense = bool(global_model and global_model.uses_dense)
         with tqdm(total=len(todo), desc=f"extract {settings.frontend}", unit="img", disable=not progress) as bar:
@@ -339,7 +339,7 @@ def producers(settings: ExtractSettings, passes: PassInputs, global_model) -> tu
     `precision=bf16`; fp32, the precision of the files made before the setting, is not named."""
     identity = dict(max_keypoints=settings.max_keypoints, upscale_to=passes.upscale_to,
                     denoise_above=passes.denoise_above, fp16=settings.fp16, options=settings.frontend_options)
-    frontend = frontend_precision(settings)
+    frontend = frontend_precision(settings, global_model)
     # `records=`: the dataset its entries hold beside hloc's; a file made before it lacks it and is refused
     local = (f"{local_identity(settings.frontend, resize_max=passes.local, precision=frontend, **identity)} "
              f"records={NOISE_SIGMA}")
@@ -362,16 +362,20 @@ def local_identity(frontend: str, *, max_keypoints: int, resize_max: int | str |
             f"options={json.dumps(options or {}, sort_keys=True)}{bf16}")
 
 
-def frontend_precision(settings: ExtractSettings) -> str:
+def frontend_precision(settings: ExtractSettings, global_model=None) -> str:
     """The precision the frontend of `settings` computes in: `settings.precision` resolved where it
-    has that precision (`Frontend.precisions`: XFeat's bf16), else fp32."""
+    has that precision (`Frontend.precisions`: XFeat's bf16), else fp32. A global head that computes
+    in fp32 (`global_model.precision`: NetVLAD, VLAD, GeM) reads fp32 features: XFeat's bf16
+    descriptors moved their recall by up to 3.6 points on the real-image checks (docs/benchmarks.md)."""
     precision = resolve_precision(settings.precision)
+    if global_model is not None and global_model.precision == "fp32":
+        return "fp32"
     return precision if precision in frontend_class(settings.frontend).precisions else "fp32"
 
 
-def make_frontend(settings: ExtractSettings) -> Frontend:
-    """The frontend of `settings`, with its options, in `frontend_precision`."""
-    precision = frontend_precision(settings)
+def make_frontend(settings: ExtractSettings, global_model=None) -> Frontend:
+    """The frontend of `settings` (and its `global_model`), with its options, in `frontend_precision`."""
+    precision = frontend_precision(settings, global_model)
     options = {"precision": precision} if precision != "fp32" else {}
     return get_frontend(settings.frontend, **(settings.frontend_options or {}), **options)
 

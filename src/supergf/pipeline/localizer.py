@@ -75,7 +75,7 @@ class Localizer:
         # what the extract stage records with these settings: the map's files must record the same
         self._producers = producers(extract, self.passes, self.global_model)
         self.db_features = self._load_features(Path(features_path))
-        self.frontend = make_frontend(extract)
+        self.frontend = make_frontend(extract, self.global_model)
         _check_descriptor_size(self.frontend, self.db_features, Path(features_path))
         match = config.match
         self.pair_matcher = make_matcher(match.matcher, ratio=match.ratio, weights=match.weights,
