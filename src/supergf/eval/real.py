@@ -174,7 +174,7 @@ def evaluate_real(
             preset, _, weights = row.partition("=")
             run_dir = out_dir / "runs" / check / _slug(row)
             if not weights and get_preset(preset).head == "VLAD":
-                weights = _vlad_weights(dataset, preset, run_dir, precision)
+                weights = _vlad_weights(dataset, preset, run_dir)
             recall = evaluate_vpr(dataset, run_dir, global_preset=preset, global_weights=weights or None, ks=KS,
                                   precision=precision)
             results.setdefault(row, {})[check] = json.loads(recall.read_text())["recall"]["single-pass"]
@@ -194,9 +194,8 @@ def format_real_table(results: dict[str, dict[str, dict[str, float]]], checks: l
     return "\n".join(lines) + "\n"
 
 
-def _vlad_weights(dataset, preset: str, run_dir: Path, precision: str) -> Path:
-    """A VLAD vocabulary fitted on the check's database images (`supergf fit-vlad`), their features
-    extracted in `precision`."""
+def _vlad_weights(dataset, preset: str, run_dir: Path) -> Path:
+    """A VLAD vocabulary fitted on the check's database images (`supergf fit-vlad`)."""
     from supergf.retrieval.vocabulary import fit_vlad
 
     path = run_dir / "vocabulary.safetensors"
@@ -205,7 +204,7 @@ def _vlad_weights(dataset, preset: str, run_dir: Path, precision: str) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     db_list = run_dir / "vocabulary-images.txt"
     db_list.write_text("".join(item.name + "\n" for item in dataset.database))
-    return fit_vlad(dataset.image_dir, path, preset=preset, image_list=db_list, precision=precision, progress=False)
+    return fit_vlad(dataset.image_dir, path, preset=preset, image_list=db_list, progress=False)
 
 
 def _slug(row: str) -> str:

@@ -30,13 +30,13 @@ def fit_vlad(
     image_list: str | os.PathLike | None = None,
     max_keypoints: int = 2048,
     seed: int = 0,
-    precision: str = "auto",
     progress: bool = True,
 ) -> Path:
     """Fit the vocabulary of VLAD preset `preset` to the images under `images_dir` and save it.
 
     The local features are extracted as `extract --global preset` extracts them (the preset's
-    frontend and resolution, the frontend in `precision`) into `<out_path>.features.h5`, which a rerun resumes; at most
+    frontend and resolution, in fp32: VLAD heads read fp32 features, `frontend_precision`) into
+    `<out_path>.features.h5`, which a rerun resumes; at most
     MAX_DESCRIPTORS of their descriptors, drawn with `seed`, feed k-means. Returns `out_path`, a
     .safetensors file for `--global-weights` with `--global preset`.
     """
@@ -53,7 +53,7 @@ def fit_vlad(
     features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"),
                                 frontend=spec.frontend, image_list=image_list, max_keypoints=max_keypoints,
                                 resize_max=max(spec.resolution),
-                                upscale_to=spec.upscale_side, precision=precision, progress=progress)
+                                upscale_to=spec.upscale_side, precision="fp32", progress=progress)
     names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
     with H5Reader(features) as reader:
         descriptors = _sample_descriptors(reader, names, np.random.default_rng(seed))
