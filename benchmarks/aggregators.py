@@ -260,8 +260,11 @@ def measure(case: str) -> list[dict]:
 
 # ---- driver ----
 
-def run_case(case: str) -> list[dict]:
-    done = subprocess.run([sys.executable, __file__, "--case", case], capture_output=True, text=True, timeout=300)
+def run_case(case: str, timeout: float) -> list[dict]:
+    try:
+        done = subprocess.run([sys.executable, __file__, "--case", case], capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return [row(case, float("nan"), None, None, float("nan"), f"timed out after {timeout:.0f} s (--timeout)")]
     if done.returncode != 0:
         return [row(case, float("nan"), None, None, float("nan"), f"failed: {done.stderr.strip().splitlines()[-1:]}")]
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -292,6 +295,9 @@ def ratios(rows: list[dict]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", help=argparse.SUPPRESS)
+    parser.add_argument("--cases", nargs="+", metavar="CASE",
+                        help="only these cases, e.g. matmul: agg:supergf-sparse-xfeat frontend:xfeat (default: all)")
+    parser.add_argument("--timeout", type=float, default=300, help="seconds a case may take")
     args = parser.parse_args()
     if args.case:
         socket.setdefaulttimeout(10)  # a weight download that cannot reach the network fails fast
@@ -299,10 +305,10 @@ def main() -> int:
         return 0
     if not os.environ.get("SUPERGF_WEIGHTS_DIR") and (SHARED / "weights").is_dir():
         os.environ["SUPERGF_WEIGHTS_DIR"] = str(SHARED / "weights")
-    cases = (["matmul:"] + [f"agg:{p}" for p in AGGREGATORS] + [f"frontend:{f}" for f in FRONTENDS]
-             + ["full:NetVLAD-VGG16", "full:ResNet50-GeM"])
+    cases = args.cases or (["matmul:"] + [f"agg:{p}" for p in AGGREGATORS] + [f"frontend:{f}" for f in FRONTENDS]
+                           + ["full:NetVLAD-VGG16", "full:ResNet50-GeM"])
     start = time.perf_counter()
-    rows = [r for case in cases for r in run_case(case)]
+    rows = [r for case in cases for r in run_case(case, args.timeout)]
     print(f"Aggregators at {WIDTH}x{HEIGHT}, batch 1, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"median of {REPEATS} runs after a warm-up")
     print(format_rows(rows))

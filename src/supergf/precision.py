@@ -43,8 +43,10 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, keys: int | Non
     """softmax(q k^T / sqrt(d_head)) v (..., M, d_head) of q (..., M, d_head), k and v (..., N, d_head),
     over the first `keys` keys (None: all; the others are padding): torch's fused kernel in fp32
     (never padded), explicit matmuls in bf16, where on CPU the fused kernel is no faster than in
-    fp32 and the explicit form 2-3x faster than it."""
-    if q.dtype == torch.float32:
+    fp32 and the explicit form 2-3x faster than it. Under autocast (training) the fused kernel
+    runs too: it keeps the similarities in fp32 up to the softmax, and the explicit form's bf16
+    similarities moved a bf16 training run's losses by 0.1 from fp32's (tests/test_training.py)."""
+    if q.dtype == torch.float32 or torch.is_autocast_enabled(q.device.type):
         return F.scaled_dot_product_attention(q, k, v)
     sim = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)
     if keys is not None:
