@@ -275,7 +275,7 @@ def test_global_keypoints_flag_sets_what_a_sparse_head_reads(image_dir, tmp_path
     weights = head_class(spec.head)(**spec.head_kwargs).save_pretrained(tmp_path / "w.safetensors")
     args = ["extract", "--images", str(image_dir), "--frontend", "sift", "--max-keypoints", "64",
             "--out", str(tmp_path / "f.h5"), "--global", spec.name, "--global-out", str(tmp_path / "g.h5"),
-            "--global-weights", str(weights)]
+            "--global-weights", str(weights), "--precision", "fp32"]  # the fp32 head below
     assert main([*args, "--global-keypoints", "16"]) == 0
     local = read_entry(tmp_path / "f.h5", "00.jpg")
     assert local["keypoints"].shape[0] > 16  # matching keeps the whole extraction budget
@@ -529,3 +529,48 @@ def test_extract_describes_a_noisy_small_image_as_its_blurred_copy_and_records_t
         f.attrs["supergf_producer"] = f.attrs["supergf_producer"].replace(rule, "")
     with pytest.raises(ArtifactError, match=rule):  # a resume never mixes descriptors made without it
         extract_features(given, tmp_path / "f.h5", global_out=tmp_path / "g.h5", **kwargs)
+
+
+def test_the_producers_name_bf16_and_a_resume_in_another_precision_is_refused(image_dir, tmp_path):
+    from supergf.io.h5 import H5Reader
+
+    xfeat = dict(frontend="xfeat", max_keypoints=256, progress=False)
+    extract_features(image_dir, tmp_path / "x.h5", precision="bf16", **xfeat)
+    with H5Reader(tmp_path / "x.h5") as reader:
+        assert " precision=bf16 " in reader.producer
+    assert extract_features(image_dir, tmp_path / "x.h5", precision="bf16", **xfeat).extracted == 0
+    with pytest.raises(ArtifactError, match=r"x\.h5 holds entries made by .*settings that differ: precision"):
+        extract_features(image_dir, tmp_path / "x.h5", precision="fp32", **xfeat)
+    extract_features(image_dir, tmp_path / "x32.h5", precision="fp32", **xfeat)
+    with H5Reader(tmp_path / "x32.h5") as reader:  # fp32, the files made before the setting: not named
+        assert "precision" not in reader.producer
+    # SIFT has no bf16 path: its features are the same in both; the sparse SIFT head's descriptors are not
+    sift = dict(frontend="sift", max_keypoints=64, global_preset="supergf-sparse-sift", global_out=tmp_path / "g.h5",
+                progress=False)
+    extract_features(image_dir, tmp_path / "s.h5", precision="bf16", **sift)
+    with H5Reader(tmp_path / "s.h5") as local, H5Reader(tmp_path / "g.h5") as descriptors:
+        assert "precision" not in local.producer and " precision=bf16; " in descriptors.producer
+    with pytest.raises(ArtifactError, match=r"g\.h5 holds entries made by .*settings that differ: precision"):
+        extract_features(image_dir, tmp_path / "s.h5", precision="fp32", **sift)
+
+
+def test_an_unknown_precision_is_refused_naming_the_flag():
+    from supergf.features.extract import ExtractSettings
+    from supergf.precision import PrecisionError
+
+    with pytest.raises(PrecisionError, match=r"unknown precision 'fp16'.*--precision"):
+        ExtractSettings(precision="fp16")
+
+
+def test_a_head_without_a_bf16_path_reads_fp32_features(image_dir, tmp_path, weights_dir):
+    from supergf.io.h5 import H5Reader
+
+    kwargs = dict(frontend="xfeat", max_keypoints=256, progress=False)
+    extract_features(image_dir, tmp_path / "n.h5", global_preset="netvlad-xfeat", global_out=tmp_path / "g.h5",
+                     precision="bf16", **kwargs)
+    extract_features(image_dir, tmp_path / "x.h5", precision="fp32", **kwargs)
+    with H5Reader(tmp_path / "n.h5") as local, H5Reader(tmp_path / "g.h5") as descriptors:
+        assert "precision" not in local.producer and "precision" not in descriptors.producer
+    for name in ("00.jpg", "sub/01.jpg"):
+        np.testing.assert_array_equal(read_entry(tmp_path / "n.h5", name)["descriptors"],
+                                      read_entry(tmp_path / "x.h5", name)["descriptors"])

@@ -93,7 +93,7 @@ def test_localizer_refuses_a_frontend_of_another_descriptor_size(mapped_town, we
     from supergf.localization.inputs import LocalizationError
 
     _, out = mapped_town  # the map's features are SIFT's, 128-d
-    with pytest.raises(LocalizationError, match=r"other settings \(frontend: "):
+    with pytest.raises(LocalizationError, match=r"other settings \(frontend[,:] "):
         Localizer(out / "model", out / "features-db.h5", RunConfig.of(frontend="xfeat", matcher="nn-ratio"))
     hloc_made = _unrecorded(out / "features-db.h5", tmp_path)  # another tool's file: the sizes say it
     with pytest.raises(LocalizationError, match=r"\[128\]-d, but frontend 'xfeat' gives 64-d"):
@@ -107,6 +107,18 @@ def test_localizer_refuses_local_feature_settings_other_than_the_maps(mapped_tow
     _, out = mapped_town
     with pytest.raises(LocalizationError, match=f"other settings \\({next(iter(setting))}: "):
         Localizer(out / "model", out / "features-db.h5", RunConfig.of(**{**SETTINGS, **setting}),
+                  global_descriptors_path=out / "global-db.h5")
+
+
+def test_localizer_refuses_descriptors_made_in_another_precision(mapped_town):
+    """The map's sparse SIFT head ran in `auto`'s precision; the other one describes queries otherwise."""
+    from supergf.localization.inputs import LocalizationError
+    from supergf.precision import resolve_precision
+
+    _, out = mapped_town
+    other = "fp32" if resolve_precision("auto") == "bf16" else "bf16"
+    with pytest.raises(LocalizationError, match=r"global-db.h5: descriptors made with other settings \(precision: "):
+        Localizer(out / "model", out / "features-db.h5", RunConfig.of(**SETTINGS, precision=other),
                   global_descriptors_path=out / "global-db.h5")
 
 
@@ -124,7 +136,7 @@ def test_from_run_reads_every_setting_back_and_localizes_like_the_explicit_local
     assert Localizer.from_run(out, {"retrieval.top_k": 2}).config.retrieval.top_k == 2
 
 
-@pytest.mark.parametrize("override", ["extract.resize_max=640", "extract.frontend=xfeat"])
+@pytest.mark.parametrize("override", ["extract.resize_max=640", "extract.frontend=xfeat", "extract.precision=fp32"])
 def test_from_run_refuses_an_override_of_what_the_features_mean(mapped_town, override):
     from supergf.localization.inputs import LocalizationError
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from supergf.cli.settings import add_setting_flags
 
 REAL_FLAGS = ("--max-keypoints", "--resize-max", "--global-resize-max", "--upscale-to", "--denoise-above",
-              "--allow-untrained", "--index")
+              "--allow-untrained", "--index", "--precision")
 # what eval-real sets itself
 SET_BY = {"extract.frontend": "each --presets row (its preset's frontend)",
           "extract.global_preset": "each --presets row", "extract.global_weights": "each --presets row (PRESET=FILE)",

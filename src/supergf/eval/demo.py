@@ -90,7 +90,8 @@ def run_demo(out_dir: str | os.PathLike, config: RunConfig | None = None, *, tow
     print(tables)
     (out / "demo.json").write_text(results_json(results))
     figures = _figures(town, out, methods[0], results[0], method_config(config, methods[0]),
-                       local_dir(out / "work", methods[0], config.extract.resize_max, config.extract.max_keypoints))
+                       local_dir(out / "work", methods[0], config.extract.resize_max, config.extract.max_keypoints,
+                                 config.extract.precision))
     notes.append(f"total time {time.perf_counter() - started:.0f} s")
     report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
                         results=results, figures=figures)

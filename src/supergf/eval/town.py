@@ -85,8 +85,9 @@ def evaluate_town(
     `extract.resize_max` the local features' (matching, re-ranking and the map; 640 px is the
     paper's image size; the global head reads its own pass at its preset's resolution);
     `mapping.neighbours` the database images each one is matched with to triangulate the map (its
-    nearest camera centres among those looking the same way, `covisible_pairs`); `match.precision`
-    the LightGlue matchers' (`supergf.precision`); `localize` the poses'.
+    nearest camera centres among those looking the same way, `covisible_pairs`); `extract.precision`
+    and `match.precision` the networks' (XFeat, the SuperGF heads, the LightGlue matchers;
+    `supergf.precision`; bf16 work goes into folders named `-bf16`); `localize` the poses'.
     rerank_top: candidates re-ranked by homography inliers (the paper uses 100 on large databases).
     positive_dist: metres for a retrieval to count as correct (default: the reader's, 25 m).
     """
@@ -113,27 +114,33 @@ def method_config(config: RunConfig, method: Method) -> RunConfig:
     )
 
 
-def local_dir(work: Path, method: Method, resize_max: int, max_keypoints: int) -> Path:
-    """Local features, matches and map of one frontend at one size, keypoint budget and upscaling
-    (the side small images are upscaled to follows the method's preset)."""
+def local_dir(work: Path, method: Method, resize_max: int, max_keypoints: int, precision: str = "auto") -> Path:
+    """Local features, matches and map of one frontend at one size, keypoint budget, upscaling
+    (the side small images are upscaled to follows the method's preset) and precision."""
     upscale = get_preset(method.global_preset).upscale_side
-    return work / (f"local-{method.frontend}-{resize_max}px-{max_keypoints}kp" + (f"-up{upscale}" if upscale else ""))
+    return work / (f"local-{method.frontend}-{resize_max}px-{max_keypoints}kp" + (f"-up{upscale}" if upscale else "")
+                   + _precision_tag(precision))
 
 
-def method_dir(work: Path, method: Method) -> Path:
-    """A method's own artifacts, named by its preset and weights file. Descriptors made another way
-    (the package's weights changed since) are caught by the file's producer and rebuilt."""
+def method_dir(work: Path, method: Method, precision: str = "auto") -> Path:
+    """A method's own artifacts, named by its preset, weights file and precision. Descriptors made
+    another way (the package's weights changed since) are caught by the file's producer and rebuilt."""
     weights = Path(method.global_weights) if method.global_weights else None
     stamp = [method.global_preset, str(weights.resolve()), weights.stat().st_mtime_ns] if weights else [method.global_preset]
     key = hashlib.sha1(json.dumps(stamp).encode()).hexdigest()[:8]
-    return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}"
+    return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}{_precision_tag(precision)}"
+
+
+def _precision_tag(precision: str) -> str:
+    """"-bf16" in the names of the folders made in bf16, "" in fp32 (the folders made before the setting)."""
+    return "" if resolve_precision(precision) == "fp32" else f"-{resolve_precision(precision)}"
 
 
 def _evaluate_method(method, config: RunConfig, dataset, town, work, image_list, *, rerank_top, positive_dist,
                      progress) -> MethodResult:
     extract, match_settings = config.extract, config.match
-    local = local_dir(work, method, extract.resize_max, extract.max_keypoints)
-    own = method_dir(work, method)
+    local = local_dir(work, method, extract.resize_max, extract.max_keypoints, extract.precision)
+    own = method_dir(work, method, extract.precision)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"
     extraction = replacing_stale_artifacts(lambda: extract_features(

@@ -39,7 +39,8 @@ def fit_vlad(
 
     The local features are extracted as the preset's head reads them (its frontend and
     resolution, small images upscaled as `upscale_to` says, default the preset's side; the
-    settings' `max_keypoints`, `denoise_above`, `fp16` and `frontend_options`) into
+    settings' `max_keypoints`, `denoise_above`, `fp16` and `frontend_options`; in fp32, the precision
+    VLAD heads read, `frontend_precision`) into
     `<out_path>.features.h5`, which a rerun resumes; at most MAX_DESCRIPTORS of their descriptors,
     drawn with `seed`, feed k-means. Returns `out_path`, a .safetensors file for
     `--global-weights` with `--global preset`.
@@ -59,7 +60,8 @@ def fit_vlad(
     out_path = Path(out_path)
     local = settings.with_preset_frontend().with_overrides(
         resize_max=max(spec.resolution), upscale_to=spec.upscale_side if settings.upscale_to is None else settings.upscale_to,
-        global_preset=None, global_weights=None, global_resize_max=None, global_keypoints=None, global_scales=None)
+        global_preset=None, global_weights=None, global_resize_max=None, global_keypoints=None, global_scales=None,
+        precision="fp32")
     features = extract_features(images_dir, out_path.with_name(out_path.name + ".features.h5"), local,
                                 image_list=image_list, progress=progress)
     names = [n for n in list_images(Path(images_dir), image_list) if n not in features.failed]
