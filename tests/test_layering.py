@@ -1,6 +1,6 @@
 """Layering of src/supergf: subpackages import each other without cycles, the global heads
-(models/) do not import the frontends (features/), and pycolmap is imported by
-localization/colmap.py alone."""
+(models/) do not import the frontends (features/), pycolmap is imported by
+localization/colmap.py alone and dask by pipeline/cluster.py alone."""
 
 from __future__ import annotations
 
@@ -33,10 +33,17 @@ def test_heads_read_local_features_without_importing_the_frontends():
     assert "features" not in subpackage_imports()["models"]
 
 
+def importers_of(*modules: str) -> set[str]:
+    pattern = re.compile(rf"^\s*(?:import|from) (?:{'|'.join(modules)})\b", re.M)
+    return {path.relative_to(PACKAGE).as_posix() for path in PACKAGE.rglob("*.py") if pattern.search(path.read_text())}
+
+
 def test_only_the_colmap_adapter_imports_pycolmap():
-    importers = {path.relative_to(PACKAGE).as_posix() for path in PACKAGE.rglob("*.py")
-                 if re.search(r"^\s*(?:import|from) pycolmap\b", path.read_text(), re.M)}
-    assert importers == {"localization/colmap.py"}
+    assert importers_of("pycolmap") == {"localization/colmap.py"}
+
+
+def test_only_the_cluster_runner_imports_dask():
+    assert importers_of("dask", "distributed") == {"pipeline/cluster.py"}
 
 
 def test_the_run_layer_sits_above_the_stages():

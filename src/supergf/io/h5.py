@@ -55,6 +55,9 @@ class ProducerMismatchError(ArtifactError):
         super().__init__(message)
         self.path = path
 
+    def __reduce__(self):  # pickled with its path: a cluster task's error reaches the client whole
+        return type(self), (self.args[0], self.path)
+
 
 def producer_differences(recorded: str, wanted: str) -> list[str]:
     """The settings (`key=value` words of two producer strings) whose values differ, by key;

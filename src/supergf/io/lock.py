@@ -19,6 +19,10 @@ class OutputLockError(SupergfError, RuntimeError):
     pass
 
 
+class OutputBusyError(OutputLockError):
+    """The output is locked by a writer that is alive (not: its folder cannot be written)."""
+
+
 class OutputLock:
     """An exclusive flock on `<target>.lock`, the file holding the owner's pid; also a context manager."""
 
@@ -45,7 +49,7 @@ class OutputLock:
             handle.seek(0)
             owner = handle.read().strip() or "unknown"
             handle.close()
-            raise OutputLockError(
+            raise OutputBusyError(
                 f"{self.target} is being written by another run (pid {owner}, lock {self.path}); "
                 "wait for it to finish, or write to another file"
             ) from None

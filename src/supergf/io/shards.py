@@ -73,6 +73,15 @@ def shard_of_path(path: Path) -> tuple[str, Shard]:
     return match["stem"] + match["suffix"], Shard(int(match["k"]), int(match["n"]))
 
 
+def existing_shard_count(out: str | os.PathLike) -> int | None:
+    """The N of the shard files of `out` already beside it (the largest, if several), None if none:
+    a rerun split the same way resumes them."""
+    out = Path(out)
+    counts = [shard_of_path(path)[1].count for path in out.parent.glob(f"{out.stem}.shard-*-of-*{out.suffix or '.h5'}")
+              if _SHARD_NAME.match(path.name) and shard_of_path(path)[0] == out.name]
+    return max(counts, default=None)
+
+
 def merge_shards(out: str | os.PathLike, shards: list[str | os.PathLike]) -> Path:
     """One hloc file `out` with the entries of every shard, in sorted name order; returns its path."""
     out = Path(out)

@@ -13,6 +13,7 @@ import torch
 
 from supergf.errors import SupergfError
 from supergf.local_features import LocalFeatures
+from supergf.matching.workers import pair_workers
 from supergf.models.base import GlobalHead, ModelFileError, config_of, head_class, read_header
 from supergf.models.inputs import PairBatch, SparseBatch
 from supergf.models.registry import Preset, get_preset
@@ -27,7 +28,7 @@ class GlobalModel:
     """A preset's head in eval mode. frontend, uses_dense, dim and resolution tell the caller
     which local features to extract; describe() turns them into global descriptors."""
 
-    def __init__(self, *, preset: Preset, head: GlobalHead, weights: str, batch_size: int = 8,
+    def __init__(self, *, preset: Preset, head: GlobalHead, weights: str,
                  keypoints: int | None = None, scales: tuple[float, ...] | None = None) -> None:
         """weights: what the head's parameters are ("sha256:<hex>" of the file, "training-free" or
         "random"); with the preset it names the producer of the descriptors (see `identity`).
@@ -37,7 +38,6 @@ class GlobalModel:
         self.preset = preset
         self.head = head.eval()
         self.weights = weights
-        self.batch_size = batch_size
         self.scales = tuple(preset.scales if scales is None else scales)
         if not self.scales or not all(math.isfinite(s) and s > 0 for s in self.scales):
             raise SupergfError(f"global scales must be positive numbers, got {list(self.scales)}; fix --global-scales")
@@ -73,15 +73,17 @@ class GlobalModel:
     def resolution(self) -> tuple[int, int]:
         return self.preset.resolution
 
-    @torch.no_grad()
     def describe(self, features: list[LocalFeatures]) -> np.ndarray:
-        """Global descriptors (B, dim) float32, unit L2 norm, one row per entry of `features`."""
+        """Global descriptors (B, dim) float32, unit L2 norm, one row per entry of `features`.
+        Each image is described alone on one torch thread, the images in parallel on
+        `pair_workers`: an image's descriptor does not depend on the images described with it nor
+        on torch's thread count, so a shard of an extraction, a one-process run and `Localizer`
+        give it the same bytes (and one thread per image is faster than torch's threads on one)."""
         if not features:
             return np.zeros((0, self.dim), dtype=np.float32)
-        out = torch.zeros(len(features), self.dim)
-        for indices, chunk in self._batches(features):
-            out[indices] = self.head(chunk).float()
-        return out.numpy()
+        with pair_workers() as map_:
+            rows = list(map_(self._describe_one, features))
+        return torch.cat(rows).float().numpy()
 
     def describe_passes(self, passes: list[list[LocalFeatures]]) -> np.ndarray:
         """Global descriptors (B, dim) of B images seen in several passes (one list of B features
@@ -89,33 +91,15 @@ class GlobalModel:
         total = sum(self.describe(features) for features in passes)
         return total / np.maximum(np.linalg.norm(total, axis=1, keepdims=True), 1e-12)
 
-    def _batches(self, features: list[LocalFeatures]):
-        """(indices, head input) per batch: sparse sets padded, dense maps grouped by shape (with
-        their sparse sets for a pair)."""
+    @torch.no_grad()  # in the worker thread that runs it: grad mode is per thread
+    def _describe_one(self, features: LocalFeatures) -> torch.Tensor:
+        sparse = SparseBatch.from_features([features.strongest(self.keypoints)]) if self.reads_keypoints else None
         if not self.uses_dense:
-            for start in range(0, len(features), self.batch_size):
-                part = list(range(start, min(start + self.batch_size, len(features))))
-                yield part, self._sparse_batch(features, part)
-            return
-        for part in self._dense_groups(features):
-            dense = torch.stack([features[i].dense.float() for i in part])
-            yield part, PairBatch(self._sparse_batch(features, part), dense) if self.reads_keypoints else dense
-
-    def _sparse_batch(self, features: list[LocalFeatures], indices: list[int]) -> SparseBatch:
-        return SparseBatch.from_features([features[i].strongest(self.keypoints) for i in indices])
-
-    def _dense_groups(self, features: list[LocalFeatures]):
-        """Batches of indices of `features` whose dense maps share a shape."""
-        groups: dict[tuple[int, ...], list[int]] = {}
-        for i, f in enumerate(features):
-            if f.dense is None:
-                raise ValueError(
-                    f"image {i} has no dense map, but preset {self.preset.name} reads one: extract with dense=True"
-                )
-            groups.setdefault(tuple(f.dense.shape), []).append(i)
-        for indices in groups.values():
-            for start in range(0, len(indices), self.batch_size):
-                yield indices[start : start + self.batch_size]
+            return self.head(sparse)
+        if features.dense is None:
+            raise ValueError(f"an image has no dense map, but preset {self.preset.name} reads one: extract with dense=True")
+        dense = features.dense.float()[None]
+        return self.head(PairBatch(sparse, dense) if self.reads_keypoints else dense)
 
 
 def load_global_model(

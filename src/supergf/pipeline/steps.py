@@ -19,15 +19,19 @@ new photos -> the photos' 6-DoF poses. Stages, each writing its artifact under `
 resumes the extract and match stages): extract database and queries (local features, and global
 descriptors with a global preset) -> `map_from_poses` (or, without database poses,
 `map_from_images`) -> query-database pairs (`retrieve_pairs`, or exhaustive) ->
-`localize_retrieved` -> `out_dir/poses.txt`.
+`localize_retrieved` -> `out_dir/poses.txt`. Its extract, retrieve and match stages are the
+functions of a `Stages`: by default this process's own, or with `supergf.pipeline.cluster` Dask
+tasks over shards of them.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images, write_image_list
@@ -40,6 +44,9 @@ from supergf.matching.match import MatchSettings, match_features
 from supergf.pipeline.config import RetrievalSettings, RunConfig
 from supergf.retrieval.pairs import exhaustive_pairs, pairs_from_poses, top_pairs_per_query
 
+if TYPE_CHECKING:
+    from supergf.features.extract import ExtractResult
+
 log = logging.getLogger(__name__)
 
 # Exhaustive query-database matching costs queries x database pairs; beyond this it is a mistake.
@@ -47,6 +54,25 @@ MAX_EXHAUSTIVE_PAIRS = 5000
 # An unposed database of up to this many images is mapped from all its pairs (at most 435), which
 # lets SfM find every overlap; a larger one with a global preset from each image's nearest.
 MAX_EXHAUSTIVE_MAP_IMAGES = 30
+
+
+@dataclass(frozen=True)
+class Stages:
+    """The stage functions a pipeline run calls, each with the signature of the function it stands
+    for: `extract` (`extract_features`), `match` (`match_features`), `retrieve`
+    (`retrieval.retrieve.retrieve`). `in_process()` gives those functions themselves;
+    `supergf.pipeline.cluster.cluster_stages` gives ones that run them as Dask tasks."""
+
+    extract: Callable[..., ExtractResult]
+    match: Callable[..., Path]
+    retrieve: Callable[..., Path]
+
+    @classmethod
+    def in_process(cls) -> Stages:
+        from supergf.features.extract import extract_features
+        from supergf.retrieval.retrieve import retrieve
+
+        return cls(extract_features, match_features, retrieve)
 
 
 def retrieve_pairs(
@@ -58,13 +84,16 @@ def retrieve_pairs(
     db_names: list[str] | None = None,
     top_k: int,
     index: str = "auto",
+    retrieve: Callable[..., Path] | None = None,
 ) -> Path:
     """The `top_k` nearest database images of each of `query_names` by the global descriptors of
     `query_global` and `db_global`, written to `pairs_path` by the retrieve stage (`index`: its
-    index kind). The names are the image lists `<pairs stem>-queries.txt` and
-    `<pairs stem>-database.txt` beside `pairs_path`; without `db_names`, every image of
-    `db_global` with a global descriptor is a candidate (and no database list is written)."""
-    from supergf.retrieval.retrieve import retrieve
+    index kind; `retrieve`: a callable like it, by default the stage itself). The names are the
+    image lists `<pairs stem>-queries.txt` and `<pairs stem>-database.txt` beside `pairs_path`;
+    without `db_names`, every image of `db_global` with a global descriptor is a candidate (and no
+    database list is written)."""
+    if retrieve is None:
+        from supergf.retrieval.retrieve import retrieve
 
     pairs_path = Path(pairs_path)
     query_list = write_image_list(pairs_path.with_name(f"{pairs_path.stem}-queries.txt"), query_names)
@@ -111,12 +140,13 @@ def map_from_images(
     global_path: str | os.PathLike | None = None,
     neighbours: int = 10,
     match=match_features,
+    retrieve: Callable[..., Path] | None = None,
     progress: bool = False,
 ) -> Path:
     """The reference map of unposed database images `names` of `image_dir` by incremental SfM:
     every pair of them (up to MAX_EXHAUSTIVE_MAP_IMAGES images, or without `global_path`), else
-    each image's `neighbours` nearest by the global descriptors of `global_path`, written to
-    `pairs_path`, matched into `matches_path` by `match`, mapped into `model_dir` (returned), whose
+    each image's `neighbours` nearest by the global descriptors of `global_path` (`retrieve_pairs`
+    with `retrieve`), written to `pairs_path`, matched into `matches_path` by `match`, mapped into `model_dir` (returned), whose
     `db-poses.txt` and `db-cameras.txt` hold the estimated poses and intrinsics. Without
     `cameras_path` the intrinsics start from EXIF or COLMAP's prior and are refined."""
     if global_path is None or len(names) <= MAX_EXHAUSTIVE_MAP_IMAGES:
@@ -125,7 +155,8 @@ def map_from_images(
                                     "give --global PRESET")
         pairs = write_pairs(pairs_path, exhaustive_pairs(names))
     else:
-        pairs = retrieve_pairs(global_path, global_path, pairs_path, query_names=names, db_names=names, top_k=neighbours)
+        pairs = retrieve_pairs(global_path, global_path, pairs_path, query_names=names, db_names=names, top_k=neighbours,
+                               retrieve=retrieve)
     matches = match(pairs, features_path, matches_path, match_settings, features_db_path=None, progress=progress)
     return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
                      out_dir=model_dir, image_dir=image_dir, single_camera=single_camera)
@@ -209,10 +240,12 @@ def run_pipeline(
     out_dir: str | os.PathLike,
     config: RunConfig | None = None,
     query_cameras_path: str | os.PathLike | None = None,
+    stages: Stages | None = None,
     progress: bool = False,
 ) -> Path:
     """Localize every image of `queries_dir` in the area mapped by the images of `db_dir`, with the
-    settings of `config` (`RunConfig`); returns `out_dir/poses.txt` (failed queries, unreadable ones
+    settings of `config` (`RunConfig`), its extract, retrieve and match stages run by `stages`
+    (default: `Stages.in_process()`); returns `out_dir/poses.txt` (failed queries, unreadable ones
     included, are absent; `out_dir/poses.log.jsonl` says why). The settings and the artifacts are
     recorded in `out_dir/run.json` (`supergf.pipeline.run`): `Localizer.from_run(out_dir)` reads
     them back, and a rerun into the same folder with other extract, match or mapping settings is
@@ -226,10 +259,10 @@ def run_pipeline(
     query_cameras_path: intrinsics of the queries; without it each query gets `guess_camera` and
                         its focal length is estimated with its pose.
     """
-    from supergf.features.extract import extract_features
     from supergf.pipeline.run import Run
 
     config = config or RunConfig()
+    stages = stages or Stages.in_process()
     retrieval = config.retrieval_mode
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -249,30 +282,32 @@ def run_pipeline(
     write_image_list(out / "query-images.txt", query_names)
     extract = (config.extract if retrieval == "global"
                else replace(config.extract, global_preset=None, global_resize_max=None, global_scales=None))
-    db_extract = extract_features(db_dir, out / "features-db.h5", extract, image_list=out / "db-images.txt",
-                                  global_out=out / "global-db.h5", progress=progress)
-    query_extract = extract_features(queries_dir, out / "features-query.h5", extract,
-                                     image_list=out / "query-images.txt", global_out=out / "global-query.h5",
-                                     progress=progress)
+    db_extract = stages.extract(db_dir, out / "features-db.h5", extract, image_list=out / "db-images.txt",
+                                global_out=out / "global-db.h5", progress=progress)
+    query_extract = stages.extract(queries_dir, out / "features-query.h5", extract,
+                                   image_list=out / "query-images.txt", global_out=out / "global-query.h5",
+                                   progress=progress)
     _report_failed(db_extract.failed, db_dir, fatal=True)
     query_failed = {**unlisted, **query_extract.failed}
     _report_failed(query_failed, queries_dir, fatal=False)
 
     db_map = dict(pairs_path=out / "pairs-db.txt", matches_path=out / "matches-db.h5", model_dir=out / "model",
-                  match_settings=config.match, neighbours=config.mapping.neighbours, progress=progress)
+                  match_settings=config.match, neighbours=config.mapping.neighbours, match=stages.match,
+                  progress=progress)
     model_dir = (map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, image_dir=db_dir, **db_map)
                  if db_poses_path is not None else
                  map_from_images(out / "features-db.h5", db_dir, names=db_names, cameras_path=cameras_path,
                                  single_camera=config.mapping.single_camera,
-                                 global_path=out / "global-db.h5" if retrieval == "global" else None, **db_map))
+                                 global_path=out / "global-db.h5" if retrieval == "global" else None,
+                                 retrieve=stages.retrieve, **db_map))
     run = run.recorded([], {"model": model_dir, "map_features": db_extract.path, "map_global": db_extract.global_path})
     query_names = [n for n in query_names if n not in query_failed]
-    query_pairs = _query_pairs(retrieval, out, query_names, db_names, config.retrieval)
+    query_pairs = _query_pairs(retrieval, out, query_names, db_names, config.retrieval, stages.retrieve)
     queries_path, estimate_focal = _query_cameras(query_cameras_path, out, query_names)
     poses_path = localize_retrieved(model_dir, queries_path, out / "features-query.h5", query_pairs,
                                     out / "matches-query.h5", out / "poses.txt", match_settings=config.match,
                                     features_db_path=out / "features-db.h5", estimate_focal=estimate_focal,
-                                    localize_settings=config.localize, progress=progress)
+                                    localize_settings=config.localize, match=stages.match, progress=progress)
     poses_path = append_results([unreadable_query(n, r) for n, r in query_failed.items()], poses_path)
     run.recorded([], {"poses": poses_path})
     return poses_path
@@ -300,12 +335,12 @@ def _report_failed(failed: dict[str, str], images_dir, *, fatal: bool) -> None:
 
 
 def _query_pairs(retrieval: str, out: Path, query_names: list[str], db_names: list[str],
-                 settings: RetrievalSettings) -> Path:
+                 settings: RetrievalSettings, retrieve: Callable[..., Path]) -> Path:
     path = out / "pairs-query.txt"
     if retrieval == "exhaustive":
         return write_pairs(path, exhaustive_pairs(query_names, db_names))
     return retrieve_pairs(out / "global-query.h5", out / "global-db.h5", path, query_names=query_names,
-                          top_k=settings.top_k, index=settings.index)
+                          top_k=settings.top_k, index=settings.index, retrieve=retrieve)
 
 
 def _query_cameras(query_cameras_path, out: Path, query_names: list[str]) -> tuple[Path, bool]:
