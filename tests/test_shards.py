@@ -15,7 +15,7 @@ import pytest
 
 from supergf.cli.main import main
 from supergf.io.h5 import H5Writer, list_entries
-from supergf.io.shards import Shard, ShardError, merge_shards, parse_shard
+from supergf.io.shards import Shard, ShardError, existing_shard_count, merge_shards, parse_shard
 from supergf.matching.match import match_features
 from test_extract import scene_image
 
@@ -164,3 +164,12 @@ def test_a_shard_without_items_still_leaves_its_file(tmp_path):
     merged = merge_shards(tmp_path / "m.h5", paths)
     assert list_entries(merged) == ["a.jpg/b.jpg"]
     assert h5py.File(merged).attrs["supergf_producer"] == h5py.File(paths[keeps]).attrs["supergf_producer"]
+
+
+def test_existing_shard_count_finds_the_n_of_an_outputs_shard_files(tmp_path):
+    out = tmp_path / "m.h5"
+    assert existing_shard_count(out) is None
+    for path in [Shard(0, 4).path(out), Shard(1, 4).path(out), Shard(0, 2).path(tmp_path / "other.h5"),
+                 tmp_path / "m.shard-0-of-8.h5.lock"]:
+        path.write_bytes(b"")
+    assert existing_shard_count(out) == 4

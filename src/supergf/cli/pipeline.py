@@ -62,4 +62,4 @@ def _stages(cluster: str | None):
     from supergf.pipeline.cluster import cluster_stages
 
     logging.getLogger("distributed").setLevel(logging.WARNING)  # its INFO lines are every connection's
-    return cluster_stages(cluster, progress=True)
+    return cluster_stages(cluster)

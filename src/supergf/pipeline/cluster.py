@@ -47,7 +47,7 @@ class ClusterError(SupergfError, RuntimeError):
 
 
 @contextmanager
-def cluster_stages(spec: str, *, progress: bool = False) -> Iterator[Stages]:
+def cluster_stages(spec: str) -> Iterator[Stages]:
     """The `Stages` of a run on the Dask cluster `spec` while open: `local:N` starts a local cluster of
     N single-threaded worker processes (closed on exit), anything else is a scheduler's address
     (`tcp://host:8786`)."""
@@ -62,14 +62,16 @@ def cluster_stages(spec: str, *, progress: bool = False) -> Iterator[Stages]:
         workers = int(local[1])
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
                 Client(cluster) as client:
-            yield _stages(_Tasks(client, progress))
+            yield _stages(_Tasks(client))
         return
-    with _connected(Client, spec) as client:
-        yield _stages(_Tasks(client, progress))
+    with _connected(spec) as client:
+        yield _stages(_Tasks(client))
 
 
 @contextmanager
-def _connected(Client, address: str):  # noqa: N803 (the class)
+def _connected(address: str):
+    from distributed import Client
+
     try:
         client = Client(address, timeout=CONNECT_TIMEOUT_S)
     except ValueError as err:
@@ -96,9 +98,8 @@ class _Tasks:
     """The stages as tasks of one Dask client; each takes and returns what the function it stands
     for does. Paths are resolved here: a worker may run in another folder."""
 
-    def __init__(self, client, progress: bool):
+    def __init__(self, client):
         self.client = client
-        self.progress = progress
 
     def extract(self, images_dir, out_path, settings=None, *, image_list=None, global_out=None, progress=False,
                 **options):
@@ -106,7 +107,7 @@ class _Tasks:
 
         out = _absolute(out_path)
         count = self._shard_count(out)
-        results = self._run(f"extract {out.name}", [
+        results = self._run(f"extract {out.name}", progress, [
             (extract_features, (_absolute(images_dir), out, settings),
              dict(options, image_list=_absolute(image_list), global_out=_absolute(global_out), shard=Shard(k, count),
                   progress=False))
@@ -115,7 +116,7 @@ class _Tasks:
         merges = [(merge_shards, (out, [r.path for r in results]), {})]
         if results[0].global_path is not None:
             merges.append((merge_shards, (_absolute(global_out), [r.global_path for r in results]), {}))
-        self._run(f"merge {out.name}", merges)
+        self._run(f"merge {out.name}", progress, merges)
         return ExtractResult(
             path=Path(out_path),
             global_path=Path(global_out) if results[0].global_path is not None else None,
@@ -130,18 +131,18 @@ class _Tasks:
 
         out = _absolute(out_path)
         count = self._shard_count(out)
-        shards = self._run(f"match {out.name}", [
+        shards = self._run(f"match {out.name}", progress, [
             (match_features, (_absolute(pairs_path), _absolute(features_path), out, settings),
              dict(options, features_db_path=_absolute(features_db_path), shard=Shard(k, count), progress=False))
             for k in range(count)
         ])
-        self._run(f"merge {out.name}", [(merge_shards, (out, shards), {})])
+        self._run(f"merge {out.name}", progress, [(merge_shards, (out, shards), {})])
         return Path(out_path)
 
     def retrieve(self, query_path, db_path, out_path, *, query_list=None, db_list=None, **options) -> Path:
         from supergf.retrieval.retrieve import retrieve
 
-        self._run(f"retrieve {Path(out_path).name}", [
+        self._run(f"retrieve {Path(out_path).name}", False, [
             (retrieve, (_absolute(query_path), _absolute(db_path), _absolute(out_path)),
              dict(options, query_list=_absolute(query_list), db_list=_absolute(db_list)))
         ])
@@ -150,9 +151,9 @@ class _Tasks:
     def _shard_count(self, out: Path) -> int:
         return existing_shard_count(out) or SHARDS_PER_THREAD * max(1, sum(self.client.nthreads().values()))
 
-    def _run(self, what: str, calls: list[tuple[Callable, tuple, dict]]) -> list[Any]:
+    def _run(self, what: str, progress: bool, calls: list[tuple[Callable, tuple, dict]]) -> list[Any]:
         """Each `(function, args, kwargs)` as one task (`_on_worker`); their results, in order. The
-        first error raised by a task is raised here, and the other tasks are cancelled."""
+        first error raised by a task is raised here, and the tasks not yet done are cancelled."""
         from distributed import as_completed
         from distributed.scheduler import KilledWorker
         from tqdm import tqdm
@@ -162,16 +163,17 @@ class _Tasks:
                                       pure=False, **kwargs)
                    for k, (function, args, kwargs) in enumerate(calls)]
         try:
-            for future in tqdm(as_completed(futures), total=len(futures), desc=what, disable=not self.progress):
+            for future in tqdm(as_completed(futures), total=len(futures), desc=what, disable=not progress):
                 future.result()
-        except KilledWorker as err:
+        except BaseException as err:
+            self.client.cancel([f for f in futures if not f.done()])
+            if not isinstance(err, KilledWorker):
+                raise
             last = getattr(err.last_worker, "address", err.last_worker)
             raise ClusterError(
                 f"{what}: the workers running task {err.task} died {err.allowed_failures + 1} times (the last: {last}); "
                 "see their logs (out of memory?), or raise distributed.scheduler.allowed-failures"
             ) from None
-        finally:
-            self.client.cancel([f for f in futures if not f.done()])
         return [future.result() for future in futures]
 
 
