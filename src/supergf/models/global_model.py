@@ -77,8 +77,8 @@ class GlobalModel:
         """Global descriptors (B, dim) float32, unit L2 norm, one row per entry of `features`.
         Each image is described alone on one torch thread, the images in parallel on
         `pair_workers`: an image's descriptor does not depend on the images described with it nor
-        on torch's thread count, so a shard of an extraction, a one-process run and `Localizer`
-        give it the same bytes (and one thread per image is faster than torch's threads on one)."""
+        on torch's thread count, so a shard of an extraction gives it the bytes a one-process run
+        does (docs/model.md has the cost against padded batches)."""
         if not features:
             return np.zeros((0, self.dim), dtype=np.float32)
         with pair_workers() as map_:

@@ -146,9 +146,10 @@ def map_from_images(
     """The reference map of unposed database images `names` of `image_dir` by incremental SfM:
     every pair of them (up to MAX_EXHAUSTIVE_MAP_IMAGES images, or without `global_path`), else
     each image's `neighbours` nearest by the global descriptors of `global_path` (`retrieve_pairs`
-    with `retrieve`), written to `pairs_path`, matched into `matches_path` by `match`, mapped into `model_dir` (returned), whose
-    `db-poses.txt` and `db-cameras.txt` hold the estimated poses and intrinsics. Without
-    `cameras_path` the intrinsics start from EXIF or COLMAP's prior and are refined."""
+    with `retrieve`), written to `pairs_path`, matched into `matches_path` by `match`, mapped
+    into `model_dir` (returned), whose `db-poses.txt` and `db-cameras.txt` hold the estimated
+    poses and intrinsics. Without `cameras_path` the intrinsics start from EXIF or COLMAP's prior
+    and are refined."""
     if global_path is None or len(names) <= MAX_EXHAUSTIVE_MAP_IMAGES:
         if len(names) * (len(names) - 1) // 2 > MAX_EXHAUSTIVE_PAIRS:
             raise LocalizationError(f"{image_dir}: mapping {len(names)} images exhaustively is too many pairs; "
