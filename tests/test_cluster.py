@@ -11,7 +11,7 @@ import threading
 import time
 
 import pytest
-from distributed import Client, LocalCluster
+from distributed import Client
 
 from _serving import CONFIG
 from supergf.cli.main import main
@@ -67,8 +67,8 @@ def test_a_worker_killed_mid_match_is_retried_and_the_run_equals_a_one_process_r
         except BaseException as err:  # noqa: BLE001 (reported by the test's thread)
             outcome["error"] = err
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as local, \
-            Client(local) as client:
+    environment = dict(os.environ)
+    with cluster.local_cluster(2) as local, Client(local) as client:
         workers = set(client.run(slow_matching, SLOW_PAIR_S).values())
         running = threading.Thread(target=cluster_run, args=(local.scheduler_address,))
         running.start()
@@ -82,6 +82,7 @@ def test_a_worker_killed_mid_match_is_retried_and_the_run_equals_a_one_process_r
         client.run(slow_matching, 0, on_error="ignore")  # the other worker at full speed again
         running.join(RUN_TIMEOUT_S)
     assert not running.is_alive(), "the cluster run did not finish"
+    assert dict(os.environ) == environment  # this process's, and its later subprocesses', thread settings
     assert "error" not in outcome, outcome.get("error")
     assert not list(out.glob("*.parts")) and shard.exists()
     for name in HDF5_FILES:

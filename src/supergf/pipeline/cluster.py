@@ -52,20 +52,41 @@ def cluster_stages(spec: str) -> Iterator[Stages]:
     N single-threaded worker processes (closed on exit), anything else is a scheduler's address
     (`tcp://host:8786`)."""
     try:
-        from distributed import Client, LocalCluster
+        from distributed import Client
     except ImportError:
         raise ClusterError("--cluster needs Dask: pip install 'supergf[cluster]'") from None
     local = re.fullmatch(r"local(?::(.*))?", spec.strip())
     if local is not None:
         if not (local[1] or "").isdigit() or int(local[1]) < 1:
             raise ClusterError(f"--cluster {spec}: expected local:N, N >= 1 worker processes, e.g. --cluster local:4")
-        workers = int(local[1])
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-                Client(cluster) as client:
+        with local_cluster(int(local[1])) as cluster, Client(cluster) as client:
             yield _stages(_Tasks(client))
         return
     with _connected(spec) as client:
         yield _stages(_Tasks(client))
+
+
+@contextmanager
+def local_cluster(workers: int):
+    """A Dask LocalCluster of `workers` single-threaded worker processes while open. Dask's nanny
+    writes its workers' environment (`distributed.nanny.pre-spawn-environ`: OpenMP and BLAS on
+    one thread, a hash seed) into this process's own whenever it starts one; this process's is put
+    back after the start and at the end, so that it and its later subprocesses keep their thread
+    settings."""
+    from distributed import LocalCluster
+
+    environment = dict(os.environ)
+    try:
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+            _restore(environment)
+            yield cluster
+    finally:
+        _restore(environment)
+
+
+def _restore(environment: dict[str, str]) -> None:
+    os.environ.clear()
+    os.environ.update(environment)
 
 
 @contextmanager
