@@ -41,7 +41,6 @@ import numpy as np
 import torch
 
 from supergf.eval.localization import evaluate_poses, read_strecha_cameras
-from supergf.features import upscale_side
 from supergf.io.images import read_image
 from supergf.io.text import Camera, write_cameras, write_poses
 from supergf.models.registry import get_preset
@@ -240,7 +239,7 @@ def main() -> int:
         ours = SuperGFLocalizer(scene.model, scene.features_db, RunConfig.of(global_preset=args.preset, **common),
                                 global_descriptors_path=scene.global_db)
         # the map's features were upscaled as the SuperGF preset's head asks; the separate pipeline reads them alike
-        upscale = upscale_side(args.frontend, get_preset(args.preset).resolution)
+        upscale = get_preset(args.preset).upscale_side
         separate = SeparateNetworkLocalizer(scene.model, scene.features_db, RunConfig.of(upscale_to=upscale, **common))
         fp32 = SuperGFLocalizer(scene.model, scene.features_db,
                                 RunConfig.of(global_preset=args.preset, precision="fp32", **common),

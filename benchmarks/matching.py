@@ -113,7 +113,7 @@ def implementations(name: str) -> dict:
         def prepare(f):
             return glue.prepare(f["keypoints"], f["descriptors"].T, tuple(f["image_size"]))
 
-        return PairMatcher(prepare, glue.match_prepared)
+        return PairMatcher(prepare, glue.match_prepared, glue.match_prepared_batch)
 
     glue = LightGlueMatcher.from_pretrained(name)
     bf16 = LightGlueMatcher.from_pretrained(name, precision="bf16")

@@ -24,7 +24,7 @@ Adaptive depth (early stopping) and width (point pruning) follow kornia's rules 
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -41,7 +41,7 @@ class GlueImage:
     `size` are padding (bf16)."""
 
     desc: torch.Tensor  # (N', d) descriptors after the first layer's self-attention, N' >= N
-    cos: torch.Tensor  # (1, 1, N', d_head / 2) rotary encoding, shared by the heads
+    cos: torch.Tensor  # (N', 1, d_head / 2) rotary encoding, shared by the heads
     sin: torch.Tensor
     size: int  # N, the keypoints
 
@@ -52,6 +52,33 @@ class _SelfBlock:
     out: torch.nn.Linear
     ffn: torch.nn.Sequential
     heads: int
+
+
+@dataclass(frozen=True)
+class _Side:
+    """One image of each pair of a batch, the pairs' rows packed one after the other: pair b's in
+    rows bounds[b]:bounds[b + 1], its points first, then padding (bf16)."""
+
+    desc: torch.Tensor  # (R, d)
+    cos: torch.Tensor  # (R, 1, d_head / 2)
+    sin: torch.Tensor
+    bounds: list[int]  # B + 1 row offsets
+    index: list[torch.Tensor]  # per pair: the image's keypoint index of each of its points
+
+    def rows(self, b: int) -> slice:
+        return slice(self.bounds[b], self.bounds[b + 1])
+
+    def points(self, b: int) -> torch.Tensor:
+        """(n_b, d) pair b's points' descriptors."""
+        return self.desc[self.bounds[b] : self.bounds[b] + len(self.index[b])]
+
+    def key_bias(self, b: int, dtype: torch.dtype) -> torch.Tensor | None:
+        """(1, 1, N'_b) 0 at pair b's points, -inf at its padding; None without padding."""
+        rows, keys = self.bounds[b + 1] - self.bounds[b], len(self.index[b])
+        if keys == rows:
+            return None
+        return torch.zeros(1, 1, rows, dtype=dtype, device=self.desc.device).index_fill_(
+            2, torch.arange(keys, rows, device=self.desc.device), -torch.inf)
 
 
 class GlueNet:
@@ -81,87 +108,125 @@ class GlueNet:
         w, h = size
         normalised = (keypoints - keypoints.new_tensor([w / 2, h / 2])) / (max(w, h) / 2)
         angles = self.model.posenc.Wr(normalised)  # (N, d_head / 2), one angle per rotary pair
-        cos, sin = (self._pad(x.to(self.dtype), 0)[None, None] for x in (angles.cos(), angles.sin()))
-        desc = self.body.input_proj(self._pad(descriptors.to(self.dtype), 0))
+        cos, sin = (self._pad(x.to(self.dtype))[:, None] for x in (angles.cos(), angles.sin()))
+        desc = self.body.input_proj(self._pad(descriptors.to(self.dtype))).float()
         n = len(descriptors)
-        return GlueImage(self._self_attention(0, desc, cos, sin, n), cos, sin, n)
+        side = _Side(desc, cos, sin, [0, len(desc)], [torch.arange(n, device=desc.device)])
+        return GlueImage(self._self_attention(0, side).desc, cos, sin, n)
 
     @torch.inference_mode()
     def match(self, image0: GlueImage, image1: GlueImage) -> tuple[torch.Tensor, torch.Tensor]:
         """matches0 (N0,) int64 (-1 = unmatched) and matching_scores0 (N0,) float32, as kornia's."""
-        n0, n1 = image0.size, image1.size
-        desc0, desc1 = image0.desc, image1.desc
-        if n0 == 0 or n1 == 0:
-            return _unmatched(desc0[:n0])
-        enc0, enc1 = (image0.cos, image0.sin), (image1.cos, image1.sin)
-        index0, index1 = torch.arange(n0, device=desc0.device), torch.arange(n1, device=desc0.device)
+        return self.match_batch([(image0, image1)])[0]
+
+    @torch.inference_mode()
+    def match_batch(self, pairs: list[tuple[GlueImage, GlueImage]]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """`match` of each pair, the pairs through the layers together: the projections and
+        feed-forward networks run once over every pair's rows, attention pair by pair. A pair
+        leaves the batch where its own forward ends (early stopping, or pruning that empties a
+        side: no match)."""
+        results = [_unmatched(image0.size, image0.desc.device) for image0, _ in pairs]
+        live = [b for b, (image0, image1) in enumerate(pairs) if image0.size and image1.size]
+        if not live:
+            return results
+        side0, side1 = (_pack([pairs[b][k] for b in live]) for k in (0, 1))
         for i in range(self.layers):
             if i > 0:
-                desc0 = self._self_attention(i, desc0, *enc0, len(index0))
-                desc1 = self._self_attention(i, desc1, *enc1, len(index1))
-            desc0, desc1 = self._cross_attention(i, desc0, desc1, len(index0), len(index1))
+                side0, side1 = self._self_attention(i, side0), self._self_attention(i, side1)
+            side0, side1 = self._cross_attention(i, side0, side1)
             if i == self.layers - 1:
                 break
-            token0 = token1 = None
-            if self.depth_confidence > 0:
-                token0, token1 = self._token_confidence(i, desc0, index0), self._token_confidence(i, desc1, index1)
-                if self._confident(i, token0, token1, n0 + n1):
-                    break
-            if self.width_confidence > 0:
-                desc0, enc0, index0 = self._prune(i, desc0, enc0, index0, token0)
-                desc1, enc1, index1 = self._prune(i, desc1, enc1, index1, token1)
-        return self._assign(i, desc0, desc1, index0, index1, n0)
+            kept0, kept1, confident = self._adapt(i, side0, side1, [pairs[b][0].size + pairs[b][1].size for b in live])
+            for row in confident:
+                results[live[row]] = self._assign(i, side0, side1, row, pairs[live[row]][0].size)
+            rows = [row for row in range(len(live)) if row not in confident and len(kept0[row]) and len(kept1[row])]
+            if not rows:
+                return results
+            side0, side1 = self._take(side0, rows, kept0), self._take(side1, rows, kept1)
+            live = [live[row] for row in rows]
+        for row, b in enumerate(live):
+            results[b] = self._assign(i, side0, side1, row, pairs[b][0].size)
+        return results
 
-    def _self_attention(self, i: int, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, n: int) -> torch.Tensor:
-        """x (N', d) of which the first n rows are keypoints -> (N', d)."""
+    def _self_attention(self, i: int, side: _Side) -> _Side:
         block = self.self_blocks[i]
-        rows, d = x.shape
-        q, k, v = block.qkv(x).view(1, rows, 3, block.heads, d // block.heads).permute(2, 0, 3, 1, 4)
-        context = _attend(_rotate(q, cos, sin), _rotate(k, cos, sin), v.contiguous(), n)
-        return x + block.ffn(torch.cat([x, block.out(_flat(context))], -1))
+        x = side.desc.to(self.dtype)
+        q, k, v = block.qkv(x).view(len(x), 3, block.heads, x.shape[1] // block.heads).unbind(1)  # (R, H, d_head)
+        q, k = _rotate(q, side.cos, side.sin), _rotate(k, side.cos, side.sin)
+        context = torch.cat([_attend(q[side.rows(b)], k[side.rows(b)], v[side.rows(b)], side.key_bias(b, self.dtype))
+                             for b in range(len(side.index))])
+        return replace(side, desc=side.desc + block.ffn(torch.cat([x, block.out(context)], -1)))
 
-    def _cross_attention(self, i: int, x0: torch.Tensor, x1: torch.Tensor, n0: int, n1: int
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
-        """x0 (N0', d), x1 (N1', d), of which the first n0 and n1 rows are keypoints -> the same shapes."""
+    def _cross_attention(self, i: int, side0: _Side, side1: _Side) -> tuple[_Side, _Side]:
         block = self.body.transformers[i].cross_attn
+        x0, x1 = side0.desc.to(self.dtype), side1.desc.to(self.dtype)
         qk0, qk1 = (self._heads(block.to_qk(x)) for x in (x0, x1))
         v0, v1 = (self._heads(block.to_v(x)) for x in (x0, x1))
-        m0 = block.to_out(_flat(_attend(qk0, qk1, v1, n1)))
-        m1 = block.to_out(_flat(_attend(qk1, qk0, v0, n0)))
-        return x0 + block.ffn(torch.cat([x0, m0], -1)), x1 + block.ffn(torch.cat([x1, m1], -1))
+        pairs = range(len(side0.index))
+        rows0, rows1 = [side0.rows(b) for b in pairs], [side1.rows(b) for b in pairs]
+        m0 = torch.cat([_attend(qk0[r0], qk1[r1], v1[r1], side1.key_bias(b, self.dtype)) for b, r0, r1 in zip(pairs, rows0, rows1)])
+        m1 = torch.cat([_attend(qk1[r1], qk0[r0], v0[r0], side0.key_bias(b, self.dtype)) for b, r0, r1 in zip(pairs, rows0, rows1)])
+        m0, m1 = block.to_out(m0), block.to_out(m1)
+        return (replace(side0, desc=side0.desc + block.ffn(torch.cat([x0, m0], -1))),
+                replace(side1, desc=side1.desc + block.ffn(torch.cat([x1, m1], -1))))
 
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, d) -> (1, H, N, d_head), contiguous: the layout of torch's fused CPU attention kernel."""
-        return x.view(1, x.shape[0], self.heads, -1).transpose(1, 2).contiguous()
+        """(R, d) -> (R, H, d_head)."""
+        return x.view(len(x), self.heads, x.shape[1] // self.heads)
 
-    def _pad(self, x: torch.Tensor, dim: int) -> torch.Tensor:
-        """x with zeros appended along `dim` to a multiple of the net's row count."""
-        extra = -x.shape[dim] % self.rows
-        return F.pad(x, [0, 0] * (x.dim() - 1 - dim) + [0, extra]) if extra else x
+    def _pad(self, x: torch.Tensor) -> torch.Tensor:
+        """x with zero rows appended to a multiple of the net's row count."""
+        extra = -x.shape[0] % self.rows
+        return F.pad(x, [0, 0] * (x.dim() - 1) + [0, extra]) if extra else x
 
-    def _token_confidence(self, i: int, desc: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        return self.body.token_confidence[i].token(desc[: len(index)]).squeeze(-1)
+    def _adapt(self, i: int, side0: _Side, side1: _Side, points: list[int]):
+        """After layer i: the points each pair of the batch keeps on each side (positions among its
+        points; all without pruning) and the pairs (rows) confident enough to stop here (early
+        stopping; `points` their keypoints)."""
+        tokens0 = tokens1 = None
+        confident = set()
+        if self.depth_confidence > 0:
+            tokens0, tokens1 = (self.body.token_confidence[i].token(side.desc.to(self.dtype)).squeeze(-1)
+                                for side in (side0, side1))
+            confident = {row for row in range(len(points)) if self._confident(
+                i, tokens0[side0.rows(row)][: len(side0.index[row])], tokens1[side1.rows(row)][: len(side1.index[row])],
+                points[row])}
+        return self._prune(i, side0, tokens0), self._prune(i, side1, tokens1), confident
 
     def _confident(self, i: int, token0: torch.Tensor, token1: torch.Tensor, points: int) -> bool:
         unconfident = (token0 < self.thresholds[i]).sum() + (token1 < self.thresholds[i]).sum()
         return 1.0 - float(unconfident) / points > self.depth_confidence
 
-    def _prune(self, i, desc, enc, index, token):
-        """Drop the points the layer finds unmatchable (kornia's rule: low confidence is never pruned)."""
-        matchability = self.model.log_assignment[i].get_matchability(desc[: len(index)].float())
-        keep = matchability > 1 - self.width_confidence
-        if token is not None:
-            keep |= token <= self.thresholds[i]
-        kept = keep.nonzero().squeeze(-1)
-        if len(kept) == len(index):
-            return desc, enc, index
-        return self._pad(desc[kept], 0), tuple(self._pad(x[:, :, kept], 2) for x in enc), index[kept]
+    def _prune(self, i: int, side: _Side, tokens: torch.Tensor | None) -> list[torch.Tensor]:
+        """The positions each pair keeps among its points: those the layer finds matchable (kornia's
+        rule: low confidence is never pruned); all of them without pruning."""
+        if self.width_confidence <= 0:
+            return [torch.arange(len(index), device=side.desc.device) for index in side.index]
+        keep = self.model.log_assignment[i].get_matchability(side.desc) > 1 - self.width_confidence
+        if tokens is not None:
+            keep |= tokens <= self.thresholds[i]
+        return [keep[side.rows(b)][: len(index)].nonzero().squeeze(-1) for b, index in enumerate(side.index)]
 
-    def _assign(self, i, desc0, desc1, index0, index1, n0) -> tuple[torch.Tensor, torch.Tensor]:
-        matches0, scores0 = _unmatched(desc0.new_empty(n0, 0))
-        if len(index0) == 0 or len(index1) == 0:  # pruning left one side without points
-            return matches0, scores0
-        desc0, desc1 = desc0[: len(index0)].float(), desc1[: len(index1)].float()
+    def _take(self, side: _Side, rows: list[int], kept: list[torch.Tensor]) -> _Side:
+        """The pairs `rows` of `side`, each with the points `kept` (positions among its points),
+        packed again; unchanged when that is all of them."""
+        if len(rows) == len(side.index) and all(len(k) == len(index) for k, index in zip(kept, side.index)):
+            return side
+        # a pair's padding rows repeat its first row: finite, and masked out as keys
+        starts = [side.bounds[row] for row in rows]
+        gather = torch.cat([F.pad(start + kept[row], [0, -len(kept[row]) % self.rows], value=start)
+                            for start, row in zip(starts, rows)])
+        bounds = [0]
+        for row in rows:
+            bounds.append(bounds[-1] + len(kept[row]) + -len(kept[row]) % self.rows)
+        return _Side(side.desc[gather], side.cos[gather], side.sin[gather], bounds,
+                     [side.index[row][kept[row]] for row in rows])
+
+    def _assign(self, i: int, side0: _Side, side1: _Side, row: int, n0: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The final assignment of pair `row` after layer i: matches0 and scores0 of its n0 keypoints."""
+        index0, index1 = side0.index[row], side1.index[row]
+        matches0, scores0 = _unmatched(n0, side0.desc.device)
+        desc0, desc1 = side0.points(row), side1.points(row)
         head = self.model.log_assignment[i]
         scale = desc0.shape[-1] ** -0.25
         sim = (head.final_proj(desc0) * scale) @ (head.final_proj(desc1) * scale).T
@@ -174,6 +239,15 @@ class GlueNet:
         matches0[index0] = torch.where(valid, index1[best0.indices], -1)
         scores0[index0] = score
         return matches0, scores0
+
+
+def _pack(images: list[GlueImage]) -> _Side:
+    bounds = [0]
+    for image in images:
+        bounds.append(bounds[-1] + len(image.desc))
+    device = images[0].desc.device
+    return _Side(*(torch.cat([getattr(image, name) for image in images]) for name in ("desc", "cos", "sin")), bounds,
+                 [torch.arange(image.size, device=device) for image in images])
 
 
 def _self_block(block, heads: int) -> _SelfBlock:
@@ -203,29 +277,28 @@ def _transformer(model: KorniaLightGlue, dtype: torch.dtype) -> torch.nn.Module:
     return torch.nn.ModuleDict(copy.deepcopy(parts)).to(dtype).eval()
 
 
-def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, keys: int) -> torch.Tensor:
-    """softmax(q k^T / sqrt(d_head)) v (1, H, M, d_head) of q (1, H, M, d_head), k and v (1, H, N, d_head)
-    over the first `keys` keys (the others are padding): torch's fused kernel in fp32 (never
-    padded), explicit matmuls in bf16 (where the fused kernel is no faster than in fp32)."""
+def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d_head) + bias) v as (M, H * d_head) of one pair's q (M, H, d_head), k and v
+    (N, H, d_head); bias (1, 1, N) -inf at the padded keys, None without padding: torch's fused kernel
+    in fp32 (never padded), explicit matmuls in bf16 (where the fused kernel is no faster than in
+    fp32), the scale and the padding's bias applied by the first matmul."""
+    q, k, v = (x.transpose(0, 1).contiguous() for x in (q, k, v))  # (H, N, d_head)
     if q.dtype == torch.float32:
-        return F.scaled_dot_product_attention(q, k, v)
-    sim = (q * q.shape[-1] ** -0.5) @ k.transpose(-1, -2)
-    sim[..., keys:] = -torch.inf
-    return torch.softmax(sim, -1) @ v
+        context = F.scaled_dot_product_attention(q[None], k[None], v[None])[0]
+    else:
+        scale = q.shape[-1] ** -0.5
+        sim = torch.baddbmm(bias if bias is not None else q.new_zeros(1, 1, 1), q, k.transpose(1, 2),
+                            beta=0.0 if bias is None else 1.0, alpha=scale)
+        context = torch.softmax(sim, -1) @ v
+    return context.transpose(0, 1).reshape(q.shape[1], q.shape[0] * q.shape[2])
 
 
 def _rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotary encoding of x (1, H, N, d_head) in paired order: channel i turns with channel i + d_head/2."""
+    """Rotary encoding of x (N, H, d_head) in paired order: channel i turns with channel i + d_head/2."""
     x1, x2 = x.chunk(2, -1)
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], -1)
 
 
-def _flat(x: torch.Tensor) -> torch.Tensor:
-    """(1, H, N, d_head) -> (N, H * d_head)."""
-    return x[0].transpose(0, 1).reshape(x.shape[2], x.shape[1] * x.shape[3])
-
-
-def _unmatched(desc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """No match for any of the N points of desc (N, ...)."""
-    n = desc.shape[0]
-    return torch.full((n,), -1, dtype=torch.long, device=desc.device), torch.zeros(n, device=desc.device)
+def _unmatched(n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """No match for any of n points."""
+    return torch.full((n,), -1, dtype=torch.long, device=device), torch.zeros(n, device=device)

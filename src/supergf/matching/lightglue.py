@@ -104,6 +104,10 @@ class LightGlueMatcher:
         matches0, scores0 = self.net.match(image0, image1)
         return matches0.cpu().numpy(), scores0.cpu().numpy()
 
+    def match_prepared_batch(self, pairs: list[tuple[GlueImage, GlueImage]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """`match_prepared` of each pair, the pairs through the network together (`GlueNet.match_batch`)."""
+        return [(matches0.cpu().numpy(), scores0.cpu().numpy()) for matches0, scores0 in self.net.match_batch(pairs)]
+
     def match(
         self,
         keypoints0: np.ndarray,

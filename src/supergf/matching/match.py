@@ -39,6 +39,10 @@ from supergf.weights import sha256_of
 # A kill loses at most this many seconds of matching (or 64 pairs, whichever is less).
 CHECKPOINT_SECONDS = 2.0
 
+# Pairs a matcher with a `batch` matches at once: LighterGlue in bf16 took 0.84x the time a pair of
+# one at a time with 4 (8 pairs of one query, one thread; 8 gained no more, docs/benchmarks.md).
+PAIRS_PER_BATCH = 4
+
 P = TypeVar("P")
 
 
@@ -46,10 +50,12 @@ P = TypeVar("P")
 class PairMatcher:
     """A matcher in two steps: `prepare` turns one image's hloc features (a group as read from
     HDF5) into the matcher's input, once per image however many pairs it is in; `pair` matches two
-    prepared images into matches0 (N0,) and scores0 (N0,). Calling it does both."""
+    prepared images into matches0 (N0,) and scores0 (N0,). Calling it does both. `batch`, where the
+    matcher has one, matches a list of prepared pairs at once (each pair's `pair` result, in order)."""
 
     prepare: Callable[[dict], Any]
     pair: Callable[[Any, Any], tuple[np.ndarray, np.ndarray]]
+    batch: Callable[[list[tuple[Any, Any]]], list[tuple[np.ndarray, np.ndarray]]] | None = None
 
     def __call__(self, feats0: dict, feats1: dict) -> tuple[np.ndarray, np.ndarray]:
         return self.pair(self.prepare(feats0), self.prepare(feats1))
@@ -148,20 +154,42 @@ def match_pairs(
     pair_matcher: PairMatcher, pairs: Iterable[P], inputs: Callable[[P], tuple[Any, Any]],
     describe: Callable[[P], str],
 ) -> Iterator[Iterator[tuple[np.ndarray, np.ndarray]]]:
-    """The (matches0, scores0) of each pair, in order, matched on `pair_workers` while open.
+    """The (matches0, scores0) of each pair, in order, matched on `pair_workers` while open; with
+    a matcher's `batch`, PAIRS_PER_BATCH pairs or fewer at a time, spread evenly over the workers.
     inputs: a pair's two prepared images (`pair_matcher.prepare`'s outputs); it runs on the
     workers too, so preparing an image not yet cached is parallel like the matching.
     describe: names a pair in the MatchError raised when its matching fails."""
 
-    def match(pair: P) -> tuple[np.ndarray, np.ndarray]:
-        prepared = inputs(pair)
+    def match_one(pair: P, prepared: tuple[Any, Any]) -> tuple[np.ndarray, np.ndarray]:
         try:
             return pair_matcher.pair(*prepared)
         except SupergfError as err:
             raise MatchError(f"{describe(pair)}: {err}") from err
 
-    with pair_workers() as map_:
-        yield map_(match, pairs)
+    def match(batch: list[P]) -> list[tuple[np.ndarray, np.ndarray]]:
+        prepared = [inputs(pair) for pair in batch]
+        if pair_matcher.batch is not None:
+            try:
+                return pair_matcher.batch(prepared)
+            except SupergfError:
+                pass  # the pairs one by one, for an error that names its pair
+        return [match_one(pair, both) for pair, both in zip(batch, prepared)]
+
+    workers = torch.get_num_threads()
+    size = PAIRS_PER_BATCH if pair_matcher.batch is not None else 1
+    with pair_workers(workers) as map_:
+        yield (result for batch in map_(match, _batches(list(pairs), size, workers)) for result in batch)
+
+
+def _batches(items: list[P], size: int, workers: int) -> list[list[P]]:
+    """items in consecutive batches of at most `size`, as many as a multiple of `workers` makes
+    them, their sizes differing by one at most."""
+    if not items:
+        return []
+    count = -(-len(items) // size)
+    count = min(len(items), count + -count % workers)
+    cuts = [round(i * len(items) / count) for i in range(count + 1)]
+    return [items[a:b] for a, b in zip(cuts, cuts[1:])]
 
 
 def matches_producer(matcher: str, ratio: float, weights, *features: H5Reader, precision: str = "fp32") -> str:
@@ -200,7 +228,7 @@ def glue_matcher(name: str, *, ratio: float, weights, device: str, precision: st
 
     glue = LightGlueMatcher.from_pretrained(name, weights=weights, device=device, precision=precision)
     return PairMatcher(lambda f: glue.prepare(f["keypoints"], descriptors_of(f), tuple(f["image_size"])),
-                       glue.match_prepared)
+                       glue.match_prepared, glue.match_prepared_batch)
 
 
 def _unit_descriptors(feats: dict) -> torch.Tensor:
