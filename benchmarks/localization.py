@@ -33,7 +33,7 @@ import statistics
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import supergf  # noqa: F401, I001  (first: it sets OpenMP's wait policy before torch loads OpenMP)
@@ -51,6 +51,7 @@ from supergf.retrieval.index import DescriptorIndex
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from aggregators import full_network  # noqa: E402  (the NetVLAD-VGG16 written for the aggregator benchmark)
+from matching import matmul_gflops, same_share  # noqa: E402
 
 SHARED = Path(os.environ.get("SUPERGF_SHARED_DIR", Path(__file__).resolve().parents[2] / "shared"))
 STRECHA = SHARED / "data" / "strecha_fountain-P11"
@@ -87,12 +88,31 @@ class TimedFrontend:
 
 class SuperGFLocalizer(Localizer):
     """A Localizer that times its frontend and its retrieval step (global descriptor + search) and
-    remembers what it retrieved for each query."""
+    remembers what it retrieved and the matches0 of each database image it matched, per query."""
 
     def prepare(self) -> None:
         self.frontend = TimedFrontend(self.frontend)
         self.query = ""
         self.retrieved: dict[str, list[str]] = {}
+        self.matches: dict[str, dict[str, np.ndarray]] = {}
+        names: dict[int, str] = {}  # the name of each prepared database image in use (an id is unique while it lives)
+        prepared = self._db_input
+
+        def db_input(name: str):
+            image = prepared(name)
+            names[id(image)] = name
+            return image
+
+        self._db_input = db_input
+        matcher = self.pair_matcher
+
+        def record(pairs, results):
+            for (_, db_input), (matches0, _) in zip(pairs, results):
+                self.matches.setdefault(self.query, {})[names[id(db_input)]] = matches0
+            return results
+
+        self.pair_matcher = replace(matcher, pair=lambda q, d: record([(q, d)], [matcher.pair(q, d)])[0],
+                                    batch=matcher.batch and (lambda pairs: record(pairs, matcher.batch(pairs))))
         self.reset()
 
     def reset(self) -> None:
@@ -230,6 +250,8 @@ def main() -> int:
         return 2
     if args.threads:
         torch.set_num_threads(args.threads)
+    rates = (f"matmul (2048^3) fp32 {matmul_gflops():.0f} GFLOP/s, bf16 {matmul_gflops(dtype=torch.bfloat16):.0f} "
+             f"GFLOP/s, load average {os.getloadavg()[0]:.1f} at the start")
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         scene = town_scene(args) if args.town else fountain_scene(Path(tmp), args)
@@ -252,11 +274,14 @@ def main() -> int:
         rows = time_queries({f"SuperGF, one network ({args.preset})": ours,
                              "separate NetVLAD-VGG16 (random weights)": separate,
                              "SuperGF, match.precision=fp32": fp32}, scene, args.repeats)
+        queries = [q for q in fp32.matches if q in ours.matches]
+        same = same_share([ours.matches[q][n] for q in queries for n in fp32.matches[q]],
+                          [fp32.matches[q][n] for q in queries for n in fp32.matches[q]])
     print(f"{scene.name}: {len(ours.db_names)} db images in the map, {len(scene.queries)} queries "
           f"x {args.repeats}; {args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints "
           f"at {scene.resize_max} px; "
-          f"torch threads {torch.get_num_threads()}; setup {setup_s:.1f} s (untimed); "
-          f"load average {os.getloadavg()[0]:.1f} at the end; {time.strftime('%Y-%m-%d %H:%M')}")
+          f"torch threads {torch.get_num_threads()}; setup {setup_s:.1f} s (untimed); {rates}, "
+          f"{os.getloadavg()[0]:.1f} at the end; {time.strftime('%Y-%m-%d %H:%M')}")
     header = (f"{'pipeline':<48} {'ms/query':>9} {'queries/s':>10} {'features ms':>12} {'retrieval ms':>13}"
               f" {'match+PnP ms':>13}  pose recall % (0.25m,2° / 0.5m,5° / 5m,10°)")
     print(header)
@@ -267,7 +292,8 @@ def main() -> int:
               f" {r['retrieval_ms']:>13.0f} {rest:>13.0f}  {r['recall']}")
     one, other, in_fp32 = (r["ms_per_query"] for r in rows.values())
     print(f"medians per query; whole-query speed-up of SuperGF {other / one:.2f}x; the default path takes "
-          f"{one / in_fp32:.2f}x the fp32 path's time")
+          f"{one / in_fp32:.2f}x the fp32 path's time; {100 * same:.1f} % of the fp32 path's matches are the "
+          "default path's too")
     return 0
 
 

@@ -10,9 +10,11 @@ Implementations, interleaved round by round so that a busy machine slows them al
   pair on torch's threads, or the nn matcher called on each pair's two feature sets, as the match
   stage ran before; the `vs first` column divides its time by each row's.
 - `supergf fp32`: what the match stage does in fp32: each image prepared once
-  (`PairMatcher.prepare`), the pairs in single-threaded workers, one per core (`match_pairs` on
-  `pair_workers`).
+  (`PairMatcher.prepare`), batches of pairs (`PAIRS_PER_BATCH`, `GlueNet.match_batch`) in
+  single-threaded workers, one per torch thread (`match_pairs` on `pair_workers`; the worker count
+  is in the row's name).
 - `supergf bf16`: the same in bf16 (`precision="bf16"`, the default where the CPU has bf16 units).
+- `supergf bf16 unbatched`: bf16, each pair its own forward (the match stage before batches).
 - `supergf depth`: fp32 with LightGlue's early stopping (depth_confidence 0.95), which the
   LighterGlue preset turns off; it changes the matches (docs/benchmarks.md says by how much).
 ms/pair is the wall time of a set of pairs divided by its size (the median over rounds, the
@@ -30,6 +32,7 @@ import argparse
 import os
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import supergf  # noqa: F401, I001  (first: it sets OpenMP's wait policy before torch loads OpenMP)
@@ -105,7 +108,7 @@ def stage_pairs(matcher):
 def implementations(name: str) -> dict:
     if name in ("nn-mutual", "nn-ratio"):
         matcher = make_matcher(name)
-        return {"per pair": plain_pairs(matcher), "supergf fp32": stage_pairs(matcher)}
+        return {"per pair": plain_pairs(matcher), f"supergf fp32 ({torch.get_num_threads()} workers)": stage_pairs(matcher)}
     from supergf.matching.lightglue import LightGlueMatcher
     from supergf.matching.match import PairMatcher
 
@@ -117,10 +120,13 @@ def implementations(name: str) -> dict:
 
     glue = LightGlueMatcher.from_pretrained(name)
     bf16 = LightGlueMatcher.from_pretrained(name, precision="bf16")
-    runs = {"kornia": kornia_pairs(glue), "supergf fp32": stage_pairs(pair_matcher(glue)),
-            "supergf bf16": stage_pairs(pair_matcher(bf16))}
+    workers = f"({torch.get_num_threads()} workers)"
+    runs = {"kornia": kornia_pairs(glue), f"supergf fp32 {workers}": stage_pairs(pair_matcher(glue)),
+            f"supergf bf16 {workers}": stage_pairs(pair_matcher(bf16)),
+            f"supergf bf16 unbatched {workers}": stage_pairs(replace(pair_matcher(bf16), batch=None))}
     if glue.model.conf.depth_confidence <= 0:
-        runs["supergf depth"] = stage_pairs(pair_matcher(LightGlueMatcher.from_pretrained(name, depth_confidence=0.95)))
+        depth = LightGlueMatcher.from_pretrained(name, depth_confidence=0.95)
+        runs[f"supergf depth {workers}"] = stage_pairs(pair_matcher(depth))
     return runs
 
 
@@ -135,8 +141,9 @@ def full_forward_gflop(model, n: int) -> float:
     return (2 * layers * per_image + 2 * n * d * d * 2 + 2 * n * n * d) / 1e9
 
 
-def matmul_gflops(seconds: float = 1.0) -> float:
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+def matmul_gflops(seconds: float = 1.0, dtype: torch.dtype = torch.float32) -> float:
+    """The rate of a 2048^3 matmul on torch's threads now: what the machine gives at this moment."""
+    a, b = torch.randn(2048, 2048, dtype=dtype), torch.randn(2048, 2048, dtype=dtype)
     a @ b
     count, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
@@ -162,7 +169,7 @@ def bench(name: str, sets: dict, rounds: int) -> list[dict]:
             rows.append({"kind": kind, "impl": impl, "ms": 1000 * ms, "spread": [1000 * min(seconds[impl]),
                          1000 * max(seconds[impl])], "speedup": base / ms,
                          "matches": np.mean([(m >= 0).sum() for m in outs[impl]]),
-                         "same": same_share(outs[impl], outs["supergf fp32"])})
+                         "same": same_share(outs[impl], next(v for k, v in outs.items() if k.startswith("supergf fp32")))})
     return rows
 
 
@@ -183,8 +190,8 @@ def main() -> None:
     photos = load_photos(args.pairs)
     limit = matmul_gflops()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores; "
-          f"fp32 matmul (2048^3): {limit:.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f} at start; "
-          f"{time.strftime('%Y-%m-%d %H:%M')}")
+          f"matmul (2048^3): fp32 {limit:.0f} GFLOP/s, bf16 {matmul_gflops(dtype=torch.bfloat16):.0f} GFLOP/s; "
+          f"load average {os.getloadavg()[0]:.1f} at start; {time.strftime('%Y-%m-%d %H:%M')}")
     print("| matcher | keypoints | pairs | implementation | ms / pair (min-max) | pairs / s | vs first | matches / pair "
           "| same | full forward at matmul rate, ms |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -202,6 +209,7 @@ def main() -> None:
                 print(f"| {name} | {budget} (min {n}) | {row['kind']} | {row['impl']} | {row['ms']:.1f} ({low:.0f}-"
                       f"{high:.0f}) | {1000 / row['ms']:.1f} | {row['speedup']:.2f}x | {row['matches']:.0f} | "
                       f"{100 * row['same']:.0f} % | {floor} |", flush=True)
+    print(f"load average {os.getloadavg()[0]:.1f} at the end; fp32 matmul {matmul_gflops():.0f} GFLOP/s at the end")
 
 
 if __name__ == "__main__":

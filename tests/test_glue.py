@@ -100,6 +100,33 @@ def test_bf16_keeps_the_fp32_matches(weights_dir, features, name, frontend):
     assert empty[0].shape == (0,)
 
 
+@pytest.mark.parametrize("precision, conf", [("bf16", {}), ("fp32", {}), ("bf16", {"depth_confidence": 0.95})])
+def test_a_batch_of_pairs_gives_each_pair_its_own_matches(weights_dir, features, precision, conf):
+    """Pairs of different sizes in one batch, among them pairs with 0 and 1 keypoints, one that
+    pruning may empty (the corridor's few keypoints) and, with early stopping, pairs leaving the
+    batch at different layers: each gets what it gets alone."""
+    from supergf.matching.lightglue import LightGlueMatcher
+
+    glue = LightGlueMatcher.from_pretrained("lighterglue", precision=precision, **conf)
+    features = features("xfeat")
+
+    def prepared(name: str, count: int | None = None):
+        f = features[name]
+        return glue.prepare(f.keypoints.numpy()[:count], f.descriptors.numpy()[:count], f.image_size)
+
+    pairs = [(prepared("0004.jpg"), prepared("0005.jpg")), (prepared("0000.jpg", 300), prepared("0003.jpg")),
+             (prepared("corridor"), prepared("0004.jpg")), (prepared("0005.jpg", 0), prepared("0004.jpg")),
+             (prepared("0004.jpg"), prepared("0003.jpg", 1)), (prepared("0003.jpg", 700), prepared("0000.jpg", 130))]
+    batched = glue.match_prepared_batch(pairs)
+    assert len(batched) == len(pairs)
+    for (image0, image1), (matches, scores) in zip(pairs, batched):
+        alone, alone_scores = glue.match_prepared(image0, image1)
+        assert matches.shape == (image0.size,) and np.array_equal(matches, alone)
+        np.testing.assert_allclose(scores, alone_scores, atol=1e-5)  # the GEMMs of more rows may sum in another order
+    assert (batched[0][0] >= 0).sum() > 150 and (batched[5][0] >= 0).sum() > 0
+    assert glue.match_prepared_batch([]) == []
+
+
 def test_prepared_images_are_reused_unchanged(weights_dir, features):
     from supergf.matching.lightglue import LightGlueMatcher
 

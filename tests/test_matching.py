@@ -207,6 +207,57 @@ def test_a_matcher_failing_on_a_pair_names_the_pair(tmp_path, rng, monkeypatch):
         match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
 
 
+@pytest.mark.parametrize("count", [0, 1, 3, 8, 10, 17])
+def test_batches_keep_order_and_spread_evenly_over_the_workers(count):
+    from supergf.matching.match import PAIRS_PER_BATCH, _batches
+
+    batches = _batches(list(range(count)), PAIRS_PER_BATCH, 2)
+    assert [item for batch in batches for item in batch] == list(range(count))
+    sizes = [len(batch) for batch in batches]
+    assert all(sizes) and max(sizes, default=0) <= PAIRS_PER_BATCH and max(sizes, default=0) - min(sizes, default=0) <= 1
+    assert len(batches) % 2 == 0 or len(batches) == count
+
+
+def test_a_batch_matcher_gives_each_pair_its_result_and_a_failing_pair_is_named(tmp_path, rng, monkeypatch):
+    """match_pairs hands a matcher with a `batch` its pairs in batches; when a batch fails, the pair
+    that fails is named."""
+    from supergf.errors import SupergfError
+    from supergf.matching import match as stage
+
+    nn = stage.make_matcher("nn-mutual")
+    seen = []
+
+    def batch(prepared):
+        seen.append(len(prepared))
+        return [nn.pair(*pair) for pair in prepared]
+
+    monkeypatch.setattr(stage, "make_matcher", lambda *a, **k: stage.PairMatcher(nn.prepare, nn.pair, batch))
+    names = [f"{i}.jpg" for i in range(6)]
+    features = {n: random_features(rng, 20 + i) for i, n in enumerate(names)}
+    write_features(tmp_path / "f.h5", features)
+    pairs = [(names[0], n) for n in names[1:]]
+    write_pairs(tmp_path / "pairs.txt", pairs)
+    out = match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m.h5")
+    assert sum(seen) == len(pairs) and max(seen) > 1
+    with H5Reader(out) as reader:
+        for n0, n1 in pairs:
+            expected = nn(features[n0], features[n1])[0]
+            assert np.array_equal(reader.get(names_to_pair(n0, n1), "matches0"), expected)
+
+    def failing_pair(first, second):
+        if len(second) == 23:
+            raise SupergfError("this matcher cannot match these two")
+        return nn.pair(first, second)
+
+    def failing_batch(prepared):
+        return [failing_pair(*pair) for pair in prepared]
+
+    monkeypatch.setattr(stage, "make_matcher",
+                        lambda *a, **k: stage.PairMatcher(lambda f: stage._descriptors(f), failing_pair, failing_batch))
+    with pytest.raises(MatchError, match=r"pair \(0\.jpg, 3\.jpg\): this matcher cannot match these two"):
+        match_features(tmp_path / "pairs.txt", tmp_path / "f.h5", tmp_path / "m2.h5")
+
+
 def test_matches_of_features_extracted_another_way_are_refused(tmp_path, rng):
     names = ["a.jpg", "b.jpg"]
     with H5Writer(tmp_path / "f.h5", producer="sift max_keypoints=30") as writer:

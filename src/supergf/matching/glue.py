@@ -3,6 +3,11 @@
 The network and its outputs are kornia's; the arithmetic is arranged to cost less:
 - each image's own part (input projection, rotary encoding, the first layer's self-attention) is
   computed once by `prepare` and reused in every pair the image takes part in;
+- pairs run in batches (`match_batch`; `match` is a batch of one): each side's rows of all the
+  pairs packed one after the other, so that the projections, feed-forward networks and layer
+  norms run once per layer over every pair (one op where there were as many as pairs: a pair's
+  ops cost about 9 ms of dispatch at 64 keypoints), and attention pair by pair over its own rows
+  (no padding to the longest pair);
 - the query and key channels of every self-attention are reordered so that each rotary pair
   (2i, 2i+1) becomes (i, i + d/2): q.k is unchanged and the rotation needs no interleaving copies;
 - in fp32, attention runs torch's fused kernel on contiguous (1, H, N, d_head) tensors (a
@@ -11,14 +16,18 @@ The network and its outputs are kornia's; the arithmetic is arranged to cost les
 - in bf16 (`precision="bf16"`), the transformer's weights are converted once, when the net is
   built, and attention is explicit matmuls and a softmax: torch's fused kernel gains nothing in
   bf16 on CPU, the explicit form runs 2-3x faster than it (one similarity matrix for both
-  directions of the cross-attention was no faster: the column softmax costs what the matmul
-  saves). oneDNN builds a kernel for every new matrix shape (about 1 ms each), so in bf16 each
-  image's rows are padded with zeros to a multiple of `BF16_ROWS` and the padded keys masked out
-  of every softmax: the shapes repeat from pair to pair. The final assignment and the pruning's
-  matchability run in fp32 on the fp32 weights: they decide the matches;
+  directions of the cross-attention was no faster, also with one exponential for both: the
+  transposed product costs what it saves). oneDNN builds a kernel for every new matrix shape
+  (about 1 ms each), so in bf16 each image's rows are padded to a multiple of `BF16_ROWS` and the
+  padded keys masked out: the shapes repeat from pair to pair. The mask and the scale are applied
+  by the similarity's own matmul (`baddbmm`; a `masked_fill` over the matrix cost as much as the
+  matmul). The residual stream between the blocks stays fp32 (each block's matmuls read a bf16
+  copy), the final assignment and the pruning's matchability run in fp32 on the fp32 weights:
+  they decide the matches;
 - the final assignment keeps the row and column maxima of the double softmax instead of building
   the whole (M+1, N+1) log-assignment matrix.
-Adaptive depth (early stopping) and width (point pruning) follow kornia's rules and thresholds.
+Adaptive depth (early stopping) and width (point pruning) follow kornia's rules and thresholds,
+pair by pair within a batch.
 """
 
 from __future__ import annotations
@@ -37,11 +46,10 @@ BF16_ROWS = 64  # bf16 rows are padded to a multiple of this (fp32 rows never ar
 
 @dataclass(frozen=True)
 class GlueImage:
-    """One image's keypoints after the network's per-image part, in the net's dtype; rows beyond
-    `size` are padding (bf16)."""
+    """One image's keypoints after the network's per-image part; rows beyond `size` are padding (bf16)."""
 
-    desc: torch.Tensor  # (N', d) descriptors after the first layer's self-attention, N' >= N
-    cos: torch.Tensor  # (N', 1, d_head / 2) rotary encoding, shared by the heads
+    desc: torch.Tensor  # (N', d) float32 descriptors after the first layer's self-attention, N' >= N
+    cos: torch.Tensor  # (N', 1, d_head / 2) rotary encoding in the net's dtype, shared by the heads
     sin: torch.Tensor
     size: int  # N, the keypoints
 
@@ -59,7 +67,7 @@ class _Side:
     """One image of each pair of a batch, the pairs' rows packed one after the other: pair b's in
     rows bounds[b]:bounds[b + 1], its points first, then padding (bf16)."""
 
-    desc: torch.Tensor  # (R, d)
+    desc: torch.Tensor  # (R, d) float32
     cos: torch.Tensor  # (R, 1, d_head / 2)
     sin: torch.Tensor
     bounds: list[int]  # B + 1 row offsets

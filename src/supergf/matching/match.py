@@ -39,8 +39,9 @@ from supergf.weights import sha256_of
 # A kill loses at most this many seconds of matching (or 64 pairs, whichever is less).
 CHECKPOINT_SECONDS = 2.0
 
-# Pairs a matcher with a `batch` matches at once: LighterGlue in bf16 took 0.84x the time a pair of
-# one at a time with 4 (8 pairs of one query, one thread; 8 gained no more, docs/benchmarks.md).
+# Pairs a matcher with a `batch` matches at once: LighterGlue in bf16 on 2 workers, 1024 keypoints,
+# took 0.71x the time of one pair at a time (docs/benchmarks.md); in one thread's CPU time, 8 a batch
+# gained nothing over 4.
 PAIRS_PER_BATCH = 4
 
 P = TypeVar("P")
