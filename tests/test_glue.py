@@ -100,15 +100,23 @@ def test_bf16_keeps_the_fp32_matches(weights_dir, features, name, frontend):
     assert empty[0].shape == (0,)
 
 
-@pytest.mark.parametrize("precision, conf", [("bf16", {}), ("fp32", {}), ("bf16", {"depth_confidence": 0.95})])
-def test_a_batch_of_pairs_gives_each_pair_its_own_matches(weights_dir, features, precision, conf):
+@pytest.mark.parametrize(
+    "name, frontend, precision, conf",
+    [
+        ("lighterglue", "xfeat", "bf16", {}),
+        ("lighterglue", "xfeat", "fp32", {}),
+        ("lighterglue", "xfeat", "bf16", {"depth_confidence": 0.95}),
+        pytest.param("lightglue", "aliked", "bf16", {}, marks=pytest.mark.slow),  # 4 heads, both adaptive
+    ],
+)
+def test_a_batch_of_pairs_gives_each_pair_its_own_matches(weights_dir, features, name, frontend, precision, conf):
     """Pairs of different sizes in one batch, among them pairs with 0 and 1 keypoints, one that
     pruning may empty (the corridor's few keypoints) and, with early stopping, pairs leaving the
     batch at different layers: each gets what it gets alone."""
     from supergf.matching.lightglue import LightGlueMatcher
 
-    glue = LightGlueMatcher.from_pretrained("lighterglue", precision=precision, **conf)
-    features = features("xfeat")
+    glue = LightGlueMatcher.from_pretrained(name, precision=precision, **conf)
+    features = features(frontend)
 
     def prepared(name: str, count: int | None = None):
         f = features[name]

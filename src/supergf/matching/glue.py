@@ -16,8 +16,8 @@ The network and its outputs are kornia's; the arithmetic is arranged to cost les
 - in bf16 (`precision="bf16"`), the transformer's weights are converted once, when the net is
   built, and attention is explicit matmuls and a softmax: torch's fused kernel gains nothing in
   bf16 on CPU, the explicit form runs 2-3x faster than it (one similarity matrix for both
-  directions of the cross-attention was no faster, also with one exponential for both: the
-  transposed product costs what it saves). oneDNN builds a kernel for every new matrix shape
+  directions of the cross-attention was no faster; with one exponential for both, 3 % faster: the
+  product with the transposed matrix costs most of what it saves). oneDNN builds a kernel for every new matrix shape
   (about 1 ms each), so in bf16 each image's rows are padded to a multiple of `BF16_ROWS` and the
   padded keys masked out: the shapes repeat from pair to pair. The mask and the scale are applied
   by the similarity's own matmul (`baddbmm`; a `masked_fill` over the matrix cost as much as the
