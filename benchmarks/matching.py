@@ -135,8 +135,8 @@ def full_forward_gflop(model, n: int) -> float:
     return (2 * layers * per_image + 2 * n * d * d * 2 + 2 * n * n * d) / 1e9
 
 
-def matmul_gflops(seconds: float = 1.0) -> float:
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+def matmul_gflops(seconds: float = 1.0, dtype: torch.dtype = torch.float32) -> float:
+    a, b = torch.randn(2048, 2048, dtype=dtype), torch.randn(2048, 2048, dtype=dtype)
     a @ b
     count, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:

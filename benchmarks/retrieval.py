@@ -1,7 +1,7 @@
-"""Retrieval at scale: faiss flat (exact), PCA-reduced search re-ranked exactly, IVF-Flat, IVF-PQ
-re-ranked exactly, and HNSW on descriptors shaped like a shipped head's; prints a table. Beside
-faiss flat, two exact searches over a bf16 copy of the database: faiss's scalar quantizer in
-bf16 and one torch matmul (bf16 units where the CPU has them) followed by top-k.
+"""Retrieval at scale: faiss's fp32 flat (exact, the reference), the `flat` kind (exact; a bf16
+matmul re-scored in fp32 where the CPU has bf16 units, `supergf.retrieval.bf16`), PCA-reduced
+search re-ranked exactly, IVF over the PCA projection re-ranked exactly (`pca-ivf`), IVF-Flat,
+IVF-PQ re-ranked exactly, and HNSW on descriptors shaped like a shipped head's; prints a table.
 
 The database is the real database descriptors of the given global-descriptor files (`supergf
 extract --global ...`; entries whose name contains "query" are the queries) plus generated ones up
@@ -11,7 +11,8 @@ remaining principal direction of the real descriptors with its own measured vari
 L2-normalised. The queries are the real queries, so their nearest neighbours compete with a
 million look-alikes. For each index: build time (training and adding), search time per query (all
 queries as one batch, as the retrieve stage does, the median of --repeats batches; and --single queries one at a time, as
-`Localizer` does), recall@1 against flat's answer, and the growth of the process's resident memory.
+`Localizer` does), recall@1 against faiss flat's answer, and the growth of the process's resident memory. The fp32 and
+bf16 matmul rates (2048^3) are printed at the start and the end: the machine may be shared.
 
 Run: .venv/bin/python benchmarks/retrieval.py --real corridor_global.h5 town_global.h5 --sizes 100000
 Without --real, the corridor of $SUPERGF_SHARED_DIR (default ../shared) is extracted first.
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 
 from matching import matmul_gflops
+from supergf.retrieval.bf16 import Bf16FlatIndex
 from supergf.retrieval.index import DescriptorIndex, l2_normalise, pca_dims
 
 CHUNK = 50_000
@@ -137,43 +139,29 @@ def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int, single: in
     return ids, batched, (time.perf_counter() - start) / max(single, 1)
 
 
-class FaissBf16Flat:
-    """Exact inner-product search over a bf16 copy of the database (faiss's scalar quantizer)."""
+class FaissFlat:
+    """faiss's exact fp32 inner-product search, the reference of every row."""
 
     def __init__(self, chunks) -> None:
-        self.index = faiss.IndexScalarQuantizer(chunks.dim, faiss.ScalarQuantizer.QT_bf16, faiss.METRIC_INNER_PRODUCT)
+        self.index = faiss.IndexFlatIP(chunks.dim)
         for chunk in chunks.make():
-            if not self.index.is_trained:
-                self.index.train(chunk)
             self.index.add(chunk)
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         return self.index.search(queries, k)
 
 
-class TorchBf16Flat:
-    """Exact inner-product search over a bf16 copy of the database: one torch matmul, its top
-    SHORTLIST * k re-scored in fp32 (the matmul's bf16 output rounds near neighbours into ties)."""
-
-    SHORTLIST = 4
-
-    def __init__(self, chunks) -> None:
-        self.db = torch.cat([torch.from_numpy(chunk).bfloat16() for chunk in chunks.make()])
-
-    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        q = torch.from_numpy(queries)
-        shortlist = (q.bfloat16() @ self.db.T).topk(self.SHORTLIST * k, dim=1).indices  # (Q, 4k)
-        scores = (self.db[shortlist].float() * q[:, None]).sum(-1)
-        best = scores.topk(k, dim=1)
-        return best.values.numpy(), shortlist.gather(1, best.indices).numpy()
-
-
-def timed_bf16_build(make, chunks) -> tuple[object, float, float]:
+def timed_reference_build(chunks) -> tuple[FaissFlat, float, float]:
     gc.collect()
     before, start = rss_mb(), time.perf_counter()
-    index = make(chunks)
+    index = FaissFlat(chunks)
     gc.collect()
     return index, time.perf_counter() - start, rss_mb() - before
+
+
+def machine_rates(when: str) -> str:
+    return (f"matmul (2048^3) at {when}: fp32 {matmul_gflops():.0f} GFLOP/s, bf16 {matmul_gflops(dtype=torch.bfloat16):.0f}"
+            f" GFLOP/s; load average {os.getloadavg()[0]:.1f}")
 
 
 class Chunks:
@@ -188,15 +176,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--real", nargs="+", help="global-descriptor HDF5 files (default: the shared corridor's)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[100_000])
-    approximate = ["pca", "ivf", "ivf-pq", "hnsw"]
-    parser.add_argument("--kinds", nargs="+", default=approximate, choices=approximate,
-                        help="indexes measured against flat, which always runs first as the reference")
+    kinds = ["flat", "pca", "pca-ivf", "ivf", "ivf-pq", "hnsw"]
+    parser.add_argument("--kinds", nargs="+", default=kinds, choices=kinds,
+                        help="indexes measured against faiss's fp32 flat, which always runs first as the reference")
     parser.add_argument("--top-k", type=int, default=20)
     parser.add_argument("--pca", type=int, default=64)
     parser.add_argument("--components", type=int, default=32)
     parser.add_argument("--ivf-probes", type=int, nargs="+", default=[16, 32, 64])
     parser.add_argument("--refine-factors", type=int, nargs="+", default=[4, 8], help="ivf-pq's shortlists")
-    parser.add_argument("--pca-refine-factors", type=int, nargs="+", default=[2, 4, 8], help="pca's shortlists")
+    parser.add_argument("--pca-refine-factors", type=int, nargs="+", default=[2, 4, 8],
+                        help="the shortlists of pca and pca-ivf")
+    parser.add_argument("--pca-ivf-probes", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--repeats", type=int, default=3, help="batched searches timed; the median is printed")
     parser.add_argument("--single", type=int, default=20, help="queries also searched one at a time")
     parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[128, 256])
@@ -205,7 +195,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         real_db, queries = read_real(args.real or corridor_descriptors(tmp))
     mixture = Mixture(np.concatenate([real_db, queries]), args.pca, args.components)
-    print(f"fp32 matmul (2048^3) at start: {matmul_gflops():.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}")
+    print(machine_rates("start"))
     print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, dim {real_db.shape[1]}, "
           f"{len(queries)} real queries, {len(real_db)} real database rows, mixture of {len(mixture.weights)} "
           f"components in {args.pca}-d PCA, top-{args.top_k}")
@@ -218,17 +208,11 @@ def main() -> None:
     print("-" * len(header))
     for size in args.sizes:
         chunks = Chunks(real_db, mixture, size)
-        flat, build, memory = timed_build("flat", size, chunks)
+        flat, build, memory = timed_reference_build(chunks)
         truth, batched, single = timed_search(flat, queries, args.top_k, args.single, args.repeats)
-        print(f"{size:>10} {'flat':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} {'(exact)':>17} "
-              f"{memory:>10.0f}", flush=True)
+        print(f"{size:>10} {'faiss flat fp32':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
+              f"{'(reference)':>17} {memory:>10.0f}", flush=True)
         del flat
-        for label, make in (("flat bf16 (faiss SQ)", FaissBf16Flat), ("flat bf16 (torch, rescored)", TorchBf16Flat)):
-            index, build, memory = timed_bf16_build(make, chunks)
-            found, batched, single = timed_search(index, queries, args.top_k, args.single, args.repeats)
-            print(f"{size:>10} {label:<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
-                  f"{100 * np.mean(found[:, 0] == truth[:, 0]):>16.1f}% {memory:>10.0f}", flush=True)
-            del index
         for kind in args.kinds:
             index, build, memory = timed_build(kind, size, chunks)
             for label in sweep(index, args):
@@ -237,15 +221,25 @@ def main() -> None:
                 print(f"{size:>10} {label:<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
                       f"{100 * recall:>16.1f}% {memory:>10.0f}", flush=True)
             del index
-    print(f"fp32 matmul (2048^3) at end: {matmul_gflops():.0f} GFLOP/s; load average {os.getloadavg()[0]:.1f}")
+    print(machine_rates("end"))
 
 
 def sweep(index: DescriptorIndex, args):
     """Set each search setting in turn; yields its label."""
+    if index.kind == "flat":
+        yield "flat (bf16 matmul, exact)" if isinstance(index.index, Bf16FlatIndex) else "flat (faiss)"
+        return
     if index.kind == "pca":
         for factor in args.pca_refine_factors:
             index.index.k_factor = factor
             yield f"pca d={pca_dims(index.dim)} rerank x{factor}"
+        return
+    if index.kind == "pca-ivf":
+        for probes in args.pca_ivf_probes:
+            index.ivf.nprobe = probes
+            for factor in args.pca_refine_factors:
+                index.index.k_factor = factor
+                yield f"pca-ivf nprobe={probes} rerank x{factor}"
         return
     if index.kind == "hnsw":
         for ef in args.hnsw_ef_search:

@@ -5,13 +5,17 @@ from __future__ import annotations
 import faiss
 import numpy as np
 import pytest
+import torch
 
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_pairs
+from supergf.precision import has_bf16_units
 from supergf.cli.main import main
 from supergf.retrieval import INDEX_KINDS
 from supergf.retrieval import retrieve as retrieve_module
-from supergf.retrieval.index import AUTO_FLAT_MAX, DescriptorIndex, auto_kind, l2_normalise
+from supergf.retrieval.bf16 import Bf16FlatIndex
+from supergf.retrieval.index import (AUTO_FLAT_MAX, BF16_FLAT_MIN, DescriptorIndex, IndexSettings, auto_kind,
+                                     l2_normalise)
 from supergf.retrieval.retrieve import RetrievalError, retrieve
 
 
@@ -190,14 +194,18 @@ def test_auto_picks_flat_up_to_100k_and_pca_above():
 
 def test_every_registered_index_kind_builds_its_faiss_index():
     built = {kind: DescriptorIndex(16, kind=kind, size=50_000) for kind in INDEX_KINDS}
+    exact = Bf16FlatIndex if has_bf16_units(torch.device("cpu")) else faiss.IndexFlatIP
     assert {kind: type(index.index) for kind, index in built.items()} == {
-        "auto": faiss.IndexFlatIP, "flat": faiss.IndexFlatIP, "ivf": faiss.IndexIVFFlat,
+        "auto": exact, "flat": exact, "ivf": faiss.IndexIVFFlat,
         "ivf-pq": faiss.IndexRefineFlat, "hnsw": faiss.IndexHNSWFlat, "pca": faiss.IndexRefine,
+        "pca-ivf": faiss.IndexRefine,
     }
     reduced = faiss.downcast_index(built["pca"].index.base_index)
     assert faiss.downcast_VectorTransform(reduced.chain.at(0)).d_out == 4 and built["pca"].index.k_factor == 8
     assert type(faiss.downcast_index(built["ivf-pq"].ivf)) is faiss.IndexIVFPQ and built["ivf-pq"].index.k_factor == 32
     assert built["ivf"].ivf.nprobe == 128 and built["hnsw"].index.hnsw.efSearch == 128
+    assert type(faiss.downcast_index(built["pca-ivf"].ivf)) is faiss.IndexIVFScalarQuantizer
+    assert built["pca-ivf"].ivf.nprobe == 64 and built["pca-ivf"].ivf.d == 4
     with pytest.raises(ValueError, match="choose one of"):
         DescriptorIndex(16, kind="lsh")
 
@@ -207,7 +215,7 @@ def test_cli_says_which_index_auto_picked(query_db, caplog):
     caplog.set_level("INFO")
     assert main(["retrieve", "--query", str(root / "q.h5"), "--db", str(root / "db.h5"), "--index", "auto",
                  "--out", str(root / "p.txt")]) == 0
-    assert "index flat (auto for 300 database images)" in caplog.messages
+    assert "index flat (auto for 300 database images, queries in a batch)" in caplog.messages
 
 
 def test_approximate_index_is_saved_and_reloaded_until_the_database_changes(tmp_path, rng, monkeypatch):
@@ -281,3 +289,77 @@ def test_descriptors_of_two_heads_are_not_ranked_against_each_other(tmp_path, rn
     err = capsys.readouterr().err
     assert status == 2 and "made differently" in err and "supergf-dense-xfeat" in err and "Traceback" not in err
     assert not (tmp_path / "p.txt").exists()
+
+
+def test_pca_ivf_finds_flats_first_answers_on_low_rank_descriptors(rng):
+    db = low_rank(rng, 20_000, 96, rank=16)
+    queries = db[rng.choice(len(db), 300, replace=False)] + 0.1 * rng.normal(size=(300, 96))
+    exact, reduced = DescriptorIndex(96, kind="flat"), DescriptorIndex(96, kind="pca-ivf", size=len(db))
+    reduced.train(db[rng.choice(len(db), reduced.training_size, replace=False)])
+    for index in (exact, reduced):
+        index.add(db)
+    truth_scores, truth = exact.search(queries, 5)
+    scores, found = reduced.search(queries, 5)
+    assert np.mean(found[:, 0] == truth[:, 0]) >= 0.99
+    same = found == truth
+    np.testing.assert_allclose(scores[same], truth_scores[same], atol=1e-5)
+
+
+def test_pca_ivf_is_saved_loaded_and_checked(tmp_path, rng, caplog):
+    db = clustered(rng, 3000, 32, clusters=30)
+    write_globals(tmp_path / "db.h5", db, "db")
+    write_globals(tmp_path / "q.h5", db[:40] + 0.1 * rng.normal(size=(40, 32)), "q")
+    first = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "a.txt", index="pca-ivf"))
+    (saved,) = (tmp_path / "db.h5.index").glob("pca-ivf-*.faiss")
+    loaded = DescriptorIndex.load(saved, "pca-ivf", saved.stem)
+    assert loaded.ivf.nprobe == min(IndexSettings().pca_ivf_probes, loaded.ivf.nlist) and loaded.index.k_factor == 8
+    saved.write_bytes(saved.read_bytes()[:-64])
+    caplog.set_level("INFO")
+    assert read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "b.txt", index="pca-ivf")) == first
+    assert any("fails its checksum" in message and "rebuilding it" in message for message in caplog.messages)
+
+
+def test_bf16_flat_gives_faiss_flats_answers(rng):
+    db = l2_normalise(rng.normal(size=(20_000, 64)))  # random rows: many near-ties for bf16 to break
+    queries = l2_normalise(db[:200] + 0.5 * rng.normal(size=(200, 64)))
+    bf16, faiss_flat = Bf16FlatIndex(64), faiss.IndexFlatIP(64)
+    for start in range(0, len(db), 3000):  # grows from no capacity
+        bf16.add(db[start : start + 3000])
+    faiss_flat.add(db)
+    scores, ids = bf16.search(queries, 10)
+    truth_scores, truth = faiss_flat.search(queries, 10)
+    np.testing.assert_array_equal(ids, truth)
+    np.testing.assert_allclose(scores, truth_scores, atol=1e-5)
+
+
+def test_bf16_flat_pads_past_the_database_and_answers_an_empty_one(rng):
+    index = Bf16FlatIndex(16, capacity=8)
+    assert (index.search(l2_normalise(rng.normal(size=(2, 16))), 3)[1] == -1).all()
+    index.add(l2_normalise(rng.normal(size=(5, 16))))
+    scores, ids = index.search(l2_normalise(rng.normal(size=(3, 16))), 8)
+    assert (np.sort(ids[:, :5], axis=1) == np.arange(5)).all() and (ids[:, 5:] == -1).all()
+    assert np.isneginf(scores[:, 5:]).all() and (np.diff(scores[:, :5], axis=1) <= 0).all()
+
+
+def test_flat_is_the_bf16_matmul_from_its_size_on_cpus_with_bf16_units(monkeypatch):
+    from supergf.retrieval import index as index_module
+
+    monkeypatch.setattr(index_module, "has_bf16_units", lambda device: True)
+    assert isinstance(DescriptorIndex(8, kind="flat", size=BF16_FLAT_MIN).index, Bf16FlatIndex)
+    assert isinstance(DescriptorIndex(8, kind="flat", size=BF16_FLAT_MIN - 1).index, faiss.IndexFlatIP)
+    monkeypatch.setattr(index_module, "has_bf16_units", lambda device: False)
+    assert isinstance(DescriptorIndex(8, kind="flat", size=10 * BF16_FLAT_MIN).index, faiss.IndexFlatIP)
+
+
+def test_bad_index_settings_are_one_line_errors(query_db, capsys):
+    from supergf.pipeline.config import RetrievalSettings, RunConfigError
+
+    with pytest.raises(RunConfigError, match=r"^retrieval.probes must be at least 1, got 0; fix --probes$"):
+        RetrievalSettings(probes=0)
+    with pytest.raises(ValueError, match=r"unknown query arrival 'stream'; choose one of \['batch', 'single'\]"):
+        auto_kind(1000, "stream")
+    root = query_db[0]
+    status = main(["retrieve", "--query", str(root / "q.h5"), "--db", str(root / "db.h5"), "--index", "pca-ivf",
+                   "--probes", "0", "--out", str(root / "p.txt")])
+    err = capsys.readouterr().err
+    assert status == 2 and "Traceback" not in err and "at least 1 inverted list" in err and "--probes" in err

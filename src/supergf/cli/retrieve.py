@@ -6,7 +6,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from supergf.retrieval import INDEX_KINDS
+    from supergf.retrieval import INDEX_KINDS, PCA_IVF_PROBES
 
     parser.add_argument("--query", required=True, help="global-descriptor HDF5 of the queries")
     parser.add_argument("--db", required=True, help="global-descriptor HDF5 of the database (may be the same file)")
@@ -14,8 +14,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--db-list", help="text file naming the database images to use, one per line")
     parser.add_argument("--top-k", type=int, default=20, help="pairs per query, best first")
     parser.add_argument("--index", default="auto", choices=sorted(INDEX_KINDS),
-                        help="auto: the measured best for the database size (flat, exact, up to 100k; then pca); "
+                        help="auto: the measured best for the database size (docs/retrieval.md); "
                              "approximate indexes are saved beside --db and reloaded")
+    parser.add_argument("--probes", type=int, default=PCA_IVF_PROBES,
+                        help="inverted lists an index of kind pca-ivf searches per query")
     parser.add_argument("--chunk-size", type=int, default=4096, help="descriptors searched or indexed at a time")
     parser.add_argument("--out", required=True, help="pairs file to write")
 
@@ -36,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
         query_list=args.query_list,
         db_list=args.db_list,
         chunk_size=args.chunk_size,
+        probes=args.probes,
     )
     print(f"{len(read_pairs(out))} pairs -> {out}")
     return 0

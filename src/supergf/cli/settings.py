@@ -78,7 +78,9 @@ FLAGS = [
     Flag("--retrieval", "retrieval.mode", "global (with --global) or exhaustive (every database image; small sets "
          "only)", choices=lambda: ["global", "exhaustive"]),
     Flag("--top-k", "retrieval.top_k", "database images retrieved per query", int),
-    Flag("--index", "retrieval.index", "faiss index kind (auto picks by the database size)", choices=_index_kinds),
+    Flag("--index", "retrieval.index", "faiss index kind (auto picks by the database size and, in localize --run "
+         "and serve, for one query at a time)", choices=_index_kinds),
+    Flag("--probes", "retrieval.probes", "inverted lists an index of kind pca-ivf searches per query", int),
     Flag("--map-neighbours", "mapping.neighbours", "with known poses, the pose neighbours matched per database image",
          int),
     Flag("--single-camera", "mapping.single_camera", "without --cameras, every database image shares one camera "

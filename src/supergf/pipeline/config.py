@@ -18,6 +18,7 @@ from supergf.errors import SupergfError
 from supergf.features.extract import ExtractSettings
 from supergf.localization.localize import LocalizeSettings
 from supergf.matching.match import MatchSettings
+from supergf.retrieval import PCA_IVF_PROBES
 from supergf.settings import Settings
 
 RETRIEVAL_MODES = ("global", "exhaustive")
@@ -31,18 +32,22 @@ class RunConfigError(SupergfError, ValueError):
 class RetrievalSettings(Settings):
     """Which database images a query is matched to. mode: "global" (the `top_k` nearest by the
     extract section's global descriptors, in a faiss index of `index` kind) or "exhaustive" (every
-    database image; small sets only); None: "global" with a global preset, else "exhaustive"."""
+    database image; small sets only); None: "global" with a global preset, else "exhaustive".
+    probes: the inverted lists an index of kind "pca-ivf" searches per query."""
 
     section = "retrieval"
     mode: str | None = None
     top_k: int = 10
     index: str = "auto"
+    probes: int = PCA_IVF_PROBES
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in RETRIEVAL_MODES:
             raise RunConfigError(f"unknown retrieval mode {self.mode!r}; choose one of {RETRIEVAL_MODES}")
         if self.top_k < 1:
             raise RunConfigError(f"retrieval.top_k must be at least 1, got {self.top_k}; fix --top-k")
+        if self.probes < 1:
+            raise RunConfigError(f"retrieval.probes must be at least 1, got {self.probes}; fix --probes")
 
 
 @dataclass(frozen=True)

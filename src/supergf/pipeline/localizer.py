@@ -22,7 +22,7 @@ from supergf.io.text import Camera
 from supergf.localization import colmap
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import QueryResult, guess_camera, localize_query
-from supergf.pipeline.config import RunConfig
+from supergf.pipeline.config import RetrievalSettings, RunConfig
 
 
 class Localizer:
@@ -85,7 +85,7 @@ class Localizer:
         self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
         self.index = None
         if self.global_model is not None:
-            self._load_index(Path(global_descriptors_path), config.retrieval.index)
+            self._load_index(Path(global_descriptors_path), config.retrieval)
 
     @classmethod
     def from_run(cls, folder: str | os.PathLike, overrides: Mapping[str, Any] | Iterable[str] = ()) -> Localizer:
@@ -121,12 +121,14 @@ class Localizer:
         _check_made_alike(features_path, "features", recorded, self._producers[0])
         return db_features
 
-    def _load_index(self, descriptors_path: Path, kind: str) -> None:
+    def _load_index(self, descriptors_path: Path, retrieval: RetrievalSettings) -> None:
+        from supergf.retrieval.index import IndexSettings
         from supergf.retrieval.retrieve import database_index
 
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
             _check_made_alike(descriptors_path, "descriptors", reader.producer, self._producers[1])
-            self.index = database_index(reader, self.db_names, kind=kind)
+            self.index = database_index(reader, self.db_names, kind=retrieval.index, arrival="single",
+                                        settings=IndexSettings(pca_ivf_probes=retrieval.probes))
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query",
                  estimate_focal: bool | None = None, near: tuple[np.ndarray, np.ndarray] | None = None) -> QueryResult:

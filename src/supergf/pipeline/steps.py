@@ -38,6 +38,7 @@ from supergf.localization.mapping import build_map
 from supergf.localization.rerank import rerank
 from supergf.matching.match import MatchSettings, match_features
 from supergf.pipeline.config import RetrievalSettings, RunConfig
+from supergf.retrieval import PCA_IVF_PROBES
 from supergf.retrieval.pairs import exhaustive_pairs, pairs_from_poses, top_pairs_per_query
 
 log = logging.getLogger(__name__)
@@ -58,10 +59,11 @@ def retrieve_pairs(
     db_names: list[str] | None = None,
     top_k: int,
     index: str = "auto",
+    probes: int = PCA_IVF_PROBES,
 ) -> Path:
     """The `top_k` nearest database images of each of `query_names` by the global descriptors of
     `query_global` and `db_global`, written to `pairs_path` by the retrieve stage (`index`: its
-    index kind). The names are the image lists `<pairs stem>-queries.txt` and
+    index kind, `probes` the lists a "pca-ivf" one searches). The names are the image lists `<pairs stem>-queries.txt` and
     `<pairs stem>-database.txt` beside `pairs_path`; without `db_names`, every image of
     `db_global` with a global descriptor is a candidate (and no database list is written)."""
     from supergf.retrieval.retrieve import retrieve
@@ -71,7 +73,7 @@ def retrieve_pairs(
     db_list = (write_image_list(pairs_path.with_name(f"{pairs_path.stem}-database.txt"), db_names)
                if db_names is not None else None)
     return retrieve(query_global, db_global, pairs_path, top_k=top_k, index=index, query_list=query_list,
-                    db_list=db_list)
+                    db_list=db_list, probes=probes)
 
 
 def map_from_poses(
@@ -305,7 +307,7 @@ def _query_pairs(retrieval: str, out: Path, query_names: list[str], db_names: li
     if retrieval == "exhaustive":
         return write_pairs(path, exhaustive_pairs(query_names, db_names))
     return retrieve_pairs(out / "global-query.h5", out / "global-db.h5", path, query_names=query_names,
-                          top_k=settings.top_k, index=settings.index)
+                          top_k=settings.top_k, index=settings.index, probes=settings.probes)
 
 
 def _query_cameras(query_cameras_path, out: Path, query_names: list[str]) -> tuple[Path, bool]:

@@ -9,9 +9,13 @@ INDEX_KINDS = {
     "auto": "supergf.retrieval.index:auto_index",
     "flat": "supergf.retrieval.index:flat_index",
     "pca": "supergf.retrieval.index:pca_index",
+    "pca-ivf": "supergf.retrieval.index:pca_ivf_index",
     "ivf": "supergf.retrieval.index:ivf_flat_index",
     "ivf-pq": "supergf.retrieval.index:ivf_pq_index",
     "hnsw": "supergf.retrieval.index:hnsw_index",
 }
 
-__all__ = ["INDEX_KINDS"]
+# The inverted lists "pca-ivf" searches per query by default (IndexSettings, RetrievalSettings.probes).
+PCA_IVF_PROBES = 256
+
+__all__ = ["INDEX_KINDS", "PCA_IVF_PROBES"]

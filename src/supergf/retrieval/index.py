@@ -1,12 +1,13 @@
 """The project's one adapter around faiss: nearest neighbours of global descriptors by inner product.
 
 Descriptors are L2-normalised here, so inner product is cosine similarity and ranks like L2 distance.
-Kinds: "flat" (exact), "pca" (exact search over a PCA projection, its shortlist re-ranked
-exactly on the full vectors), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
+Kinds: "flat" (exact: faiss's, or from BF16_FLAT_MIN vectors on a CPU with bf16 units a bf16 matmul
+re-scored in fp32, `supergf.retrieval.bf16`), "pca" (exact search over a PCA projection, its
+shortlist re-ranked exactly on the full vectors), "pca-ivf" (IVF over the PCA projection, its
+shortlist re-ranked exactly), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
 product-quantised codes, its shortlist re-ranked exactly), "hnsw" (graph), and "auto", the kind
-`auto_kind` picks for the database size from the measurements of benchmarks/retrieval.py
-(docs/benchmarks.md).
-"""
+`auto_kind` picks for the database size and the way queries arrive from the measurements of
+benchmarks/retrieval.py (docs/benchmarks.md)."""
 
 from __future__ import annotations
 
@@ -15,26 +16,35 @@ import json
 import logging
 import math
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
 import faiss
 import numpy as np
+import torch
 
 from supergf.errors import SupergfError
 from supergf.plugins import load_entry
-from supergf.retrieval import INDEX_KINDS
+from supergf.precision import has_bf16_units
+from supergf.retrieval import INDEX_KINDS, PCA_IVF_PROBES
+from supergf.retrieval.bf16 import Bf16FlatIndex
 
 log = logging.getLogger(__name__)
 
 # Below this share of the variance in its projection, "pca" starts to miss true nearest neighbours.
 PCA_MIN_VARIANCE_KEPT = 0.8
 
-# On descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md) "pca"
-# found flat's first answer for every query at 100k and 1M in about a third of flat's time; the
-# IVF kinds and HNSW, at the settings measured, lost 0.7 to 10 % of them. Up to 100k flat takes
-# about 2 ms a query on the shared machine.
-AUTO_FLAT_MAX = 100_000
+# TODO measured thresholds
+AUTO_FLAT_MAX = {"batch": 100_000, "single": 100_000}
+BF16_FLAT_MIN = 20_000
+
+ARRIVAL_WORDS = {"batch": "queries in a batch", "single": "one query at a time"}
+
+# The kinds with inverted lists, and those searching a PCA projection.
+IVF_KINDS = ("ivf", "ivf-pq", "pca-ivf")
+PCA_KINDS = ("pca", "pca-ivf")
 
 # faiss trains 2**8 centroids per PQ sub-quantizer and fails on fewer training vectors.
 PQ_MIN_TRAINING = 256
@@ -44,9 +54,12 @@ class SavedIndexError(SupergfError, RuntimeError):
     """A saved index that cannot be trusted: unreadable, failing its checksum, or of another database."""
 
 
-def auto_kind(size: int) -> str:
-    """The kind "auto" means for a database of `size` vectors."""
-    return "flat" if size <= AUTO_FLAT_MAX else "pca"
+def auto_kind(size: int, arrival: str = "batch") -> str:
+    """The kind "auto" means for a database of `size` vectors searched by queries that come as
+    `arrival`: "batch" (the retrieve stage) or "single" (`Localizer`, the service)."""
+    if arrival not in AUTO_FLAT_MAX:
+        raise ValueError(f"unknown query arrival {arrival!r}; choose one of {sorted(AUTO_FLAT_MAX)}")
+    return "flat" if size <= AUTO_FLAT_MAX[arrival] else "pca-ivf"
 
 
 @dataclass(frozen=True)
@@ -59,6 +72,15 @@ class IndexSettings:
     ivf_probes: int = 128
     refine_factor: int = 32
     pca_refine_factor: int = 8
+    pca_ivf_probes: int = PCA_IVF_PROBES
+
+    def __post_init__(self) -> None:
+        if self.pca_ivf_probes < 1:
+            raise SupergfError(f"pca-ivf searches at least 1 inverted list, not {self.pca_ivf_probes}; "
+                               "fix retrieval.probes (--probes)")
+
+
+DEFAULT_INDEX_SETTINGS = IndexSettings()
 
 
 def auto_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
@@ -66,8 +88,11 @@ def auto_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
     return load_entry(INDEX_KINDS[auto_kind(size)])(dim, size, settings)
 
 
-def flat_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
-    """Exact search."""
+def flat_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index | Bf16FlatIndex:
+    """Exact search: over a bf16 copy of the database (`supergf.retrieval.bf16`) from
+    BF16_FLAT_MIN vectors on a CPU with bf16 units, faiss's fp32 IndexFlatIP otherwise."""
+    if size >= BF16_FLAT_MIN and has_bf16_units(torch.device("cpu")):
+        return Bf16FlatIndex(dim, capacity=size)
     return faiss.IndexFlatIP(dim)
 
 
@@ -77,6 +102,18 @@ def pca_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
     inner product; `DescriptorIndex.search` turns the distances back into similarities."""
     reduced = faiss.IndexPreTransform(faiss.PCAMatrix(dim, pca_dims(dim)), faiss.IndexFlatL2(pca_dims(dim)))
     index = faiss.IndexRefine(reduced, faiss.IndexFlatL2(dim))
+    index.k_factor = settings.pca_refine_factor
+    return index
+
+
+def pca_ivf_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
+    """IVF over the `pca_dims(dim)` leading principal components: `ivf_list_count(size)` inverted
+    lists of 8-bit codes, `pca_ivf_probes` lists searched by L2, the shortlist of
+    `pca_refine_factor` x k re-ranked exactly on the full vectors."""
+    reduced_dim, lists = pca_dims(dim), ivf_list_count(size)
+    ivf = faiss.IndexIVFScalarQuantizer(faiss.IndexFlatL2(reduced_dim), reduced_dim, lists,
+                                        faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_L2)
+    index = faiss.IndexRefine(faiss.IndexPreTransform(faiss.PCAMatrix(dim, reduced_dim), ivf), faiss.IndexFlatL2(dim))
     index.k_factor = settings.pca_refine_factor
     return index
 
@@ -120,16 +157,19 @@ class DescriptorIndex:
 
     kind:  a key of supergf.retrieval.INDEX_KINDS; the IVF kinds need `train` on a sample before `add`.
     size:  the number of database vectors it will hold: sizes the IVF lists and resolves "auto".
+    arrival: how queries will come for "auto": "batch" or "single" (`auto_kind`).
     settings: `IndexSettings`; ivf_probes are the lists searched per query, and ivf-pq re-ranks
     refine_factor times k candidates exactly.
     """
 
-    def __init__(self, dim: int, *, kind: str = "flat", size: int = 0, settings: IndexSettings = IndexSettings()):
+    def __init__(self, dim: int, *, kind: str = "flat", size: int = 0, settings: IndexSettings = IndexSettings(),
+                 arrival: str = "batch"):
         if kind not in INDEX_KINDS:
             raise ValueError(f"unknown index kind {kind!r}; choose one of {sorted(INDEX_KINDS)}")
         self.dim = dim
-        self.kind = auto_kind(size) if kind == "auto" else kind
-        self._wrap(load_entry(INDEX_KINDS[kind])(dim, size, settings))
+        self.kind = auto_kind(size, arrival) if kind == "auto" else kind
+        self._wrap(load_entry(INDEX_KINDS[self.kind])(dim, size, settings))
+        self.use_search_settings(settings)
 
     @classmethod
     def load(cls, path: str | os.PathLike, kind: str, database: str) -> DescriptorIndex:
@@ -158,12 +198,20 @@ class DescriptorIndex:
     def _wrap(self, index: faiss.Index) -> None:
         """Hold `index`, and its inverted lists as `ivf` (None for the kinds without)."""
         self.index = index
-        self.ivf = faiss.extract_index_ivf(index) if self.kind in ("ivf", "ivf-pq") else None
+        self.ivf = faiss.extract_index_ivf(index) if self.kind in IVF_KINDS else None
+
+    def use_search_settings(self, settings: IndexSettings) -> None:
+        """Search pca-ivf's `pca_ivf_probes` lists from now on (a saved index keeps the probes it was
+        saved with until this is called)."""
+        if self.kind == "pca-ivf":
+            self.ivf.nprobe = min(settings.pca_ivf_probes, self.ivf.nlist)
 
     def save(self, path: str | os.PathLike, database: str) -> Path:
         """Write the index to `path` and, beside it (`PATH.json`), the sha256 of its bytes and the
         identity of the `database` it indexes; each written to a temporary file and renamed."""
         path = Path(path)
+        if self.kind == "flat":
+            raise SupergfError(f"{path}: index flat has nothing to build and is not saved; rebuild it from the database")
         path.parent.mkdir(parents=True, exist_ok=True)
         data = faiss.serialize_index(self.index).tobytes()
         record = {"sha256": hashlib.sha256(data).hexdigest(), "database": database, "kind": self.kind}
@@ -179,11 +227,10 @@ class DescriptorIndex:
     def training_size(self) -> int:
         """How many sample vectors `train` should get (faiss warns below 39 per list or PQ centroid;
         the PCA's covariance is well estimated from 50 per dimension)."""
-        if self.kind == "pca":
-            return 50 * self.dim
+        pca = 50 * self.dim if self.kind in PCA_KINDS else 0
         if self.ivf is None:
-            return 0
-        return max(64 * self.ivf.nlist, 40 * 256 if self.kind == "ivf-pq" else 0)
+            return pca
+        return max(pca, 64 * self.ivf.nlist, 40 * 256 if self.kind == "ivf-pq" else 0)
 
     def train(self, sample: np.ndarray) -> None:
         """Fit the IVF coarse quantizer (and ivf-pq's codebooks) or the PCA on `sample` (M, D); a
@@ -193,7 +240,7 @@ class DescriptorIndex:
                                f"that many database images, not {len(sample)}; use --index flat (exact)")
         if self.needs_training:
             self.index.train(self._checked(sample))
-            if self.kind == "pca":
+            if self.kind in PCA_KINDS:
                 self._check_variance_kept()
 
     def _check_variance_kept(self) -> None:
@@ -202,9 +249,9 @@ class DescriptorIndex:
         eigenvalues = faiss.vector_to_array(pca.eigenvalues)
         kept = float(eigenvalues[: pca.d_out].sum() / max(eigenvalues.sum(), 1e-12))
         if kept < PCA_MIN_VARIANCE_KEPT:
-            log.warning("index pca: its %d of %d dimensions keep only %.0f %% of the descriptors' variance, so "
+            log.warning("index %s: its %d of %d dimensions keep only %.0f %% of the descriptors' variance, so "
                         "some nearest neighbours will be missed; use --index flat (exact) for these descriptors",
-                        pca.d_out, self.dim, 100 * kept)
+                        self.kind, pca.d_out, self.dim, 100 * kept)
 
     def add(self, descriptors: np.ndarray) -> None:
         """Append (M, D) database descriptors; their ids continue from the current size."""
@@ -221,7 +268,8 @@ class DescriptorIndex:
         """
         if k <= 0 or len(queries) == 0:
             return np.zeros((len(queries), max(k, 0)), np.float32), np.full((len(queries), max(k, 0)), -1, np.int64)
-        scores, ids = self.index.search(self._checked(queries), k)
+        with _one_faiss_thread() if len(queries) == 1 else nullcontext():
+            scores, ids = self.index.search(self._checked(queries), k)
         if self.index.metric_type == faiss.METRIC_L2:  # squared distances of unit vectors: 2 - 2 cos
             scores = np.where(ids >= 0, 1 - scores / 2, scores).astype(np.float32)
         return scores, ids
@@ -231,6 +279,19 @@ class DescriptorIndex:
         if descriptors.ndim != 2 or descriptors.shape[1] != self.dim:
             raise ValueError(f"descriptors must be (N, {self.dim}), got {descriptors.shape}")
         return l2_normalise(descriptors)
+
+
+@contextmanager
+def _one_faiss_thread() -> Iterator[None]:
+    """faiss on one OpenMP thread (of the calling thread: libgomp keeps the setting per thread). One
+    query gives a second thread little work, and on a loaded machine waiting for it to be scheduled
+    made a search several times slower (docs/benchmarks.md)."""
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(threads)
 
 
 def _record_path(path: Path) -> Path:

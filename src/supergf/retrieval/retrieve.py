@@ -23,7 +23,9 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Reader
 from supergf.io.images import list_images
 from supergf.io.text import write_pairs
-from supergf.retrieval.index import DescriptorIndex, SavedIndexError, auto_kind, pca_dims
+from supergf.retrieval import PCA_IVF_PROBES
+from supergf.retrieval.index import (ARRIVAL_WORDS, DEFAULT_INDEX_SETTINGS, PCA_KINDS, DescriptorIndex, IndexSettings,
+                                     SavedIndexError, auto_kind, pca_dims)
 
 log = logging.getLogger(__name__)
 
@@ -44,15 +46,18 @@ def retrieve(
     query_list: str | os.PathLike | None = None,
     db_list: str | os.PathLike | None = None,
     chunk_size: int = 4096,
+    probes: int = PCA_IVF_PROBES,
 ) -> Path:
     """Write the `top_k` most similar database images of each query to `out_path` (hloc pairs).
 
     query_path, db_path: global-descriptor HDF5 files (a group per image with `global_descriptor` (D,)).
     query_list, db_list: optional files naming the images to use, one per line (default: all).
-    index: a key of supergf.retrieval.INDEX_KINDS; "auto" picks by the database size.
+    index: a key of supergf.retrieval.INDEX_KINDS; "auto" picks by the database size for a batch of queries.
+    probes: the inverted lists index "pca-ivf" searches per query.
     When query_path and db_path are the same file, an image is never paired with itself.
     """
     check_top_k(top_k)
+    settings = IndexSettings(pca_ivf_probes=probes)
     if chunk_size < 1:
         raise RetrievalError(f"--chunk-size must be at least 1, got {chunk_size}")
     with H5Reader(query_path) as queries, H5Reader(db_path) as database:
@@ -60,7 +65,8 @@ def retrieve(
         db_names = _names(database, db_list)
         _check_dims(queries, query_names, database, db_names)
         _check_same_producer(queries, database)
-        db_index = database_index(database, db_names, kind=index, chunk_size=chunk_size)
+        db_index = database_index(database, db_names, kind=index, arrival="batch", settings=settings,
+                                  chunk_size=chunk_size)
         same_file = Path(query_path).resolve() == Path(db_path).resolve()
         db_position = {name: i for i, name in enumerate(db_names)} if same_file else {}
         pairs: list[tuple[str, str]] = []
@@ -97,15 +103,19 @@ def search_excluding(index: DescriptorIndex, queries: np.ndarray, k: int, exclud
 
 
 def database_index(
-    database: H5Reader, names: list[str], *, kind: str = "auto", chunk_size: int = 4096
+    database: H5Reader, names: list[str], *, kind: str = "auto", arrival: str = "batch",
+    settings: IndexSettings = DEFAULT_INDEX_SETTINGS, chunk_size: int = 4096
 ) -> DescriptorIndex:
     """`build_index`, or the saved index of these names and descriptors when there is one ("flat"
-    has nothing to build and is not saved); logs which kind it picked and where it came from."""
-    picked = auto_kind(len(names)) if kind == "auto" else kind
-    how = f"index {picked}" + (f" (auto for {len(names)} database images)" if kind == "auto" else "")
+    has nothing to build and is not saved); logs which kind it picked and where it came from.
+    arrival: how the queries will come, "batch" (the retrieve stage) or "single" (`Localizer`),
+    for "auto" (`auto_kind`). settings: the index's (a saved one takes their search settings)."""
+    picked = auto_kind(len(names), arrival) if kind == "auto" else kind
+    how = f"index {picked}" + (f" (auto for {len(names)} database images, {ARRIVAL_WORDS[arrival]})"
+                               if kind == "auto" else "")
     if picked == "flat":
         log.info("%s", how)
-        return build_index(database, names, kind=picked, chunk_size=chunk_size)
+        return build_index(database, names, kind=picked, settings=settings, chunk_size=chunk_size)
     path = saved_index_path(database, names, picked)
     if path.exists():
         try:
@@ -113,9 +123,10 @@ def database_index(
         except SavedIndexError as err:
             log.warning("%s; rebuilding it", err)
         else:
+            index.use_search_settings(settings)
             log.info("%s, loaded from %s", how, path)
             return index
-    index = build_index(database, names, kind=picked, chunk_size=chunk_size)
+    index = build_index(database, names, kind=picked, settings=settings, chunk_size=chunk_size)
     for stale in path.parent.glob(f"{picked}-*.faiss*"):  # of descriptors since changed, or damaged
         stale.unlink()
     log.info("%s, built and saved to %s", how, index.save(path, path.stem))
@@ -133,14 +144,15 @@ def saved_index_path(database: H5Reader, names: list[str], kind: str) -> Path:
 
 
 def build_index(
-    database: H5Reader, names: list[str], *, kind: str = "flat", chunk_size: int = 4096
+    database: H5Reader, names: list[str], *, kind: str = "flat", settings: IndexSettings = DEFAULT_INDEX_SETTINGS,
+    chunk_size: int = 4096
 ) -> DescriptorIndex:
     """A faiss index over the descriptors of `names`, streamed from `database` a chunk at a time."""
     dim = _dim(database, names[0])
-    index = DescriptorIndex(dim, kind=kind, size=len(names))
-    if index.kind == "pca" and len(names) <= pca_dims(dim):
+    index = DescriptorIndex(dim, kind=kind, size=len(names), settings=settings)
+    if index.kind in PCA_KINDS and len(names) <= pca_dims(dim):
         raise RetrievalError(
-            f"{database.path}: index pca fits {pca_dims(dim)} principal directions and needs more database images "
+            f"{database.path}: index {index.kind} fits {pca_dims(dim)} principal directions and needs more database images "
             f"than that, not {len(names)}; use --index flat (exact), which is as fast at this size"
         )
     if index.needs_training:
