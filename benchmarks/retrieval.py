@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import hashlib
 import os
 import tempfile
 import time
@@ -102,6 +103,7 @@ def rss_mb() -> float:
 
 
 def timed_build(kind: str, size: int, chunks) -> tuple[DescriptorIndex, float, float]:
+    """Build an index of `kind` for a database of `size` rows from `chunks`: seconds and memory."""
     gc.collect()
     before = rss_mb()
     start = time.perf_counter()
@@ -139,37 +141,39 @@ def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int, single: in
     return ids, batched, (time.perf_counter() - start) / max(single, 1)
 
 
-class FaissFlat:
-    """faiss's exact fp32 inner-product search, the reference of every row."""
-
-    def __init__(self, chunks) -> None:
-        self.index = faiss.IndexFlatIP(chunks.dim)
-        for chunk in chunks.make():
-            self.index.add(chunk)
-
-    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        return self.index.search(queries, k)
-
-
-def timed_reference_build(chunks) -> tuple[FaissFlat, float, float]:
-    gc.collect()
-    before, start = rss_mb(), time.perf_counter()
-    index = FaissFlat(chunks)
-    gc.collect()
-    return index, time.perf_counter() - start, rss_mb() - before
-
-
 def machine_rates(when: str) -> str:
     return (f"matmul (2048^3) at {when}: fp32 {matmul_gflops():.0f} GFLOP/s, bf16 {matmul_gflops(dtype=torch.bfloat16):.0f}"
             f" GFLOP/s; load average {os.getloadavg()[0]:.1f}")
 
 
 class Chunks:
-    def __init__(self, real_db, mixture, size):
+    """The database rows of one size, CHUNK at a time; with a cache folder, generated once into
+    `rows-SIZE-KEY.npy` there (KEY: the mixture's inputs) and read back by every build."""
+
+    def __init__(self, real_db, mixture, size, cache: Path | None = None, key: str = ""):
         self.real_db, self.mixture, self.size, self.dim = real_db, mixture, size, real_db.shape[1]
+        self.path = cache / f"rows-{size}-{key}.npy" if cache else None
 
     def make(self):
-        return database_chunks(self.real_db, self.mixture, self.size)
+        if self.path is None:
+            yield from database_chunks(self.real_db, self.mixture, self.size)
+            return
+        if not self.path.exists():
+            self._write()
+        rows = np.load(self.path, mmap_mode="r")
+        for start in range(0, self.size, CHUNK):
+            yield np.array(rows[start : start + CHUNK])
+
+    def _write(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp.npy")
+        rows = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(self.size, self.dim))
+        start = 0
+        for chunk in database_chunks(self.real_db, self.mixture, self.size):
+            rows[start : start + len(chunk)] = chunk
+            start += len(chunk)
+        rows.flush()
+        os.replace(tmp, self.path)
 
 
 def main() -> None:
@@ -190,11 +194,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="batched searches timed; the median is printed")
     parser.add_argument("--single", type=int, default=20, help="queries also searched one at a time")
     parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[128, 256])
+    parser.add_argument("--cache", type=Path, help="folder for the generated rows, made once per size and reused "
+                        "(1M x 1024 is 4 GB on disk); without it every build generates them again")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         real_db, queries = read_real(args.real or corridor_descriptors(tmp))
     mixture = Mixture(np.concatenate([real_db, queries]), args.pca, args.components)
+    key = hashlib.sha256(real_db.tobytes() + queries.tobytes() + f"{args.pca} {args.components}".encode()).hexdigest()[:12]
     print(machine_rates("start"))
     print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, dim {real_db.shape[1]}, "
           f"{len(queries)} real queries, {len(real_db)} real database rows, mixture of {len(mixture.weights)} "
@@ -207,8 +214,8 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     for size in args.sizes:
-        chunks = Chunks(real_db, mixture, size)
-        flat, build, memory = timed_reference_build(chunks)
+        chunks = Chunks(real_db, mixture, size, args.cache, key)
+        flat, build, memory = timed_build("flat", 0, chunks)  # sized 0: faiss's fp32 flat on any CPU
         truth, batched, single = timed_search(flat, queries, args.top_k, args.single, args.repeats)
         print(f"{size:>10} {'faiss flat fp32':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
               f"{'(reference)':>17} {memory:>10.0f}", flush=True)

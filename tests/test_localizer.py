@@ -164,6 +164,15 @@ def test_localizer_saves_its_approximate_index_once_and_reloads_it(mapped_town, 
         Localizer(out / "model", out / "features-db.h5", RunConfig.of(index="lsh", **SETTINGS), global_descriptors_path=out / "global-db.h5")
 
 
+def test_localizer_picks_its_auto_index_for_one_query_at_a_time(mapped_town, caplog):
+    _, out = mapped_town
+    caplog.set_level("INFO")
+    localizer = Localizer(out / "model", out / "features-db.h5", RunConfig.of(index="auto", **SETTINGS),
+                          global_descriptors_path=out / "global-db.h5")
+    size = len(localizer.db_names)
+    assert f"index flat (auto for {size} database images, one query at a time)" in caplog.messages
+
+
 def test_localizer_describes_a_query_at_its_heads_resolution_whatever_resize_max(mapped_town, tmp_path):
     from supergf.io.h5 import read_entry
 

@@ -5,13 +5,11 @@ from __future__ import annotations
 import faiss
 import numpy as np
 import pytest
-import torch
 
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_pairs
-from supergf.precision import has_bf16_units
 from supergf.cli.main import main
-from supergf.retrieval import INDEX_KINDS
+from supergf.retrieval import INDEX_KINDS, PCA_IVF_PROBES
 from supergf.retrieval import retrieve as retrieve_module
 from supergf.retrieval.bf16 import Bf16FlatIndex
 from supergf.retrieval.index import (AUTO_FLAT_MAX, BF16_FLAT_MIN, DescriptorIndex, IndexSettings, auto_kind,
@@ -185,18 +183,27 @@ def test_cli(query_db, capsys):
     assert "120 pairs" in capsys.readouterr().out
 
 
-def test_auto_picks_flat_up_to_100k_and_pca_above():
-    assert auto_kind(1000) == auto_kind(AUTO_FLAT_MAX) == "flat"
-    assert auto_kind(AUTO_FLAT_MAX + 1) == auto_kind(2_000_000) == "pca"
-    assert DescriptorIndex(8, kind="auto", size=10).kind == "flat"
-    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX + 1).kind == "pca"
+@pytest.mark.parametrize("bf16_units", [True, False])
+def test_auto_picks_by_database_size_and_query_arrival(monkeypatch, bf16_units):
+    from supergf.retrieval import index as index_module
+
+    monkeypatch.setattr(index_module, "has_bf16_units", lambda device: bf16_units)
+    batch = {size: auto_kind(size, "batch") for size in (1000, AUTO_FLAT_MAX["batch"], AUTO_FLAT_MAX["batch"] + 1,
+                                                          BF16_FLAT_MIN)}
+    assert batch == {1000: "flat", AUTO_FLAT_MAX["batch"]: "flat", AUTO_FLAT_MAX["batch"] + 1: "pca",
+                     BF16_FLAT_MIN: "flat" if bf16_units else "pca"}
+    single = {size: auto_kind(size, "single") for size in (1000, AUTO_FLAT_MAX["single"], AUTO_FLAT_MAX["single"] + 1,
+                                                            BF16_FLAT_MIN)}
+    assert single == {1000: "flat", AUTO_FLAT_MAX["single"]: "flat", AUTO_FLAT_MAX["single"] + 1: "pca-ivf",
+                      BF16_FLAT_MIN: "pca-ivf"}
+    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX["single"] + 1).kind == "flat"
+    assert DescriptorIndex(8, kind="auto", size=AUTO_FLAT_MAX["single"] + 1, arrival="single").kind == "pca-ivf"
 
 
 def test_every_registered_index_kind_builds_its_faiss_index():
     built = {kind: DescriptorIndex(16, kind=kind, size=50_000) for kind in INDEX_KINDS}
-    exact = Bf16FlatIndex if has_bf16_units(torch.device("cpu")) else faiss.IndexFlatIP
     assert {kind: type(index.index) for kind, index in built.items()} == {
-        "auto": exact, "flat": exact, "ivf": faiss.IndexIVFFlat,
+        "auto": faiss.IndexFlatIP, "flat": faiss.IndexFlatIP, "ivf": faiss.IndexIVFFlat,
         "ivf-pq": faiss.IndexRefineFlat, "hnsw": faiss.IndexHNSWFlat, "pca": faiss.IndexRefine,
         "pca-ivf": faiss.IndexRefine,
     }
@@ -205,7 +212,8 @@ def test_every_registered_index_kind_builds_its_faiss_index():
     assert type(faiss.downcast_index(built["ivf-pq"].ivf)) is faiss.IndexIVFPQ and built["ivf-pq"].index.k_factor == 32
     assert built["ivf"].ivf.nprobe == 128 and built["hnsw"].index.hnsw.efSearch == 128
     assert type(faiss.downcast_index(built["pca-ivf"].ivf)) is faiss.IndexIVFScalarQuantizer
-    assert built["pca-ivf"].ivf.nprobe == 64 and built["pca-ivf"].ivf.d == 4
+    assert built["pca-ivf"].ivf.nprobe == min(PCA_IVF_PROBES, built["pca-ivf"].ivf.nlist) == 224
+    assert built["pca-ivf"].ivf.d == 4 and built["pca-ivf"].index.k_factor == 8
     with pytest.raises(ValueError, match="choose one of"):
         DescriptorIndex(16, kind="lsh")
 

@@ -40,11 +40,9 @@ class Localizer:
     global_descriptors_path: the global descriptors of the database images (`global-db.h5` of a
                         pipeline run), with `config.extract.global_preset`: the
                         `config.retrieval.top_k` nearest database images are matched; without,
-                        every registered database image (small maps only). The faiss index kind
-                        is `config.retrieval.index`; "auto" picks by the database size for batches
-                        of queries. One query at a time, "ivf-pq" searched a 1M database in a tenth
-                        of the time of "pca", auto's choice there, keeping 97.8 % of flat's first
-                        answers (docs/benchmarks.md).
+                        every registered database image (small maps only). The index kind is
+                        `config.retrieval.index`; "auto" picks by the database size for queries
+                        that come one at a time (`retrieval.index.auto_kind`, docs/retrieval.md).
     A pose of lower `verify.confidence` than `config.localize.min_confidence` is returned as status
     "rejected".
     """

@@ -21,9 +21,10 @@ import torch
 # Each block of queries makes a (block, N) bf16 score matrix of at most this many bytes.
 SCORE_BLOCK_BYTES = 256 * 2**20
 
-# Bound on |matmul score - exact score| for unit rows: 2**-9 from rounding the query, 2**-9 from
-# dropping `low`, 2**-9 from rounding the score, with a factor of two to spare.
-SCORE_ERROR = 6 * 2**-9
+# Bound on |matmul score - re-scored score| for unit rows: rounding to bf16 (8 significant bits)
+# moves each value by at most 2**-8 of itself, so the rounded query, the dropped `low` and the
+# rounded score each move a similarity of at most 1 by at most 2**-8.
+SCORE_ERROR = 3 * 2**-8
 
 
 def shortlist(k: int, size: int) -> int:

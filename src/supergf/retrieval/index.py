@@ -36,9 +36,14 @@ log = logging.getLogger(__name__)
 # Below this share of the variance in its projection, "pca" starts to miss true nearest neighbours.
 PCA_MIN_VARIANCE_KEPT = 0.8
 
-# TODO measured thresholds
-AUTO_FLAT_MAX = {"batch": 100_000, "single": 100_000}
-BF16_FLAT_MIN = 20_000
+# Measured on descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md,
+# 2026-12-25). flat answers exactly up to these sizes: a batch of queries up to 100k (above, "pca"
+# took a quarter to two fifths of faiss flat's time at 1M keeping every first answer), one query
+# at a time up to 10k (at 20k "pca-ivf" took 6.5 ms a query where flat took 170 ms).
+AUTO_FLAT_MAX = {"batch": 100_000, "single": 10_000}
+# From this size, on a CPU with bf16 units, flat is the bf16 matmul: at 1M it took TODO of faiss
+# flat's time in a batch, and at 100k as long as faiss flat (17.2 against 16.4 ms).
+BF16_FLAT_MIN = 1_000_000
 
 ARRIVAL_WORDS = {"batch": "queries in a batch", "single": "one query at a time"}
 
@@ -59,7 +64,16 @@ def auto_kind(size: int, arrival: str = "batch") -> str:
     `arrival`: "batch" (the retrieve stage) or "single" (`Localizer`, the service)."""
     if arrival not in AUTO_FLAT_MAX:
         raise ValueError(f"unknown query arrival {arrival!r}; choose one of {sorted(AUTO_FLAT_MAX)}")
-    return "flat" if size <= AUTO_FLAT_MAX[arrival] else "pca-ivf"
+    if size <= AUTO_FLAT_MAX[arrival]:
+        return "flat"
+    if arrival == "single":
+        return "pca-ivf"
+    return "flat" if bf16_flat(size) else "pca"
+
+
+def bf16_flat(size: int) -> bool:
+    """Whether flat over `size` vectors is the bf16 matmul (`supergf.retrieval.bf16`)."""
+    return size >= BF16_FLAT_MIN and has_bf16_units(torch.device("cpu"))
 
 
 @dataclass(frozen=True)
@@ -91,7 +105,7 @@ def auto_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
 def flat_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index | Bf16FlatIndex:
     """Exact search: over a bf16 copy of the database (`supergf.retrieval.bf16`) from
     BF16_FLAT_MIN vectors on a CPU with bf16 units, faiss's fp32 IndexFlatIP otherwise."""
-    if size >= BF16_FLAT_MIN and has_bf16_units(torch.device("cpu")):
+    if bf16_flat(size):
         return Bf16FlatIndex(dim, capacity=size)
     return faiss.IndexFlatIP(dim)
 
