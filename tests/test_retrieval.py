@@ -6,6 +6,7 @@ import faiss
 import numpy as np
 import pytest
 
+from supergf.errors import SupergfError
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_pairs
 from supergf.cli.main import main
@@ -212,7 +213,7 @@ def test_every_registered_index_kind_builds_its_faiss_index():
     assert type(faiss.downcast_index(built["ivf-pq"].ivf)) is faiss.IndexIVFPQ and built["ivf-pq"].index.k_factor == 32
     assert built["ivf"].ivf.nprobe == 128 and built["hnsw"].index.hnsw.efSearch == 128
     assert type(faiss.downcast_index(built["pca-ivf"].ivf)) is faiss.IndexIVFScalarQuantizer
-    assert built["pca-ivf"].ivf.nprobe == min(PCA_IVF_PROBES, built["pca-ivf"].ivf.nlist) == 224
+    assert built["pca-ivf"].ivf.nprobe == min(PCA_IVF_PROBES, built["pca-ivf"].ivf.nlist) == 192
     assert built["pca-ivf"].ivf.d == 4 and built["pca-ivf"].index.k_factor == 8
     with pytest.raises(ValueError, match="choose one of"):
         DescriptorIndex(16, kind="lsh")
@@ -347,6 +348,12 @@ def test_bf16_flat_pads_past_the_database_and_answers_an_empty_one(rng):
     scores, ids = index.search(l2_normalise(rng.normal(size=(3, 16))), 8)
     assert (np.sort(ids[:, :5], axis=1) == np.arange(5)).all() and (ids[:, 5:] == -1).all()
     assert np.isneginf(scores[:, 5:]).all() and (np.diff(scores[:, :5], axis=1) <= 0).all()
+
+
+def test_flat_is_not_saved(tmp_path):
+    with pytest.raises(SupergfError, match=r"flat\.faiss: index flat has nothing to build and is not saved"):
+        DescriptorIndex(8).save(tmp_path / "flat.faiss", "flat")
+    assert not (tmp_path / "flat.faiss").exists()
 
 
 def test_flat_is_the_bf16_matmul_from_its_size_on_cpus_with_bf16_units(monkeypatch):

@@ -16,6 +16,6 @@ INDEX_KINDS = {
 }
 
 # The inverted lists "pca-ivf" searches per query by default (IndexSettings, RetrievalSettings.probes).
-PCA_IVF_PROBES = 256
+PCA_IVF_PROBES = 192
 
 __all__ = ["INDEX_KINDS", "PCA_IVF_PROBES"]

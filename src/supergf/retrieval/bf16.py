@@ -4,7 +4,7 @@ has them), its shortlist re-scored in fp32.
 It stands in for faiss's IndexFlatIP behind `DescriptorIndex` (the same `add`, `search`, `ntotal`,
 `d`, `is_trained`, `metric_type`). Each database row is stored as two bf16 rows, `high` (the row
 rounded to bf16) and `low` (what that rounding lost, rounded again): the matmul reads only `high`,
-half the bytes of an fp32 scan, and the re-scoring reads `high + low`, the row to about 2**-17 of
+half the bytes of an fp32 scan, and the re-scoring reads `high + low`, the row to about 2**-16 of
 its largest value, as exact as fp32's own products. The matmul's scores are within SCORE_ERROR of
 the re-scored ones (the query and the row rounded to bf16, the sum kept in fp32, the score rounded
 to bf16), so when the k-th re-scored similarity beats the shortlist's last matmul score by more

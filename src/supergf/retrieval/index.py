@@ -37,12 +37,14 @@ log = logging.getLogger(__name__)
 PCA_MIN_VARIANCE_KEPT = 0.8
 
 # Measured on descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md,
-# 2026-12-25). flat answers exactly up to these sizes: a batch of queries up to 100k (above, "pca"
-# took a quarter to two fifths of faiss flat's time at 1M keeping every first answer), one query
-# at a time up to 10k (at 20k "pca-ivf" took 6.5 ms a query where flat took 170 ms).
+# 2026-12-17 and -25). flat answers exactly up to these sizes: a batch of queries up to 100k (above,
+# "pca" kept every first answer at 1M in 0.42x faiss flat's time, the bf16 matmul 0.37x), one query
+# at a time up to 10k (at 20k "pca-ivf" searching 128 of its 141 lists kept every first answer in
+# 9.8 ms a query, where flat took 170 ms).
 AUTO_FLAT_MAX = {"batch": 100_000, "single": 10_000}
-# From this size, on a CPU with bf16 units, flat is the bf16 matmul: at 1M it took TODO of faiss
-# flat's time in a batch, and at 100k as long as faiss flat (17.2 against 16.4 ms).
+# From this size, on a CPU with bf16 units, flat is the bf16 matmul: at 1M it took 0.37x faiss
+# flat's time in a batch (86 against 231 ms on the loaded machine) and 0.76x for one query, at
+# 100k a batch took as long as faiss flat's (17.2 against 16.4 ms).
 BF16_FLAT_MIN = 1_000_000
 
 ARRIVAL_WORDS = {"batch": "queries in a batch", "single": "one query at a time"}
@@ -172,8 +174,8 @@ class DescriptorIndex:
     kind:  a key of supergf.retrieval.INDEX_KINDS; the IVF kinds need `train` on a sample before `add`.
     size:  the number of database vectors it will hold: sizes the IVF lists and resolves "auto".
     arrival: how queries will come for "auto": "batch" or "single" (`auto_kind`).
-    settings: `IndexSettings`; ivf_probes are the lists searched per query, and ivf-pq re-ranks
-    refine_factor times k candidates exactly.
+    settings: `IndexSettings`; ivf_probes are the lists searched per query (pca_ivf_probes those of
+    pca-ivf), and ivf-pq re-ranks refine_factor times k candidates exactly.
     """
 
     def __init__(self, dim: int, *, kind: str = "flat", size: int = 0, settings: IndexSettings = IndexSettings(),
@@ -299,7 +301,7 @@ class DescriptorIndex:
 def _one_faiss_thread() -> Iterator[None]:
     """faiss on one OpenMP thread (of the calling thread: libgomp keeps the setting per thread). One
     query gives a second thread little work, and on a loaded machine waiting for it to be scheduled
-    made a search several times slower (docs/benchmarks.md)."""
+    made a search several times slower (docs/experiments.md, 2026-12-25)."""
     threads = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(1)
     try:
