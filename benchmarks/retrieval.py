@@ -15,6 +15,8 @@ queries as one batch, as the retrieve stage does, the median of --repeats batche
 bf16 matmul rates (2048^3) are printed at the start and the end: the machine may be shared.
 
 Run: .venv/bin/python benchmarks/retrieval.py --real corridor_global.h5 town_global.h5 --sizes 100000
+(with --cache DIR the generated rows are written there once and every build reads them back, so
+the build times leave out generating them.)
 Without --real, the corridor of $SUPERGF_SHARED_DIR (default ../shared) is extracted first.
 """
 

@@ -303,7 +303,9 @@ def test_descriptors_of_two_heads_are_not_ranked_against_each_other(tmp_path, rn
 def test_pca_ivf_finds_flats_first_answers_on_low_rank_descriptors(rng):
     db = low_rank(rng, 20_000, 96, rank=16)
     queries = db[rng.choice(len(db), 300, replace=False)] + 0.1 * rng.normal(size=(300, 96))
-    exact, reduced = DescriptorIndex(96, kind="flat"), DescriptorIndex(96, kind="pca-ivf", size=len(db))
+    exact = DescriptorIndex(96, kind="flat")
+    reduced = DescriptorIndex(96, kind="pca-ivf", size=len(db), settings=IndexSettings(pca_ivf_probes=32))
+    assert (reduced.ivf.nprobe, reduced.ivf.nlist) == (32, 141)  # a quarter of the lists searched
     reduced.train(db[rng.choice(len(db), reduced.training_size, replace=False)])
     for index in (exact, reduced):
         index.add(db)
