@@ -22,7 +22,7 @@ from supergf.io.text import Camera
 from supergf.localization import colmap
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import QueryResult, guess_camera, localize_query
-from supergf.pipeline.config import RunConfig
+from supergf.pipeline.config import RetrievalSettings, RunConfig
 
 
 class Localizer:
@@ -40,11 +40,9 @@ class Localizer:
     global_descriptors_path: the global descriptors of the database images (`global-db.h5` of a
                         pipeline run), with `config.extract.global_preset`: the
                         `config.retrieval.top_k` nearest database images are matched; without,
-                        every registered database image (small maps only). The faiss index kind
-                        is `config.retrieval.index`; "auto" picks by the database size for batches
-                        of queries. One query at a time, "ivf-pq" searched a 1M database in a tenth
-                        of the time of "pca", auto's choice there, keeping 97.8 % of flat's first
-                        answers (docs/benchmarks.md).
+                        every registered database image (small maps only). The index kind is
+                        `config.retrieval.index`; "auto" picks by the database size for queries
+                        that come one at a time (`retrieval.index.auto_kind`, docs/retrieval.md).
     A pose of lower `verify.confidence` than `config.localize.min_confidence` is returned as status
     "rejected".
     """
@@ -84,7 +82,7 @@ class Localizer:
         self._db_input = lru_cache(maxsize=256)(lambda name: self.pair_matcher.prepare(self.db_features[name]))
         self.index = None
         if self.global_model is not None:
-            self._load_index(Path(global_descriptors_path), config.retrieval.index)
+            self._load_index(Path(global_descriptors_path), config.retrieval)
 
     @classmethod
     def from_run(cls, folder: str | os.PathLike, overrides: Mapping[str, Any] | Iterable[str] = ()) -> Localizer:
@@ -120,12 +118,14 @@ class Localizer:
         _check_made_alike(features_path, "features", recorded, self._producers[0])
         return db_features
 
-    def _load_index(self, descriptors_path: Path, kind: str) -> None:
+    def _load_index(self, descriptors_path: Path, retrieval: RetrievalSettings) -> None:
+        from supergf.retrieval.index import IndexSettings
         from supergf.retrieval.retrieve import database_index
 
         with H5Reader(descriptors_path) as reader:  # an approximate index is reloaded, not rebuilt
             _check_made_alike(descriptors_path, "descriptors", reader.producer, self._producers[1])
-            self.index = database_index(reader, self.db_names, kind=kind)
+            self.index = database_index(reader, self.db_names, kind=retrieval.index, arrival="single",
+                                        settings=IndexSettings(pca_ivf_probes=retrieval.probes))
 
     def localize(self, image: np.ndarray, camera: Camera | None = None, *, name: str = "query",
                  estimate_focal: bool | None = None, near: tuple[np.ndarray, np.ndarray] | None = None) -> QueryResult:
