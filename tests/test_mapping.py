@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 from _localization_scene import make_scene
 
-from supergf.geometry import camera_center
+from supergf.geometry import camera_center, pose_error, umeyama
 from supergf.io.text import read_cameras, read_poses, write_pairs
 from supergf.localization.colmap import load_model
 from supergf.localization.inputs import LocalizationError
@@ -120,3 +120,65 @@ def test_known_poses_without_cameras_are_refused(tmp_path, rng):
     paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
     with pytest.raises(LocalizationError, match="db_poses.txt: known poses need known intrinsics; give --cameras"):
         _uncalibrated(paths, tmp_path / "model", db_poses_path=paths["db_poses"])
+
+
+def _centres_and_rotations(model, names):
+    return (np.array([camera_center(*model.poses[n]) for n in names]), np.array([model.poses[n][0] for n in names]))
+
+
+def test_hierarchical_sfm_maps_in_parts_and_agrees_with_the_one_piece_map(tmp_path, rng, caplog):
+    """16 images mapped as parts of 8 (clusters of 8 and the 5 images they share, merged, then one
+    bundle adjustment) register every image, with the camera centres and rotations of the
+    incremental map up to a similarity."""
+    scene = make_scene(rng, num_images=16)
+    db = list(scene.poses)
+    paths = scene.write(tmp_path, db=db, queries=[], rng=rng)
+    one_piece = load_model(_map(paths, tmp_path / "incremental", mapper="incremental"))
+    with caplog.at_level("INFO", logger="supergf.localization.mapping"):
+        parts = load_model(_map(paths, tmp_path / "parts", mapper="auto", part_images=8))
+    assert "hierarchical SfM of 16 images" in caplog.text
+    assert sorted(parts.poses) == sorted(one_piece.poses) == sorted(db)
+    assert len(parts.points3D) > 0.9 * len(scene.points)
+    centres, rotations = _centres_and_rotations(parts, db)
+    one_centres, one_rotations = _centres_and_rotations(one_piece, db)
+    s, R, t = umeyama(centres, one_centres)
+    extent = np.ptp(one_centres, axis=0).max()
+    assert np.abs(s * centres @ R.T + t - one_centres).max() < 5e-3 * extent  # 3 cm of the 6 m the cameras span
+    # rotations relative to the first camera's do not depend on the frame
+    relative, one_relative = rotations @ rotations[0].T, one_rotations @ one_rotations[0].T
+    angles = [pose_error(Rp, np.zeros(3), Ro, np.zeros(3))[1] for Rp, Ro in zip(relative, one_relative)]
+    assert max(angles) < 0.05
+
+
+def test_auto_mapper_maps_a_database_of_one_part_in_one_piece(tmp_path, rng, caplog):
+    scene = make_scene(rng, num_images=6)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
+    with caplog.at_level("INFO", logger="supergf.localization.mapping"):
+        _map(paths, tmp_path / "model", part_images=8)
+    assert "incremental SfM of 6 images" in caplog.text  # 6 images fit one part of 8
+
+
+@pytest.mark.parametrize("settings, message", [
+    (dict(mapper="parts"), r"unknown mapping.mapper 'parts'; choose one of \('auto', 'incremental', 'hierarchical'\)"),
+    (dict(part_images=7), r"mapping.part_images must be at least 8, got 7; fix --map-part-images"),
+])
+def test_bad_mapper_settings_are_refused_in_one_line(tmp_path, rng, settings, message):
+    from supergf.pipeline.config import RunConfig, RunConfigError
+
+    with pytest.raises(RunConfigError, match=message) as refused:
+        RunConfig.of(**settings)
+    assert "\n" not in str(refused.value)
+    scene = make_scene(rng, num_images=3)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
+    with pytest.raises(LocalizationError, match=message):
+        _map(paths, tmp_path / "model", **settings)
+    assert not (tmp_path / "model").exists()
+
+
+def test_hierarchical_sfm_whose_parts_find_no_model_names_the_fix(tmp_path, rng):
+    scene = make_scene(rng, num_images=12, num_points=60)  # too few matches for any part to start a model
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], outlier_fraction=1.0, rng=rng)  # random matches
+    with pytest.raises(LocalizationError, match=r"SfM registered 0 of the 12 images .* map in larger parts "
+                                                r"\(--map-part-images\) or in one piece \(--mapper incremental\)"):
+        _map(paths, tmp_path / "model", mapper="hierarchical", part_images=8)
+    assert not (tmp_path / "model" / "images.bin").exists()

@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                          "to read their EXIF)")
     parser.add_argument("--max-epipolar-error", type=float, default=4.0,
                         help="with --db-poses, drop matches farther than this (px) from their epipolar line")
-    add_setting_flags(parser, "--single-camera")
+    add_setting_flags(parser, "--single-camera", "--mapper", "--map-part-images")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
         image_dir=args.images,
         single_camera=settings.single_camera,
         max_epipolar_error_px=args.max_epipolar_error,
+        mapper=settings.mapper,
+        part_images=settings.part_images,
     )
     run = Run.open(Path(args.out).parent)
     run.recorded([settings], {"model": out, "map_features": args.features,

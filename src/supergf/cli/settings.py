@@ -83,6 +83,10 @@ FLAGS = [
          int),
     Flag("--single-camera", "mapping.single_camera", "without --cameras, every database image shares one camera "
          "(else one per image size and EXIF camera)", switch=True),
+    Flag("--mapper", "mapping.mapper", "SfM of unposed database images: incremental (one piece), hierarchical "
+         "(parts of --map-part-images, mapped apart and merged) or auto (hierarchical above one part)",
+         choices=lambda: ["auto", "incremental", "hierarchical"]),
+    Flag("--map-part-images", "mapping.part_images", "images per part of the hierarchical mapper", int),
     Flag("--max-error", "localize.max_error_px", "PnP RANSAC reprojection threshold (px)", float),
     Flag("--min-inliers", "localize.min_inliers", "fewer PnP inliers: the query failed", int),
     Flag("--min-confidence", "localize.min_confidence",

@@ -269,6 +269,62 @@ def incremental_sfm(
             options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
                                       refine_focal=refine_focal, refine_distortion=refine_distortion),
         )
+    return _keep_largest(models, output_dir)
+
+
+def hierarchical_sfm(
+    *,
+    database_path: Path,
+    output_dir: Path,
+    part_images: int,
+    part_overlap: int,
+    image_dir: Path | None = None,
+    random_seed: int = 0,
+    num_threads: int = -1,
+    refine_focal: bool = True,
+    refine_distortion: bool = True,
+) -> pycolmap.Reconstruction | None:
+    """Unknown poses, in parts: pycolmap's hierarchical mapping splits the verified database's
+    match graph into clusters of at most `part_images` images (plus `part_overlap` shared with a
+    neighbouring cluster), maps each by incremental mapping and merges the models through their
+    shared images. The merged model with the most registered images is written to output_dir and
+    returned (None when nothing could be registered, or a part gave no model). Options as in
+    `incremental_sfm`."""
+    output_dir = Path(output_dir)
+    work_dir = output_dir / "hierarchical"
+    shutil.rmtree(work_dir, ignore_errors=True)
+    work_dir.mkdir(parents=True)
+    options = pycolmap.HierarchicalPipelineOptions()
+    options.clustering_options.leaf_max_num_images = int(part_images)
+    options.clustering_options.image_overlap = int(part_overlap)
+    options.incremental_options = _pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
+                                                    refine_focal=refine_focal, refine_distortion=refine_distortion)
+    options.num_threads = int(num_threads)
+    options.image_path = str(image_dir or work_dir)
+    with _quiet():
+        try:
+            models = pycolmap.hierarchical_mapping(database_path, image_dir or work_dir, work_dir, options)
+        except IndexError:  # pycolmap 4.2's merge indexes the models of a part that gave none
+            return None
+        if models:
+            # the parts are merged by similarities alone: one bundle adjustment of the whole
+            # removes the disagreement of the shared images (0.3 degrees on tests/test_mapping.py's scene)
+            largest = max(models.values(), key=lambda model: model.num_reg_images())
+            pycolmap.bundle_adjustment(largest, _global_ba_options(refine_focal, refine_distortion, num_threads))
+    return _keep_largest(models, output_dir)
+
+
+def _global_ba_options(refine_focal: bool, refine_distortion: bool, num_threads: int) -> pycolmap.BundleAdjustmentOptions:
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_extra_params = refine_distortion
+    options.refine_principal_point = False
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = int(num_threads)
+    return options
+
+
+def _keep_largest(models: dict[int, pycolmap.Reconstruction], output_dir: Path) -> pycolmap.Reconstruction | None:
     if not models:
         return None
     largest = max(models.values(), key=lambda model: model.num_reg_images())

@@ -1,9 +1,11 @@
 """The map stage: database features and matches -> a COLMAP reference model.
 
 With known database poses the model is triangulated with the poses fixed; without, pycolmap's
-incremental SfM estimates them (in its own arbitrary frame and scale) and writes them, with the
-cameras, beside the model (`db-poses.txt`, `db-cameras.txt`). Without cameras either, SfM starts
-from `intrinsics.initial_cameras` (EXIF or COLMAP's prior) and refines them.
+SfM estimates them (in its own arbitrary frame and scale) and writes them, with the cameras,
+beside the model (`db-poses.txt`, `db-cameras.txt`): incremental SfM in one piece, or, for a
+database larger than one part, hierarchical SfM (clusters of overlapping images mapped apart and
+merged; `MAPPERS`). Without cameras either, SfM starts from `intrinsics.initial_cameras` (EXIF or
+COLMAP's prior) and refines them.
 """
 
 from __future__ import annotations
@@ -35,6 +37,31 @@ DATABASE_NAME = "database.db"
 STAGING_NAME = "model.partial"  # where a model is written before it replaces the folder's model
 CAMERAS_NAME, POSES_NAME = "db-cameras.txt", "db-poses.txt"  # an SfM model's, as text beside it
 MIN_REGISTERED = 3  # an SfM model of fewer images is too weak to localize in or align to a ground truth
+MAPPERS = ("auto", "incremental", "hierarchical")  # auto: hierarchical above one part's images
+PART_IMAGES = 500  # COLMAP's default cluster size for hierarchical SfM
+MIN_PART_IMAGES = 8  # above MIN_PART_OVERLAP: COLMAP's clustering does not end when parts overlap by their size
+MIN_PART_OVERLAP = 5  # images two neighbouring parts share, at least, so that their merge is well posed
+
+
+class MapperError(LocalizationError):
+    pass
+
+
+def check_mapper(mapper: str, part_images: int) -> None:
+    """A one-line error for a mapper that is not one of MAPPERS or a part of too few images."""
+    if mapper not in MAPPERS:
+        raise MapperError(f"unknown mapping.mapper {mapper!r}; choose one of {MAPPERS} (--mapper)")
+    if part_images < MIN_PART_IMAGES:
+        raise MapperError(f"mapping.part_images must be at least {MIN_PART_IMAGES}, got {part_images}; "
+                          "fix --map-part-images")
+
+
+def _resolved_mapper(mapper: str, num_images: int, part_images: int) -> str:
+    """The SfM that maps `num_images` unposed images: `mapper`, with "auto" hierarchical for more
+    images than one part holds, else incremental."""
+    if mapper != "auto":
+        return mapper
+    return "hierarchical" if num_images > part_images else "incremental"
 
 
 def build_map(
@@ -48,6 +75,8 @@ def build_map(
     image_dir: str | os.PathLike | None = None,
     single_camera: bool = False,
     max_epipolar_error_px: float = 4.0,
+    mapper: str = "auto",
+    part_images: int = PART_IMAGES,
     random_seed: int = 0,
 ) -> Path:
     """Write a COLMAP model of the database images to `out_dir` and return `out_dir`.
@@ -61,7 +90,10 @@ def build_map(
     max_epipolar_error_px: with known poses, matches farther than this Sampson distance from the
                    epipolar line are dropped before triangulation.
     image_dir:     the database images, to colour the 3D points (and read their EXIF).
+    mapper:        without poses, "incremental" (one piece), "hierarchical" (parts of at most
+                   `part_images` images, merged) or "auto" (hierarchical for more than `part_images` images); with poses unused.
     """
+    check_mapper(mapper, part_images)
     out_dir = Path(out_dir)
     with OutputLock(out_dir):  # two maps into one folder would overwrite each other's database
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -103,8 +135,9 @@ def build_map(
                 reconstruction, database_path=database_path, output_dir=staging, image_dir=image_dir, random_seed=random_seed
             )
         else:
-            model = _incremental(database_path, pairs, out_dir=staging, image_dir=image_dir, random_seed=random_seed,
-                                 num_images=len(names), refine_intrinsics=given is None)
+            model = _sfm(database_path, pairs, out_dir=staging, image_dir=image_dir, random_seed=random_seed,
+                         num_images=len(names), refine_intrinsics=given is None,
+                         mapper=_resolved_mapper(mapper, len(names), part_images), part_images=part_images)
             cameras, poses = colmap.registered_cameras_and_poses(model)
             write_cameras(staging / CAMERAS_NAME, cameras)
             write_poses(staging / POSES_NAME, poses)
@@ -179,22 +212,29 @@ def _epipolar_inliers(
     return matches[sampson_error(F, x0, x1) < max_error_px]
 
 
-def _incremental(database_path: Path, pairs, *, out_dir: Path, image_dir: Path | None, random_seed: int,
-                 num_images: int, refine_intrinsics: bool):
+def _sfm(database_path: Path, pairs, *, out_dir: Path, image_dir: Path | None, random_seed: int,
+         num_images: int, refine_intrinsics: bool, mapper: str, part_images: int):
     pairs_file = write_pairs(out_dir / "pairs-verified.txt", pairs)
     colmap.verify_database_matches(database_path, pairs_path=pairs_file, random_seed=random_seed)
     sfm = dict(database_path=database_path, output_dir=out_dir, image_dir=image_dir, random_seed=random_seed)
-    model = colmap.incremental_sfm(**sfm, refine_focal=refine_intrinsics, refine_distortion=refine_intrinsics)
+    if mapper == "hierarchical":
+        sfm = dict(sfm, part_images=part_images, part_overlap=max(MIN_PART_OVERLAP, part_images // 10))
+    run_sfm = colmap.hierarchical_sfm if mapper == "hierarchical" else colmap.incremental_sfm
+    log.info("map: %s SfM of %d images", mapper, num_images)
+    model = run_sfm(**sfm, refine_focal=refine_intrinsics, refine_distortion=refine_intrinsics)
     if refine_intrinsics and model is not None and colmap.has_bogus_intrinsics(model):
         # the focal length and the distortion can trade against each other into a wrong minimum
         # (docs/localization.md: a rendered town, f 837 px and k 7.9 for 228.5 px and 0)
         log.warning("map: SfM ran the distortion away (|k| > 1); mapping again with it fixed at 0")
-        model = colmap.incremental_sfm(**sfm, refine_focal=True, refine_distortion=False)
+        model = run_sfm(**sfm, refine_focal=True, refine_distortion=False)
     registered = 0 if model is None else model.num_reg_images()
     if registered < MIN_REGISTERED:
         shutil.rmtree(out_dir, ignore_errors=True)
+        in_parts = ("; or, as a part of the hierarchical mapper may have found no model, map in larger parts "
+                    "(--map-part-images) or in one piece (--mapper incremental)" if mapper == "hierarchical" else "")
         raise LocalizationError(
             f"{image_dir or database_path}: SfM registered {registered} of the {num_images} images (at least "
             f"{MIN_REGISTERED} needed); give more images that overlap each other, or their poses (--db-poses)"
+            f"{in_parts}"
         )
     return model

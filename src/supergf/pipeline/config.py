@@ -17,6 +17,7 @@ import yaml
 from supergf.errors import SupergfError
 from supergf.features.extract import ExtractSettings
 from supergf.localization.localize import LocalizeSettings
+from supergf.localization.mapping import PART_IMAGES, MapperError, check_mapper
 from supergf.matching.match import MatchSettings
 from supergf.settings import Settings
 
@@ -50,15 +51,23 @@ class MappingSettings(Settings):
     """How the map of the database images is built. neighbours: the database images matched to
     each one (with known poses its nearest by pose; unposed, a set too large for every pair, its
     nearest by global descriptor); single_camera: without known intrinsics, every database image
-    shares one camera (else one per image size and EXIF camera)."""
+    shares one camera (else one per image size and EXIF camera); mapper: the SfM of an unposed
+    database, "incremental" (one piece), "hierarchical" (parts of at most `part_images` images,
+    mapped apart and merged) or "auto" (hierarchical for more images than one part)."""
 
     section = "mapping"
     neighbours: int = 10
     single_camera: bool = False
+    mapper: str = "auto"
+    part_images: int = PART_IMAGES
 
     def __post_init__(self) -> None:
         if self.neighbours < 1:
             raise RunConfigError(f"mapping.neighbours must be at least 1, got {self.neighbours}; fix --map-neighbours")
+        try:
+            check_mapper(self.mapper, self.part_images)
+        except MapperError as err:
+            raise RunConfigError(str(err)) from err
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from supergf.io.images import list_images, write_image_list
 from supergf.io.text import SPACE_IN_NAME, has_space, read_cameras, read_pairs, read_poses, write_cameras, write_pairs
 from supergf.localization.inputs import LocalizationError
 from supergf.localization.localize import LocalizeSettings, append_results, guess_camera, localize, unreadable_query
-from supergf.localization.mapping import build_map
+from supergf.localization.mapping import PART_IMAGES, build_map
 from supergf.localization.rerank import rerank
 from supergf.matching.match import MatchSettings, match_features
 from supergf.pipeline.config import RetrievalSettings, RunConfig
@@ -110,15 +110,18 @@ def map_from_images(
     single_camera: bool = False,
     global_path: str | os.PathLike | None = None,
     neighbours: int = 10,
+    mapper: str = "auto",
+    part_images: int = PART_IMAGES,
     match=match_features,
     progress: bool = False,
 ) -> Path:
-    """The reference map of unposed database images `names` of `image_dir` by incremental SfM:
-    every pair of them (up to MAX_EXHAUSTIVE_MAP_IMAGES images, or without `global_path`), else
-    each image's `neighbours` nearest by the global descriptors of `global_path`, written to
-    `pairs_path`, matched into `matches_path` by `match`, mapped into `model_dir` (returned), whose
-    `db-poses.txt` and `db-cameras.txt` hold the estimated poses and intrinsics. Without
-    `cameras_path` the intrinsics start from EXIF or COLMAP's prior and are refined."""
+    """The reference map of unposed database images `names` of `image_dir` by SfM (`mapper`; in
+    parts of `part_images` images when hierarchical, `build_map`): every pair of them (up to
+    MAX_EXHAUSTIVE_MAP_IMAGES images, or without `global_path`), else each image's `neighbours`
+    nearest by the global descriptors of `global_path`, written to `pairs_path`, matched into
+    `matches_path` by `match`, mapped into `model_dir` (returned), whose `db-poses.txt` and
+    `db-cameras.txt` hold the estimated poses and intrinsics. Without `cameras_path` the
+    intrinsics start from EXIF or COLMAP's prior and are refined."""
     if global_path is None or len(names) <= MAX_EXHAUSTIVE_MAP_IMAGES:
         if len(names) * (len(names) - 1) // 2 > MAX_EXHAUSTIVE_PAIRS:
             raise LocalizationError(f"{image_dir}: mapping {len(names)} images exhaustively is too many pairs; "
@@ -128,7 +131,8 @@ def map_from_images(
         pairs = retrieve_pairs(global_path, global_path, pairs_path, query_names=names, db_names=names, top_k=neighbours)
     matches = match(pairs, features_path, matches_path, match_settings, features_db_path=None, progress=progress)
     return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
-                     out_dir=model_dir, image_dir=image_dir, single_camera=single_camera)
+                     out_dir=model_dir, image_dir=image_dir, single_camera=single_camera,
+                     mapper=mapper, part_images=part_images)
 
 
 def match_first(
@@ -263,7 +267,8 @@ def run_pipeline(
     model_dir = (map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, image_dir=db_dir, **db_map)
                  if db_poses_path is not None else
                  map_from_images(out / "features-db.h5", db_dir, names=db_names, cameras_path=cameras_path,
-                                 single_camera=config.mapping.single_camera,
+                                 single_camera=config.mapping.single_camera, mapper=config.mapping.mapper,
+                                 part_images=config.mapping.part_images,
                                  global_path=out / "global-db.h5" if retrieval == "global" else None, **db_map))
     run = run.recorded([], {"model": model_dir, "map_features": db_extract.path, "map_global": db_extract.global_path})
     query_names = [n for n in query_names if n not in query_failed]

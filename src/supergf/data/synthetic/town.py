@@ -89,22 +89,22 @@ class Shot:
 
 
 def render_town(
-    preset: str,
+    preset: str | Preset,
     out_dir: str | os.PathLike,
     seed: int = 0,
     textures: str | os.PathLike | None = None,
     size: tuple[int, int] | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Render the town `preset` (one of PRESETS) into out_dir; returns out_dir.
+    """Render the town `preset` (one of PRESETS, or a Preset of one's own) into out_dir; returns out_dir.
 
     A complete output with the same settings is reused as it is; one with other settings is an
     error unless `overwrite`. textures: a folder with index.csv (real photos); None = procedural.
     size: (W, H) instead of the preset's.
     """
-    if preset not in PRESETS:
+    if not isinstance(preset, Preset) and preset not in PRESETS:
         raise SynthError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    spec = PRESETS[preset]
+    spec = preset if isinstance(preset, Preset) else PRESETS[preset]
     out_dir = Path(out_dir)
     settings = {
         "format_version": FORMAT_VERSION,
