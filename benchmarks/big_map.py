@@ -1,8 +1,9 @@
 """Maps of growing databases: the one-piece map against the map in parts; prints one table.
 
-A rendered town (town-train's layout: 6x6 blocks, 2000 database images by day along 4 routes,
-640x480, photo textures; `--queries` day queries) is extracted once (XFeat, `--keypoints`, the
-run's 1024 px, with the shipped supergf-sparse-xfeat head for retrieval). For each `--sizes` N,
+A rendered town (town-train's layout: 6x6 blocks, 2000 database images by day along 4 routes of
+500, 640x480, photo textures; `--queries` day queries) is extracted once (XFeat, `--keypoints`,
+the run's 1024 px, with the shipped supergf-sparse-xfeat head for retrieval): the first
+max(`--sizes`) database images and the queries they cover. For each `--sizes` N,
 the first N database images are mapped four ways from the same features:
 
 - `posed`: known poses, each image's 10 pose neighbours (`pairs_from_poses`), triangulated;
@@ -53,8 +54,9 @@ THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 
 
 class Times:
-    """Seconds per stage, kept in a JSON file: a stage whose output exists and whose time is
-    recorded is not run again, nor one that failed (its error is recorded instead)."""
+    """Wall and CPU seconds (every thread of the process) per stage, kept in a JSON file: a stage
+    whose output exists and whose time is recorded is not run again, nor one that failed (its
+    error is recorded instead)."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -64,12 +66,13 @@ class Times:
         if f"{key}/error" in self.seconds or (key in self.seconds and output.exists()):
             return
         print(f"{time.strftime('%H:%M:%S')} {key} (load average {os.getloadavg()[0]:.1f})", flush=True)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         try:
             stage(**arguments)
         except SupergfError as err:
             self.seconds[f"{key}/error"] = str(err)
         self.seconds[key] = round(time.perf_counter() - start, 1)
+        self.seconds[f"{key}/cpu"] = round(time.process_time() - cpu_start, 1)
         self.path.write_text(json.dumps(self.seconds, indent=1))
 
     def failed(self, key: str) -> str | None:
@@ -81,11 +84,14 @@ def render(work: Path, preset: str, queries: int, seed: int) -> Path:
     return render_town(spec, work / "town", seed=seed, textures=SHARED / "textures")
 
 
-def extract(times: Times, town: Path, work: Path, keypoints: int) -> dict[str, Path]:
+def extract(times: Times, town: Path, work: Path, keypoints: int, db_images: int) -> dict[str, Path]:
+    """The local features and global descriptors of the first `db_images` database images and of
+    the queries they cover (`covered_queries`)."""
     settings = ExtractSettings(max_keypoints=keypoints, resize_max=1024, global_preset="supergf-sparse-xfeat")
+    db_names = list(read_poses(town / "db_poses.txt"))[:db_images]
     paths = {}
-    for role, poses in (("db", "db_poses.txt"), ("query", "query_poses.txt")):
-        names = write_image_list(work / f"{role}-images.txt", list(read_poses(town / poses)))
+    for role, names in (("db", db_names), ("query", covered_queries(town, db_names))):
+        names = write_image_list(work / f"{role}-images.txt", names)
         features, global_path = work / f"features-{role}.h5", work / f"global-{role}.h5"
         times.run(f"extract/{role}", features, extract_features, images_dir=town / "images", out_path=features,
                   settings=settings, image_list=names, global_out=global_path, progress=False)
@@ -161,36 +167,35 @@ def size_rows(times: Times, town: Path, work: Path, features: dict[str, Path], s
         align = dict(align_path=model_dir / "db-poses.txt", align_gt_path=poses) if kind != "posed" else {}
         result = evaluate_pose_files(poses_path, gt, thresholds=THRESHOLDS, **align)
         model = load_model(model_dir)
-        rows.append(dict(size=size, map=kind, seconds=times.seconds[f"{size}/{kind}/map"], registered=len(model.poses),
+        rows.append(dict(size=size, map=kind, seconds=times.seconds[f"{size}/{kind}/map"],
+                         cpu=times.seconds[f"{size}/{kind}/map/cpu"], registered=len(model.poses),
                          points=len(model.points3D), queries=len(query_names), recall=result["recall"],
                          alignment=result.get("alignment")))
     return rows
 
 
 def print_table(rows: list[dict], times: Times, sizes: list[int]) -> None:
-    print("| images | map | map s | s per 1k images | registered | 3D points | queries | recall % (0.25m,2° / 0.5m,5° "
-          "/ 5m,10°) | alignment RMS m |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| images | map | map s | CPU s | CPU s per 1k images | registered | 3D points | queries | recall % "
+          "(0.25m,2° / 0.5m,5° / 5m,10°) | alignment RMS m |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         if "failed" in row:
             print(f"| {row['size']} | {row['map']} | {row['seconds']:.0f} | - | failed: {row['failed']} |")
             continue
         recall = " / ".join(f"{100 * v:.1f}" for v in row["recall"].values())
         rms = f"{row['alignment']['residual_rms']:.3f}" if row["alignment"] else "-"
-        print(f"| {row['size']} | {row['map']} | {row['seconds']:.0f} | {1000 * row['seconds'] / row['size']:.0f} | "
-              f"{row['registered']} | {row['points']} | {row['queries']} | {recall} | {rms} |")
+        print(f"| {row['size']} | {row['map']} | {row['seconds']:.0f} | {row['cpu']:.0f} | "
+              f"{1000 * row['cpu'] / row['size']:.0f} | {row['registered']} | {row['points']} | {row['queries']} | "
+              f"{recall} | {rms} |")
     print()
-    print("| stage | items | s | items/s |")
-    print("|---|---|---|---|")
-    for role in ("db", "query"):
-        count = len((times.path.parent / f"{role}-images.txt").read_text().split())
-        seconds = times.seconds[f"extract/{role}"]
-        print(f"| extract {role} (images) | {count} | {seconds:.0f} | {count / seconds:.2f} |")
-    for size in sizes:
-        for kind in ("posed", "sfm", "query"):
-            pairs = len(read_pairs(times.path.parent / f"n{size}" / f"pairs-{kind}.txt"))
-            seconds = times.seconds[f"{size}/{kind}/match"]
-            print(f"| match {size} {kind} (pairs) | {pairs} | {seconds:.0f} | {pairs / seconds:.1f} |")
+    print("| stage | items | s | CPU s | items per CPU s |")
+    print("|---|---|---|---|---|")
+    stages = [(f"match {size} {kind} (pairs)", f"{size}/{kind}/match",
+               len(read_pairs(times.path.parent / f"n{size}" / f"pairs-{kind}.txt")))
+              for size in sizes for kind in ("posed", "sfm", "query")]
+    for label, key, count in stages:
+        seconds, cpu = times.seconds[key], times.seconds[f"{key}/cpu"]
+        print(f"| {label} | {count} | {seconds:.0f} | {cpu:.0f} | {count / cpu:.1f} |")
 
 
 def main() -> None:
@@ -207,7 +212,7 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     times = Times(args.work / "times.json")
     town = render(args.work, args.preset, args.queries, args.seed)
-    features = extract(times, town, args.work, args.keypoints)
+    features = extract(times, town, args.work, args.keypoints, max(args.sizes))
     rows = [row for size in args.sizes for row in size_rows(times, town, args.work, features, size, args.part_images)]
     print(f"town {town} (seed {args.seed}), {args.keypoints} XFeat keypoints, nn-mutual, {time.strftime('%Y-%m-%d')}")
     print_table(rows, times, args.sizes)

@@ -182,3 +182,18 @@ def test_hierarchical_sfm_whose_parts_find_no_model_names_the_fix(tmp_path, rng)
                                                 r"\(--map-part-images\) or in one piece \(--mapper incremental\)"):
         _map(paths, tmp_path / "model", mapper="hierarchical", part_images=8)
     assert not (tmp_path / "model" / "images.bin").exists()
+
+
+def test_map_command_refuses_a_bad_mapper_setting_in_one_line(tmp_path, rng, capsys):
+    from supergf.cli.main import main
+
+    scene = make_scene(rng, num_images=3)
+    paths = scene.write(tmp_path, db=list(scene.poses), queries=[], rng=rng)
+    files = ["--features", str(paths["features"]), "--pairs", str(paths["db_pairs"]), "--matches",
+             str(paths["matches"]), "--out", str(tmp_path / "model")]
+    assert main(["map", *files, "mapping.part_images=3"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert "\n" not in error and "mapping.part_images must be at least 8, got 3; fix --map-part-images" in error
+    with pytest.raises(SystemExit):
+        main(["map", *files, "--mapper", "parts"])
+    assert "invalid choice: 'parts'" in capsys.readouterr().err
