@@ -269,7 +269,7 @@ def incremental_sfm(
             options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
                                       refine_focal=refine_focal, refine_distortion=refine_distortion),
         )
-    return _keep_largest(models, output_dir)
+    return _written(_largest(models), output_dir)
 
 
 def hierarchical_sfm(
@@ -306,12 +306,12 @@ def hierarchical_sfm(
             models = pycolmap.hierarchical_mapping(database_path, image_dir or work_dir, work_dir, options)
         except IndexError:  # pycolmap 4.2's merge indexes the models of a part that gave none
             return None
-        if models:
+        largest = _largest(models)
+        if largest is not None:
             # the parts are merged by similarities alone: one bundle adjustment of the whole
             # removes the disagreement of the shared images (0.3 degrees on tests/test_mapping.py's scene)
-            largest = max(models.values(), key=lambda model: model.num_reg_images())
             pycolmap.bundle_adjustment(largest, _global_ba_options(refine_focal, refine_distortion, num_threads))
-    return _keep_largest(models, output_dir)
+    return _written(largest, output_dir)
 
 
 def _global_ba_options(refine_focal: bool, refine_distortion: bool, num_threads: int) -> pycolmap.BundleAdjustmentOptions:
@@ -324,12 +324,14 @@ def _global_ba_options(refine_focal: bool, refine_distortion: bool, num_threads:
     return options
 
 
-def _keep_largest(models: dict[int, pycolmap.Reconstruction], output_dir: Path) -> pycolmap.Reconstruction | None:
-    if not models:
-        return None
-    largest = max(models.values(), key=lambda model: model.num_reg_images())
-    largest.write(output_dir)
-    return largest
+def _largest(models: dict[int, pycolmap.Reconstruction]) -> pycolmap.Reconstruction | None:
+    return max(models.values(), key=lambda model: model.num_reg_images()) if models else None
+
+
+def _written(model: pycolmap.Reconstruction | None, output_dir: Path) -> pycolmap.Reconstruction | None:
+    if model is not None:
+        model.write(output_dir)
+    return model
 
 
 def has_bogus_intrinsics(reconstruction: pycolmap.Reconstruction, max_distortion: float = 1.0) -> bool:

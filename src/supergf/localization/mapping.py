@@ -91,7 +91,8 @@ def build_map(
                    epipolar line are dropped before triangulation.
     image_dir:     the database images, to colour the 3D points (and read their EXIF).
     mapper:        without poses, "incremental" (one piece), "hierarchical" (parts of at most
-                   `part_images` images, merged) or "auto" (hierarchical for more than `part_images` images); with poses unused.
+                   `part_images` images, merged) or "auto" (hierarchical for more than
+                   `part_images` images); with poses unused.
     """
     check_mapper(mapper, part_images)
     out_dir = Path(out_dir)
