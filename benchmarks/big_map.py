@@ -36,6 +36,7 @@ import numpy as np
 
 from supergf.data.synthetic.town import PRESETS, render_town
 from supergf.errors import SupergfError
+from supergf.eval.alignment import AlignmentError
 from supergf.eval.localization import evaluate_pose_files
 from supergf.features.extract import ExtractSettings, extract_features
 from supergf.geometry import camera_center
@@ -165,8 +166,11 @@ def size_rows(times: Times, town: Path, work: Path, features: dict[str, Path], s
                   features_path=features["query"], pairs_path=query_pairs, matches_path=root / "matches-query.h5",
                   out_path=poses_path, settings=LocalizeSettings(min_confidence=0.0))
         align = dict(align_path=model_dir / "db-poses.txt", align_gt_path=poses) if kind != "posed" else {}
-        result = evaluate_pose_files(poses_path, gt, thresholds=THRESHOLDS, **align)
         model = load_model(model_dir)
+        try:
+            result = evaluate_pose_files(poses_path, gt, thresholds=THRESHOLDS, **align)
+        except AlignmentError:  # e.g. the database images of one straight street: no recall to give
+            result = dict(recall=None, alignment=None)
         rows.append(dict(size=size, map=kind, seconds=times.seconds[f"{size}/{kind}/map"],
                          cpu=times.seconds[f"{size}/{kind}/map/cpu"], registered=len(model.poses),
                          points=len(model.points3D), queries=len(query_names), recall=result["recall"],
@@ -182,7 +186,7 @@ def print_table(rows: list[dict], times: Times, sizes: list[int]) -> None:
         if "failed" in row:
             print(f"| {row['size']} | {row['map']} | {row['seconds']:.0f} | - | failed: {row['failed']} |")
             continue
-        recall = " / ".join(f"{100 * v:.1f}" for v in row["recall"].values())
+        recall = " / ".join(f"{100 * v:.1f}" for v in row["recall"].values()) if row["recall"] else "alignment refused"
         rms = f"{row['alignment']['residual_rms']:.3f}" if row["alignment"] else "-"
         print(f"| {row['size']} | {row['map']} | {row['seconds']:.0f} | {row['cpu']:.0f} | "
               f"{1000 * row['cpu'] / row['size']:.0f} | {row['registered']} | {row['points']} | {row['queries']} | "
