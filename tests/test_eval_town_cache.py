@@ -67,3 +67,16 @@ def test_a_cached_map_names_the_settings_it_was_made_with(tmp_path):
     assert stale_keys(tmp_path, made_with) == []
     assert stale_keys(tmp_path, [MatchSettings(matcher="nn-ratio", ratio=0.9), MappingSettings(neighbours=10)]) == [
         "match.ratio", "mapping.neighbours"]
+
+
+def test_methods_whose_heads_read_features_of_other_precisions_keep_them_apart(tmp_path):
+    """A SuperGF head reads bf16 XFeat features, GeM fp32 ones: their local folders differ, so one
+    method's extraction never replaces the features (and matches) another method localized with."""
+    from supergf.eval.town import TOWN_CONFIG, Method, local_dir, local_precision, method_config
+
+    config = TOWN_CONFIG.with_overrides({"extract.precision": "bf16", "match.precision": "bf16"})
+    sparse = Method("sparse", "xfeat", "supergf-sparse-xfeat", "lighterglue")
+    gem = Method("gem", "xfeat", "gem-xfeat", "lighterglue")
+    folders = {m.name: local_dir(tmp_path, m, 640, 1024, local_precision(method_config(config, m).extract))
+               for m in (sparse, gem)}
+    assert folders["sparse"].name.endswith("-bf16") and not folders["gem"].name.endswith("-bf16")

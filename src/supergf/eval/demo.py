@@ -18,7 +18,8 @@ import numpy as np
 from supergf.data.readers import open_dataset
 from supergf.data.synthetic import render_town
 from supergf.eval.report import map_figure, match_figure, retrieval_examples, write_html
-from supergf.eval.town import TOWN_CONFIG, Method, evaluate_town, local_dir, markdown_tables, match_tag, method_config, results_json
+from supergf.eval.town import (TOWN_CONFIG, Method, evaluate_town, local_dir, local_precision, markdown_tables, match_tag,
+                               method_config, results_json)
 from supergf.errors import SupergfError
 from supergf.models.registry import get_preset
 from supergf.pipeline.config import RunConfig
@@ -89,9 +90,10 @@ def run_demo(out_dir: str | os.PathLike, config: RunConfig | None = None, *, tow
     tables = markdown_tables(results)
     print(tables)
     (out / "demo.json").write_text(results_json(results))
-    figures = _figures(town, out, methods[0], results[0], method_config(config, methods[0]),
-                       local_dir(out / "work", methods[0], config.extract.resize_max, config.extract.max_keypoints,
-                                 config.extract.precision))
+    first = method_config(config, methods[0])
+    figures = _figures(town, out, methods[0], results[0], first,
+                       local_dir(out / "work", methods[0], first.extract.resize_max, first.extract.max_keypoints,
+                                 local_precision(first.extract)))
     notes.append(f"total time {time.perf_counter() - started:.0f} s")
     report = write_html(out / "report.html", title="supergf demo", notes=notes, tables_markdown=tables,
                         results=results, figures=figures)

@@ -25,7 +25,7 @@ import numpy as np
 from supergf.data.readers import open_dataset
 from supergf.eval.localization import evaluate_poses, read_log, rejection_table
 from supergf.eval.vpr import KS, ranked_indices, recall_at_k
-from supergf.features.extract import extract_features
+from supergf.features.extract import ExtractSettings, extract_features, frontend_precision, load_global
 from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
 from supergf.io.text import read_pairs, read_poses, write_cameras
@@ -131,6 +131,13 @@ def method_dir(work: Path, method: Method, precision: str = "auto") -> Path:
     return work / f"{re.sub(r'[^A-Za-z0-9._-]+', '_', method.name)}-{key}{_precision_tag(precision)}"
 
 
+def local_precision(extract: ExtractSettings) -> str:
+    """The precision the local features of `extract` are computed in (`frontend_precision`: fp32
+    for a head that reads fp32 features, such as GeM), which names their folder: methods whose
+    features differ in it never share, and so never replace, each other's features and matches."""
+    return frontend_precision(extract, load_global(extract))
+
+
 def _precision_tag(precision: str) -> str:
     """"-bf16" in the names of the folders made in bf16, "" in fp32 (the folders made before the setting)."""
     return "" if resolve_precision(precision) == "fp32" else f"-{resolve_precision(precision)}"
@@ -139,7 +146,7 @@ def _precision_tag(precision: str) -> str:
 def _evaluate_method(method, config: RunConfig, dataset, town, work, image_list, *, rerank_top, positive_dist,
                      progress) -> MethodResult:
     extract, match_settings = config.extract, config.match
-    local = local_dir(work, method, extract.resize_max, extract.max_keypoints, extract.precision)
+    local = local_dir(work, method, extract.resize_max, extract.max_keypoints, local_precision(extract))
     own = method_dir(work, method, extract.precision)
     own.mkdir(parents=True, exist_ok=True)
     features = local / "features.h5"
