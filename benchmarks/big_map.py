@@ -19,7 +19,7 @@ map stage alone (database, verification, SfM or triangulation); the extract and 
 their unit costs. Every stage's output and time are kept in `--work` (times.json), so a killed
 run resumes at the first unfinished stage and reprints the times measured before.
 
-Run: nice -n 10 .venv/bin/python benchmarks/big_map.py --work /work/bigmap-data --sizes 1000 2000
+Run: nice -n 10 .venv/bin/python benchmarks/big_map.py --work runs/big-map --sizes 1000 2000
 """
 
 from __future__ import annotations
