@@ -84,10 +84,12 @@ def low_rank(rng: np.random.Generator, n: int, dim: int, rank: int) -> np.ndarra
     return clustered(rng, n, rank, clusters=200) @ basis + 0.02 * rng.normal(size=(n, dim))
 
 
-def test_pca_index_finds_flats_answers_on_low_rank_descriptors(rng, caplog):
+def _agrees_with_flat(rng, reduced: DescriptorIndex) -> None:
+    """`reduced`, trained and filled with 20k low-rank 96-d rows, finds flat's first answer for >= 99 %
+    of 300 noisy copies of them, with flat's similarities where it finds flat's neighbours."""
     db = low_rank(rng, 20_000, 96, rank=16)
     queries = db[rng.choice(len(db), 300, replace=False)] + 0.1 * rng.normal(size=(300, 96))
-    exact, reduced = DescriptorIndex(96, kind="flat"), DescriptorIndex(96, kind="pca", size=len(db))
+    exact = DescriptorIndex(96, kind="flat")
     reduced.train(db[rng.choice(len(db), reduced.training_size, replace=False)])
     for index in (exact, reduced):
         index.add(db)
@@ -96,6 +98,10 @@ def test_pca_index_finds_flats_answers_on_low_rank_descriptors(rng, caplog):
     assert np.mean(found[:, 0] == truth[:, 0]) >= 0.99
     same = found == truth
     np.testing.assert_allclose(scores[same], truth_scores[same], atol=1e-5)  # similarities, not distances
+
+
+def test_pca_index_finds_flats_answers_on_low_rank_descriptors(rng, caplog):
+    _agrees_with_flat(rng, DescriptorIndex(96, kind="pca", size=20_000))
     assert "variance" not in caplog.text
 
 
@@ -301,19 +307,9 @@ def test_descriptors_of_two_heads_are_not_ranked_against_each_other(tmp_path, rn
 
 
 def test_pca_ivf_finds_flats_first_answers_on_low_rank_descriptors(rng):
-    db = low_rank(rng, 20_000, 96, rank=16)
-    queries = db[rng.choice(len(db), 300, replace=False)] + 0.1 * rng.normal(size=(300, 96))
-    exact = DescriptorIndex(96, kind="flat")
-    reduced = DescriptorIndex(96, kind="pca-ivf", size=len(db), settings=IndexSettings(pca_ivf_probes=32))
+    reduced = DescriptorIndex(96, kind="pca-ivf", size=20_000, settings=IndexSettings(pca_ivf_probes=32))
     assert (reduced.ivf.nprobe, reduced.ivf.nlist) == (32, 141)  # a quarter of the lists searched
-    reduced.train(db[rng.choice(len(db), reduced.training_size, replace=False)])
-    for index in (exact, reduced):
-        index.add(db)
-    truth_scores, truth = exact.search(queries, 5)
-    scores, found = reduced.search(queries, 5)
-    assert np.mean(found[:, 0] == truth[:, 0]) >= 0.99
-    same = found == truth
-    np.testing.assert_allclose(scores[same], truth_scores[same], atol=1e-5)
+    _agrees_with_flat(rng, reduced)
 
 
 def test_pca_ivf_is_saved_loaded_and_checked(tmp_path, rng, caplog):

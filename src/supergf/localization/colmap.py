@@ -243,6 +243,13 @@ def verify_database_matches(database_path: Path, *, pairs_path: Path, max_error_
         pycolmap.verify_matches(database_path, pairs_path, options)
 
 
+def _fresh_dir(path: Path) -> Path:
+    """`path` as an empty folder: a previous run's models removed."""
+    shutil.rmtree(path, ignore_errors=True)
+    path.mkdir(parents=True)
+    return path
+
+
 def incremental_sfm(
     *,
     database_path: Path,
@@ -258,9 +265,7 @@ def incremental_sfm(
     refine_focal, refine_distortion: bundle adjustment refines each camera's focal length, its
     distortion parameters."""
     output_dir = Path(output_dir)
-    work_dir = output_dir / "incremental"
-    shutil.rmtree(work_dir, ignore_errors=True)  # a previous run's models
-    work_dir.mkdir(parents=True)
+    work_dir = _fresh_dir(output_dir / "incremental")
     with _quiet():
         models = pycolmap.incremental_mapping(
             database_path,
@@ -291,9 +296,7 @@ def hierarchical_sfm(
     returned (None when nothing could be registered, or a part gave no model). Options as in
     `incremental_sfm`."""
     output_dir = Path(output_dir)
-    work_dir = output_dir / "hierarchical"
-    shutil.rmtree(work_dir, ignore_errors=True)
-    work_dir.mkdir(parents=True)
+    work_dir = _fresh_dir(output_dir / "hierarchical")
     options = pycolmap.HierarchicalPipelineOptions()
     options.clustering_options.leaf_max_num_images = int(part_images)
     options.clustering_options.image_overlap = int(part_overlap)
