@@ -5,15 +5,16 @@ NetVLAD-VGG16's cost, on the same map and query photos, interleaved query by que
 
 Scenes:
 - Strecha fountain-P11: 8 database images with their GT poses, 3 queries; the map is built by
-  `run_pipeline` (untimed setup).
+  `run_pipeline` once per precision (untimed setup).
 - a rendered town (`--town DIR --town-work DIR`): the map, database features and global
-  descriptors of a `supergf eval-town` run of the method `--town-method` with the same frontend,
-  preset and matcher (for the validation town: `docs/results.md`), and `--town-queries` of its
-  queries, evenly spread.
+  descriptors of the `supergf eval-town` runs, in each precision, of the method `--town-method`
+  with the same frontend, preset and matcher (for the validation town: `docs/results.md`), and
+  `--town-queries` of its queries, evenly spread.
 Each query is localized end to end by `supergf.Localizer` (local features, global descriptor,
 retrieval, matching of the top-k, PnP) and timed. The SuperGF pipeline runs twice: with the
-default settings (`match.precision` auto: bf16 where the CPU has bf16 units) and with
-`precision=fp32`; the last line gives the default's time as a share of the fp32 one's.
+default settings (`precision` auto: bf16 where the CPU has bf16 units) on the map made with them,
+and with `precision=fp32` on the map made in fp32 (features of one precision never meet a
+localizer of the other); the last line gives the default's time as a share of the fp32 one's.
 
 The SuperGF pipeline retrieves with the trained SuperGF head (`--preset`, default the shipped
 supergf-sparse-xfeat). No trained NetVLAD-VGG16 exists here: the separate network has RANDOM
@@ -51,7 +52,7 @@ from supergf.retrieval.index import DescriptorIndex
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from aggregators import full_network  # noqa: E402  (the NetVLAD-VGG16 written for the aggregator benchmark)
-from matching import matmul_gflops, same_share  # noqa: E402
+from matching import matmul_gflops  # noqa: E402
 
 SHARED = Path(os.environ.get("SUPERGF_SHARED_DIR", Path(__file__).resolve().parents[2] / "shared"))
 STRECHA = SHARED / "data" / "strecha_fountain-P11"
@@ -60,16 +61,25 @@ QUERIES = ["0002.jpg", "0005.jpg", "0008.jpg"]
 DATABASE = [n for n in NAMES if n not in QUERIES]
 RETRIEVAL_SIZE = (640, 480)  # NetVLAD-VGG16's usual input
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+PRECISIONS = ("auto", "fp32")  # the default path's, and the fp32 path's
 
 
 @dataclass
 class Scene:
     name: str
+    maps: dict[str, "SceneMap"]  # by precision: "auto" (the default path's) and "fp32"
+    resize_max: int
+    queries: dict[str, tuple[Path, Camera, tuple[np.ndarray, np.ndarray]]]  # name -> image, camera, GT pose
+
+
+@dataclass
+class SceneMap:
+    """A map and its database features and global descriptors, made in one precision (a Localizer
+    refuses features made in another: they are different features)."""
+
     model: Path
     features_db: Path
     global_db: Path
-    resize_max: int
-    queries: dict[str, tuple[Path, Camera, tuple[np.ndarray, np.ndarray]]]  # name -> image, camera, GT pose
 
 
 class TimedFrontend:
@@ -88,13 +98,14 @@ class TimedFrontend:
 
 class SuperGFLocalizer(Localizer):
     """A Localizer that times its frontend and its retrieval step (global descriptor + search) and
-    remembers what it retrieved and the matches0 of each database image it matched, per query."""
+    remembers what it retrieved and the matches of each database image it matched, per query, as
+    the pixel coordinates of both keypoints (the two precisions order their keypoints differently)."""
 
     def prepare(self) -> None:
         self.frontend = TimedFrontend(self.frontend)
         self.query = ""
         self.retrieved: dict[str, list[str]] = {}
-        self.matches: dict[str, dict[str, np.ndarray]] = {}
+        self.matches: dict[str, dict[str, set[tuple]]] = {}
         names: dict[int, str] = {}  # the name of each prepared database image in use (an id is unique while it lives)
         prepared = self._db_input
 
@@ -108,12 +119,18 @@ class SuperGFLocalizer(Localizer):
 
         def record(pairs, results):
             for (_, db_input), (matches0, _) in zip(pairs, results):
-                self.matches.setdefault(self.query, {})[names[id(db_input)]] = matches0
+                name = names[id(db_input)]
+                self.matches.setdefault(self.query, {})[name] = matched_points(
+                    self.query_keypoints, self.db_features[name]["keypoints"], matches0)
             return results
 
         self.pair_matcher = replace(matcher, pair=lambda q, d: record([(q, d)], [matcher.pair(q, d)])[0],
                                     batch=matcher.batch and (lambda pairs: record(pairs, matcher.batch(pairs))))
         self.reset()
+
+    def _pose(self, name, keypoints, *args):
+        self.query_keypoints = keypoints
+        return super()._pose(name, keypoints, *args)
 
     def reset(self) -> None:
         self.retrieval_seconds: list[float] = []
@@ -127,6 +144,13 @@ class SuperGFLocalizer(Localizer):
 
     def search(self, image, head_passes) -> list[str]:
         return super().retrieve(image, head_passes)
+
+
+def matched_points(keypoints0: np.ndarray, keypoints1: np.ndarray, matches0: np.ndarray) -> set[tuple]:
+    """The matches of matches0 as (x0, y0, x1, y1) tuples, rounded to 0.1 px."""
+    matched = np.flatnonzero(matches0 >= 0)
+    rows = np.concatenate([keypoints0[matched], np.asarray(keypoints1)[matches0[matched]]], axis=1)
+    return set(map(tuple, np.round(rows, 1).tolist()))
 
 
 class SeparateNetworkLocalizer(SuperGFLocalizer):
@@ -159,7 +183,7 @@ class SeparateNetworkLocalizer(SuperGFLocalizer):
 
 
 def fountain_scene(work: Path, args: argparse.Namespace) -> Scene:
-    """The fountain map, built once (untimed)."""
+    """The fountain map, built once per precision (untimed)."""
     cameras, poses = read_strecha_cameras(STRECHA / "gt_dense_cameras", NAMES)
     write_cameras(work / "cameras.txt", {n: cameras[n] for n in DATABASE})
     write_cameras(work / "query-cameras.txt", {n: cameras[n] for n in QUERIES})
@@ -168,32 +192,41 @@ def fountain_scene(work: Path, args: argparse.Namespace) -> Scene:
         (work / folder).mkdir()
         for name in names:
             (work / folder / name).symlink_to(STRECHA / "images" / name)
-    out = work / "out"
-    run_pipeline(
-        db_dir=work / "db", db_poses_path=work / "db-poses.txt", cameras_path=work / "cameras.txt",
-        queries_dir=work / "queries", query_cameras_path=work / "query-cameras.txt", out_dir=out,
-        config=RunConfig.of(frontend=args.frontend, global_preset=args.preset, matcher=args.matcher, top_k=args.top_k,
-                            neighbours=args.map_neighbours, max_keypoints=args.max_keypoints,
-                            resize_max=args.resize_max),
-    )
+    maps = {}
+    for precision in PRECISIONS:
+        out = work / f"out-{precision}"
+        run_pipeline(
+            db_dir=work / "db", db_poses_path=work / "db-poses.txt", cameras_path=work / "cameras.txt",
+            queries_dir=work / "queries", query_cameras_path=work / "query-cameras.txt", out_dir=out,
+            config=RunConfig.of(frontend=args.frontend, global_preset=args.preset, matcher=args.matcher,
+                                top_k=args.top_k, neighbours=args.map_neighbours, max_keypoints=args.max_keypoints,
+                                resize_max=args.resize_max, precision=precision),
+        )
+        maps[precision] = SceneMap(out / "model", out / "features-db.h5", out / "global-db.h5")
     queries = {n: (STRECHA / "images" / n, cameras[n], poses[n]) for n in QUERIES}
-    return Scene("Strecha fountain-P11", out / "model", out / "features-db.h5", out / "global-db.h5",
-                 args.resize_max, queries)
+    return Scene("Strecha fountain-P11", maps, args.resize_max, queries)
 
 
 def town_scene(args: argparse.Namespace) -> Scene:
-    """A town's map and descriptors from an eval-town work folder, and some of its queries."""
+    """A town's maps and descriptors from an eval-town work folder holding the method's run in each
+    precision, and some of its queries."""
     from supergf.data.readers import open_dataset
     from supergf.eval.town import Method, local_dir, method_dir
 
     dataset = open_dataset(args.town, format="synthetic")
     method = Method(args.town_method, args.frontend, args.preset, args.matcher)
-    local = local_dir(Path(args.town_work), method, args.town_resize_max, args.max_keypoints)
-    own = method_dir(Path(args.town_work), method)
+    maps = {}
+    for precision in PRECISIONS:
+        local = local_dir(Path(args.town_work), method, args.town_resize_max, args.max_keypoints, precision)
+        own = method_dir(Path(args.town_work), method, precision)
+        missing = [p for p in (local / f"model-{args.matcher}", own / "global.h5") if not p.exists()]
+        if missing:
+            raise SystemExit(f"{missing[0]} is missing: run `supergf eval-town` on {args.town} with --work "
+                             f"{args.town_work} --precision {precision} first (docs/benchmarks.md gives the command)")
+        maps[precision] = SceneMap(local / f"model-{args.matcher}", local / "features.h5", own / "global.h5")
     picked = np.linspace(0, len(dataset.queries) - 1, args.town_queries).round().astype(int)
     queries = {q.name: (q.path, q.camera, q.pose) for q in (dataset.queries[i] for i in picked)}
-    return Scene(f"town {Path(args.town).name}", local / f"model-{args.matcher}", local / "features.h5",
-                 own / "global.h5", args.town_resize_max, queries)
+    return Scene(f"town {Path(args.town).name}", maps, args.town_resize_max, queries)
 
 
 def time_queries(localizers: dict[str, SuperGFLocalizer], scene: Scene, repeats: int) -> dict[str, dict]:
@@ -263,14 +296,15 @@ def main() -> int:
         setup_s = time.perf_counter() - start
         common = dict(frontend=args.frontend, matcher=args.matcher, top_k=args.top_k,
                       max_keypoints=args.max_keypoints, resize_max=scene.resize_max)
-        ours = SuperGFLocalizer(scene.model, scene.features_db, RunConfig.of(global_preset=args.preset, **common),
-                                global_descriptors_path=scene.global_db)
+        default, in_fp32 = scene.maps["auto"], scene.maps["fp32"]
+        ours = SuperGFLocalizer(default.model, default.features_db, RunConfig.of(global_preset=args.preset, **common),
+                                global_descriptors_path=default.global_db)
         # the map's features were upscaled as the SuperGF preset's head asks; the separate pipeline reads them alike
         upscale = get_preset(args.preset).upscale_side
-        separate = SeparateNetworkLocalizer(scene.model, scene.features_db, RunConfig.of(upscale_to=upscale, **common))
-        fp32 = SuperGFLocalizer(scene.model, scene.features_db,
+        separate = SeparateNetworkLocalizer(default.model, default.features_db, RunConfig.of(upscale_to=upscale, **common))
+        fp32 = SuperGFLocalizer(in_fp32.model, in_fp32.features_db,
                                 RunConfig.of(global_preset=args.preset, precision="fp32", **common),
-                                global_descriptors_path=scene.global_db)
+                                global_descriptors_path=in_fp32.global_db)
         for localizer in (ours, fp32, separate):
             localizer.prepare()
         db_images = [Path(args.town) / "images" / n for n in separate.db_names] if args.town else \
@@ -278,10 +312,10 @@ def main() -> int:
         separate.use_network(full_network("NetVLAD-VGG16"), db_images, ours)
         rows = time_queries({f"SuperGF, one network ({args.preset})": ours,
                              "separate NetVLAD-VGG16 (random weights)": separate,
-                             "SuperGF, match.precision=fp32": fp32}, scene, args.repeats)
-        queries = [q for q in fp32.matches if q in ours.matches]
-        same = same_share([ours.matches[q][n] for q in queries for n in fp32.matches[q]],
-                          [fp32.matches[q][n] for q in queries for n in fp32.matches[q]])
+                             "SuperGF, precision=fp32": fp32}, scene, args.repeats)
+        reference = [(q, n) for q in fp32.matches if q in ours.matches for n in fp32.matches[q]]
+        same = sum(len(fp32.matches[q][n] & ours.matches[q].get(n, set())) for q, n in reference) / max(
+            1, sum(len(fp32.matches[q][n]) for q, n in reference))
     print(f"{scene.name}: {len(ours.db_names)} db images in the map, {len(scene.queries)} queries "
           f"x {args.repeats}; {args.frontend} + {args.matcher}, top-{args.top_k}, {args.max_keypoints} keypoints "
           f"at {scene.resize_max} px; "
