@@ -67,7 +67,7 @@ PRECISIONS = ("auto", "fp32")  # the default path's, and the fp32 path's
 @dataclass
 class Scene:
     name: str
-    maps: dict[str, "SceneMap"]  # by precision: "auto" (the default path's) and "fp32"
+    maps: dict[str, SceneMap]  # by precision: "auto" (the default path's) and "fp32"
     resize_max: int
     queries: dict[str, tuple[Path, Camera, tuple[np.ndarray, np.ndarray]]]  # name -> image, camera, GT pose
 
