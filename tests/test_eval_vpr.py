@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
-from supergf.eval.vpr import VPREvalError, format_table, load_dataset, ranked_indices, recall_at_k
+from supergf.data.readers.base import Item, VPRDataset
+from supergf.eval.vpr import (VPREvalError, conditions, format_table, load_dataset, ranked_indices, recall_at_k,
+                             recall_by_condition)
 
 
 def test_recall_at_k_counts_the_first_positive():
@@ -40,6 +43,26 @@ def test_ranked_indices_from_pairs():
     pairs = [("q1", "b"), ("q1", "a"), ("q0", "c")]
     ranked = ranked_indices(pairs, ["q0", "q1", "q2"], ["a", "b", "c"], width=2)
     assert ranked.tolist() == [[2, -1], [1, 0], [-1, -1]]
+
+
+def _queries(*flags: dict) -> VPRDataset:
+    return VPRDataset(root=Path("town"), format="synthetic", image_dir=Path("town/images"), database=[], ground_truth=None,
+                      queries=[Item(name=f"q{i}", path=Path(f"q{i}.png"), flags=f) for i, f in enumerate(flags)])
+
+
+def test_recall_by_condition_splits_the_queries_by_their_condition_flag():
+    dataset = _queries({"condition": "dusk"}, {"condition": "night"}, {"condition": "dusk"}, {"condition": "night"})
+    assert {c: idx.tolist() for c, idx in conditions(dataset).items()} == {"dusk": [0, 2], "night": [1, 3]}
+    ranked = np.array([[0, 1], [1, 0], [1, 0], [1, 1]])
+    positives = [np.array([0])] * 4
+    # dusk: q0 at rank 1, q2 at rank 2; night: q1 at rank 2, q3 never
+    assert recall_by_condition(dataset, ranked, positives, ks=(1, 2)) == {"dusk": {1: 50.0, 2: 100.0},
+                                                                          "night": {1: 0.0, 2: 50.0}}
+
+
+def test_queries_without_a_condition_have_no_split():
+    assert conditions(_queries({"condition": "dusk"}, {})) == {}
+    assert recall_by_condition(_queries({}, {}), np.array([[0], [0]]), [np.array([0])] * 2) == {}
 
 
 def test_format_table():

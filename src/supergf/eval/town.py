@@ -20,11 +20,10 @@ import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from supergf.data.readers import open_dataset
 from supergf.eval.localization import evaluate_poses, read_log, rejection_table
-from supergf.eval.vpr import KS, ranked_indices, recall_at_k
+from supergf.eval.vpr import conditions, ranked_indices, recall_by_condition
 from supergf.features.extract import ExtractSettings, extract_features, frontend_precision, load_global
 from supergf.io.h5 import ProducerMismatchError
 from supergf.io.images import write_image_list
@@ -244,17 +243,10 @@ def _query_cameras(dataset, method_dir: Path) -> Path:
     return write_cameras(method_dir / "queries.txt", {q.name: q.camera for q in dataset.queries})
 
 
-def conditions(dataset) -> dict[str, np.ndarray]:
-    """Query indices of each condition, in the order they appear."""
-    labels = np.array([q.flags["condition"] for q in dataset.queries])
-    return {c: np.flatnonzero(labels == c) for c in dict.fromkeys(labels)}
-
-
 def _recall_by_condition(dataset, pairs_path: Path, depth: int, positive_dist) -> dict[str, dict[int, float]]:
     query_names = [q.name for q in dataset.queries]
     ranked = ranked_indices(read_pairs(pairs_path), query_names, [d.name for d in dataset.database], depth)
-    positives = dataset.all_positives(dist=positive_dist)
-    return {c: recall_at_k(ranked[idx], [positives[i] for i in idx], KS) for c, idx in conditions(dataset).items()}
+    return recall_by_condition(dataset, ranked, dataset.all_positives(dist=positive_dist))
 
 
 def _pose_recall_by_condition(dataset, poses_path: Path) -> dict[str, dict[str, float]]:

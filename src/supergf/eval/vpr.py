@@ -66,6 +66,22 @@ def recall_at_k(
     return {int(k): float(100.0 * np.mean(first_hit < k)) for k in ks}
 
 
+def conditions(dataset: VPRDataset) -> dict[str, np.ndarray]:
+    """Query indices of each condition (the queries' `condition` flag, as a rendered town's carry),
+    in the order they appear; {} when a query has none."""
+    labels = [q.flags.get("condition") for q in dataset.queries]
+    if None in labels:
+        return {}
+    labels = np.array(labels)
+    return {c: np.flatnonzero(labels == c) for c in dict.fromkeys(labels)}
+
+
+def recall_by_condition(dataset: VPRDataset, ranked: np.ndarray, positives: Sequence[np.ndarray],
+                        ks: Sequence[int] = KS) -> dict[str, dict[int, float]]:
+    """`recall_at_k` of each condition's queries (`conditions`); ranked (Q, K) as recall_at_k's."""
+    return {c: recall_at_k(ranked[idx], [positives[i] for i in idx], ks) for c, idx in conditions(dataset).items()}
+
+
 def ranked_indices(pairs: list[tuple[str, str]], query_names: list[str], db_names: list[str], width: int) -> np.ndarray:
     """(Q, width) database indices of each query's pairs in file order, -1 padded."""
     db_index = {name: i for i, name in enumerate(db_names)}
@@ -164,8 +180,7 @@ def evaluate_vpr(
     pairs_path = retrieve_pairs(global_path, global_path, out_dir / "pairs.txt", query_names=described_queries,
                                 db_names=described_db, top_k=depth, index=retrieval.index)
     seconds["retrieve"] = time.perf_counter() - start
-    pairs = read_pairs(pairs_path)
-    results = {"single-pass": recall_at_k(ranked_indices(pairs, query_names, db_names, depth), positives, ks)}
+    ranked = {"single-pass": ranked_indices(read_pairs(pairs_path), query_names, db_names, depth)}
     matcher = config.match.matcher
     if rerank_top:
         # each matcher has its own matches file, so a second matcher joins the folder's run
@@ -175,7 +190,8 @@ def evaluate_vpr(
                                         out_dir / f"reranked-{matcher}.txt", top=rerank_top,
                                         match_settings=config.match))
         seconds["match+rerank"] = time.perf_counter() - start
-        results["two-stage"] = recall_at_k(ranked_indices(reranked, query_names, db_names, depth), positives, ks)
+        ranked["two-stage"] = ranked_indices(reranked, query_names, db_names, depth)
+    results = {name: recall_at_k(rows, positives, ks) for name, rows in ranked.items()}
     info = {
         "preset": extract.global_preset,
         "global_weights": extract.global_weights,
@@ -186,6 +202,9 @@ def evaluate_vpr(
                                       "database": len(db_names) - len(described_db)},
         "seconds": seconds,
     }
+    if conditions(dataset):  # e.g. a rendered town's dusk and night queries
+        info["by_condition"] = {name: {c: _keyed(recalls) for c, recalls in recall_by_condition(
+            dataset, rows, positives, ks).items()} for name, rows in ranked.items()}
     return _write_results(out_dir, results, dataset=dataset, positives=positives, info=info)
 
 
@@ -213,8 +232,12 @@ def _write_results(
             "queries_with_positives": sum(len(p) > 0 for p in positives),
         },
         **info,
-        "recall": {name: {f"R@{k}": value for k, value in recalls.items()} for name, recalls in results.items()},
+        "recall": {name: _keyed(recalls) for name, recalls in results.items()},
     }
     path = out_dir / "recall.json"
     path.write_text(json.dumps(record, indent=2) + "\n")
     return path
+
+
+def _keyed(recalls: dict[int, float]) -> dict[str, float]:
+    return {f"R@{k}": value for k, value in recalls.items()}
