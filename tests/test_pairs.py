@@ -38,6 +38,15 @@ def test_exhaustive_pairs_within_a_list_and_between_two(tmp_path):
     assert len(read_pairs(between)) == 6 and read_pairs(between)[0] == ("x.png", "a.jpg")
 
 
+def test_sequential_pairs_join_each_image_with_its_next_ones_by_name(tmp_path):
+    (tmp_path / "route.txt").write_text("d.jpg\na.jpg\nc.jpg\nb.jpg\n")
+    out = tmp_path / "pairs.txt"
+    assert main(["pairs", "--sequential", "2", "--query", str(tmp_path / "route.txt"), "--out", str(out)]) == 0
+    assert read_pairs(out) == [("a.jpg", "b.jpg"), ("a.jpg", "c.jpg"), ("b.jpg", "c.jpg"), ("b.jpg", "d.jpg"),
+                               ("c.jpg", "d.jpg")]
+    assert main(["pairs", "--sequential", "0", "--query", str(tmp_path / "route.txt"), "--out", str(out)]) == 2
+
+
 def test_pairs_from_retrieval_ranks_the_database_for_listed_queries(tmp_path):
     descriptors = {"db/a.jpg": [1.0, 0.0], "db/b.jpg": [0.0, 1.0], "q/1.jpg": [0.1, 1.0], "q/2.jpg": [1.0, 0.2]}
     path = tmp_path / "global.h5"

@@ -35,6 +35,7 @@ def test_overrides_are_section_keys_read_as_yaml():
     ("localize.max_error_px=-1", "max_error_px must be a positive number"),
     ("localize.min_inliers=0", "min_inliers must be at least 4"),
     ("retrieval.mode=global", "needs extract.global_preset"),
+    ("mapping.pairs=nearest", "mapping.pairs must be one of auto, sequential"),
     ("max_keypoints", "is not key=value"),
 ])
 def test_a_bad_override_is_refused_naming_it(override, message):

@@ -1,5 +1,5 @@
 """supergf pairs: which images to match, as an hloc pairs file (hloc's pairs_from_poses,
-pairs_from_exhaustive and pairs_from_retrieval)."""
+pairs_from_exhaustive and pairs_from_retrieval, and sequential pairs of photos along a route)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--from-poses", metavar="POSES",
                         help="known world-to-camera poses `name qw qx qy qz tx ty tz`: each image with its nearest cameras")
     source.add_argument("--exhaustive", action="store_true", help="every --query image with every --db image (or within --query)")
+    source.add_argument("--sequential", type=int, metavar="N",
+                        help="each --query image with its next N by name (photos taken along a route)")
     source.add_argument("--from-retrieval", action="store_true", help="each --query's --top-k --db images by global descriptor")
     parser.add_argument("--query", help="exhaustive: an image folder, features HDF5 or image list; retrieval: global HDF5")
     parser.add_argument("--db", help="the same for the database (exhaustive without it: pairs within --query)")
@@ -35,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
                                      max_angle_deg=args.max_angle)
     elif args.exhaustive:
         out = pairs.pairs_from_exhaustive(args.out, _required(args, "query"), args.db)
+    elif args.sequential is not None:
+        out = pairs.pairs_from_sequence(args.out, _required(args, "query"), args.sequential)
     else:
         out = pairs.pairs_from_retrieval(_required(args, "query"), _required(args, "db"), args.out,
                                          top_k=args.top_k, index=args.index, query_list=args.query_list,

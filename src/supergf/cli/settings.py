@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from collections.abc import Mapping
 from typing import Any, Callable
 
-from supergf.pipeline.config import RunConfig, RunConfigError, parse_override
+from supergf.pipeline.config import MAP_PAIRS, RunConfig, RunConfigError, parse_override
 
 
 @dataclass(frozen=True)
@@ -88,8 +88,11 @@ FLAGS = [
     Flag("--index", "retrieval.index", "faiss index kind (auto picks by the database size and, in localize --run "
          "and serve, for one query at a time)", choices=_index_kinds),
     Flag("--probes", "retrieval.probes", "inverted lists an index of kind pca-ivf searches per query", int),
-    Flag("--map-neighbours", "mapping.neighbours", "with known poses, the pose neighbours matched per database image",
-         int),
+    Flag("--map-neighbours", "mapping.neighbours", "the database images matched per database image: with known "
+         "poses the nearest by pose, with --map-pairs sequential the next by name", int),
+    Flag("--map-pairs", "mapping.pairs", "which unposed database images are matched: auto (every pair of a small "
+         "set, else the nearest by --global) or sequential (each with its next --map-neighbours by name: photos "
+         "along a route)", choices=lambda: list(MAP_PAIRS)),
     Flag("--single-camera", "mapping.single_camera", "without --cameras, every database image shares one camera "
          "(else one per image size and EXIF camera)", switch=True),
     Flag("--mapper", "mapping.mapper", "SfM of unposed database images: incremental (one piece), hierarchical "

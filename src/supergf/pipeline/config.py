@@ -23,6 +23,7 @@ from supergf.retrieval import PCA_IVF_PROBES
 from supergf.settings import Settings
 
 RETRIEVAL_MODES = ("global", "exhaustive")
+MAP_PAIRS = ("auto", "sequential")
 
 
 class RunConfigError(SupergfError, ValueError):
@@ -55,13 +56,17 @@ class RetrievalSettings(Settings):
 class MappingSettings(Settings):
     """How the map of the database images is built. neighbours: the database images matched to
     each one (with known poses its nearest by pose; unposed, a set too large for every pair, its
-    nearest by global descriptor); single_camera: without known intrinsics, every database image
+    nearest by global descriptor; with pairs "sequential", the next ones by name); pairs: which
+    unposed database images are matched, "auto" (every pair of a small set, else the nearest by
+    global descriptor) or "sequential" (each with its next `neighbours` in name order: photos taken
+    along a route, where repeated facades far apart would otherwise be joined); single_camera: without known intrinsics, every database image
     shares one camera (else one per image size and EXIF camera); mapper: the SfM of an unposed
     database, "incremental" (one piece), "hierarchical" (parts of at most `part_images` images,
     mapped apart and merged) or "auto" (hierarchical for more images than one part)."""
 
     section = "mapping"
     neighbours: int = 10
+    pairs: str = "auto"
     single_camera: bool = False
     mapper: str = "auto"
     part_images: int = PART_IMAGES
@@ -69,6 +74,8 @@ class MappingSettings(Settings):
     def __post_init__(self) -> None:
         if self.neighbours < 1:
             raise RunConfigError(f"mapping.neighbours must be at least 1, got {self.neighbours}; fix --map-neighbours")
+        if self.pairs not in MAP_PAIRS:
+            raise RunConfigError(f"mapping.pairs must be one of {', '.join(MAP_PAIRS)}, got {self.pairs!r}; fix --map-pairs")
         try:
             check_mapper(self.mapper, self.part_images)
         except MapperError as err:

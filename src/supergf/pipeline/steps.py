@@ -4,7 +4,7 @@ runs (`run_pipeline` here, `eval.town`, `eval.vpr`):
 - `retrieve_pairs`: the query and database names -> image lists beside the pairs file -> the
   retrieve stage's pairs, best first;
 - `map_from_poses`: database pairs from the known poses -> match -> triangulate the map;
-- `map_from_images`: unposed database images -> exhaustive or retrieved pairs -> match -> SfM
+- `map_from_images`: unposed database images -> exhaustive, retrieved or sequential pairs -> match -> SfM
   (the intrinsics too, when not given);
 - `match_first`: each query's first retrieved candidates -> match (the first step of the next two);
 - `two_stage`: `match_first` -> re-rank the candidates by homography inliers;
@@ -43,7 +43,7 @@ from supergf.localization.rerank import rerank
 from supergf.matching.match import MatchSettings, match_features
 from supergf.pipeline.config import RetrievalSettings, RunConfig
 from supergf.retrieval import PCA_IVF_PROBES
-from supergf.retrieval.pairs import exhaustive_pairs, pairs_from_poses, top_pairs_per_query
+from supergf.retrieval.pairs import exhaustive_pairs, pairs_from_poses, sequential_pairs, top_pairs_per_query
 
 if TYPE_CHECKING:
     from supergf.features.extract import ExtractResult
@@ -141,6 +141,7 @@ def map_from_images(
     single_camera: bool = False,
     global_path: str | os.PathLike | None = None,
     neighbours: int = 10,
+    pairs: str = "auto",
     mapper: str = "auto",
     part_images: int = PART_IMAGES,
     match=match_features,
@@ -148,22 +149,25 @@ def map_from_images(
     progress: bool = False,
 ) -> Path:
     """The reference map of unposed database images `names` of `image_dir` by SfM (`mapper`; in
-    parts of `part_images` images when hierarchical, `build_map`): every pair of them (up to
+    parts of `part_images` images when hierarchical, `build_map`): with `pairs` "sequential" each
+    image with its next `neighbours` of `names` (in name order), else every pair of them (up to
     MAX_EXHAUSTIVE_MAP_IMAGES images, or without `global_path`), else each image's `neighbours`
     nearest by the global descriptors of `global_path` (`retrieve_pairs` with `retrieve`), written
     to `pairs_path`, matched into `matches_path` by `match`, mapped into `model_dir` (returned),
     whose `db-poses.txt` and `db-cameras.txt` hold the estimated poses and intrinsics. Without
     `cameras_path` the intrinsics start from EXIF or COLMAP's prior and are refined."""
-    if global_path is None or len(names) <= MAX_EXHAUSTIVE_MAP_IMAGES:
+    if pairs == "sequential":
+        pairs_path = write_pairs(pairs_path, sequential_pairs(sorted(names), neighbours))
+    elif global_path is None or len(names) <= MAX_EXHAUSTIVE_MAP_IMAGES:
         if len(names) * (len(names) - 1) // 2 > MAX_EXHAUSTIVE_PAIRS:
             raise LocalizationError(f"{image_dir}: mapping {len(names)} images exhaustively is too many pairs; "
                                     "give --global PRESET")
-        pairs = write_pairs(pairs_path, exhaustive_pairs(names))
+        pairs_path = write_pairs(pairs_path, exhaustive_pairs(names))
     else:
-        pairs = retrieve_pairs(global_path, global_path, pairs_path, query_names=names, db_names=names, top_k=neighbours,
-                               retrieve=retrieve)
-    matches = match(pairs, features_path, matches_path, match_settings, features_db_path=None, progress=progress)
-    return build_map(features_path=features_path, pairs_path=pairs, matches_path=matches, cameras_path=cameras_path,
+        pairs_path = retrieve_pairs(global_path, global_path, pairs_path, query_names=names, db_names=names,
+                                    top_k=neighbours, retrieve=retrieve)
+    matches = match(pairs_path, features_path, matches_path, match_settings, features_db_path=None, progress=progress)
+    return build_map(features_path=features_path, pairs_path=pairs_path, matches_path=matches, cameras_path=cameras_path,
                      out_dir=model_dir, image_dir=image_dir, single_camera=single_camera,
                      mapper=mapper, part_images=part_images)
 
@@ -303,7 +307,8 @@ def run_pipeline(
     model_dir = (map_from_poses(out / "features-db.h5", db_poses_path, cameras_path, image_dir=db_dir, **db_map)
                  if db_poses_path is not None else
                  map_from_images(out / "features-db.h5", db_dir, names=db_names, cameras_path=cameras_path,
-                                 single_camera=config.mapping.single_camera, mapper=config.mapping.mapper,
+                                 single_camera=config.mapping.single_camera, pairs=config.mapping.pairs,
+                                 mapper=config.mapping.mapper,
                                  part_images=config.mapping.part_images,
                                  global_path=out / "global-db.h5" if retrieval == "global" else None,
                                  retrieve=stages.retrieve, **db_map))

@@ -4,6 +4,7 @@ images get matched. Each stage writes an hloc pairs file (`name0 name1` per line
 - from poses: each database image with its nearest camera centres among those looking the same
   way (mapping with known poses needs no descriptor);
 - exhaustive: every image of one list with every image of another (or every pair within one list);
+- sequential: each image of an ordered list (a route, a video) with the next few;
 - from retrieval: each query's top-k database images by global descriptor (`retrieval.retrieve`).
 """
 
@@ -57,6 +58,13 @@ def exhaustive_pairs(names: list[str], db_names: list[str] | None = None) -> lis
     return [(q, d) for q in names for d in db_names]
 
 
+def sequential_pairs(names: list[str], window: int) -> list[tuple[str, str]]:
+    """Each name with the next `window` names of `names` (in their order)."""
+    if window < 1:
+        raise PairsError(f"a sequential window must be at least 1 image, got {window}")
+    return [(names[i], names[j]) for i in range(len(names)) for j in range(i + 1, min(i + 1 + window, len(names)))]
+
+
 def top_pairs_per_query(pairs: list[tuple[str, str]], count: int) -> list[tuple[str, str]]:
     """The first `count` pairs of each query (the first name), in file order."""
     kept, seen = [], {}
@@ -87,6 +95,14 @@ def pairs_from_exhaustive(
     names = read_names(names_source)
     same = db_source is None or Path(db_source).resolve() == Path(names_source).resolve()
     pairs = exhaustive_pairs(names, None if same else read_names(db_source))
+    if not pairs:
+        raise PairsError(f"{names_source}: fewer than two images to pair")
+    return write_pairs(out_path, pairs)
+
+
+def pairs_from_sequence(out_path: str | os.PathLike, names_source: str | os.PathLike, window: int) -> Path:
+    """Sequential pairs (`sequential_pairs`) of the images named by `names_source`, in name order."""
+    pairs = sequential_pairs(sorted(read_names(names_source)), window)
     if not pairs:
         raise PairsError(f"{names_source}: fewer than two images to pair")
     return write_pairs(out_path, pairs)
