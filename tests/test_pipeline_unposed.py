@@ -67,3 +67,37 @@ def test_rendered_town_unposed_uncalibrated_pipeline_maps_and_localizes(tmp_path
     assert len(cameras) >= 15 and sorted(read_poses(tmp_path / "out" / "model" / "db-poses.txt")) == sorted(cameras)
     assert all(abs(c.params[0] - 228.5) < 0.5 * (384.0 - 228.5) for c in cameras.values())
     assert len(read_poses(poses_path)) >= 2
+
+
+def _route_split(town, tmp_path, count: int = 30):
+    """The first `count` images of the town's database route: every fifth (2, 7, ...) a query named
+    q<name>, the others the database; their ground-truth poses."""
+    gt = read_poses(town / "db_poses.txt")
+    names = [f"{i:05d}.jpg" for i in range(count)]
+    queries = names[2::5]
+    route = town / "images" / "db_day"
+    db_dir = _link_images(route, tmp_path / "db", [n for n in names if n not in queries])
+    (tmp_path / "q").mkdir()
+    for name in queries:
+        (tmp_path / "q" / f"q{name}").symlink_to(route / name)
+    db_gt = write_poses(tmp_path / "gt-db.txt", {n: gt[f"db_day/{n}"] for n in names if n not in queries})
+    query_gt = write_poses(tmp_path / "gt-q.txt", {f"q{n}": gt[f"db_day/{n}"] for n in queries})
+    return db_dir, tmp_path / "q", db_gt, query_gt
+
+
+@pytest.mark.slow  # render 60 s, then XFeat + LighterGlue on 30 images and about 130 pairs: 3-5 min on 2 cores
+def test_demo_town_street_unposed_with_sequential_pairs_is_joined_right(textures_dir, tmp_path):
+    """24 images along one street of the demo town without poses or intrinsics, matched each with its
+    next 6 by name: every image registers and no stretch of the street is joined to another (every
+    query within 5 m / 10 degrees after the alignment). The along-street drift of an SfM of forward
+    motion keeps most queries beyond 0.25 m (docs/localization.md)."""
+    town = render_town("town-small", tmp_path / "town", seed=0, textures=textures_dir)
+    db_dir, queries_dir, db_gt, query_gt = _route_split(town, tmp_path)
+    config = RunConfig.of(global_preset="supergf-pair-xfeat", top_k=5).with_overrides(
+        {"mapping.pairs": "sequential", "mapping.neighbours": 6})
+    poses_path = run_pipeline(db_dir=db_dir, queries_dir=queries_dir, out_dir=tmp_path / "out", config=config)
+    result = evaluate_pose_files(poses_path, query_gt, align_path=tmp_path / "out" / "model" / "db-poses.txt",
+                                 align_gt_path=db_gt)
+    print(result["alignment"], result["recall"], result["errors"])
+    assert len(read_poses(tmp_path / "out" / "model" / "db-poses.txt")) == 24
+    assert result["num_queries"] == 6 and result["recall"]["5m,10deg"] == 1.0, result["errors"]
