@@ -85,7 +85,7 @@ def _route_split(town, tmp_path, count: int = 30):
     return db_dir, tmp_path / "q", db_gt, query_gt
 
 
-@pytest.mark.slow  # render 60 s, then XFeat + LighterGlue on 30 images and about 130 pairs: 3-5 min on 2 cores
+@pytest.mark.slow  # 140 s on a shared 2-core machine: the render, XFeat + LighterGlue on 30 images, 153 pairs
 def test_demo_town_street_unposed_with_sequential_pairs_is_joined_right(textures_dir, tmp_path):
     """24 images along one street of the demo town without poses or intrinsics, matched each with its
     next 6 by name: every image registers and no stretch of the street is joined to another (every
