@@ -120,3 +120,22 @@ def test_single_pass_table_is_the_first_of_the_three():
     table = single_pass_table(json.loads(results_json(results)))
     assert table.splitlines()[2] == "| A | 78.0 / 90.7 / 92.7 | 33.3 / 64.0 / 73.3 |"
     assert table in markdown_tables(results)
+
+
+def test_the_registry_town_figures_are_the_kept_validation_town_r1():
+    """At each preset's default scales: eval-town's single pass for the XFeat files (two scales),
+    the one-pass run for the SIFT files (one scale)."""
+    town = {row["name"]: row["single_pass"] for row in kept("eval-town-val")}
+    one_pass = kept("town-val-one-pass")["presets"]
+    methods = {"supergf-sparse-xfeat": "SuperGF-sparse-XFeat", "supergf-dense-xfeat": "SuperGF-dense-XFeat",
+               "netvlad-xfeat": "NetVLAD-XFeat"}
+    for name, preset in PRESETS.items():
+        if not preset.weights:
+            continue
+        figures = preset.weights.provenance.figures["validation_town"]
+        if name in methods:
+            measured = {c: town[methods[name]][c]["1"] for c in figures}
+        else:
+            assert preset.scales == (1.0,), name
+            measured = {c: one_pass[name]["recall"][c]["R@1"] for c in figures}
+        assert figures == {c: round(r, 1) for c, r in measured.items()}, name

@@ -3,7 +3,7 @@
 A table in README.md or docs/*.md sits between `<!-- table:NAME -->` and `<!-- /table -->`; NAME
 names an entry of TABLES: the JSON of docs/results/ it reads, one an eval command wrote
 (`eval-real`'s real.json as eval-real.json or eval-real-sift.json, `eval-town --json`, the demo's
-demo.json), and the formatter that turns it into markdown. `write_tables` rewrites
+demo.json, scripts/town_val_one_pass.py's JSON), and the formatter that turns it into markdown. `write_tables` rewrites
 each block from its JSON; `stale_tables` names the blocks that differ from it.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import re
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
@@ -38,6 +39,13 @@ def eval_real_table(results: dict[str, Any]) -> str:
         cells = [_cell(per_check[check], best[_frontend(row), check]) for check in checks]
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def one_pass_table(results: dict[str, Any], frontend: str) -> str:
+    """A town's single-pass retrieval of the presets of one frontend (scripts/town_val_one_pass.py):
+    one row per preset, one R@1 / R@5 / R@10 cell per condition and over all queries (in %)."""
+    recall = {name: row["recall"] for name, row in results["presets"].items() if _frontend(name) == frontend}
+    return eval_real_table({"checks": list(next(iter(recall.values()))), "recall": recall})
 
 
 def eval_real_r1_table(results: dict[str, Any]) -> str:
@@ -143,6 +151,8 @@ TABLES: dict[str, tuple[str, Callable[[Any], str]]] = {
     "eval-town-val-rejection": ("eval-town-val", rejection_tables),
     "demo": ("demo", eval_town_tables),
     "demo-rejection": ("demo", rejection_tables),
+    "town-val-one-pass-xfeat": ("town-val-one-pass", partial(one_pass_table, frontend="xfeat")),
+    "town-val-one-pass-sift": ("town-val-one-pass", partial(one_pass_table, frontend="sift")),
 }
 
 
