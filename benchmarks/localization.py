@@ -211,7 +211,8 @@ def town_scene(args: argparse.Namespace) -> Scene:
     """A town's maps and descriptors from an eval-town work folder holding the method's run in each
     precision, and some of its queries."""
     from supergf.data.readers import open_dataset
-    from supergf.eval.town import Method, local_dir, method_dir
+    from supergf.eval.town import Method, local_dir, match_tag, method_dir
+    from supergf.matching.match import MatchSettings
 
     dataset = open_dataset(args.town, format="synthetic")
     method = Method(args.town_method, args.frontend, args.preset, args.matcher)
@@ -219,11 +220,12 @@ def town_scene(args: argparse.Namespace) -> Scene:
     for precision in PRECISIONS:
         local = local_dir(Path(args.town_work), method, args.town_resize_max, args.max_keypoints, precision)
         own = method_dir(Path(args.town_work), method, precision)
-        missing = [p for p in (local / f"model-{args.matcher}", own / "global.h5") if not p.exists()]
+        model = local / f"model-{match_tag(MatchSettings(matcher=args.matcher, precision=precision))}"
+        missing = [p for p in (model, own / "global.h5") if not p.exists()]
         if missing:
             raise SystemExit(f"{missing[0]} is missing: run `supergf eval-town` on {args.town} with --work "
                              f"{args.town_work} --precision {precision} first (docs/benchmarks.md gives the command)")
-        maps[precision] = SceneMap(local / f"model-{args.matcher}", local / "features.h5", own / "global.h5")
+        maps[precision] = SceneMap(model, local / "features.h5", own / "global.h5")
     picked = np.linspace(0, len(dataset.queries) - 1, args.town_queries).round().astype(int)
     queries = {q.name: (q.path, q.camera, q.pose) for q in (dataset.queries[i] for i in picked)}
     return Scene(f"town {Path(args.town).name}", maps, args.town_resize_max, queries)
