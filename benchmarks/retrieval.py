@@ -1,7 +1,8 @@
 """Retrieval at scale: faiss's fp32 flat (exact, the reference), the `flat` kind (exact; a bf16
 matmul re-scored in fp32 where the CPU has bf16 units, `supergf.retrieval.bf16`), PCA-reduced
-search re-ranked exactly, IVF over the PCA projection re-ranked exactly (`pca-ivf`), IVF-Flat,
-IVF-PQ re-ranked exactly, and HNSW on descriptors shaped like a shipped head's; prints a table.
+search re-ranked exactly, IVF over the PCA projection with 4-bit fast-scan codes re-ranked exactly
+(`pca-ivf`), IVF-Flat, IVF-PQ re-ranked exactly, and HNSW on descriptors shaped like a shipped
+head's; prints a table.
 
 The database is the real database descriptors of the given global-descriptor files (`supergf
 extract --global ...`; entries whose name contains "query" are the queries) plus generated ones up
@@ -16,7 +17,8 @@ bf16 matmul rates (2048^3) are printed at the start and the end: the machine may
 
 Run: .venv/bin/python benchmarks/retrieval.py --real corridor_global.h5 town_global.h5 --sizes 100000
 (with --cache DIR the generated rows are written there once and every build reads them back, so
-the build times leave out generating them.)
+the build times leave out generating them; with --saved DIR each index built and the reference's
+answers are written there and a rerun reads them, timing only the searches.)
 Without --real, the corridor of $SUPERGF_SHARED_DIR (default ../shared) is extracted first.
 """
 
@@ -37,7 +39,7 @@ import torch
 
 from matching import matmul_gflops
 from supergf.retrieval.bf16 import Bf16FlatIndex
-from supergf.retrieval.index import DescriptorIndex, l2_normalise, pca_dims
+from supergf.retrieval.index import DescriptorIndex, IndexSettings, l2_normalise, pca_dims
 
 CHUNK = 50_000
 
@@ -104,10 +106,14 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def timed_build(kind: str, size: int, chunks) -> tuple[DescriptorIndex, float, float]:
-    """Build an index of `kind` for a database of `size` rows from `chunks`: seconds and memory."""
+def timed_build(kind: str, size: int, chunks, saved: Path | None = None) -> tuple[DescriptorIndex, float, float]:
+    """Build an index of `kind` for a database of `size` rows from `chunks`: seconds and memory. With
+    `saved`, an index found there is loaded instead (its build time is NaN) and one built is saved."""
     gc.collect()
     before = rss_mb()
+    if saved is not None and saved.exists():
+        index = DescriptorIndex.load(saved, kind, saved.stem)
+        return index, float("nan"), rss_mb() - before
     start = time.perf_counter()
     index = DescriptorIndex(chunks.dim, kind=kind, size=size)
     sample, stream = [], chunks.make()
@@ -123,7 +129,10 @@ def timed_build(kind: str, size: int, chunks) -> tuple[DescriptorIndex, float, f
         index.add(chunk)
     del sample
     gc.collect()
-    return index, time.perf_counter() - start, rss_mb() - before
+    seconds, memory = time.perf_counter() - start, rss_mb() - before
+    if saved is not None:
+        index.save(saved, saved.stem)
+    return index, seconds, memory
 
 
 def timed_search(index: DescriptorIndex, queries: np.ndarray, k: int, single: int,
@@ -190,14 +199,18 @@ def main() -> None:
     parser.add_argument("--components", type=int, default=32)
     parser.add_argument("--ivf-probes", type=int, nargs="+", default=[16, 32, 64])
     parser.add_argument("--refine-factors", type=int, nargs="+", default=[4, 8], help="ivf-pq's shortlists")
-    parser.add_argument("--pca-refine-factors", type=int, nargs="+", default=[2, 4, 8],
-                        help="the shortlists of pca and pca-ivf")
-    parser.add_argument("--pca-ivf-probes", type=int, nargs="+", default=[32, 64, 128])
+    parser.add_argument("--pca-refine-factors", type=int, nargs="+", default=[2, 4, 8], help="pca's shortlists")
+    parser.add_argument("--pca-ivf-probes", type=int, nargs="+", default=[128, 192, 256])
+    parser.add_argument("--pca-ivf-shortlists", type=int, nargs="+", default=[160, 320, 640],
+                        help="the candidates pca-ivf re-ranks exactly")
     parser.add_argument("--repeats", type=int, default=3, help="batched searches timed; the median is printed")
     parser.add_argument("--single", type=int, default=20, help="queries also searched one at a time")
     parser.add_argument("--hnsw-ef-search", type=int, nargs="+", default=[128, 256])
     parser.add_argument("--cache", type=Path, help="folder for the generated rows, made once per size and reused "
                         "(1M x 1024 is 4 GB on disk); without it every build generates them again")
+    parser.add_argument("--saved", type=Path, help="folder where each built index (but flat) and faiss flat's "
+                        "answers are saved and read back by later runs, which then time only the searches "
+                        "(build s: nan)")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -217,13 +230,11 @@ def main() -> None:
     print("-" * len(header))
     for size in args.sizes:
         chunks = Chunks(real_db, mixture, size, args.cache, key)
-        flat, build, memory = timed_build("flat", 0, chunks)  # sized 0: faiss's fp32 flat on any CPU
-        truth, batched, single = timed_search(flat, queries, args.top_k, args.single, args.repeats)
-        print(f"{size:>10} {'faiss flat fp32':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
-              f"{'(reference)':>17} {memory:>10.0f}", flush=True)
-        del flat
+        truth = reference_answers(chunks, queries, args, args.saved / f"answers-{size}-{key}-top{args.top_k}.npy"
+                                  if args.saved else None)
         for kind in args.kinds:
-            index, build, memory = timed_build(kind, size, chunks)
+            saved = args.saved / f"{kind}-{size}-{key}.faiss" if args.saved and kind != "flat" else None
+            index, build, memory = timed_build(kind, size, chunks, saved)
             for label in sweep(index, args):
                 found, batched, single = timed_search(index, queries, args.top_k, args.single, args.repeats)
                 recall = np.mean(found[:, 0] == truth[:, 0])
@@ -231,6 +242,22 @@ def main() -> None:
                       f"{100 * recall:>16.1f}% {memory:>10.0f}", flush=True)
             del index
     print(machine_rates("end"))
+
+
+def reference_answers(chunks: Chunks, queries: np.ndarray, args, saved: Path | None) -> np.ndarray:
+    """faiss fp32 flat's ids (Q, top_k), its row printed; with `saved`, answers found there are
+    read instead (the row then says so) and answers found are written there."""
+    if saved is not None and saved.exists():
+        print(f"{chunks.size:>10} {'faiss flat fp32':<28} {'(answers read from --saved)':>47}", flush=True)
+        return np.load(saved)
+    flat, build, memory = timed_build("flat", 0, chunks)  # sized 0: faiss's fp32 flat on any CPU
+    truth, batched, single = timed_search(flat, queries, args.top_k, args.single, args.repeats)
+    print(f"{chunks.size:>10} {'faiss flat fp32':<28} {build:>8.1f} {1e3 * batched:>9.2f} {1e3 * single:>11.2f} "
+          f"{'(reference)':>17} {memory:>10.0f}", flush=True)
+    if saved is not None:
+        saved.parent.mkdir(parents=True, exist_ok=True)
+        np.save(saved, truth)
+    return truth
 
 
 def sweep(index: DescriptorIndex, args):
@@ -245,10 +272,9 @@ def sweep(index: DescriptorIndex, args):
         return
     if index.kind == "pca-ivf":
         for probes in args.pca_ivf_probes:
-            index.ivf.nprobe = probes
-            for factor in args.pca_refine_factors:
-                index.index.k_factor = factor
-                yield f"pca-ivf nprobe={probes} rerank x{factor}"
+            for shortlist in args.pca_ivf_shortlists:
+                index.use_search_settings(IndexSettings(pca_ivf_probes=probes, pca_ivf_shortlist=shortlist))
+                yield f"pca-ivf nprobe={probes} rerank {shortlist}"
         return
     if index.kind == "hnsw":
         for ef in args.hnsw_ef_search:

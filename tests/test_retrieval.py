@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import faiss
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ from supergf.errors import SupergfError
 from supergf.io.h5 import H5Writer
 from supergf.io.text import read_pairs
 from supergf.cli.main import main
-from supergf.retrieval import INDEX_KINDS, PCA_IVF_PROBES
+from supergf.retrieval import INDEX_KINDS, PCA_IVF_PROBES, PCA_IVF_SHORTLIST
 from supergf.retrieval import retrieve as retrieve_module
 from supergf.retrieval.bf16 import Bf16FlatIndex
 from supergf.retrieval.index import (AUTO_FLAT_MAX, BF16_FLAT_MIN, DescriptorIndex, IndexSettings, auto_kind,
@@ -192,13 +194,14 @@ def test_cli(query_db, capsys):
 
 @pytest.mark.parametrize("bf16_units", [True, False])
 def test_auto_picks_by_database_size_and_query_arrival(monkeypatch, bf16_units):
+    """Above flat's sizes "pca-ivf", whether or not the bf16 matmul makes flat faster."""
     from supergf.retrieval import index as index_module
 
     monkeypatch.setattr(index_module, "has_bf16_units", lambda device: bf16_units)
     batch = {size: auto_kind(size, "batch") for size in (1000, AUTO_FLAT_MAX["batch"], AUTO_FLAT_MAX["batch"] + 1,
                                                           BF16_FLAT_MIN)}
-    assert batch == {1000: "flat", AUTO_FLAT_MAX["batch"]: "flat", AUTO_FLAT_MAX["batch"] + 1: "pca",
-                     BF16_FLAT_MIN: "flat" if bf16_units else "pca"}
+    assert batch == {1000: "flat", AUTO_FLAT_MAX["batch"]: "flat", AUTO_FLAT_MAX["batch"] + 1: "pca-ivf",
+                     BF16_FLAT_MIN: "pca-ivf"}
     single = {size: auto_kind(size, "single") for size in (1000, AUTO_FLAT_MAX["single"], AUTO_FLAT_MAX["single"] + 1,
                                                             BF16_FLAT_MIN)}
     assert single == {1000: "flat", AUTO_FLAT_MAX["single"]: "flat", AUTO_FLAT_MAX["single"] + 1: "pca-ivf",
@@ -218,9 +221,10 @@ def test_every_registered_index_kind_builds_its_faiss_index():
     assert faiss.downcast_VectorTransform(reduced.chain.at(0)).d_out == 4 and built["pca"].index.k_factor == 8
     assert type(faiss.downcast_index(built["ivf-pq"].ivf)) is faiss.IndexIVFPQ and built["ivf-pq"].index.k_factor == 32
     assert built["ivf"].ivf.nprobe == 128 and built["hnsw"].index.hnsw.efSearch == 128
-    assert type(faiss.downcast_index(built["pca-ivf"].ivf)) is faiss.IndexIVFScalarQuantizer
-    assert built["pca-ivf"].ivf.nprobe == min(PCA_IVF_PROBES, built["pca-ivf"].ivf.nlist) == 192
-    assert built["pca-ivf"].ivf.d == 4 and built["pca-ivf"].index.k_factor == 8
+    fast_scan = faiss.downcast_index(built["pca-ivf"].ivf)
+    assert type(fast_scan) is faiss.IndexIVFPQFastScan and (fast_scan.d, fast_scan.M, fast_scan.nbits) == (4, 4, 4)
+    assert built["pca-ivf"].ivf.nprobe == min(PCA_IVF_PROBES, built["pca-ivf"].ivf.nlist) == 224
+    assert built["pca-ivf"].settings.pca_ivf_shortlist == PCA_IVF_SHORTLIST
     with pytest.raises(ValueError, match="choose one of"):
         DescriptorIndex(16, kind="lsh")
 
@@ -319,11 +323,47 @@ def test_pca_ivf_is_saved_loaded_and_checked(tmp_path, rng, caplog):
     first = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "a.txt", index="pca-ivf"))
     (saved,) = (tmp_path / "db.h5.index").glob("pca-ivf-*.faiss")
     loaded = DescriptorIndex.load(saved, "pca-ivf", saved.stem)
-    assert loaded.ivf.nprobe == min(IndexSettings().pca_ivf_probes, loaded.ivf.nlist) and loaded.index.k_factor == 8
+    assert loaded.ivf.nprobe == min(IndexSettings().pca_ivf_probes, loaded.ivf.nlist)
+    assert loaded.settings.pca_ivf_shortlist == PCA_IVF_SHORTLIST
     saved.write_bytes(saved.read_bytes()[:-64])
     caplog.set_level("INFO")
     assert read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "b.txt", index="pca-ivf")) == first
     assert any("fails its checksum" in message and "rebuilding it" in message for message in caplog.messages)
+
+
+def test_pca_ivf_reranks_its_shortlist_whatever_k(rng):
+    """The shortlist is a number of candidates, not a multiple of k: one neighbour asked for is the
+    first of five, and with a shortlist of the whole database every answer is flat's."""
+    db = low_rank(rng, 5000, 64, rank=12)
+    queries = db[:50] + 0.1 * rng.normal(size=(50, 64))
+    exact = DescriptorIndex(64, kind="flat")
+    reduced = DescriptorIndex(64, kind="pca-ivf", size=len(db), settings=IndexSettings(pca_ivf_probes=8))
+    reduced.train(db)
+    for index in (exact, reduced):
+        index.add(db)
+    assert (reduced.search(queries, 1)[1][:, 0] == reduced.search(queries, 5)[1][:, 0]).all()
+    reduced.use_search_settings(IndexSettings(pca_ivf_probes=reduced.ivf.nlist, pca_ivf_shortlist=len(db)))
+    truth_scores, truth = exact.search(queries, 5)
+    scores, found = reduced.search(queries, 5)
+    np.testing.assert_array_equal(found, truth)
+    np.testing.assert_allclose(scores, truth_scores, atol=1e-5)
+
+
+def test_a_saved_pca_ivf_of_the_older_layout_is_rebuilt(tmp_path, rng, caplog):
+    db = clustered(rng, 3000, 32, clusters=30)
+    write_globals(tmp_path / "db.h5", db, "db")
+    write_globals(tmp_path / "q.h5", db[:20] + 0.1 * rng.normal(size=(20, 32)), "q")
+    first = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "a.txt", index="pca-ivf"))
+    (saved,) = (tmp_path / "db.h5.index").glob("pca-ivf-*.faiss")
+    record_path = saved.with_name(saved.name + ".json")
+    record = json.loads(record_path.read_text())
+    record_path.write_text(json.dumps({key: value for key, value in record.items() if key != "layout"}))
+    with pytest.raises(retrieve_module.SavedIndexError, match="older layout"):
+        DescriptorIndex.load(saved, "pca-ivf", saved.stem)
+    caplog.set_level("INFO")
+    assert read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "b.txt", index="pca-ivf")) == first
+    assert any("older layout" in message and "rebuilding it" in message for message in caplog.messages)
+    assert json.loads(record_path.read_text())["layout"] == record["layout"]
 
 
 def test_bf16_flat_gives_faiss_flats_answers(rng):
@@ -369,6 +409,8 @@ def test_bad_index_settings_are_one_line_errors(query_db, capsys):
 
     with pytest.raises(RunConfigError, match=r"^retrieval.probes must be at least 1, got 0; fix --probes$"):
         RetrievalSettings(probes=0)
+    with pytest.raises(SupergfError, match="re-ranks at least 1 candidate, not 0"):
+        IndexSettings(pca_ivf_shortlist=0)
     with pytest.raises(ValueError, match=r"unknown query arrival 'stream'; choose one of \['batch', 'single'\]"):
         auto_kind(1000, "stream")
     root = query_db[0]

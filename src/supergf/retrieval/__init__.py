@@ -16,6 +16,8 @@ INDEX_KINDS = {
 }
 
 # The inverted lists "pca-ivf" searches per query by default (IndexSettings, RetrievalSettings.probes).
-PCA_IVF_PROBES = 192
+PCA_IVF_PROBES = 256
+# The candidates "pca-ivf" re-ranks exactly on the full vectors per query (IndexSettings).
+PCA_IVF_SHORTLIST = 320
 
-__all__ = ["INDEX_KINDS", "PCA_IVF_PROBES"]
+__all__ = ["INDEX_KINDS", "PCA_IVF_PROBES", "PCA_IVF_SHORTLIST"]

@@ -3,8 +3,8 @@
 Descriptors are L2-normalised here, so inner product is cosine similarity and ranks like L2 distance.
 Kinds: "flat" (exact: faiss's, or from BF16_FLAT_MIN vectors on a CPU with bf16 units a bf16 matmul
 re-scored in fp32, `supergf.retrieval.bf16`), "pca" (exact search over a PCA projection, its
-shortlist re-ranked exactly on the full vectors), "pca-ivf" (IVF over the PCA projection, its
-shortlist re-ranked exactly), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
+shortlist re-ranked exactly on the full vectors), "pca-ivf" (IVF over the PCA projection with
+4-bit fast-scan codes, a shortlist of a few hundred re-ranked exactly), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
 product-quantised codes, its shortlist re-ranked exactly), "hnsw" (graph), and "auto", the kind
 `auto_kind` picks for the database size and the way queries arrive from the measurements of
 benchmarks/retrieval.py (docs/benchmarks.md)."""
@@ -28,7 +28,7 @@ import torch
 from supergf.errors import SupergfError
 from supergf.plugins import load_entry
 from supergf.precision import has_bf16_units
-from supergf.retrieval import INDEX_KINDS, PCA_IVF_PROBES
+from supergf.retrieval import INDEX_KINDS, PCA_IVF_PROBES, PCA_IVF_SHORTLIST
 from supergf.retrieval.bf16 import Bf16FlatIndex
 
 log = logging.getLogger(__name__)
@@ -37,10 +37,10 @@ log = logging.getLogger(__name__)
 PCA_MIN_VARIANCE_KEPT = 0.8
 
 # Measured on descriptors shaped like a shipped head's (benchmarks/retrieval.py, docs/benchmarks.md,
-# 2026-12-17 and -25). flat answers exactly up to these sizes: a batch of queries up to 100k (above,
-# "pca" kept every first answer at 1M in 0.42x faiss flat's time, the bf16 matmul 0.37x), one query
-# at a time up to 10k (at 20k "pca-ivf" searching 128 of its 141 lists kept every first answer in
-# 9.8 ms a query, where flat took 170 ms).
+# 2026-12-25). flat answers exactly up to these sizes, "pca-ivf" above: a batch of queries up to
+# 100k (there flat took 3.7 ms a query; at 1M "pca-ivf" kept 99.5 % of flat's first answers in 1.6 ms
+# a query where the bf16 flat took 18.8 and "pca" 10.3), one query at a time up to 10k (at 20k
+# "pca-ivf" kept every first answer in 9.8 ms a query where flat took 170 ms; at 1M 99.5 % in 4.6 ms).
 AUTO_FLAT_MAX = {"batch": 100_000, "single": 10_000}
 # From this size, on a CPU with bf16 units, flat is the bf16 matmul: at 1M it took 0.37x faiss
 # flat's time in a batch (86 against 231 ms on the loaded machine) and 0.76x for one query, at
@@ -52,6 +52,9 @@ ARRIVAL_WORDS = {"batch": "queries in a batch", "single": "one query at a time"}
 # The kinds with inverted lists, and those searching a PCA projection.
 IVF_KINDS = ("ivf", "ivf-pq", "pca-ivf")
 PCA_KINDS = ("pca", "pca-ivf")
+
+# Raised when a kind's faiss structure changes, so that an index saved before is rebuilt, not used.
+KIND_LAYOUTS = {"pca-ivf": 2}  # 2: 4-bit fast-scan codes (1: 8-bit scalar codes)
 
 # faiss trains 2**8 centroids per PQ sub-quantizer and fails on fewer training vectors.
 PQ_MIN_TRAINING = 256
@@ -66,11 +69,7 @@ def auto_kind(size: int, arrival: str = "batch") -> str:
     `arrival`: "batch" (the retrieve stage) or "single" (`Localizer`, the service)."""
     if arrival not in AUTO_FLAT_MAX:
         raise ValueError(f"unknown query arrival {arrival!r}; choose one of {sorted(AUTO_FLAT_MAX)}")
-    if size <= AUTO_FLAT_MAX[arrival]:
-        return "flat"
-    if arrival == "single":
-        return "pca-ivf"
-    return "flat" if bf16_flat(size) else "pca"
+    return "flat" if size <= AUTO_FLAT_MAX[arrival] else "pca-ivf"
 
 
 def bf16_flat(size: int) -> bool:
@@ -90,7 +89,11 @@ class IndexSettings:
     pca_refine_factor: int = 8
     pca_ivf_probes: int = PCA_IVF_PROBES
 
+    pca_ivf_shortlist: int = PCA_IVF_SHORTLIST
+
     def __post_init__(self) -> None:
+        if self.pca_ivf_shortlist < 1:
+            raise SupergfError(f"pca-ivf re-ranks at least 1 candidate, not {self.pca_ivf_shortlist}")
         if self.pca_ivf_probes < 1:
             raise SupergfError(f"pca-ivf searches at least 1 inverted list, not {self.pca_ivf_probes}; "
                                "fix retrieval.probes (--probes)")
@@ -124,14 +127,13 @@ def pca_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
 
 def pca_ivf_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
     """IVF over the `pca_dims(dim)` leading principal components: `ivf_list_count(size)` inverted
-    lists of 8-bit codes, `pca_ivf_probes` lists searched by L2, the shortlist of
-    `pca_refine_factor` x k re-ranked exactly on the full vectors."""
+    lists of 4-bit codes, one per dimension (a 16-level quantizer fitted to each, scanned by faiss's
+    fast-scan SIMD table look-ups: 128 bytes a row for 1024-d descriptors), `pca_ivf_probes` lists
+    searched by L2; the best `pca_ivf_shortlist` (at least k) re-ranked exactly on the full vectors
+    (`DescriptorIndex.search`)."""
     reduced_dim, lists = pca_dims(dim), ivf_list_count(size)
-    ivf = faiss.IndexIVFScalarQuantizer(faiss.IndexFlatL2(reduced_dim), reduced_dim, lists,
-                                        faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_L2)
-    index = faiss.IndexRefine(faiss.IndexPreTransform(faiss.PCAMatrix(dim, reduced_dim), ivf), faiss.IndexFlatL2(dim))
-    index.k_factor = settings.pca_refine_factor
-    return index
+    ivf = faiss.IndexIVFPQFastScan(faiss.IndexFlatL2(reduced_dim), reduced_dim, lists, reduced_dim, 4, faiss.METRIC_L2)
+    return faiss.IndexRefine(faiss.IndexPreTransform(faiss.PCAMatrix(dim, reduced_dim), ivf), faiss.IndexFlatL2(dim))
 
 
 def hnsw_index(dim: int, size: int, settings: IndexSettings) -> faiss.Index:
@@ -175,7 +177,8 @@ class DescriptorIndex:
     size:  the number of database vectors it will hold: sizes the IVF lists and resolves "auto".
     arrival: how queries will come for "auto": "batch" or "single" (`auto_kind`).
     settings: `IndexSettings`; ivf_probes are the lists searched per query (pca_ivf_probes those of
-    pca-ivf), and ivf-pq re-ranks refine_factor times k candidates exactly.
+    pca-ivf, which re-ranks pca_ivf_shortlist candidates exactly), and ivf-pq re-ranks refine_factor
+    times k candidates exactly.
     """
 
     def __init__(self, dim: int, *, kind: str = "flat", size: int = 0, settings: IndexSettings = IndexSettings(),
@@ -184,6 +187,7 @@ class DescriptorIndex:
             raise ValueError(f"unknown index kind {kind!r}; choose one of {sorted(INDEX_KINDS)}")
         self.dim = dim
         self.kind = auto_kind(size, arrival) if kind == "auto" else kind
+        self.settings = settings
         self._wrap(load_entry(INDEX_KINDS[self.kind])(dim, size, settings))
         self.use_search_settings(settings)
 
@@ -202,8 +206,11 @@ class DescriptorIndex:
             raise SavedIndexError(f"{path}: fails its checksum, the file is damaged")
         if record.get("database") != database or record.get("kind") != kind:
             raise SavedIndexError(f"{path}: saved for another database or kind")
+        if record.get("layout", 1) != KIND_LAYOUTS.get(kind, 1):
+            raise SavedIndexError(f"{path}: an index {kind} of an older layout (supergf before its current codes)")
         self = cls.__new__(cls)
         self.kind = kind
+        self.settings = DEFAULT_INDEX_SETTINGS
         try:
             self._wrap(faiss.deserialize_index(np.frombuffer(data, dtype=np.uint8)))
         except RuntimeError as err:
@@ -217,8 +224,9 @@ class DescriptorIndex:
         self.ivf = faiss.extract_index_ivf(index) if self.kind in IVF_KINDS else None
 
     def use_search_settings(self, settings: IndexSettings) -> None:
-        """Search pca-ivf's `pca_ivf_probes` lists from now on (a saved index keeps the probes it was
-        saved with until this is called)."""
+        """Search pca-ivf's `pca_ivf_probes` lists and re-rank its `pca_ivf_shortlist` from now on (a
+        saved index keeps the probes it was saved with until this is called)."""
+        self.settings = settings
         if self.kind == "pca-ivf":
             self.ivf.nprobe = min(settings.pca_ivf_probes, self.ivf.nlist)
 
@@ -230,7 +238,8 @@ class DescriptorIndex:
             raise SupergfError(f"{path}: index flat has nothing to build and is not saved; rebuild it from the database")
         path.parent.mkdir(parents=True, exist_ok=True)
         data = faiss.serialize_index(self.index).tobytes()
-        record = {"sha256": hashlib.sha256(data).hexdigest(), "database": database, "kind": self.kind}
+        record = {"sha256": hashlib.sha256(data).hexdigest(), "database": database, "kind": self.kind,
+                  "layout": KIND_LAYOUTS.get(self.kind, 1)}
         _write_atomic(path, data)
         _write_atomic(_record_path(path), json.dumps(record).encode())
         return path
@@ -284,11 +293,22 @@ class DescriptorIndex:
         """
         if k <= 0 or len(queries) == 0:
             return np.zeros((len(queries), max(k, 0)), np.float32), np.full((len(queries), max(k, 0)), -1, np.int64)
+        params = self._search_parameters(k)
         with _one_faiss_thread() if len(queries) == 1 else nullcontext():
-            scores, ids = self.index.search(self._checked(queries), k)
+            if params is None:
+                scores, ids = self.index.search(self._checked(queries), k)
+            else:
+                scores, ids = self.index.search(self._checked(queries), k, params=params)
         if self.index.metric_type == faiss.METRIC_L2:  # squared distances of unit vectors: 2 - 2 cos
             scores = np.where(ids >= 0, 1 - scores / 2, scores).astype(np.float32)
         return scores, ids
+
+    def _search_parameters(self, k: int) -> faiss.SearchParameters | None:
+        """pca-ivf's re-ranked shortlist: `pca_ivf_shortlist` candidates whatever k (a multiple of k
+        would re-rank fewer for the Localizer's few neighbours), at least k."""
+        if self.kind != "pca-ivf":
+            return None
+        return faiss.IndexRefineSearchParameters(k_factor=max(1.0, self.settings.pca_ivf_shortlist / k))
 
     def _checked(self, descriptors: np.ndarray) -> np.ndarray:
         descriptors = np.asarray(descriptors)
