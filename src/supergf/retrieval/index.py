@@ -4,8 +4,9 @@ Descriptors are L2-normalised here, so inner product is cosine similarity and ra
 Kinds: "flat" (exact: faiss's, or from BF16_FLAT_MIN vectors on a CPU with bf16 units a bf16 matmul
 re-scored in fp32, `supergf.retrieval.bf16`), "pca" (exact search over a PCA projection, its
 shortlist re-ranked exactly on the full vectors), "pca-ivf" (IVF over the PCA projection with
-4-bit fast-scan codes, a shortlist of a few hundred re-ranked exactly), "ivf" (IVF-Flat: inverted lists of full vectors), "ivf-pq" (IVF with
-product-quantised codes, its shortlist re-ranked exactly), "hnsw" (graph), and "auto", the kind
+4-bit fast-scan codes, a shortlist of a few hundred re-ranked exactly), "ivf" (IVF-Flat: inverted
+lists of full vectors), "ivf-pq" (IVF with product-quantised codes, its shortlist re-ranked
+exactly), "hnsw" (graph), and "auto", the kind
 `auto_kind` picks for the database size and the way queries arrive from the measurements of
 benchmarks/retrieval.py (docs/benchmarks.md)."""
 
@@ -40,7 +41,8 @@ PCA_MIN_VARIANCE_KEPT = 0.8
 # 2026-12-25). flat answers exactly up to these sizes, "pca-ivf" above: a batch of queries up to
 # 100k (there flat took 3.7 ms a query; at 1M "pca-ivf" kept 99.5 % of flat's first answers in 1.6 ms
 # a query where the bf16 flat took 18.8 and "pca" 10.3), one query at a time up to 10k (at 20k
-# "pca-ivf" kept every first answer in 9.8 ms a query where flat took 170 ms; at 1M 99.5 % in 4.6 ms).
+# "pca-ivf" kept every first answer in 9.8 ms a query where flat took 170 ms; at 1M 99.5 % in 3.5
+# to 5.6 ms by the machine's load).
 AUTO_FLAT_MAX = {"batch": 100_000, "single": 10_000}
 # From this size, on a CPU with bf16 units, flat is the bf16 matmul: at 1M it took 0.37x faiss
 # flat's time in a batch (86 against 231 ms on the loaded machine) and 0.76x for one query, at
@@ -88,7 +90,6 @@ class IndexSettings:
     refine_factor: int = 32
     pca_refine_factor: int = 8
     pca_ivf_probes: int = PCA_IVF_PROBES
-
     pca_ivf_shortlist: int = PCA_IVF_SHORTLIST
 
     def __post_init__(self) -> None:
@@ -187,7 +188,6 @@ class DescriptorIndex:
             raise ValueError(f"unknown index kind {kind!r}; choose one of {sorted(INDEX_KINDS)}")
         self.dim = dim
         self.kind = auto_kind(size, arrival) if kind == "auto" else kind
-        self.settings = settings
         self._wrap(load_entry(INDEX_KINDS[self.kind])(dim, size, settings))
         self.use_search_settings(settings)
 
