@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -275,6 +276,69 @@ def test_procedural_textures_render_a_textured_town():
     assert image.shape == (120, 160, 3) and image.dtype == np.uint8 and image.std() > 20
     assert 0.3 < (depth > 0).mean() < 1.0  # buildings and ground below, sky above
     assert light["day"] > light["dusk"] > 3 * light["night"]  # before the sensor's gain and noise
+
+
+# ---------------------------------------------------------------- distinct surfaces
+
+# sha256 of the default town's scene (town-tiny's layout, procedural textures, seed 0): every
+# material's vertices, the lamps, the parking spots and one traversal's cars, as rendered before
+# distinct surfaces existed. Kept towns and caches depend on the default staying the same.
+DEFAULT_SCENE_SHA256 = "06011250e29b4e8e0f4ad26ab13fded05419e2a27ba26613139b37fdb10e34f8"
+DEFAULT_TEXTURES_SHA256 = "e0ef8475abe42341c718e65043ff3a1d7e574e2172d2917b14a0378b48ad8832"
+
+
+def _tiny_scene(distinct_surfaces: bool = False):
+    library = load_textures(None, np.random.default_rng([SEED, 1]), distinct_surfaces=distinct_surfaces)
+    counts = {c: len(v) for c, v in library.items()}
+    town = build_town(TownLayout(*PRESETS["town-tiny"].blocks), counts, np.random.default_rng([SEED, 2]), distinct_surfaces)
+    return library, town, counts
+
+
+def test_the_default_town_is_the_scene_it_always_was(tiny):
+    library, town, counts = _tiny_scene()
+    textures = hashlib.sha256(b"".join(image.tobytes() for category in sorted(library) for image in library[category]))
+    scene = hashlib.sha256()
+    cars = parked_cars(town, np.random.default_rng([SEED, 4, 0]), 0.5, counts)
+    for material, vertices in [*sorted(town.vertices().items()), ("", town.parking), ("", town.lamps), *sorted(cars.items())]:
+        scene.update(material.encode())
+        scene.update(vertices.tobytes())
+    assert textures.hexdigest() == DEFAULT_TEXTURES_SHA256
+    assert scene.hexdigest() == DEFAULT_SCENE_SHA256
+    assert "distinct_surfaces" not in json.loads((tiny / "manifest.json").read_text())  # the kept manifests' keys
+
+
+def _uv_ranges(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    uv = vertices[:, 6:8].reshape(-1, 6, 2)
+    return uv.min(axis=1), uv.max(axis=1)
+
+
+def test_distinct_surfaces_show_each_texture_once_per_surface():
+    """Walls and windows show one crop inside their photo, ground tiles exactly one turned texture
+    period; no two walls show the same crop of the same photo, and the dashes vary in length."""
+    library, town, _ = _tiny_scene(distinct_surfaces=True)
+    meshes = town.vertices()
+    assert len(library["facade"]) == 64 and len(library["window"]) == 16
+    crops = []
+    for material, vertices in meshes.items():
+        low, high = _uv_ranges(vertices)
+        category = material.split("/")[0]
+        if category in ("facade", "window"):
+            assert low.min() >= -1e-6 and high.max() <= 1 + 1e-6, material
+            crops += [(material, *np.round(lo, 4), *np.round(hi, 4)) for lo, hi in zip(low, high)] if category == "facade" else []
+        lawn = vertices[::6, 2] > 0.04  # the blocks' lawns; the grass to the horizon stays periodic
+        if category in ("road", "ground") or category == "grass" and lawn.any():
+            tiles = slice(None) if category != "grass" else lawn
+            np.testing.assert_allclose((high - low)[tiles], 1.0, atol=1e-5, err_msg=material)
+    assert len(set(crops)) == len(crops) > 100
+    dashes = meshes["paint/0"].reshape(-1, 6, 13)
+    lengths = np.linalg.norm(dashes[:, 1, :2] - dashes[:, 0, :2], axis=1)
+    road_dashes = lengths[lengths > 1.0]  # lamp heads are paint too
+    assert road_dashes.std() > 0.5 and 1.5 - 1e-4 <= road_dashes.min() and road_dashes.max() <= 4.5 + 1e-4
+
+
+def test_distinct_surfaces_are_a_recorded_setting(tiny):
+    with pytest.raises(SynthError, match="other settings"):
+        render_town("town-tiny", tiny, seed=SEED, distinct_surfaces=True)
 
 
 # ---------------------------------------------------------------- realism: matching under exact ground truth

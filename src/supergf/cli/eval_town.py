@@ -65,7 +65,8 @@ def markdown_header(args: argparse.Namespace, top_k: int) -> str:
     counts = manifest.get("counts", {})
     command = "supergf eval-town " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     textures = f" --textures {manifest['textures']}" if manifest.get("textures") else ""
-    render = f"supergf synth --preset {manifest['preset']['name']} --seed {manifest['seed']}{textures} --out {args.town}"
+    distinct = " --distinct-surfaces" if manifest.get("distinct_surfaces") else ""
+    render = f"supergf synth --preset {manifest['preset']['name']} --seed {manifest['seed']}{textures}{distinct} --out {args.town}"
     return (
         "# Results on a rendered town\n\n"
         f"Town: preset {manifest['preset']['name']}, seed {manifest['seed']}, {counts.get('database')} database images, "

@@ -26,12 +26,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--textures", help="photo texture folder with index.csv (e.g. shared/textures); default: procedural")
     parser.add_argument("--size", type=parse_size, help="image size WxH instead of the preset's")
     parser.add_argument("--overwrite", action="store_true", help="replace an output rendered with other settings")
+    parser.add_argument(
+        "--distinct-surfaces",
+        action="store_true",
+        help="no texture repeats at a fixed period: a photo and crop per building, tiles turned at random on the ground",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from supergf.data.synthetic import render_town
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    out = render_town(args.preset, args.out, seed=args.seed, textures=args.textures, size=args.size, overwrite=args.overwrite)
+    out = render_town(
+        args.preset, args.out, seed=args.seed, textures=args.textures, size=args.size, overwrite=args.overwrite,
+        distinct_surfaces=args.distinct_surfaces,
+    )
     print(f"town {args.preset} (seed {args.seed}) -> {out}")
     return 0

@@ -15,13 +15,15 @@ def quads(
     edge_v: np.ndarray,
     *,
     uv_period: np.ndarray | None = None,
+    uv_map: np.ndarray | None = None,
     tint: np.ndarray | None = None,
     flags: np.ndarray | None = None,
 ) -> np.ndarray:
     """Vertices (6Q, 13) float32 of Q parallelograms origin + a * edge_u + b * edge_v, a, b in [0, 1].
 
     origin, edge_u, edge_v: (Q, 3) world metres. uv_period: (Q, 2) metres per texture repeat along
-    u and v; None maps each quad onto the texture once. tint: (Q, 3) colour multipliers (1 = none).
+    u and v; None maps each quad onto the texture once. uv_map: (Q, 3, 2) instead of uv_period, the
+    texture coordinates map[0] + a * map[1] + b * map[2] (crops, offsets, mirrors, rotations). tint: (Q, 3) colour multipliers (1 = none).
     flags: (Q, 2) (emissive selector, kind), see shaders.py.
     """
     origin, edge_u, edge_v = np.broadcast_arrays(*(np.atleast_2d(np.asarray(a, dtype=np.float64)) for a in (origin, edge_u, edge_v)))
@@ -32,17 +34,26 @@ def quads(
     normal = normal / np.linalg.norm(normal, axis=1, keepdims=True)
     a, b = _QUAD_CORNERS[:, 0][None, :, None], _QUAD_CORNERS[:, 1][None, :, None]
     position = origin[:, None] + a * edge_u[:, None] + b * edge_v[:, None]
-    if uv_period is None:
-        repeats = np.ones((count, 2))
-    else:
-        lengths = np.stack([np.linalg.norm(edge_u, axis=1), np.linalg.norm(edge_v, axis=1)], axis=1)
-        repeats = lengths / np.asarray(uv_period, dtype=np.float64).reshape(-1, 2)
-    # Texture row 0 is the image's top row: v runs downwards, so the quad's bottom edge gets v = repeats.
-    uv = np.concatenate([a * repeats[:, None, :1], (1 - b) * repeats[:, None, 1:]], axis=2)
+    uv = _periodic_uv(edge_u, edge_v, uv_period, a, b) if uv_map is None else _mapped_uv(uv_map, count, a, b)
     tint = np.ones((count, 3)) if tint is None else np.broadcast_to(np.asarray(tint, np.float64).reshape(-1, 3), (count, 3))
     flags = np.zeros((count, 2)) if flags is None else np.broadcast_to(np.asarray(flags, np.float64).reshape(-1, 2), (count, 2))
     per_vertex = [position, np.repeat(normal[:, None], 6, 1), uv, np.repeat(tint[:, None], 6, 1), np.repeat(flags[:, None], 6, 1)]
     return np.concatenate(per_vertex, axis=2).reshape(-1, 13).astype(np.float32)
+
+
+def _periodic_uv(edge_u: np.ndarray, edge_v: np.ndarray, uv_period: np.ndarray | None, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if uv_period is None:
+        repeats = np.ones((len(edge_u), 2))
+    else:
+        lengths = np.stack([np.linalg.norm(edge_u, axis=1), np.linalg.norm(edge_v, axis=1)], axis=1)
+        repeats = lengths / np.asarray(uv_period, dtype=np.float64).reshape(-1, 2)
+    # Texture row 0 is the image's top row: v runs downwards, so the quad's bottom edge gets v = repeats.
+    return np.concatenate([a * repeats[:, None, :1], (1 - b) * repeats[:, None, 1:]], axis=2)
+
+
+def _mapped_uv(uv_map: np.ndarray, count: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    uv_map = np.broadcast_to(np.asarray(uv_map, np.float64), (count, 3, 2))
+    return uv_map[:, None, 0] + a * uv_map[:, None, 1] + b * uv_map[:, None, 2]
 
 
 def box_faces(

@@ -17,6 +17,8 @@ LANE_PARKING = 3.4  # parked cars' centre from the street centreline
 
 # Mesh kinds, see shaders.py.
 PLAIN, FOLIAGE, GROUND, GLASS, LAMP, ROAD = 0, 1, 2, 3, 4, 5
+_ROTATIONS = np.array([[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]], np.float64)
+SQUARE_SYMMETRIES = np.concatenate([_ROTATIONS, _ROTATIONS @ np.diag([-1.0, 1.0])])  # turns by 90 degrees, and mirrored
 
 
 @dataclass
@@ -61,57 +63,112 @@ class Town:
         return {material: np.concatenate(parts) for material, parts in self.meshes.items()}
 
 
-def build_town(layout: TownLayout, texture_counts: dict[str, int], rng: np.random.Generator) -> Town:
+def build_town(layout: TownLayout, texture_counts: dict[str, int], rng: np.random.Generator, distinct_surfaces: bool = False) -> Town:
     """The static town of `layout`; texture_counts gives how many textures each category has.
 
     A ring of blocks surrounds the street grid, so that every street has buildings on both sides.
+    distinct_surfaces: no surface repeats its texture at a fixed period (docs/synthetic.md): each
+    wall shows one crop of its building's photo, each window its own crop, the ground is laid in
+    tiles of one texture period turned and shifted at random, and the centre line's dashes vary.
     """
     town = Town(layout=layout)
     pick = lambda category: f"{category}/{rng.integers(texture_counts[category])}"  # noqa: E731
     i, j = np.meshgrid(np.arange(-1, layout.nx + 1), np.arange(-1, layout.ny + 1), indexing="ij")
     blocks = np.stack([i.ravel(), j.ravel()], axis=1) * layout.pitch + SIDEWALK_EDGE
-    _add_ground(town, blocks, pick)
+    surfaces = rng if distinct_surfaces else None
+    _add_ground(town, blocks, pick, surfaces)
     for start, end in layout.streets():
         _add_street_furniture(town, layout.junctions()[[start, end]], rng, pick)
     for corner in blocks:
-        _add_block(town, corner, layout.block, rng, pick)
+        _add_block(town, corner, layout.block, rng, pick, surfaces)
     return town
+
+
+def _tile_maps(count: int, rng: np.random.Generator) -> np.ndarray:
+    """uv maps (count, 3, 2) that each show one texture period, turned or mirrored and shifted at random."""
+    symmetry = SQUARE_SYMMETRIES[rng.integers(len(SQUARE_SYMMETRIES), size=count)]
+    corner = np.einsum("qij,j->qi", symmetry, [-0.5, 0.5]) + 0.5 + rng.random((count, 2))
+    return np.stack([corner, symmetry[:, :, 0], -symmetry[:, :, 1]], axis=1)
+
+
+def _crop_maps(span_u: np.ndarray, span_v: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """uv maps (Q, 3, 2) that show a span_u x span_v crop (fractions of the texture) at a random
+    place, mirrored left to right for half of the quads; the crop's bottom is the quad's."""
+    u0, v0 = rng.uniform(0, 1 - span_u), rng.uniform(0, 1 - span_v)
+    mirror = rng.random(len(span_u)) < 0.5
+    zero = np.zeros_like(span_u)
+    corner = np.stack([u0 + mirror * span_u, v0 + span_v], axis=1)
+    return np.stack([corner, np.stack([np.where(mirror, -span_u, span_u), zero], 1), np.stack([zero, -span_v], 1)], axis=1)
+
+
+def _ground_tiles(corners: np.ndarray, size: np.ndarray, z: float, period: float, kind: int, rng: np.random.Generator) -> np.ndarray:
+    """Rectangles of `size` (x, y) metres at (B, 2) south-west corners, laid in tiles of about
+    `period` metres that each show one randomly turned and shifted texture period."""
+    counts = np.ceil(np.asarray(size, np.float64) / period - 1e-9).astype(int)
+    tile = size / counts
+    i, j = (g.ravel() for g in np.meshgrid(np.arange(counts[0]), np.arange(counts[1]), indexing="ij"))
+    xy = (np.asarray(corners, np.float64)[:, None] + np.stack([i, j], 1) * tile).reshape(-1, 2)
+    origin = np.concatenate([xy, np.full((len(xy), 1), z)], axis=1)
+    return quads(origin, [[tile[0], 0, 0]], [[0, tile[1], 0]], uv_map=_tile_maps(len(origin), rng), flags=[[0, kind]])
 
 
 def _horizontal(x0: float, y0: float, x1: float, y1: float, z: float) -> tuple[np.ndarray, ...]:
     return np.array([[x0, y0, z]]), np.array([[x1 - x0, 0, 0]]), np.array([[0, y1 - y0, 0]])
 
 
-def _add_ground(town: Town, blocks: np.ndarray, pick) -> None:
+def _add_ground(town: Town, blocks: np.ndarray, pick, surfaces: np.random.Generator | None) -> None:
     """Grass to the horizon, asphalt between the blocks, a sidewalk and a lawn in each block.
 
-    blocks: (B, 2) south-west corners of the blocks' building land.
+    blocks: (B, 2) south-west corners of the blocks' building land. surfaces: lay the asphalt,
+    sidewalks and lawns in randomly turned tiles of one texture period (build_town).
     """
     far = 400.0
     lo, hi = blocks.min(axis=0) - SIDEWALK_EDGE, blocks.max(axis=0) + town.layout.block + SIDEWALK_EDGE
     horizon = _horizontal(lo[0] - far, lo[1] - far, hi[0] + far, hi[1] + far, -0.02)
     town.add(pick("grass"), quads(*horizon, uv_period=[[4, 4]], flags=[[0, GROUND]]))
-    town.add(pick("road"), quads(*_horizontal(lo[0], lo[1], hi[0], hi[1], 0.0), uv_period=[[6, 6]], flags=[[0, ROAD]]))
+    if surfaces is None:
+        road = quads(*_horizontal(lo[0], lo[1], hi[0], hi[1], 0.0), uv_period=[[6, 6]], flags=[[0, ROAD]])
+    else:
+        road = _ground_tiles(lo[None], hi - lo, 0.0, 6.0, ROAD, surfaces)
+    town.add(pick("road"), road)
     sidewalk = SIDEWALK_EDGE - ROAD_HALF_WIDTH
     for corner, margin, z, category in ((blocks - sidewalk, sidewalk, 0.03, "ground"), (blocks, 0.0, 0.05, "grass")):
         size = town.layout.block + 2 * margin
         origin = np.concatenate([corner, np.full((len(corner), 1), z)], axis=1)
-        town.add(pick(category), quads(origin, [[size, 0, 0]], [[0, size, 0]], uv_period=[[2.5, 2.5]], flags=[[0, GROUND]]))
-    town.add("paint/0", _road_markings(town.layout))
+        if surfaces is None:
+            land = quads(origin, [[size, 0, 0]], [[0, size, 0]], uv_period=[[2.5, 2.5]], flags=[[0, GROUND]])
+        else:
+            land = _ground_tiles(corner, np.array([size, size]), z, 2.5, GROUND, surfaces)
+        town.add(pick(category), land)
+    town.add("paint/0", _road_markings(town.layout, surfaces))
 
 
-def _road_markings(layout: TownLayout) -> np.ndarray:
-    """Dashed centre lines: 3 m dashes every 6 m, clear of the junctions."""
+def _dashes(length: float, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and lengths of the centre line's dashes along a street of `length` metres, clear of the
+    junctions: 3 m every 6 m, or with rng dashes of 1.5 to 4.5 m and gaps of 2 to 6 m."""
+    first, last = SIDEWALK_EDGE + 1.0, length - SIDEWALK_EDGE
+    if rng is None:
+        starts = np.arange(first, last - 3.0, 6.0)
+        return starts, np.full(len(starts), 3.0)
+    count = int((last - first) / 3.5) + 1
+    dash, gap = rng.uniform(1.5, 4.5, count), rng.uniform(2.0, 6.0, count)
+    starts = first + np.cumsum(dash + gap) - (dash + gap)[0]
+    keep = starts + dash < last
+    return starts[keep], dash[keep]
+
+
+def _road_markings(layout: TownLayout, rng: np.random.Generator | None) -> np.ndarray:
+    """Dashed centre lines (see _dashes)."""
     junctions = layout.junctions()
     origins, edges_u, edges_v = [], [], []
     for start, end in layout.streets():
         a, b = junctions[start], junctions[end]
         direction = (b - a) / np.linalg.norm(b - a)
-        offsets = np.arange(SIDEWALK_EDGE + 1.0, np.linalg.norm(b - a) - SIDEWALK_EDGE - 3.0, 6.0)
+        offsets, lengths = _dashes(float(np.linalg.norm(b - a)), rng)
         side = np.array([-direction[1], direction[0]]) * 0.075
         starts = a + offsets[:, None] * direction - side
         origins.append(np.concatenate([starts, np.full((len(starts), 1), 0.01)], axis=1))
-        edges_u.append(np.tile(np.append(direction * 3.0, 0), (len(starts), 1)))
+        edges_u.append(np.concatenate([lengths[:, None] * direction, np.zeros((len(starts), 1))], axis=1))
         edges_v.append(np.tile(np.append(side * 2, 0), (len(starts), 1)))
     return quads(np.concatenate(origins), np.concatenate(edges_u), np.concatenate(edges_v), flags=[[0, ROAD]])
 
@@ -151,8 +208,11 @@ def _add_boxes(
     tint: np.ndarray | float = 1.0,
     kind: int = PLAIN,
     uv_period: list | None = None,
+    uv_map: np.ndarray | None = None,
 ) -> None:
-    """B boxes (see geometry.box_faces): walls in wall_material, tops in top_material (None: open)."""
+    """B boxes (see geometry.box_faces): walls in wall_material, tops in top_material (None: open).
+
+    uv_period or uv_map (4B, 3, 2): the walls' texture coordinates (geometry.quads)."""
     center = np.atleast_2d(center)
     count = len(center)
     size = np.broadcast_to(np.asarray(size, np.float64), (count, 3))
@@ -160,7 +220,7 @@ def _add_boxes(
     tint = np.broadcast_to(np.asarray(tint, np.float64), (count, 3))
     walls, tops = box_faces(center, size, yaw)
     wall_tint = np.repeat(np.asarray(tint).reshape(-1, 3), 4, axis=0)
-    town.add(wall_material, quads(*walls, uv_period=uv_period, tint=wall_tint, flags=[[0, kind]]))
+    town.add(wall_material, quads(*walls, uv_period=uv_period, uv_map=uv_map, tint=wall_tint, flags=[[0, kind]]))
     if top_material is not None:
         town.add(top_material, quads(*tops, tint=tint, flags=[[0, kind]]))
 
@@ -214,7 +274,7 @@ def _add_signs(town: Town, xy: np.ndarray, heading: float, rng, pick) -> None:
     town.add(pick("sign"), quads(origin, across * size[:, None], up))
 
 
-def _add_block(town: Town, corner: np.ndarray, block: float, rng, pick) -> None:
+def _add_block(town: Town, corner: np.ndarray, block: float, rng, pick, surfaces: np.random.Generator | None) -> None:
     """Buildings along the four sides of the block whose south-west corner is `corner` (2,)."""
     c = np.asarray(corner, dtype=np.float64)
     sides = [  # (start, direction along the side, inward normal): counter-clockwise
@@ -228,25 +288,40 @@ def _add_block(town: Town, corner: np.ndarray, block: float, rng, pick) -> None:
         while s < block - 6.0:
             width = min(rng.uniform(8.0, 16.0), block - s)
             if rng.random() > 0.12:  # the rest stay empty lots
-                _add_building(town, start + along * s + inward * rng.uniform(0, 1.5), along, inward, width, rng, pick)
+                _add_building(town, start + along * s + inward * rng.uniform(0, 1.5), along, inward, width, rng, pick, surfaces)
             s += width + (rng.uniform(0.5, 2.0) if rng.random() < 0.3 else 0.0)
 
 
-def _add_building(town: Town, front_left: np.ndarray, along: np.ndarray, inward: np.ndarray, width: float, rng, pick) -> None:
+def _add_building(
+    town: Town, front_left: np.ndarray, along: np.ndarray, inward: np.ndarray, width: float, rng, pick, surfaces: np.random.Generator | None
+) -> None:
     depth = rng.uniform(8.0, 13.0)
     floors = int(rng.integers(2, 7))
     height = floors * FLOOR_HEIGHT + rng.uniform(0.3, 1.0)
     center = np.append(front_left + along * width / 2 + inward * depth / 2, 0.0)
     yaw = np.arctan2(along[1], along[0])
     tint = rng.uniform(0.8, 1.1, 3)
-    _add_boxes(town, pick("facade"), pick("roof"), center, [width, depth, height], yaw=yaw, tint=tint, uv_period=[[3.0, 3.0]])
+    walls = {"uv_period": [[3.0, 3.0]]} if surfaces is None else {"uv_map": _facade_maps(width, depth, height, surfaces)}
+    _add_boxes(town, pick("facade"), pick("roof"), center, [width, depth, height], yaw=yaw, tint=tint, **walls)
     # The front wall looks at the street (-inward); openings sit 4 cm in front of it.
     origin = np.append(front_left - inward * 0.04, 0.0)
-    _add_openings(town, origin, np.append(along, 0.0), width, floors, rng, pick)
+    _add_openings(town, origin, np.append(along, 0.0), width, floors, rng, pick, surfaces)
 
 
-def _add_openings(town: Town, origin: np.ndarray, along: np.ndarray, width: float, floors: int, rng, pick) -> None:
-    """Windows on the upper floors, a door and a shopfront or windows on the ground floor."""
+def _facade_maps(width: float, depth: float, height: float, rng: np.random.Generator) -> np.ndarray:
+    """uv maps of a building's 4 walls (front, right, back, left): the facade photo spans 1 to 1.25
+    times the building's largest side, and each wall shows its own crop of it, once."""
+    photo = max(width, depth, height) * rng.uniform(1.0, 1.25)
+    lengths = np.array([width, depth, width, depth])
+    return _crop_maps(lengths / photo, np.full(4, height / photo), rng)
+
+
+def _add_openings(
+    town: Town, origin: np.ndarray, along: np.ndarray, width: float, floors: int, rng, pick, surfaces: np.random.Generator | None
+) -> None:
+    """Windows on the upper floors, a door and a shopfront or windows on the ground floor.
+
+    surfaces: each window gets its own texture, crop (70 to 100 % of it) and tint (build_town)."""
     columns = max(1, int(width // 2.5))
     spacing = width / columns
     col, floor = np.meshgrid(np.arange(columns), np.arange(1, floors), indexing="ij")
@@ -256,7 +331,10 @@ def _add_openings(town: Town, origin: np.ndarray, along: np.ndarray, width: floa
     starts = origin + along * ((col[:, None] + 0.5) * spacing - window_w / 2) + up * (floor[:, None] * FLOOR_HEIGHT + 0.9)
     lit = rng.random(len(starts))
     flags = np.stack([lit, np.full(len(lit), GLASS)], 1)
-    town.add(pick("window"), quads(starts, along * window_w, up * window_h, flags=flags))
+    if surfaces is None:
+        town.add(pick("window"), quads(starts, along * window_w, up * window_h, flags=flags))
+    else:
+        _add_distinct_windows(town, starts, along * window_w, up * window_h, flags, surfaces, pick)
     door_at = rng.uniform(0.3, max(0.4, width - 1.5))
     town.add(pick("door"), quads(origin + along * door_at, along * 1.1, up * 2.2))
     if width > 6.0 and rng.random() < 0.45:
@@ -265,6 +343,17 @@ def _add_openings(town: Town, origin: np.ndarray, along: np.ndarray, width: floa
         if shop_width > 1.5:
             material = pick("shopfront")
             town.add(material, quads(origin + along * shop_start + up * 0.4, along * shop_width, up * 2.3, flags=[[rng.random(), GLASS]]))
+
+
+def _add_distinct_windows(
+    town: Town, starts: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray, flags: np.ndarray, rng: np.random.Generator, pick
+) -> None:
+    count = len(starts)
+    span = rng.uniform(0.7, 1.0, count)
+    windows = quads(starts, edge_u, edge_v, uv_map=_crop_maps(span, span, rng), tint=rng.uniform(0.85, 1.1, (count, 3)), flags=flags)
+    materials = np.array([pick("window") for _ in range(count)])
+    for material in np.unique(materials):
+        town.add(str(material), windows.reshape(count, 6, -1)[materials == material].reshape(-1, windows.shape[1]))
 
 
 def parked_cars(town: Town, rng: np.random.Generator, occupancy: float, texture_counts: dict[str, int]) -> dict[str, np.ndarray]:

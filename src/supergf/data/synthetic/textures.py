@@ -15,6 +15,9 @@ CATEGORIES = ("facade", "window", "door", "shopfront", "roof", "ground", "road",
 PROCEDURAL_SIZE = 256
 MIN_CONTRAST = 35.0  # grey-level std below which a photo is stretched (at most MAX_STRETCH times)
 MAX_STRETCH = 3.0
+# With distinct surfaces each building shows one photo over its whole facade: more photos, and none so small that it blurs.
+DISTINCT_COUNTS = {"facade": 64, "window": 16}
+MIN_FACADE_SIDE = 256
 
 
 class TextureError(SupergfError):
@@ -24,23 +27,35 @@ class TextureError(SupergfError):
 TextureLibrary = dict[str, list[np.ndarray]]  # category -> RGBA uint8 (H, W, 4) images
 
 
-def load_textures(textures_dir: Path | None, rng: np.random.Generator, per_category: int = 8) -> TextureLibrary:
+def load_textures(
+    textures_dir: Path | None, rng: np.random.Generator, per_category: int = 8, distinct_surfaces: bool = False
+) -> TextureLibrary:
     """Up to `per_category` textures of each category, picked by `rng`; procedural when `textures_dir` is None.
 
-    Tree billboards need alpha, so only foliage photos with a mask are used.
+    Tree billboards need alpha, so only foliage photos with a mask are used. distinct_surfaces:
+    DISTINCT_COUNTS of the categories it names, facade photos at least MIN_FACADE_SIDE pixels.
     """
+    counts = {category: per_category for category in CATEGORIES} | (DISTINCT_COUNTS if distinct_surfaces else {})
     if textures_dir is None:
-        return {category: [procedural_texture(category, rng) for _ in range(per_category)] for category in CATEGORIES}
+        return {category: [procedural_texture(category, rng) for _ in range(counts[category])] for category in CATEGORIES}
     rows = _read_index(Path(textures_dir))
     library: TextureLibrary = {}
     for category in CATEGORIES:
-        candidates = [r for r in rows if r["category"] == category and (category != "foliage" or r["alpha_mask"])]
+        candidates = [r for r in rows if r["category"] == category and _usable(r, distinct_surfaces)]
         if not candidates:
-            library[category] = [procedural_texture(category, rng) for _ in range(per_category)]
+            library[category] = [procedural_texture(category, rng) for _ in range(counts[category])]
             continue
-        picked = rng.choice(len(candidates), size=min(per_category, len(candidates)), replace=False)
+        picked = rng.choice(len(candidates), size=min(counts[category], len(candidates)), replace=False)
         library[category] = [_read_texture(Path(textures_dir), candidates[i]) for i in sorted(picked)]
     return library
+
+
+def _usable(row: dict[str, str], distinct_surfaces: bool) -> bool:
+    if row["category"] == "foliage":
+        return bool(row["alpha_mask"])
+    if row["category"] == "facade" and distinct_surfaces:
+        return min(int(row.get("width") or MIN_FACADE_SIDE), int(row.get("height") or MIN_FACADE_SIDE)) >= MIN_FACADE_SIDE
+    return True
 
 
 def _read_index(textures_dir: Path) -> list[dict[str, str]]:

@@ -95,12 +95,14 @@ def render_town(
     textures: str | os.PathLike | None = None,
     size: tuple[int, int] | None = None,
     overwrite: bool = False,
+    distinct_surfaces: bool = False,
 ) -> Path:
     """Render the town `preset` (one of PRESETS, or a Preset of one's own) into out_dir; returns out_dir.
 
     A complete output with the same settings is reused as it is; one with other settings is an
     error unless `overwrite`. textures: a folder with index.csv (real photos); None = procedural.
-    size: (W, H) instead of the preset's.
+    size: (W, H) instead of the preset's. distinct_surfaces: no texture repeats at a fixed period
+    (scene.build_town); recorded in the manifest only when set, so the default town's is as before.
     """
     if not isinstance(preset, Preset) and preset not in PRESETS:
         raise SynthError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
@@ -113,6 +115,8 @@ def render_town(
         "textures": str(Path(textures).resolve()) if textures is not None else None,
         "size": list(size or spec.size),
     }
+    if distinct_surfaces:
+        settings["distinct_surfaces"] = True
     if _reusable(out_dir, settings, overwrite):
         logger.info("%s: complete output with these settings; reusing it", out_dir)
         return out_dir
@@ -183,10 +187,11 @@ def plan_shots(spec: Preset, layout: TownLayout, rng: np.random.Generator) -> tu
 def _render_all(spec: Preset, out_dir: Path, settings: dict, seed: int) -> dict[str, int]:
     width, height = settings["size"]
     textures = settings["textures"]
-    library = load_textures(Path(textures) if textures else None, np.random.default_rng([seed, 1]))
+    distinct = settings.get("distinct_surfaces", False)
+    library = load_textures(Path(textures) if textures else None, np.random.default_rng([seed, 1]), distinct_surfaces=distinct)
     texture_counts = {category: len(images) for category, images in library.items()}
     layout = TownLayout(*spec.blocks)
-    town = build_town(layout, texture_counts, np.random.default_rng([seed, 2]))
+    town = build_town(layout, texture_counts, np.random.default_rng([seed, 2]), distinct_surfaces=distinct)
     database, queries = plan_shots(spec, layout, np.random.default_rng([seed, 3]))
     K = intrinsics(width, height)
     factor = max(1, width // LABEL_WIDTH)
