@@ -313,16 +313,19 @@ def _uv_ranges(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_distinct_surfaces_show_each_texture_once_per_surface():
-    """Walls and windows show one crop inside their photo, ground tiles exactly one turned texture
-    period; no two walls show the same crop of the same photo, and the dashes vary in length."""
-    library, town, _ = _tiny_scene(distinct_surfaces=True)
-    meshes = town.vertices()
+    """Walls, windows and cars show one crop inside their texture, ground tiles exactly one
+    turned texture period; no two walls show the same crop of the same photo, cars have many
+    textures, and each street has one solid centre line."""
+    library, town, counts = _tiny_scene(distinct_surfaces=True)
+    cars = parked_cars(town, np.random.default_rng([SEED, 4, 0]), 0.5, counts)
+    meshes = {**town.vertices(), **{f"car {material}": vertices for material, vertices in cars.items()}}
+    assert sum(material.startswith("car misc/") for material in meshes) > 4  # cars of many textures
     assert len(library["facade"]) == 64 and len(library["window"]) == 16
     crops = []
     for material, vertices in meshes.items():
         low, high = _uv_ranges(vertices)
         category = material.split("/")[0]
-        if category in ("facade", "window"):
+        if category in ("facade", "window", "car window", "car misc"):
             assert low.min() >= -1e-6 and high.max() <= 1 + 1e-6, material
             crops += [(material, *np.round(lo, 4), *np.round(hi, 4)) for lo, hi in zip(low, high)] if category == "facade" else []
         lawn = vertices[::6, 2] > 0.04  # the blocks' lawns; the grass to the horizon stays periodic
@@ -330,10 +333,9 @@ def test_distinct_surfaces_show_each_texture_once_per_surface():
             tiles = slice(None) if category != "grass" else lawn
             np.testing.assert_allclose((high - low)[tiles], 1.0, atol=1e-5, err_msg=material)
     assert len(set(crops)) == len(crops) > 100
-    dashes = meshes["paint/0"].reshape(-1, 6, 13)
-    lengths = np.linalg.norm(dashes[:, 1, :2] - dashes[:, 0, :2], axis=1)
-    road_dashes = lengths[lengths > 1.0]  # lamp heads are paint too
-    assert road_dashes.std() > 0.5 and 1.5 - 1e-4 <= road_dashes.min() and road_dashes.max() <= 4.5 + 1e-4
+    paint = meshes["paint/0"].reshape(-1, 6, 13)
+    lengths = np.linalg.norm(paint[:, 1, :2] - paint[:, 0, :2], axis=1)
+    assert np.sum(lengths > 1.0) == len(TownLayout(*PRESETS["town-tiny"].blocks).streets())  # one line a street; lamp heads are paint too
 
 
 def test_distinct_surfaces_are_a_recorded_setting(tiny):

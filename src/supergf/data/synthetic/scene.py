@@ -54,6 +54,7 @@ class Town:
     meshes: dict[str, list[np.ndarray]] = field(default_factory=dict)
     lamps: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     parking: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (P, 3) x, y, yaw
+    distinct_surfaces: bool = False  # build_town's setting, which parked_cars follows too
 
     def add(self, material: str, vertices: np.ndarray) -> None:
         if len(vertices):
@@ -69,9 +70,10 @@ def build_town(layout: TownLayout, texture_counts: dict[str, int], rng: np.rando
     A ring of blocks surrounds the street grid, so that every street has buildings on both sides.
     distinct_surfaces: no surface repeats its texture at a fixed period (docs/synthetic.md): each
     wall shows one crop of its building's photo, each window its own crop, the ground is laid in
-    tiles of one texture period turned and shifted at random, and the centre line's dashes vary.
+    tiles of one texture period turned and shifted at random, and the centre lines are solid (every
+    dash end looks alike); parked_cars gives each car its own textures and crops.
     """
-    town = Town(layout=layout)
+    town = Town(layout=layout, distinct_surfaces=distinct_surfaces)
     pick = lambda category: f"{category}/{rng.integers(texture_counts[category])}"  # noqa: E731
     i, j = np.meshgrid(np.arange(-1, layout.nx + 1), np.arange(-1, layout.ny + 1), indexing="ij")
     blocks = np.stack([i.ravel(), j.ravel()], axis=1) * layout.pitch + SIDEWALK_EDGE
@@ -140,31 +142,27 @@ def _add_ground(town: Town, blocks: np.ndarray, pick, surfaces: np.random.Genera
         else:
             land = _ground_tiles(corner, np.array([size, size]), z, 2.5, GROUND, surfaces)
         town.add(pick(category), land)
-    town.add("paint/0", _road_markings(town.layout, surfaces))
+    town.add("paint/0", _road_markings(town.layout, solid=surfaces is not None))
 
 
-def _dashes(length: float, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+def _dashes(length: float, solid: bool) -> tuple[np.ndarray, np.ndarray]:
     """Starts and lengths of the centre line's dashes along a street of `length` metres, clear of the
-    junctions: 3 m every 6 m, or with rng dashes of 1.5 to 4.5 m and gaps of 2 to 6 m."""
+    junctions: 3 m every 6 m, or one solid line."""
     first, last = SIDEWALK_EDGE + 1.0, length - SIDEWALK_EDGE
-    if rng is None:
-        starts = np.arange(first, last - 3.0, 6.0)
-        return starts, np.full(len(starts), 3.0)
-    count = int((last - first) / 3.5) + 1
-    dash, gap = rng.uniform(1.5, 4.5, count), rng.uniform(2.0, 6.0, count)
-    starts = first + np.cumsum(dash + gap) - (dash + gap)[0]
-    keep = starts + dash < last
-    return starts[keep], dash[keep]
+    if solid:
+        return np.array([first]), np.array([last - first])
+    starts = np.arange(first, last - 3.0, 6.0)
+    return starts, np.full(len(starts), 3.0)
 
 
-def _road_markings(layout: TownLayout, rng: np.random.Generator | None) -> np.ndarray:
-    """Dashed centre lines (see _dashes)."""
+def _road_markings(layout: TownLayout, solid: bool) -> np.ndarray:
+    """Centre lines (see _dashes)."""
     junctions = layout.junctions()
     origins, edges_u, edges_v = [], [], []
     for start, end in layout.streets():
         a, b = junctions[start], junctions[end]
         direction = (b - a) / np.linalg.norm(b - a)
-        offsets, lengths = _dashes(float(np.linalg.norm(b - a)), rng)
+        offsets, lengths = _dashes(float(np.linalg.norm(b - a)), solid)
         side = np.array([-direction[1], direction[0]]) * 0.075
         starts = a + offsets[:, None] * direction - side
         origins.append(np.concatenate([starts, np.full((len(starts), 1), 0.01)], axis=1))
@@ -356,8 +354,14 @@ def _add_distinct_windows(
         town.add(str(material), windows.reshape(count, 6, -1)[materials == material].reshape(-1, windows.shape[1]))
 
 
+CAR_BODY, CAR_CABIN = np.array([4.3, 1.8, 0.8]), np.array([2.3, 1.6, 0.6])
+
+
 def parked_cars(town: Town, rng: np.random.Generator, occupancy: float, texture_counts: dict[str, int]) -> dict[str, np.ndarray]:
-    """Car boxes on a random `occupancy` fraction of the parking spots: what moves between traversals."""
+    """Car boxes on a random `occupancy` fraction of the parking spots: what moves between traversals.
+
+    All cars share one body and one cabin texture, or with the town's distinct_surfaces each car has
+    its own, and its own crop of them."""
     spots = town.parking[rng.random(len(town.parking)) < occupancy]
     count = len(spots)
     if count == 0:
@@ -366,10 +370,32 @@ def parked_cars(town: Town, rng: np.random.Generator, occupancy: float, texture_
     yaw = spots[:, 2] + np.where(rng.random(count) < 0.5, 0.0, np.pi)
     body_center = np.concatenate([spots[:, :2], np.full((count, 1), 0.3)], axis=1)
     paint = rng.uniform(0.15, 1.0, (count, 3))
-    body_material = f"misc/{rng.integers(texture_counts['misc'])}"
-    _add_boxes(cars, body_material, body_material, body_center, [4.3, 1.8, 0.8], yaw=yaw, tint=paint, uv_period=[[4.3, 1.0]])
-    cabin_material = f"window/{rng.integers(texture_counts['window'])}"
+    if town.distinct_surfaces:
+        body, cabin = rng.integers(texture_counts["misc"], size=count), rng.integers(texture_counts["window"], size=count)
+        body_maps, cabin_maps = _car_maps(CAR_BODY, 0.8, count, rng), _car_maps(CAR_CABIN, 1.0, count, rng)
+    else:
+        body, cabin = np.full(count, rng.integers(texture_counts["misc"])), np.full(count, rng.integers(texture_counts["window"]))
+        body_maps = cabin_maps = None
     offset = np.stack([np.cos(yaw), np.sin(yaw), np.zeros(count)], 1) * -0.3
     cabin_center = body_center + offset + [0, 0, 0.8]
-    _add_boxes(cars, cabin_material, body_material, cabin_center, [2.3, 1.6, 0.6], yaw=yaw, tint=paint * 0.6 + 0.2, uv_period=[[1.2, 0.6]])
+    for body_index, cabin_index in np.unique(np.stack([body, cabin], axis=1), axis=0):
+        chosen = (body == body_index) & (cabin == cabin_index)
+        material = f"misc/{body_index}"
+        body_walls, cabin_walls = _car_walls(body_maps, [[4.3, 1.0]], chosen), _car_walls(cabin_maps, [[1.2, 0.6]], chosen)
+        _add_boxes(cars, material, material, body_center[chosen], CAR_BODY, yaw=yaw[chosen], tint=paint[chosen], **body_walls)
+        cabin_tint = paint[chosen] * 0.6 + 0.2
+        _add_boxes(cars, f"window/{cabin_index}", material, cabin_center[chosen], CAR_CABIN, yaw=yaw[chosen], tint=cabin_tint, **cabin_walls)
     return cars.vertices()
+
+
+def _car_maps(size: np.ndarray, height_span: float, count: int, rng: np.random.Generator) -> np.ndarray:
+    """uv maps (count, 4, 3, 2) of the walls of `count` boxes of `size`: each car a crop of 50 to
+    100 % of its texture along its length (height_span of it upwards), the shorter walls in proportion."""
+    scale = np.repeat(rng.uniform(0.5, 1.0, count), 4)
+    lengths = np.tile([size[0], size[1], size[0], size[1]], count) / size[0]
+    return _crop_maps(lengths * scale, height_span * scale, rng).reshape(count, 4, 3, 2)
+
+
+def _car_walls(maps: np.ndarray | None, period: list, chosen: np.ndarray) -> dict:
+    """_add_boxes' wall uvs of the chosen cars: their crops, or the shared period."""
+    return {"uv_period": period} if maps is None else {"uv_map": maps[chosen].reshape(-1, 3, 2)}
