@@ -85,13 +85,15 @@ def _route_split(town, tmp_path, count: int = 30):
     return db_dir, tmp_path / "q", db_gt, query_gt
 
 
-@pytest.mark.slow  # 140 s on a shared 2-core machine: the render, XFeat + LighterGlue on 30 images, 153 pairs
-def test_demo_town_street_unposed_with_sequential_pairs_is_joined_right(textures_dir, tmp_path):
-    """24 images along one street of the demo town without poses or intrinsics, matched each with its
-    next 6 by name: every image registers and no stretch of the street is joined to another (every
-    query within 5 m / 10 degrees after the alignment). The along-street drift of an SfM of forward
-    motion keeps most queries beyond 0.25 m (docs/localization.md)."""
-    town = render_town("town-small", tmp_path / "town", seed=0, textures=textures_dir)
+@pytest.mark.slow  # MEASURED_TIME on a shared 2-core machine: the render, XFeat + LighterGlue on 30 images, 153 pairs
+def test_town_street_without_repeats_unposed_localizes_within_a_quarter_metre(textures_dir, tmp_path):
+    """24 images along one street of the demo town rendered with distinct surfaces (no facade, ground
+    or car texture repeats at a fixed period), without poses or intrinsics, matched each with its
+    next 6 by name: every image registers, and after the alignment every query is within 0.5 m / 5
+    degrees and half of them (measured: 3 of 6) within 0.25 m / 2 degrees, against 1 of 6 with the
+    repeating default textures. What is left is the along-street compression of the map's ends
+    (docs/localization.md)."""
+    town = render_town("town-small", tmp_path / "town", seed=0, textures=textures_dir, distinct_surfaces=True)
     db_dir, queries_dir, db_gt, query_gt = _route_split(town, tmp_path)
     config = RunConfig.of(global_preset="supergf-pair-xfeat", top_k=5).with_overrides(
         {"mapping.pairs": "sequential", "mapping.neighbours": 6})
@@ -100,4 +102,5 @@ def test_demo_town_street_unposed_with_sequential_pairs_is_joined_right(textures
                                  align_gt_path=db_gt)
     print(result["alignment"], result["recall"], result["errors"])
     assert len(read_poses(tmp_path / "out" / "model" / "db-poses.txt")) == 24
-    assert result["num_queries"] == 6 and result["recall"]["5m,10deg"] == 1.0, result["errors"]
+    assert result["num_queries"] == 6 and result["recall"]["0.5m,5deg"] == 1.0, result["errors"]
+    assert result["recall"]["0.25m,2deg"] >= 0.5, result["errors"]
