@@ -85,7 +85,7 @@ def _route_split(town, tmp_path, count: int = 30):
     return db_dir, tmp_path / "q", db_gt, query_gt
 
 
-@pytest.mark.slow  # MEASURED_TIME on a shared 2-core machine: the render, XFeat + LighterGlue on 30 images, 153 pairs
+@pytest.mark.slow  # 89 s on the 2-core machine at load 1 to 3: the render, XFeat + LighterGlue on 30 images, 153 pairs
 def test_town_street_without_repeats_unposed_localizes_within_a_quarter_metre(textures_dir, tmp_path):
     """24 images along one street of the demo town rendered with distinct surfaces (no facade, ground
     or car texture repeats at a fixed period), without poses or intrinsics, matched each with its
