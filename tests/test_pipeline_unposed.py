@@ -10,7 +10,7 @@ import pytest
 from supergf.pipeline.config import RunConfig
 from supergf.data.synthetic import render_town
 from supergf.eval.localization import evaluate_pose_files, read_strecha_cameras
-from supergf.io.text import read_cameras, read_poses, write_poses
+from supergf.io.text import read_cameras, read_poses, write_cameras, write_poses
 from supergf.pipeline.steps import run_pipeline
 
 SIFT = dict(frontend="sift", matcher="nn-ratio", max_keypoints=4096)
@@ -85,22 +85,49 @@ def _route_split(town, tmp_path, count: int = 30):
     return db_dir, tmp_path / "q", db_gt, query_gt
 
 
-@pytest.mark.slow  # 89 s on the 2-core machine at load 1 to 3: the render, XFeat + LighterGlue on 30 images, 153 pairs
-def test_town_street_without_repeats_unposed_localizes_within_a_quarter_metre(textures_dir, tmp_path):
-    """24 images along one street of the demo town rendered with distinct surfaces (no facade, ground
-    or car texture repeats at a fixed period), without poses or intrinsics, matched each with its
-    next 6 by name: every image registers, and after the alignment every query is within 0.5 m / 5
-    degrees and half of them (measured: 3 of 6) within 0.25 m / 2 degrees, against 1 of 6 with the
-    repeating default textures. What is left is the along-street compression of the map's ends
-    (docs/localization.md)."""
-    town = render_town("town-small", tmp_path / "town", seed=0, textures=textures_dir, distinct_surfaces=True)
-    db_dir, queries_dir, db_gt, query_gt = _route_split(town, tmp_path)
+@pytest.fixture(scope="module")
+def distinct_street(textures_dir, tmp_path_factory):
+    """The demo town's first 30 route images rendered with distinct surfaces (no facade, ground or
+    car texture repeats at a fixed period), split by `_route_split`, with their intrinsics."""
+    root = tmp_path_factory.mktemp("street")
+    town = render_town("town-small", root / "town", seed=0, textures=textures_dir, distinct_surfaces=True)
+    db_dir, queries_dir, db_gt, query_gt = _route_split(town, root)
+    cameras = read_cameras(town / "db_with_intrinsics.txt")
+    db_cameras = write_cameras(root / "db-cameras.txt", {n: cameras[f"db_day/{n}"] for n in read_poses(db_gt)})
+    return db_dir, queries_dir, db_gt, query_gt, db_cameras
+
+
+def _street_run(street, out_dir, cameras_path=None):
+    db_dir, queries_dir, db_gt, query_gt, _ = street
     config = RunConfig.of(global_preset="supergf-pair-xfeat", top_k=5).with_overrides(
         {"mapping.pairs": "sequential", "mapping.neighbours": 6})
-    poses_path = run_pipeline(db_dir=db_dir, queries_dir=queries_dir, out_dir=tmp_path / "out", config=config)
-    result = evaluate_pose_files(poses_path, query_gt, align_path=tmp_path / "out" / "model" / "db-poses.txt",
+    poses_path = run_pipeline(db_dir=db_dir, queries_dir=queries_dir, out_dir=out_dir, config=config,
+                              cameras_path=cameras_path)
+    assert len(read_poses(out_dir / "model" / "db-poses.txt")) == 24
+    result = evaluate_pose_files(poses_path, query_gt, align_path=out_dir / "model" / "db-poses.txt",
                                  align_gt_path=db_gt)
     print(result["alignment"], result["recall"], result["errors"])
-    assert len(read_poses(tmp_path / "out" / "model" / "db-poses.txt")) == 24
     assert result["num_queries"] == 6 and result["recall"]["0.5m,5deg"] == 1.0, result["errors"]
+    return result
+
+
+@pytest.mark.slow  # 89 s on the 2-core machine at load 1 to 3: the render, XFeat + LighterGlue on 30 images, 153 pairs
+def test_town_street_without_repeats_unposed_localizes_within_a_quarter_metre(distinct_street, tmp_path):
+    """24 images along one street of the demo town rendered with distinct surfaces, without poses or
+    intrinsics, matched each with its next 6 by name: every image registers, and after the
+    alignment every query is within 0.5 m / 5 degrees and half of them (measured: 3 of 6) within
+    0.25 m / 2 degrees, against 1 of 6 with the repeating default textures. What is left is the
+    along-street compression of the map's ends (docs/localization.md)."""
+    result = _street_run(distinct_street, tmp_path / "out")
     assert result["recall"]["0.25m,2deg"] >= 0.5, result["errors"]
+
+
+@pytest.mark.slow  # about 60 s after the render above
+def test_town_street_with_known_intrinsics_is_mapped_from_a_narrow_first_pair(distinct_street, tmp_path, caplog):
+    """The same street with its true intrinsics given: walking forward, no image pair is seen at
+    COLMAP's 16 degrees, so incremental SfM starts from a narrower pair (8 or 4 degrees in the runs
+    measured, `INIT_TRI_ANGLES_DEG`; before, it made no model at all), with a warning; measured: 5
+    of 6 queries within 0.25 m / 2 degrees."""
+    result = _street_run(distinct_street, tmp_path / "out", cameras_path=distinct_street[4])
+    assert result["recall"]["0.25m,2deg"] >= 0.8, result["errors"]
+    assert "no first image pair seen at 16 degrees or more; it started from a pair at" in caplog.text

@@ -6,6 +6,7 @@ Poses are world-to-camera (R (3x3), t (3,)), as in supergf.geometry.
 
 from __future__ import annotations
 
+import logging
 import shutil
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -18,6 +19,14 @@ import pycolmap
 
 from supergf.errors import SupergfError
 from supergf.io.text import Camera
+
+log = logging.getLogger(__name__)
+
+# The smallest median triangulation angle of the first image pair of an incremental SfM, tried in
+# turn until a model is made: COLMAP's 16 degrees first; photos taken walking forward along a
+# street with known intrinsics reach no pair at 16 (a model is made at 8 or 4,
+# tests/test_pipeline_unposed.py), where unknown intrinsics start from fundamental matrices.
+INIT_TRI_ANGLES_DEG = (16.0, 8.0, 4.0)
 
 
 class ModelNotFoundError(SupergfError, FileNotFoundError):
@@ -188,9 +197,10 @@ def write_database(
 
 
 def _pipeline_options(*, image_dir: Path | None, random_seed: int, num_threads: int,
-                      two_view_tracks: bool = False, refine_focal: bool = True,
-                      refine_distortion: bool = True) -> pycolmap.IncrementalPipelineOptions:
+                      two_view_tracks: bool = False, refine_focal: bool = True, refine_distortion: bool = True,
+                      init_tri_angle_deg: float = INIT_TRI_ANGLES_DEG[0]) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
+    options.mapper.init_min_tri_angle = float(init_tri_angle_deg)
     # COLMAP's defaults refine the focal length and the distortion, not the principal point
     # (ill-conditioned: it trades against the rotation).
     options.ba_refine_focal_length = refine_focal
@@ -243,6 +253,12 @@ def verify_database_matches(database_path: Path, *, pairs_path: Path, max_error_
         pycolmap.verify_matches(database_path, pairs_path, options)
 
 
+def _attempt_level(angle: float) -> int:
+    """COLMAP's log level of an SfM attempt from a first pair at `angle`: its errors (no model) are
+    shown on the last attempt only, the earlier ones being retried."""
+    return 2 if angle == INIT_TRI_ANGLES_DEG[-1] else 3
+
+
 def _fresh_dir(path: Path) -> Path:
     """`path` as an empty folder: a previous run's models removed."""
     shutil.rmtree(path, ignore_errors=True)
@@ -260,20 +276,28 @@ def incremental_sfm(
     refine_focal: bool = True,
     refine_distortion: bool = True,
 ) -> pycolmap.Reconstruction | None:
-    """Unknown poses: pycolmap's incremental mapping on a verified database; the model with the most
+    """Unknown poses: pycolmap's incremental mapping on a verified database, its first image pair
+    seen at the first angle of `INIT_TRI_ANGLES_DEG` that gives a model; the model with the most
     registered images is written to output_dir and returned (None when nothing could be registered).
     refine_focal, refine_distortion: bundle adjustment refines each camera's focal length, its
     distortion parameters."""
     output_dir = Path(output_dir)
-    work_dir = _fresh_dir(output_dir / "incremental")
-    with _quiet():
-        models = pycolmap.incremental_mapping(
-            database_path,
-            image_dir or work_dir,
-            work_dir,
-            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
-                                      refine_focal=refine_focal, refine_distortion=refine_distortion),
-        )
+    for angle in INIT_TRI_ANGLES_DEG:
+        work_dir = _fresh_dir(output_dir / "incremental")
+        with _quiet(_attempt_level(angle)):
+            models = pycolmap.incremental_mapping(
+                database_path,
+                image_dir or work_dir,
+                work_dir,
+                options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
+                                          refine_focal=refine_focal, refine_distortion=refine_distortion,
+                                          init_tri_angle_deg=angle),
+            )
+        if models:
+            if angle != INIT_TRI_ANGLES_DEG[0]:
+                log.warning("incremental SfM found no first image pair seen at %g degrees or more; it started "
+                            "from a pair at %g degrees (photos taken moving forward)", INIT_TRI_ANGLES_DEG[0], angle)
+            break
     return _written(_largest(models), output_dir)
 
 
@@ -293,26 +317,34 @@ def hierarchical_sfm(
     match graph into clusters of at most `part_images` images (plus `part_overlap` shared with a
     neighbouring cluster), maps each by incremental mapping and merges the models through their
     shared images. The merged model with the most registered images is written to output_dir and
-    returned (None when nothing could be registered, or a part gave no model). Options as in
+    returned (None when nothing could be registered, or a part gave no model from any first pair of
+    `INIT_TRI_ANGLES_DEG`). Options as in
     `incremental_sfm`."""
     output_dir = Path(output_dir)
-    work_dir = _fresh_dir(output_dir / "hierarchical")
-    options = pycolmap.HierarchicalPipelineOptions()
-    options.clustering_options.leaf_max_num_images = int(part_images)
-    options.clustering_options.image_overlap = int(part_overlap)
-    options.incremental_options = _pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
-                                                    refine_focal=refine_focal, refine_distortion=refine_distortion)
-    options.num_threads = int(num_threads)
-    options.image_path = str(image_dir or work_dir)
-    with _quiet():
-        try:
-            models = pycolmap.hierarchical_mapping(database_path, image_dir or work_dir, work_dir, options)
-        except IndexError:  # pycolmap 4.2's merge indexes the models of a part that gave none
-            return None
-        largest = _largest(models)
+    for angle in INIT_TRI_ANGLES_DEG:
+        work_dir = _fresh_dir(output_dir / "hierarchical")
+        options = pycolmap.HierarchicalPipelineOptions()
+        options.clustering_options.leaf_max_num_images = int(part_images)
+        options.clustering_options.image_overlap = int(part_overlap)
+        options.incremental_options = _pipeline_options(
+            image_dir=image_dir, random_seed=random_seed, num_threads=num_threads, refine_focal=refine_focal,
+            refine_distortion=refine_distortion, init_tri_angle_deg=angle)
+        options.num_threads = int(num_threads)
+        options.image_path = str(image_dir or work_dir)
+        with _quiet(_attempt_level(angle)):
+            try:
+                largest = _largest(pycolmap.hierarchical_mapping(database_path, image_dir or work_dir, work_dir, options))
+            except IndexError:  # pycolmap 4.2's merge indexes the models of a part that gave none
+                largest = None
         if largest is not None:
-            # the parts are merged by similarities alone: one bundle adjustment of the whole
-            # removes the disagreement of the shared images (0.3 degrees on tests/test_mapping.py's scene)
+            break
+    if largest is not None:
+        if angle != INIT_TRI_ANGLES_DEG[0]:
+            log.warning("hierarchical SfM: a part found no first image pair seen at %g degrees or more; every part "
+                        "started from a pair of at least %g degrees", INIT_TRI_ANGLES_DEG[0], angle)
+        # the parts are merged by similarities alone: one bundle adjustment of the whole
+        # removes the disagreement of the shared images (0.3 degrees on tests/test_mapping.py's scene)
+        with _quiet():
             pycolmap.bundle_adjustment(largest, _global_ba_options(refine_focal, refine_distortion, num_threads))
     return _written(largest, output_dir)
 
