@@ -1,7 +1,8 @@
 """Maps of growing databases: the one-piece map against the map in parts; prints one table.
 
 A rendered town (town-train's layout: 6x6 blocks, 2000 database images by day along 4 routes of
-500, 640x480, photo textures; `--queries` day queries) is extracted once (XFeat, `--keypoints`,
+500, or `--db-images` along one route; 640x480, photo textures, with `--distinct-surfaces` none
+repeating at a fixed period; `--queries` day queries) is extracted once (XFeat, `--keypoints`,
 the run's 1024 px, with the shipped supergf-sparse-xfeat head for retrieval): the first
 max(`--sizes`) database images and the queries they cover. For each `--sizes` N,
 the first N database images are mapped four ways from the same features:
@@ -80,9 +81,12 @@ class Times:
         return self.seconds.get(f"{key}/error")
 
 
-def render(work: Path, preset: str, queries: int, seed: int) -> Path:
-    spec = replace(PRESETS[preset], name=f"{preset}-day", queries=(("day", queries),))
-    return render_town(spec, work / "town", seed=seed, textures=SHARED / "textures")
+def render(work: Path, preset: str, queries: int, seed: int, db_images: int | None, distinct_surfaces: bool) -> Path:
+    """The town of `preset`'s layout with `queries` day queries and, with `db_images`, that many
+    database images along one route instead of the preset's routes."""
+    route = {"db_count": db_images, "db_routes": 1} if db_images else {}
+    spec = replace(PRESETS[preset], name=f"{preset}-day", queries=(("day", queries),), **route)
+    return render_town(spec, work / "town", seed=seed, textures=SHARED / "textures", distinct_surfaces=distinct_surfaces)
 
 
 def extract(times: Times, town: Path, work: Path, keypoints: int, db_images: int) -> dict[str, Path]:
@@ -212,10 +216,13 @@ def main() -> None:
     parser.add_argument("--keypoints", type=int, default=1024)
     parser.add_argument("--part-images", type=int, default=500, help="mapping.part_images of the hierarchical maps")
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--db-images", type=int, help="database images rendered, along one route (default: the preset's)")
+    parser.add_argument("--distinct-surfaces", action="store_true", help="render the town without repeating textures "
+                        "(`supergf synth --distinct-surfaces`)")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     times = Times(args.work / "times.json")
-    town = render(args.work, args.preset, args.queries, args.seed)
+    town = render(args.work, args.preset, args.queries, args.seed, args.db_images, args.distinct_surfaces)
     features = extract(times, town, args.work, args.keypoints, max(args.sizes))
     rows = [row for size in args.sizes for row in size_rows(times, town, args.work, features, size, args.part_images)]
     print(f"town {town} (seed {args.seed}), {args.keypoints} XFeat keypoints, nn-mutual, {time.strftime('%Y-%m-%d')}")
