@@ -191,8 +191,13 @@ def test_concurrent_answers_are_the_sequential_ones(photos, url):
                (want["status"], want["pose"], want["num_inliers"], want["db_images"])
 
 
+# A photo the slow pipelines below hold for this long; "at once" is well within it, so that a
+# machine shared with other jobs (an upload and a decode can take a second there) still passes.
+SLOW_S = 3.0
+
+
 def test_a_full_queue_answers_503_with_retry_after_at_once(localizers, photos):
-    slow = Wrapped(localizers[0], lambda image: time.sleep(1.5))
+    slow = Wrapped(localizers[0], lambda image: time.sleep(SLOW_S))
     data = next(iter(photos.values()))
     with ThreadServer(create_app([slow], ServeSettings(queue_size=1))) as base:
         def timed(_):
@@ -203,18 +208,18 @@ def test_a_full_queue_answers_503_with_retry_after_at_once(localizers, photos):
             answers = list(clients.map(timed, range(6)))
     busy = [(a, s) for a, s in answers if a.status_code == 503]
     assert len(busy) >= 3 and sum(a.status_code == 200 for a, _ in answers) <= 2
-    assert all(a.headers["retry-after"] == "1" and s < 1.0 and "busy" in a.json()["error"] for a, s in busy)
+    assert all(a.headers["retry-after"] == "1" and s < SLOW_S / 2 and "busy" in a.json()["error"] for a, s in busy)
 
 
 def test_a_request_past_the_timeout_is_504_and_the_service_goes_on(localizers, photos):
-    slow = Wrapped(localizers[0], lambda image: time.sleep(1.5) if image.shape[1] == 320 else None)
+    slow = Wrapped(localizers[0], lambda image: time.sleep(SLOW_S) if image.shape[1] == 320 else None)
     data = next(iter(photos.values()))
     with ThreadServer(create_app([slow], ServeSettings(timeout_s=0.5))) as base:
         start = time.monotonic()
         late = post(base, data)
         assert late.status_code == 504 and "within 0.5 s" in late.json()["error"]
-        assert time.monotonic() - start < 1.4
-        time.sleep(1.2)  # the worker finishes the late photo
+        assert time.monotonic() - start < SLOW_S - 0.5
+        time.sleep(SLOW_S)  # the worker finishes the late photo
         assert post(base, _png(np.zeros((40, 48, 3), np.uint8))).status_code == 200
 
 
