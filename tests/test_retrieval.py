@@ -316,12 +316,18 @@ def test_pca_ivf_finds_flats_first_answers_on_low_rank_descriptors(rng):
     _agrees_with_flat(rng, reduced)
 
 
-def test_pca_ivf_is_saved_loaded_and_checked(tmp_path, rng, caplog):
+def _saved_pca_ivf(tmp_path, rng, queries: int):
+    """A pca-ivf index that `retrieve` built and saved beside a clustered database, and its pairs."""
     db = clustered(rng, 3000, 32, clusters=30)
     write_globals(tmp_path / "db.h5", db, "db")
-    write_globals(tmp_path / "q.h5", db[:40] + 0.1 * rng.normal(size=(40, 32)), "q")
+    write_globals(tmp_path / "q.h5", db[:queries] + 0.1 * rng.normal(size=(queries, 32)), "q")
     first = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "a.txt", index="pca-ivf"))
     (saved,) = (tmp_path / "db.h5.index").glob("pca-ivf-*.faiss")
+    return saved, first
+
+
+def test_pca_ivf_is_saved_loaded_and_checked(tmp_path, rng, caplog):
+    saved, first = _saved_pca_ivf(tmp_path, rng, 40)
     loaded = DescriptorIndex.load(saved, "pca-ivf", saved.stem)
     assert loaded.ivf.nprobe == min(IndexSettings().pca_ivf_probes, loaded.ivf.nlist)
     assert loaded.settings.pca_ivf_shortlist == PCA_IVF_SHORTLIST
@@ -350,11 +356,7 @@ def test_pca_ivf_reranks_its_shortlist_whatever_k(rng):
 
 
 def test_a_saved_pca_ivf_of_the_older_layout_is_rebuilt(tmp_path, rng, caplog):
-    db = clustered(rng, 3000, 32, clusters=30)
-    write_globals(tmp_path / "db.h5", db, "db")
-    write_globals(tmp_path / "q.h5", db[:20] + 0.1 * rng.normal(size=(20, 32)), "q")
-    first = read_pairs(retrieve(tmp_path / "q.h5", tmp_path / "db.h5", tmp_path / "a.txt", index="pca-ivf"))
-    (saved,) = (tmp_path / "db.h5.index").glob("pca-ivf-*.faiss")
+    saved, first = _saved_pca_ivf(tmp_path, rng, 20)
     record_path = saved.with_name(saved.name + ".json")
     record = json.loads(record_path.read_text())
     record_path.write_text(json.dumps({key: value for key, value in record.items() if key != "layout"}))

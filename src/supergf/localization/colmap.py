@@ -253,10 +253,20 @@ def verify_database_matches(database_path: Path, *, pairs_path: Path, max_error_
         pycolmap.verify_matches(database_path, pairs_path, options)
 
 
-def _attempt_level(angle: float) -> int:
-    """COLMAP's log level of an SfM attempt from a first pair at `angle`: its errors (no model) are
-    shown on the last attempt only, the earlier ones being retried."""
-    return 2 if angle == INIT_TRI_ANGLES_DEG[-1] else 3
+def _narrowing_first_pair(label: str, work_dir: Path, attempt) -> pycolmap.Reconstruction | None:
+    """attempt(work_dir, angle), the largest model of an SfM whose first image pair is seen at
+    `angle` degrees or None, at each angle of `INIT_TRI_ANGLES_DEG` in turn (work_dir emptied each
+    time) until one gives a model; a warning names the angle used when it is not the first. COLMAP's
+    errors (no model) are shown on the last attempt only, the earlier ones being retried."""
+    for angle in INIT_TRI_ANGLES_DEG:
+        with _quiet(2 if angle == INIT_TRI_ANGLES_DEG[-1] else 3):
+            model = attempt(_fresh_dir(work_dir), angle)
+        if model is not None:
+            if angle != INIT_TRI_ANGLES_DEG[0]:
+                log.warning("%s found no first image pair seen at %g degrees or more; it started from a pair at "
+                            "%g degrees (photos taken moving forward)", label, INIT_TRI_ANGLES_DEG[0], angle)
+            return model
+    return None
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -281,24 +291,15 @@ def incremental_sfm(
     registered images is written to output_dir and returned (None when nothing could be registered).
     refine_focal, refine_distortion: bundle adjustment refines each camera's focal length, its
     distortion parameters."""
+    def attempt(work_dir: Path, angle: float) -> pycolmap.Reconstruction | None:
+        return _largest(pycolmap.incremental_mapping(
+            database_path, image_dir or work_dir, work_dir,
+            options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
+                                      refine_focal=refine_focal, refine_distortion=refine_distortion,
+                                      init_tri_angle_deg=angle)))
+
     output_dir = Path(output_dir)
-    for angle in INIT_TRI_ANGLES_DEG:
-        work_dir = _fresh_dir(output_dir / "incremental")
-        with _quiet(_attempt_level(angle)):
-            models = pycolmap.incremental_mapping(
-                database_path,
-                image_dir or work_dir,
-                work_dir,
-                options=_pipeline_options(image_dir=image_dir, random_seed=random_seed, num_threads=num_threads,
-                                          refine_focal=refine_focal, refine_distortion=refine_distortion,
-                                          init_tri_angle_deg=angle),
-            )
-        if models:
-            if angle != INIT_TRI_ANGLES_DEG[0]:
-                log.warning("incremental SfM found no first image pair seen at %g degrees or more; it started "
-                            "from a pair at %g degrees (photos taken moving forward)", INIT_TRI_ANGLES_DEG[0], angle)
-            break
-    return _written(_largest(models), output_dir)
+    return _written(_narrowing_first_pair("incremental SfM", output_dir / "incremental", attempt), output_dir)
 
 
 def hierarchical_sfm(
@@ -318,11 +319,8 @@ def hierarchical_sfm(
     neighbouring cluster), maps each by incremental mapping and merges the models through their
     shared images. The merged model with the most registered images is written to output_dir and
     returned (None when nothing could be registered, or a part gave no model from any first pair of
-    `INIT_TRI_ANGLES_DEG`). Options as in
-    `incremental_sfm`."""
-    output_dir = Path(output_dir)
-    for angle in INIT_TRI_ANGLES_DEG:
-        work_dir = _fresh_dir(output_dir / "hierarchical")
+    `INIT_TRI_ANGLES_DEG`). Options as in `incremental_sfm`."""
+    def attempt(work_dir: Path, angle: float) -> pycolmap.Reconstruction | None:
         options = pycolmap.HierarchicalPipelineOptions()
         options.clustering_options.leaf_max_num_images = int(part_images)
         options.clustering_options.image_overlap = int(part_overlap)
@@ -331,17 +329,14 @@ def hierarchical_sfm(
             refine_distortion=refine_distortion, init_tri_angle_deg=angle)
         options.num_threads = int(num_threads)
         options.image_path = str(image_dir or work_dir)
-        with _quiet(_attempt_level(angle)):
-            try:
-                largest = _largest(pycolmap.hierarchical_mapping(database_path, image_dir or work_dir, work_dir, options))
-            except IndexError:  # pycolmap 4.2's merge indexes the models of a part that gave none
-                largest = None
-        if largest is not None:
-            break
+        try:
+            return _largest(pycolmap.hierarchical_mapping(database_path, image_dir or work_dir, work_dir, options))
+        except IndexError:  # pycolmap 4.2's merge indexes the models of a part that gave none
+            return None
+
+    output_dir = Path(output_dir)
+    largest = _narrowing_first_pair("hierarchical SfM (a part)", output_dir / "hierarchical", attempt)
     if largest is not None:
-        if angle != INIT_TRI_ANGLES_DEG[0]:
-            log.warning("hierarchical SfM: a part found no first image pair seen at %g degrees or more; every part "
-                        "started from a pair of at least %g degrees", INIT_TRI_ANGLES_DEG[0], angle)
         # the parts are merged by similarities alone: one bundle adjustment of the whole
         # removes the disagreement of the shared images (0.3 degrees on tests/test_mapping.py's scene)
         with _quiet():
